@@ -1,0 +1,458 @@
+"""Serial wire protocol between the gateway and the Arduino firmware (pure codec, no I/O).
+
+A decoded frame is ``type:u8 | seq:u16 LE | payload | crc:u16 LE`` with CRC-16/XMODEM over
+type+seq+payload; on the wire it is COBS-encoded and terminated by a single 0x00. The byte-level
+specification is ``docs/serial-protocol.md``; the shared test vectors in
+``firmware/protocol/vectors.txt`` pin this module and the C firmware to the same bytes.
+
+Error counting in :class:`FrameDecoder` mirrors the firmware receiver exactly so that the host
+and the device report comparable link statistics.
+"""
+
+from __future__ import annotations
+
+import binascii
+import enum
+import struct
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag
+
+from cobs import cobs
+
+PROTOCOL_VERSION = 1
+MAX_PAYLOAD = 32
+JOINT_COUNT = 4
+BUILD_ID_LEN = 8
+
+HEADER_LEN = 3  # type + seq
+CRC_LEN = 2
+MIN_FRAME = HEADER_LEN + CRC_LEN
+MAX_FRAME = MIN_FRAME + MAX_PAYLOAD
+# COBS adds one byte per started 254-byte block; a decoded frame is at most 37 bytes, so one.
+MAX_ENCODED = MAX_FRAME + 1
+DELIMITER = b"\x00"
+
+# Absolute pulse and watchdog bounds the firmware accepts in CONFIGURE (ERROR 4 outside them).
+PULSE_LIMIT_MIN_US = 400
+PULSE_LIMIT_MAX_US = 2600
+WATCHDOG_MIN_MS = 50
+WATCHDOG_MAX_MS = 10000
+
+
+class MsgType(IntEnum):
+    """Frame type byte; host->device types are < 0x80, device->host types have bit 7 set."""
+
+    PING = 0x01
+    HELLO_REQ = 0x02
+    SET_TARGETS = 0x03
+    ESTOP = 0x04
+    RESET = 0x05
+    CONFIGURE = 0x06
+    PONG = 0x81
+    HELLO = 0x82
+    STATE = 0x83
+    ERROR = 0x8F
+
+
+HOST_TO_DEVICE = frozenset(t for t in MsgType if t < 0x80)
+
+
+class Flags(IntFlag):
+    """STATE flags byte."""
+
+    ESTOP = 0x01
+    WATCHDOG = 0x02
+    UNARMED = 0x04
+
+
+class ErrorCode(IntEnum):
+    """Code carried by an ERROR frame."""
+
+    UNKNOWN_TYPE = 1
+    BAD_LENGTH = 2
+    ESTOP_LATCHED = 3
+    BAD_CONFIGURE = 4
+
+
+def _check_u16(name: str, value: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= 0xFFFF:
+        raise ValueError(f"{name} must be an integer in 0..65535, got {value!r}")
+
+
+def _check_uint(name: str, value: int, bits: int) -> None:
+    limit = (1 << bits) - 1
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= limit:
+        raise ValueError(f"{name} must be an integer in 0..{limit}, got {value!r}")
+
+
+def _check_joints(name: str, values: tuple[int, ...]) -> None:
+    if len(values) != JOINT_COUNT:
+        raise ValueError(f"{name} needs exactly {JOINT_COUNT} values, got {len(values)}")
+    for i, v in enumerate(values):
+        _check_u16(f"{name}[{i}]", v)
+
+
+_JOINTS_FMT = f"<{JOINT_COUNT}H"
+
+
+@dataclass(frozen=True)
+class Ping:
+    """Liveness probe; the device answers PONG with the same seq."""
+
+    TYPE = MsgType.PING
+
+    def payload(self) -> bytes:
+        return b""
+
+
+@dataclass(frozen=True)
+class HelloRequest:
+    """Ask the device for its HELLO identification."""
+
+    TYPE = MsgType.HELLO_REQ
+
+    def payload(self) -> bytes:
+        return b""
+
+
+@dataclass(frozen=True)
+class SetTargets:
+    """Servo pulse widths in µs, one per joint; arms the device."""
+
+    pulses_us: tuple[int, ...]
+    TYPE = MsgType.SET_TARGETS
+
+    def payload(self) -> bytes:
+        _check_joints("pulses_us", self.pulses_us)
+        return struct.pack(_JOINTS_FMT, *self.pulses_us)
+
+
+@dataclass(frozen=True)
+class Estop:
+    """Latch the emergency stop: servos hold, targets are refused until RESET."""
+
+    TYPE = MsgType.ESTOP
+
+    def payload(self) -> bytes:
+        return b""
+
+
+@dataclass(frozen=True)
+class Reset:
+    """Clear the e-stop and watchdog flags (servos keep holding until a new target)."""
+
+    TYPE = MsgType.RESET
+
+    def payload(self) -> bytes:
+        return b""
+
+
+@dataclass(frozen=True)
+class Configure:
+    """Watchdog timeout and per-joint pulse range the device clamps every target to."""
+
+    watchdog_ms: int
+    min_us: tuple[int, ...]
+    max_us: tuple[int, ...]
+    TYPE = MsgType.CONFIGURE
+
+    def payload(self) -> bytes:
+        _check_u16("watchdog_ms", self.watchdog_ms)
+        _check_joints("min_us", self.min_us)
+        _check_joints("max_us", self.max_us)
+        pairs = [v for lo, hi in zip(self.min_us, self.max_us, strict=True) for v in (lo, hi)]
+        return struct.pack(f"<H{2 * JOINT_COUNT}H", self.watchdog_ms, *pairs)
+
+
+@dataclass(frozen=True)
+class Pong:
+    """Answer to PING."""
+
+    TYPE = MsgType.PONG
+
+    def payload(self) -> bytes:
+        return b""
+
+
+@dataclass(frozen=True)
+class Hello:
+    """Device identification: protocol version, joint count and an 8-char ASCII build id."""
+
+    protocol_version: int
+    joint_count: int
+    build_id: str
+    TYPE = MsgType.HELLO
+
+    def payload(self) -> bytes:
+        _check_uint("protocol_version", self.protocol_version, 8)
+        _check_uint("joint_count", self.joint_count, 8)
+        bid = self.build_id
+        if not isinstance(bid, str) or not bid.isascii() or len(bid) > BUILD_ID_LEN or "\x00" in bid:
+            raise ValueError(
+                f"build_id must be a str of at most {BUILD_ID_LEN} ASCII chars without NUL, got {bid!r}"
+            )
+        return struct.pack("<BB8s", self.protocol_version, self.joint_count, bid.encode("ascii"))
+
+
+@dataclass(frozen=True)
+class State:
+    """Device status: current pulses (0 = not pulsed), flags, link counters, last applied seq."""
+
+    pulses_us: tuple[int, ...]
+    flags: Flags
+    frames_good: int
+    crc_errors: int
+    framing_errors: int
+    overruns: int
+    last_seq: int
+    TYPE = MsgType.STATE
+
+    def payload(self) -> bytes:
+        _check_joints("pulses_us", self.pulses_us)
+        _check_uint("flags", int(self.flags), 8)
+        for name in ("frames_good", "crc_errors", "framing_errors", "overruns"):
+            _check_uint(name, getattr(self, name), 32)
+        _check_u16("last_seq", self.last_seq)
+        return struct.pack(
+            f"{_JOINTS_FMT}B4IH",
+            *self.pulses_us,
+            int(self.flags),
+            self.frames_good,
+            self.crc_errors,
+            self.framing_errors,
+            self.overruns,
+            self.last_seq,
+        )
+
+
+@dataclass(frozen=True)
+class Error:
+    """Device refused the frame with sequence number ``seq`` for reason ``code``."""
+
+    code: int
+    seq: int
+    TYPE = MsgType.ERROR
+
+    def payload(self) -> bytes:
+        _check_uint("code", self.code, 8)
+        _check_u16("seq", self.seq)
+        return struct.pack("<BH", self.code, self.seq)
+
+
+Message = Ping | HelloRequest | SetTargets | Estop | Reset | Configure | Pong | Hello | State | Error
+
+_PAYLOAD_LEN: dict[MsgType, int] = {
+    MsgType.PING: 0,
+    MsgType.HELLO_REQ: 0,
+    MsgType.SET_TARGETS: 2 * JOINT_COUNT,
+    MsgType.ESTOP: 0,
+    MsgType.RESET: 0,
+    MsgType.CONFIGURE: 2 + 4 * JOINT_COUNT,
+    MsgType.PONG: 0,
+    MsgType.HELLO: 2 + BUILD_ID_LEN,
+    MsgType.STATE: 2 * JOINT_COUNT + 1 + 4 * 4 + 2,
+    MsgType.ERROR: 3,
+}
+
+
+def payload_length(msg_type: MsgType) -> int:
+    """Exact payload length in bytes a frame of ``msg_type`` must carry."""
+    return _PAYLOAD_LEN[msg_type]
+
+
+def _parse_payload(msg_type: MsgType, p: bytes) -> Message:
+    if msg_type is MsgType.PING:
+        return Ping()
+    if msg_type is MsgType.HELLO_REQ:
+        return HelloRequest()
+    if msg_type is MsgType.SET_TARGETS:
+        return SetTargets(struct.unpack(_JOINTS_FMT, p))
+    if msg_type is MsgType.ESTOP:
+        return Estop()
+    if msg_type is MsgType.RESET:
+        return Reset()
+    if msg_type is MsgType.CONFIGURE:
+        wd, *pairs = struct.unpack(f"<H{2 * JOINT_COUNT}H", p)
+        return Configure(wd, tuple(pairs[0::2]), tuple(pairs[1::2]))
+    if msg_type is MsgType.PONG:
+        return Pong()
+    if msg_type is MsgType.HELLO:
+        version, joints, raw = struct.unpack("<BB8s", p)
+        return Hello(version, joints, raw.rstrip(b"\x00").decode("ascii", errors="replace"))
+    if msg_type is MsgType.STATE:
+        *pulses, flags, good, crc, framing, over, last = struct.unpack(f"{_JOINTS_FMT}B4IH", p)
+        return State(tuple(pulses), Flags(flags), good, crc, framing, over, last)
+    code, seq = struct.unpack("<BH", p)
+    return Error(code, seq)
+
+
+def configure_error(cfg: Configure) -> str | None:
+    """Why a device must refuse ``cfg`` with ERROR 4, or None when it is acceptable.
+
+    Shared by the simulated device and mirrored in the firmware's ``armctl_protocol.c``.
+    """
+    if not WATCHDOG_MIN_MS <= cfg.watchdog_ms <= WATCHDOG_MAX_MS:
+        return f"watchdog_ms {cfg.watchdog_ms} outside {WATCHDOG_MIN_MS}..{WATCHDOG_MAX_MS}"
+    for i, (lo, hi) in enumerate(zip(cfg.min_us, cfg.max_us, strict=True)):
+        if not PULSE_LIMIT_MIN_US <= lo <= hi <= PULSE_LIMIT_MAX_US:
+            return (
+                f"joint {i} range {lo}..{hi} us must satisfy "
+                f"{PULSE_LIMIT_MIN_US} <= min <= max <= {PULSE_LIMIT_MAX_US}"
+            )
+    return None
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/XMODEM (poly 0x1021, init 0, no reflection); 0x31C3 for b"123456789"."""
+    return binascii.crc_hqx(data, 0)
+
+
+def encode_raw(msg_type: int, seq: int, payload: bytes) -> bytes:
+    """COBS-encode an arbitrary frame (any type byte, any payload) plus the delimiter.
+
+    Used by :func:`encode_frame` and by tests that need deliberately malformed-but-valid frames.
+    """
+    _check_uint("msg_type", msg_type, 8)
+    _check_u16("seq", seq)
+    if len(payload) > MAX_PAYLOAD:
+        raise ValueError(f"payload is {len(payload)} bytes, max is {MAX_PAYLOAD}")
+    body = bytes([msg_type]) + struct.pack("<H", seq) + bytes(payload)
+    return cobs.encode(body + struct.pack("<H", crc16(body))) + DELIMITER
+
+
+def encode_frame(msg: Message, seq: int) -> bytes:
+    """Encode ``msg`` with sequence number ``seq`` (taken modulo 65536) as wire bytes."""
+    if not isinstance(seq, int) or isinstance(seq, bool):
+        raise ValueError(f"seq must be an integer, got {seq!r}")
+    return encode_raw(int(msg.TYPE), seq & 0xFFFF, msg.payload())
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A decoded, CRC-checked frame."""
+
+    seq: int
+    msg: Message
+
+
+class ErrorKind(enum.Enum):
+    """Why a frame was rejected; FRAMING and CRC are link errors, TYPE and LENGTH protocol ones."""
+
+    FRAMING = "framing"
+    CRC = "crc"
+    TYPE = "type"
+    LENGTH = "length"
+
+
+class FrameError(ValueError):
+    """A received frame could not be turned into a message.
+
+    For TYPE and LENGTH errors the frame passed its CRC, so ``msg_type`` and ``seq`` are known
+    and :attr:`error_code` is the ERROR code a device answers with.
+    """
+
+    def __init__(
+        self, kind: ErrorKind, reason: str, msg_type: int | None = None, seq: int | None = None
+    ) -> None:
+        super().__init__(f"{kind.value}: {reason}")
+        self.kind = kind
+        self.reason = reason
+        self.msg_type = msg_type
+        self.seq = seq
+
+    @property
+    def error_code(self) -> ErrorCode | None:
+        """ERROR code for a device to reply with, None for link errors (never answered)."""
+        return {
+            ErrorKind.TYPE: ErrorCode.UNKNOWN_TYPE,
+            ErrorKind.LENGTH: ErrorCode.BAD_LENGTH,
+        }.get(self.kind)
+
+
+def decode_frame(encoded: bytes) -> Frame:
+    """Decode one COBS-encoded frame given without its 0x00 delimiter."""
+    if len(encoded) > MAX_ENCODED:
+        raise FrameError(ErrorKind.FRAMING, f"{len(encoded)} encoded bytes, max {MAX_ENCODED}")
+    try:
+        raw = cobs.decode(bytes(encoded))
+    except cobs.DecodeError as exc:
+        raise FrameError(ErrorKind.FRAMING, f"COBS: {exc}") from None
+    if not MIN_FRAME <= len(raw) <= MAX_FRAME:
+        raise FrameError(ErrorKind.FRAMING, f"frame is {len(raw)} bytes, must be {MIN_FRAME}..{MAX_FRAME}")
+    body, (crc,) = raw[:-CRC_LEN], struct.unpack("<H", raw[-CRC_LEN:])
+    if crc16(body) != crc:
+        raise FrameError(ErrorKind.CRC, f"crc {crc:#06x} != computed {crc16(body):#06x}")
+    type_byte = body[0]
+    (seq,) = struct.unpack("<H", body[1:HEADER_LEN])
+    payload = body[HEADER_LEN:]
+    try:
+        msg_type = MsgType(type_byte)
+    except ValueError:
+        raise FrameError(ErrorKind.TYPE, f"unknown type {type_byte:#04x}", type_byte, seq) from None
+    if len(payload) != _PAYLOAD_LEN[msg_type]:
+        raise FrameError(
+            ErrorKind.LENGTH,
+            f"{msg_type.name} payload is {len(payload)} bytes, must be {_PAYLOAD_LEN[msg_type]}",
+            type_byte,
+            seq,
+        )
+    return Frame(seq, _parse_payload(msg_type, payload))
+
+
+class FrameDecoder:
+    """Incremental receiver: feed bytes in any chunking, get the good frames back.
+
+    Mirrors the firmware receiver: at most ``MAX_ENCODED`` bytes are buffered per frame; bytes
+    beyond that are dropped and counted in ``overruns`` and the frame then counts as a framing
+    error. Empty frames (consecutive delimiters) are ignored so a sender may lead with 0x00 to
+    resynchronise. ``frames_good`` counts frames that passed COBS, length and CRC checks; those
+    with an unknown type or wrong payload length are also counted in ``protocol_errors``.
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self._dropped = False
+        self.frames_good = 0
+        self.crc_errors = 0
+        self.framing_errors = 0
+        self.overruns = 0
+        self.protocol_errors = 0
+
+    def feed_detailed(self, data: bytes) -> list[Frame | FrameError]:
+        """Like :meth:`feed` but also returns the rejected frames, in arrival order."""
+        out: list[Frame | FrameError] = []
+        for byte in data:
+            if byte != 0:
+                if len(self._buf) < MAX_ENCODED:
+                    self._buf.append(byte)
+                else:
+                    self._dropped = True
+                    self.overruns += 1
+                continue
+            if self._dropped:
+                self.framing_errors += 1
+                out.append(FrameError(ErrorKind.FRAMING, "frame exceeded the receive buffer"))
+            elif self._buf:
+                out.append(self._complete(bytes(self._buf)))
+            self._buf.clear()
+            self._dropped = False
+        return out
+
+    def feed(self, data: bytes) -> list[Frame]:
+        """Consume ``data`` and return the frames that decoded into messages."""
+        return [f for f in self.feed_detailed(data) if isinstance(f, Frame)]
+
+    def _complete(self, encoded: bytes) -> Frame | FrameError:
+        try:
+            frame = decode_frame(encoded)
+        except FrameError as err:
+            if err.kind is ErrorKind.FRAMING:
+                self.framing_errors += 1
+            elif err.kind is ErrorKind.CRC:
+                self.crc_errors += 1
+            else:
+                self.frames_good += 1
+                self.protocol_errors += 1
+            return err
+        self.frames_good += 1
+        return frame
