@@ -1,0 +1,1 @@
+"""armctl's pure core: arm model, kinematics, trajectory maths, message schemas and key expressions."""

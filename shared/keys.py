@@ -1,0 +1,100 @@
+"""Every zenoh key expression of armctl, built here and nowhere else.
+
+The tree, for one arm (`<arm>` is the arm id from the arm file, `arm0` by default)::
+
+    armctl/<arm>/kinematics/fk | ik | jacobian   queryables          (kinematics)
+    armctl/<arm>/config/dh                       queryable get + put (kinematics); publication of changes
+    armctl/<arm>/pose                            publication         (kinematics)
+    armctl/<arm>/trajectory/goal | cancel        queryables          (trajectory)
+    armctl/<arm>/trajectory/status               publication         (trajectory)
+    armctl/<arm>/joints/command                  publication         (trajectory -> gateway)
+    armctl/<arm>/joints/state                    publication         (gateway)
+    armctl/<arm>/device/status                   publication         (gateway)
+    armctl/<arm>/estop                           queryable           (trajectory and gateway)
+    armctl/<arm>/alive/<service>                 liveliness tokens   (every service)
+
+Payloads and units are documented in docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ROOT = "armctl"
+SERVICES = ("kinematics", "trajectory", "gateway")
+ALL_ARMS_ALIVE = f"{ROOT}/*/alive/*"
+
+
+@dataclass(frozen=True)
+class ArmKeys:
+    """The key expressions of one arm."""
+
+    arm: str
+
+    def _key(self, suffix: str) -> str:
+        return f"{ROOT}/{self.arm}/{suffix}"
+
+    @property
+    def fk(self) -> str:
+        return self._key("kinematics/fk")
+
+    @property
+    def ik(self) -> str:
+        return self._key("kinematics/ik")
+
+    @property
+    def jacobian(self) -> str:
+        return self._key("kinematics/jacobian")
+
+    @property
+    def config_dh(self) -> str:
+        return self._key("config/dh")
+
+    @property
+    def pose(self) -> str:
+        return self._key("pose")
+
+    @property
+    def trajectory_goal(self) -> str:
+        return self._key("trajectory/goal")
+
+    @property
+    def trajectory_cancel(self) -> str:
+        return self._key("trajectory/cancel")
+
+    @property
+    def trajectory_status(self) -> str:
+        return self._key("trajectory/status")
+
+    @property
+    def joints_command(self) -> str:
+        return self._key("joints/command")
+
+    @property
+    def joints_state(self) -> str:
+        return self._key("joints/state")
+
+    @property
+    def device_status(self) -> str:
+        return self._key("device/status")
+
+    @property
+    def estop(self) -> str:
+        return self._key("estop")
+
+    def alive(self, service: str) -> str:
+        if service not in SERVICES:
+            raise ValueError(f"unknown service {service!r}; known: {', '.join(SERVICES)}")
+        return self._key(f"alive/{service}")
+
+    @property
+    def alive_any(self) -> str:
+        return self._key("alive/*")
+
+
+def parse_alive(key: str) -> tuple[str, str] | None:
+    """(arm, service) of a liveliness key, or None when the key is not one."""
+    parts = key.split("/")
+    if len(parts) == 4 and parts[0] == ROOT and parts[2] == "alive" and parts[3] in SERVICES:
+        return parts[1], parts[3]
+    return None
