@@ -1,0 +1,174 @@
+"""Zenoh plumbing shared by every armctl process: sessions, liveliness, queries, clean shutdown.
+
+Why the shutdown dance: once zenoh 1.10 is open in a process, Ctrl-C no longer raises
+KeyboardInterrupt, and a process exiting with a callback subscriber still declared hangs. So every
+process waits on an event set by SIGINT/SIGTERM, then undeclares what it declared and closes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+from collections.abc import Callable, Iterable, Sequence
+from contextlib import ExitStack
+from typing import Any
+
+import zenoh
+
+from shared import codec
+from shared.config import ArmConfig, load_config
+from shared.keys import ArmKeys
+
+DEFAULT_QUERY_TIMEOUT_S = 2.0
+
+
+class RemoteError(Exception):
+    """An error reply (or no reply) from a service: a code and words for people."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+def zenoh_config(
+    mode: str = "client",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """A zenoh config: explicit endpoints switch multicast scouting off (it only adds noise then)."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(not connect and mode != "router"))
+    for key, value in (extra or {}).items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def open_session(
+    connect: Sequence[str] = (), mode: str = "client", listen: Sequence[str] = (), extra: dict[str, Any] | None = None
+) -> zenoh.Session:
+    return zenoh.open(zenoh_config(mode, connect, listen, extra))
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    """--config, --arm and --connect, the same for every process and client."""
+    parser.add_argument("--config", metavar="FILE", help="arm file (TOML); the seed arm when omitted")
+    parser.add_argument("--arm", metavar="ID", help="arm id (default: the arm file's arm_id)")
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; default: the arm file's)",
+    )
+
+
+def resolve(args: argparse.Namespace) -> tuple[ArmConfig, ArmKeys, list[str]]:
+    """The arm config, its keys and the endpoints to connect to, from the common arguments."""
+    config = load_config(args.config)
+    arm = args.arm or config.arm_id
+    connect = list(args.connect) if args.connect else list(config.zenoh.connect)
+    return config, ArmKeys(arm), connect
+
+
+def reply_ok(query: zenoh.Query, message: dict[str, Any]) -> None:
+    query.reply(query.key_expr, codec.encode(message))
+
+
+def reply_error(query: zenoh.Query, error: codec.MessageError | RemoteError) -> None:
+    query.reply_err(codec.encode({"code": error.code, "message": error.message}))
+
+
+def request_payload(query: zenoh.Query) -> dict[str, Any]:
+    """The decoded request map of a query (empty when it carries no payload)."""
+    return codec.decode(query.payload.to_bytes()) if query.payload is not None else {}
+
+
+def serve(handler: Callable[[dict[str, Any]], dict[str, Any]], name: str, log: Callable[[str], None]):
+    """A queryable callback around `handler(request) -> reply`: bad requests get an error reply
+    and a log line; nothing a client sends can raise out of the callback."""
+
+    def callback(query: zenoh.Query) -> None:
+        try:
+            reply_ok(query, handler(request_payload(query)))
+        except (codec.MessageError, RemoteError) as exc:
+            log(f"{name}: rejected request: {exc}")
+            reply_error(query, exc)
+        except Exception as exc:  # a bug must not kill the service; the client still hears why
+            log(f"{name}: internal error: {type(exc).__name__}: {exc}")
+            reply_error(query, RemoteError("internal", f"{type(exc).__name__}: {exc}"))
+
+    return callback
+
+
+def _replies(session: zenoh.Session, key: str, request: dict[str, Any] | None, timeout: float, target: Any):
+    payload = codec.encode(request) if request is not None else None
+    return session.get(key, payload=payload, timeout=timeout, target=target)
+
+
+def _decode_reply(reply: zenoh.Reply) -> dict[str, Any]:
+    if reply.ok is not None:
+        return codec.decode(reply.ok.payload.to_bytes())
+    try:
+        error = codec.decode(reply.err.payload.to_bytes())
+        raise RemoteError(str(error.get("code", "error")), str(error.get("message", "")))
+    except codec.MessageError as exc:
+        raise RemoteError("error", reply.err.payload.to_string()) from exc
+
+
+def call(
+    session: zenoh.Session, key: str, request: dict[str, Any] | None = None, timeout: float = DEFAULT_QUERY_TIMEOUT_S
+) -> dict[str, Any]:
+    """One request to one service: its reply map, or RemoteError (its error reply, or no reply)."""
+    for reply in _replies(session, key, request, timeout, zenoh.QueryTarget.BEST_MATCHING):
+        return _decode_reply(reply)
+    raise RemoteError("no_reply", f"no service answered on {key} within {timeout:g} s")
+
+
+def call_all(
+    session: zenoh.Session, key: str, request: dict[str, Any] | None = None, timeout: float = DEFAULT_QUERY_TIMEOUT_S
+) -> list[dict[str, Any] | RemoteError]:
+    """A request to every queryable on the key (e-stop reaches trajectory and gateway alike)."""
+    results: list[dict[str, Any] | RemoteError] = []
+    for reply in _replies(session, key, request, timeout, zenoh.QueryTarget.ALL):
+        try:
+            results.append(_decode_reply(reply))
+        except RemoteError as exc:
+            results.append(exc)
+    return results
+
+
+def alive_services(session: zenoh.Session, keys: ArmKeys, timeout: float = 1.0) -> set[str]:
+    """Which services of the arm have their liveliness token up now."""
+    found = set()
+    for reply in session.liveliness().get(keys.alive_any, timeout=timeout):
+        if reply.ok is not None:
+            found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return found
+
+
+def wait_for_signal(extra_stop: threading.Event | None = None) -> None:
+    """Block until SIGINT or SIGTERM (or `extra_stop` is set)."""
+    stop = extra_stop or threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def close_all(session: zenoh.Session, declared: Iterable[Any]) -> None:
+    """Undeclare subscribers, queryables and tokens, then close: the only exit that never hangs."""
+    with ExitStack() as stack:
+        stack.callback(session.close)
+        for entity in declared:
+            stack.callback(entity.undeclare)
