@@ -1,0 +1,168 @@
+"""Payloads of the joint stream, the device status and the e-stop (see docs/protocol.md).
+
+joints/command  trajectory -> gateway, one setpoint per stream period, stamped at the publisher.
+joints/state    gateway, from each firmware state report.
+device/status   gateway, on every change and at least once a second.
+estop           queryable of trajectory and gateway.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from shared import codec
+
+JOINTS = 4
+
+
+@dataclass(frozen=True)
+class JointCommand:
+    seq: int  # increases by one per setpoint of one publisher run
+    stamp: float  # s since the epoch, at the publisher
+    positions: np.ndarray  # (4,) rad
+    velocities: np.ndarray  # (4,) rad/s
+    goal: str | None = None  # id of the goal this setpoint belongs to; None while holding
+
+    FIELDS = frozenset({"seq", "stamp", "positions", "velocities", "goal"})
+
+    def to_message(self) -> dict[str, Any]:
+        return {
+            "seq": self.seq,
+            "stamp": self.stamp,
+            "positions": self.positions,
+            "velocities": self.velocities,
+            "goal": self.goal,
+        }
+
+    @classmethod
+    def from_message(cls, m: dict[str, Any]) -> JointCommand:
+        codec.check_fields(m, cls.FIELDS)
+        goal = m.get("goal")
+        if goal is not None and not isinstance(goal, str):
+            raise codec.MessageError("malformed", "field 'goal' must be a string or nil")
+        return cls(
+            seq=codec.integer(m, "seq"),
+            stamp=codec.number(m, "stamp"),
+            positions=codec.array(m, "positions", (JOINTS,)),
+            velocities=codec.array(m, "velocities", (JOINTS,)),
+            goal=goal,
+        )
+
+
+@dataclass(frozen=True)
+class JointState:
+    seq: int  # the gateway's own count of state reports
+    stamp: float  # s since the epoch, when the gateway received the report
+    positions: np.ndarray  # (4,) rad, measured (converted back from the firmware's pulses)
+    pulses_us: tuple[int, ...]  # the firmware's current pulse per joint
+    command_seq: int | None  # seq of the last joints/command written to the firmware
+    firmware_seq: int  # the wire sequence number the firmware last applied
+
+    FIELDS = frozenset({"seq", "stamp", "positions", "pulses_us", "command_seq", "firmware_seq"})
+
+    def to_message(self) -> dict[str, Any]:
+        return {
+            "seq": self.seq,
+            "stamp": self.stamp,
+            "positions": self.positions,
+            "pulses_us": list(self.pulses_us),
+            "command_seq": self.command_seq,
+            "firmware_seq": self.firmware_seq,
+        }
+
+    @classmethod
+    def from_message(cls, m: dict[str, Any]) -> JointState:
+        codec.check_fields(m, cls.FIELDS)
+        pulses = codec.array(m, "pulses_us", (JOINTS,))
+        command_seq = m.get("command_seq")
+        return cls(
+            seq=codec.integer(m, "seq"),
+            stamp=codec.number(m, "stamp"),
+            positions=codec.array(m, "positions", (JOINTS,)),
+            pulses_us=tuple(int(p) for p in pulses),
+            command_seq=None if command_seq is None else codec.integer(m, "command_seq"),
+            firmware_seq=codec.integer(m, "firmware_seq"),
+        )
+
+
+COUNTER_NAMES = (
+    "frames_good",  # firmware: frames accepted
+    "crc_errors",  # firmware: frames with a bad CRC
+    "framing_errors",  # firmware: COBS errors, short or long frames
+    "overruns",  # firmware: bytes lost
+    "frames_sent",  # gateway: frames written to the port
+    "rx_crc_errors",  # gateway: frames from the firmware with a bad CRC
+    "rx_framing_errors",  # gateway: bad frames from the firmware
+    "rejected_commands",  # gateway: setpoints refused (outside the joint limits, malformed, stale)
+)
+
+
+@dataclass(frozen=True)
+class DeviceStatus:
+    stamp: float
+    link: str  # "up" or "down"
+    port: str
+    firmware: dict[str, Any] | None  # {"protocol": int, "build": str, "joints": int} once said hello
+    estop: bool  # e-stop latched in the firmware
+    watchdog: bool  # the firmware's watchdog tripped (no valid frame within its timeout)
+    armed: bool  # the firmware drives the servos (it has had a first target)
+    counters: dict[str, int] = field(default_factory=dict)
+    message: str = ""  # the latest event in words (e.g. why the link is down)
+
+    FIELDS = frozenset({"stamp", "link", "port", "firmware", "estop", "watchdog", "armed", "counters", "message"})
+
+    def to_message(self) -> dict[str, Any]:
+        return {
+            "stamp": self.stamp,
+            "link": self.link,
+            "port": self.port,
+            "firmware": self.firmware,
+            "estop": self.estop,
+            "watchdog": self.watchdog,
+            "armed": self.armed,
+            "counters": dict(self.counters),
+            "message": self.message,
+        }
+
+    @classmethod
+    def from_message(cls, m: dict[str, Any]) -> DeviceStatus:
+        codec.check_fields(m, cls.FIELDS)
+        firmware = m.get("firmware")
+        counters = m.get("counters", {})
+        if firmware is not None and not isinstance(firmware, dict):
+            raise codec.MessageError("malformed", "field 'firmware' must be a map or nil")
+        if not isinstance(counters, dict) or not all(
+            isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) for k, v in counters.items()
+        ):
+            raise codec.MessageError("malformed", "field 'counters' must map names to integers")
+        flags = {}
+        for name in ("estop", "watchdog", "armed"):
+            if not isinstance(m.get(name), bool):
+                raise codec.MessageError("malformed", f"field {name!r} must be a boolean")
+            flags[name] = m[name]
+        return cls(
+            stamp=codec.number(m, "stamp"),
+            link=codec.string(m, "link", choices=("up", "down")),
+            port=codec.string(m, "port"),
+            firmware=firmware,
+            counters=counters,
+            message=codec.string(m, "message", ""),
+            **flags,
+        )
+
+
+ESTOP_ACTIONS = ("engage", "reset")
+
+
+def decode_estop_request(m: dict[str, Any]) -> str:
+    """The action of an e-stop query: "engage" (the default, so an empty query stops) or "reset"."""
+    codec.check_fields(m, {"action"})
+    return codec.string(m, "action", "engage", choices=ESTOP_ACTIONS)
+
+
+def estop_reply(service: str, engaged: bool) -> dict[str, Any]:
+    """Each e-stop queryable answers {"service": name, "engaged": bool}."""
+    return {"service": service, "engaged": engaged}
