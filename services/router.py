@@ -1,0 +1,30 @@
+"""`python -m services.router`: a zenoh router in its own process (loopback only unless told)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from services import bus
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def run(listen: Sequence[str], extra: dict | None = None) -> None:
+    session = bus.open_session(mode="router", listen=listen, extra=extra)
+    print(f"router: listening on {', '.join(listen)}", flush=True)
+    bus.wait_for_signal()
+    session.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="armctl router", description=__doc__)
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"default {DEFAULT_LISTEN}")
+    args = parser.parse_args(argv)
+    run(args.listen or [DEFAULT_LISTEN])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
