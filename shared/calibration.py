@@ -1,0 +1,92 @@
+"""Joint angle <-> servo pulse width, from the arm file's per-joint servo calibration (pure).
+
+A joint at angle θ puts its servo at s = direction·θ + offset (degrees); the pulse is then
+``min_pulse_us + s·(max_pulse_us − min_pulse_us)/180``, the Arduino Servo library's own mapping
+of ``Servo.write(s)``, so a servo set up that way moves the same here. Pulses on the serial wire
+are whole microseconds, so :func:`angles_to_pulses` rounds and :func:`pulses_to_angles` is exact
+for what the firmware reports.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from shared.config import JointConfig
+
+SERVO_RANGE_DEG = 180.0
+LIMIT_TOLERANCE_RAD = 1e-9
+
+
+def _columns(joints: Sequence[JointConfig]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    direction = np.array([j.servo.direction for j in joints], dtype=float)
+    offset = np.array([math.degrees(j.servo.offset) for j in joints])
+    lo = np.array([j.servo.min_pulse_us for j in joints], dtype=float)
+    per_deg = np.array([j.servo.max_pulse_us - j.servo.min_pulse_us for j in joints], dtype=float) / SERVO_RANGE_DEG
+    return direction, offset, lo, per_deg
+
+
+def angles_to_pulses_exact(joints: Sequence[JointConfig], angles: np.ndarray) -> np.ndarray:
+    """Pulse widths in µs (float, unrounded) for joint angles in rad; shape (..., joints)."""
+    direction, offset, lo, per_deg = _columns(joints)
+    servo_deg = direction * np.degrees(np.asarray(angles, dtype=float)) + offset
+    return lo + servo_deg * per_deg
+
+
+def angles_to_pulses(joints: Sequence[JointConfig], angles: np.ndarray) -> np.ndarray:
+    """Pulse widths in whole µs (int64, nearest) for joint angles in rad; shape (..., joints)."""
+    return np.rint(angles_to_pulses_exact(joints, angles)).astype(np.int64)
+
+
+def pulses_to_angles(joints: Sequence[JointConfig], pulses_us: np.ndarray) -> np.ndarray:
+    """Joint angles in rad for pulse widths in µs; shape (..., joints)."""
+    direction, offset, lo, per_deg = _columns(joints)
+    servo_deg = (np.asarray(pulses_us, dtype=float) - lo) / per_deg
+    return np.radians((servo_deg - offset) / direction)
+
+
+def pulse_limits(joints: Sequence[JointConfig]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Per joint (min_us, max_us): the whole-µs pulses that stay within the joint's limits.
+
+    This is what the gateway CONFIGUREs, so the firmware's clamp is the joint limit itself. Raises
+    ValueError when a limit maps outside the servo's 0..180° travel: such an arm file asks for a
+    position the servo cannot reach.
+    """
+    direction, offset, _, _ = _columns(joints)
+    for i, j in enumerate(joints):
+        for name, limit in (("min", j.min), ("max", j.max)):
+            s = direction[i] * math.degrees(limit) + offset[i]
+            if not -1e-6 <= s <= SERVO_RANGE_DEG + 1e-6:
+                raise ValueError(
+                    f"joint {i + 1} ({j.name}): its {name} limit {math.degrees(limit):g}° puts the servo at "
+                    f"{s:g}°, outside its 0..180° travel (check servo offset_deg and direction)"
+                )
+    ends = angles_to_pulses_exact(joints, np.array([[j.min for j in joints], [j.max for j in joints]]))
+    lo = np.ceil(np.min(ends, axis=0) - 1e-6).astype(int)
+    hi = np.floor(np.max(ends, axis=0) + 1e-6).astype(int)
+    return tuple(int(v) for v in lo), tuple(int(v) for v in hi)
+
+
+def limit_violations(joints: Sequence[JointConfig], angles: np.ndarray) -> list[str]:
+    """Why `angles` (rad, one per joint) must not be commanded: one line per joint out of its
+    limits (tolerance 1e-9 rad) or not finite; empty when the command is acceptable."""
+    values = np.asarray(angles, dtype=float)
+    if values.shape != (len(joints),):
+        return [f"needs {len(joints)} joint angles, got shape {values.shape}"]
+    problems = []
+    for i, (j, q) in enumerate(zip(joints, values, strict=True)):
+        if not math.isfinite(q):
+            problems.append(f"joint {i + 1} ({j.name}) angle is {q}")
+        elif not j.min - LIMIT_TOLERANCE_RAD <= q <= j.max + LIMIT_TOLERANCE_RAD:
+            problems.append(
+                f"joint {i + 1} ({j.name}) at {math.degrees(q):.3f}° is outside "
+                f"[{math.degrees(j.min):g}°, {math.degrees(j.max):g}°]"
+            )
+    return problems
+
+
+def command_within_limits(joints: Sequence[JointConfig], angles: np.ndarray) -> bool:
+    """True when every angle is finite and within its joint's limits (tolerance 1e-9 rad)."""
+    return not limit_violations(joints, angles)
