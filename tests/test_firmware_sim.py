@@ -1,0 +1,342 @@
+"""The real armctl firmware, run in simavr, driven over a pty exactly like a real Uno.
+
+Everything is judged on the servo pins as measured by the harness and in emulated time (simavr's
+speed depends on the host's load). One harness process serves the module; each test starts from
+a RESET. Power-up behaviour gets a fresh process, and the harness itself is first checked against
+a small AVR program whose pin timing and UART behaviour are known.
+"""
+
+from __future__ import annotations
+
+import shutil
+import struct
+import subprocess
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import serial
+from cobs import cobs
+
+from services import avrsim
+from services.avrsim import AvrSim, Snapshot
+from shared import wire
+
+ROOT = Path(__file__).resolve().parent.parent
+ECHO_ELF = ROOT / "firmware" / "sim" / "build" / "echo_pulses.elf"
+PINS = avrsim.SERVO_PINS
+PERIOD_US = 20_000.0
+HOST_SEQ_BASE = 40_000  # far from the device's own unsolicited-STATE counter, which starts at 0
+UART_BYTE_US = 10 / 117_647 * 1e6  # 115200 requested, UBRR 16 with U2X gives 117647 baud
+
+
+def _toolchain_missing() -> bool:
+    return shutil.which("avr-gcc") is None or not Path("/usr/include/simavr/sim_avr.h").is_file()
+
+
+@pytest.fixture(scope="session")
+def built() -> None:
+    """Build the firmware and the harness once (make is a no-op when they are up to date)."""
+    if _toolchain_missing():
+        pytest.skip(f"avr-gcc / libsimavr missing: {avrsim.INSTALL_HINT}")
+    for directory in ("firmware", "firmware/sim"):
+        result = subprocess.run(["make", "-C", directory], cwd=ROOT, capture_output=True, text=True)
+        assert result.returncode == 0, f"make -C {directory} failed:\n{result.stdout}\n{result.stderr}"
+
+
+@dataclass(frozen=True)
+class Received:
+    t_us: float  # emulated time the host had seen when the frame arrived
+    frame: wire.Frame
+
+
+class Link:
+    """The host side of the serial line: sends messages, decodes everything the device sends."""
+
+    def __init__(self, sim: AvrSim) -> None:
+        assert sim.pty is not None
+        self.sim = sim
+        self.port = serial.Serial(sim.pty, 115200, timeout=0.05)
+        self.port.reset_input_buffer()
+        self.decoder = wire.FrameDecoder()
+        self.frames: list[Received] = []
+        self.lock = threading.Lock()
+        self.seq = HOST_SEQ_BASE
+        self.closing = threading.Event()
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+        self.port.write(b"\x00")  # flush whatever a previous user left in the device's receiver
+
+    def _read(self) -> None:
+        while not self.closing.is_set():
+            data = self.port.read(256)
+            if not data:
+                continue
+            now = self.sim.now_us
+            frames = self.decoder.feed(data)
+            with self.lock:
+                self.frames.extend(Received(now, f) for f in frames)
+
+    def close(self) -> None:
+        self.closing.set()
+        self.thread.join(2)
+        self.port.close()
+
+    def send(self, msg: wire.Message) -> int:
+        """Send `msg`; returns its seq."""
+        self.seq += 1
+        self.port.write(wire.encode_frame(msg, self.seq))
+        return self.seq
+
+    def send_raw(self, data: bytes) -> None:
+        self.port.write(data)
+
+    def received(self, since: int = 0) -> list[Received]:
+        with self.lock:
+            return self.frames[since:]
+
+    def mark(self) -> int:
+        with self.lock:
+            return len(self.frames)
+
+    def wait_frame(self, match: Callable[[wire.Frame], bool], since: int, timeout_s: float = 0.5) -> Received:
+        """The first frame after index `since` that `match`es, waiting in emulated time."""
+        found: list[Received] = []
+
+        def seen(_: Snapshot) -> bool:
+            found[:] = [r for r in self.received(since) if match(r.frame)][:1]
+            return bool(found)
+
+        self.sim.wait_for(seen, timeout_s)
+        return found[0]
+
+    def request(self, msg: wire.Message, timeout_s: float = 0.5) -> wire.Frame:
+        """Send `msg` and return the device's answer to it (the frame carrying its seq)."""
+        since = self.mark()
+        seq = self.send(msg)
+        return self.wait_frame(
+            lambda f: f.seq == seq and isinstance(f.msg, wire.State | wire.Hello | wire.Error | wire.Pong),
+            since,
+            timeout_s,
+        ).frame
+
+    def state(self, timeout_s: float = 0.5) -> wire.State:
+        """The next STATE the device sends (unsolicited ones come at least every 50 ms)."""
+        msg = self.wait_frame(lambda f: isinstance(f.msg, wire.State), self.mark(), timeout_s).frame.msg
+        assert isinstance(msg, wire.State)
+        return msg
+
+
+def _answer(frame: wire.Frame, kind: type) -> wire.Message:
+    assert isinstance(frame.msg, kind), f"expected {kind.__name__}, got {frame.msg}"
+    return frame.msg
+
+
+def configure(link: Link, lo: int, hi: int, watchdog_ms: int = 500) -> wire.State:
+    return _answer(link.request(wire.Configure(watchdog_ms, (lo,) * 4, (hi,) * 4)), wire.State)
+
+
+def set_targets(link: Link, pulses: tuple[int, int, int, int]) -> wire.State:
+    return _answer(link.request(wire.SetTargets(pulses)), wire.State)
+
+
+def pins_show(
+    sim: AvrSim, expected: dict[int, float], tol_us: float = 5.0, timeout_s: float = 0.5, stable: int = 3
+) -> Snapshot:
+    """Wait until each pin's last `stable` pulses, all ended after now, are expected ± tol_us wide
+    at a 20 ms ± 0.5 ms period."""
+    start = sim.now_us
+
+    def ok(_: Snapshot) -> bool:
+        for pin, width in expected.items():
+            recent = sim.pulses(pin, since_us=start)[-stable:]
+            if len(recent) < stable:
+                return False
+            for p in recent:
+                if abs(p.width_us - width) > tol_us:
+                    return False
+                if p.period_us is None or abs(p.period_us - PERIOD_US) > 500:
+                    return False
+        return True
+
+    return sim.wait_for(ok, timeout_s)
+
+
+def assert_pins_hold(sim: AvrSim, expected: dict[int, float], seconds: float, tol_us: float = 5.0) -> None:
+    """For `seconds` emulated, every pulse on every pin stays expected ± tol_us wide, without gaps."""
+    start = sim.now_us
+    sim.wait_emulated(seconds)
+    for pin, width in expected.items():
+        pulses = sim.pulses(pin, since_us=start)
+        assert len(pulses) >= int(seconds * 1e6 / PERIOD_US) - 1, f"pin {pin} stopped pulsing: {len(pulses)}"
+        bad = [p for p in pulses if abs(p.width_us - width) > tol_us]
+        assert not bad, f"pin {pin} changed from {width} us: {bad[:3]}"
+
+
+# --- the harness against a program with known behaviour -------------------------------------
+
+
+def test_harness_measures_pins_and_paces_the_uart(built: None) -> None:
+    with AvrSim(ECHO_ELF, fast=True) as sim:
+        sim.wait_emulated(0.1)
+        assert not sim.snapshot().counts, "echo_pulses must not pulse before its first byte"
+        port = serial.Serial(sim.pty, 115200, timeout=0.05)
+        try:
+            data = bytes(range(1, 256)) * 3
+            before = sim.now_us
+            port.write(data)
+            got = b""
+            for _ in range(200):
+                got += port.read(len(data) - len(got))
+                if len(got) == len(data):
+                    break
+            elapsed_us = sim.now_us - before
+        finally:
+            port.close()
+        assert got == data, "a byte was lost or reordered between pty and UART"
+        assert not sim.snapshot().events, sim.snapshot().events
+        # fed at the baud rate, not as fast as the pty delivers (TIME lines are 10 ms apart)
+        assert elapsed_us >= len(data) * UART_BYTE_US - 10_000
+        # 1472 us from the OC1A compare output, three pulses bit-banged by an interrupt
+        pins_show(sim, {9: 1472.0}, tol_us=0.2)
+        pins_show(sim, {3: 1000.0, 5: 1500.0, 6: 2000.0}, tol_us=2.0)
+
+
+# --- the firmware -----------------------------------------------------------------------------
+
+
+def test_power_up_hello_and_no_pulses_until_armed(built: None) -> None:
+    with AvrSim(avrsim.FIRMWARE_ELF, fast=True) as sim:
+        link = Link(sim)
+        try:
+            hello = _answer(link.request(wire.HelloRequest()), wire.Hello)
+            assert hello.protocol_version == wire.PROTOCOL_VERSION
+            assert hello.joint_count == 4
+            state = link.state()
+            assert state.flags & wire.Flags.UNARMED
+            assert state.pulses_us == (0, 0, 0, 0)
+            sim.wait_emulated(0.3)
+            assert sim.snapshot().counts == {}, "a servo pin pulsed before the first SET_TARGETS"
+            set_targets(link, (1500, 1500, 1500, 1500))
+            pins_show(sim, dict.fromkeys(PINS, 1500.0))
+        finally:
+            link.close()
+
+
+@pytest.fixture(scope="module")
+def board(built: None) -> Iterator[tuple[AvrSim, Link]]:
+    with AvrSim(avrsim.FIRMWARE_ELF, fast=True) as sim:
+        link = Link(sim)
+        try:
+            yield sim, link
+        finally:
+            link.close()
+
+
+@pytest.fixture
+def armed(board: tuple[AvrSim, Link]) -> tuple[AvrSim, Link]:
+    """The module's board after RESET, with the full range and the default watchdog."""
+    sim, link = board
+    state = _answer(link.request(wire.Reset()), wire.State)
+    assert not state.flags & (wire.Flags.ESTOP | wire.Flags.WATCHDOG)
+    configure(link, 544, 2400)
+    return sim, link
+
+
+def test_each_joint_drives_its_own_pin(armed: tuple[AvrSim, Link]) -> None:
+    sim, link = armed
+    set_targets(link, (1472, 1000, 1000, 1000))
+    pins_show(sim, {3: 1472.0, 5: 1000.0, 6: 1000.0, 9: 1000.0})
+    targets = (1100, 1300, 1700, 1900)
+    state = set_targets(link, targets)
+    assert state.pulses_us == targets
+    pins_show(sim, dict(zip(PINS, map(float, targets), strict=True)))
+
+
+def test_target_above_max_is_clamped_on_the_pin(armed: tuple[AvrSim, Link]) -> None:
+    sim, link = armed
+    configure(link, 1000, 2000)
+    state = set_targets(link, (2500, 2001, 999, 1500))
+    assert state.pulses_us == (2000, 2000, 1000, 1500)
+    pins_show(sim, {3: 2000.0, 5: 2000.0, 6: 1000.0, 9: 1500.0})
+
+
+def test_configure_narrows_the_range_and_is_obeyed(armed: tuple[AvrSim, Link]) -> None:
+    sim, link = armed
+    set_targets(link, (1800, 1800, 1100, 1500))
+    pins_show(sim, {3: 1800.0, 5: 1800.0, 6: 1100.0, 9: 1500.0})
+    configure(link, 1200, 1600)
+    # held pulses outside the new range move to its nearest bound at once
+    pins_show(sim, {3: 1600.0, 5: 1600.0, 6: 1200.0, 9: 1500.0})
+    set_targets(link, (2400, 1000, 1400, 1599))
+    pins_show(sim, {3: 1600.0, 5: 1200.0, 6: 1400.0, 9: 1599.0})
+
+
+def test_watchdog_trips_and_pins_hold(armed: tuple[AvrSim, Link]) -> None:
+    sim, link = armed
+    targets = (1250, 1350, 1450, 1550)
+    expected = dict(zip(PINS, map(float, targets), strict=True))
+    state = set_targets(link, targets)
+    assert not state.flags & wire.Flags.WATCHDOG
+    sent_us = sim.now_us
+    since = link.mark()
+    tripped = link.wait_frame(
+        lambda f: isinstance(f.msg, wire.State) and bool(f.msg.flags & wire.Flags.WATCHDOG), since, 1.5
+    )
+    # 500 ms without a frame, seen within one 50 ms STATE period (timestamps are 10 ms coarse)
+    assert 0.44e6 <= tripped.t_us - sent_us <= 0.62e6, tripped.t_us - sent_us
+    assert tripped.frame.msg.pulses_us == targets
+    assert_pins_hold(sim, expected, 0.3)
+    # an applied SET_TARGETS clears the flag again
+    assert not set_targets(link, targets).flags & wire.Flags.WATCHDOG
+
+
+def test_estop_latches_until_reset(armed: tuple[AvrSim, Link]) -> None:
+    sim, link = armed
+    held = (1400, 1500, 1600, 1700)
+    expected = dict(zip(PINS, map(float, held), strict=True))
+    set_targets(link, held)
+    pins_show(sim, expected)
+    assert _answer(link.request(wire.Estop()), wire.State).flags & wire.Flags.ESTOP
+    refused = _answer(link.request(wire.SetTargets((1000, 1000, 1000, 1000))), wire.Error)
+    assert refused.code == wire.ErrorCode.ESTOP_LATCHED
+    assert _answer(link.request(wire.Configure(500, (544,) * 4, (600,) * 4)), wire.Error).code == 3
+    assert_pins_hold(sim, expected, 0.2)
+    state = _answer(link.request(wire.Reset()), wire.State)
+    assert not state.flags & wire.Flags.ESTOP
+    assert state.pulses_us == held
+    assert_pins_hold(sim, expected, 0.1)
+    set_targets(link, (1000, 1100, 1200, 1300))
+    pins_show(sim, {3: 1000.0, 5: 1100.0, 6: 1200.0, 9: 1300.0})
+
+
+def _bad_crc_frame(seq: int, pulses: tuple[int, int, int, int]) -> bytes:
+    body = bytes([wire.MsgType.SET_TARGETS]) + struct.pack("<H4H", seq, *pulses)
+    return cobs.encode(body + struct.pack("<H", wire.crc16(body) ^ 0x0101)) + wire.DELIMITER
+
+
+def test_corrupted_and_truncated_frames_are_rejected(armed: tuple[AvrSim, Link]) -> None:
+    sim, link = armed
+    held = (1300, 1400, 1500, 1600)
+    expected = dict(zip(PINS, map(float, held), strict=True))
+    set_targets(link, held)
+    pins_show(sim, expected)
+    before = link.state()
+    bad = (2000, 2000, 2000, 2000)
+    good = wire.encode_frame(wire.SetTargets(bad), HOST_SEQ_BASE - 10)
+    injected = b"".join(_bad_crc_frame(HOST_SEQ_BASE - 1 - i, bad) for i in range(3))
+    injected += b"".join(good[:cut] + wire.DELIMITER for cut in (4, 9))  # tails cut off
+    reference = wire.FrameDecoder()
+    assert reference.feed(injected) == []
+    assert (reference.crc_errors, reference.framing_errors) == (3, 2), "the test's own frames are off"
+    link.send_raw(injected)
+    assert_pins_hold(sim, expected, 0.2)
+    after = link.state()
+    assert after.crc_errors - before.crc_errors == 3
+    assert after.framing_errors - before.framing_errors == 2
+    assert after.overruns == before.overruns
+    assert after.frames_good == before.frames_good
+    assert after.pulses_us == held
+    assert after.last_seq == before.last_seq
