@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import threading
 from collections.abc import Callable, Iterable, Sequence
@@ -22,6 +23,7 @@ from shared.config import ArmConfig, load_config
 from shared.keys import ArmKeys
 
 DEFAULT_QUERY_TIMEOUT_S = 2.0
+ZENOH_CONFIG_ENV = "ARMCTL_ZENOH_CONFIG"
 
 
 class RemoteError(Exception):
@@ -39,8 +41,12 @@ def zenoh_config(
     listen: Sequence[str] = (),
     extra: dict[str, Any] | None = None,
 ) -> zenoh.Config:
-    """A zenoh config: explicit endpoints switch multicast scouting off (it only adds noise then)."""
-    config = zenoh.Config()
+    """A zenoh config: explicit endpoints switch multicast scouting off (it only adds noise then).
+
+    It starts from the zenoh config file named by $ARMCTL_ZENOH_CONFIG when that is set, so
+    credentials, TLS or lease settings reach every armctl process alike (docs/security.md)."""
+    path = os.environ.get(ZENOH_CONFIG_ENV)
+    config = zenoh.Config.from_file(path) if path else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
