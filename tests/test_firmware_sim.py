@@ -9,6 +9,7 @@ a small AVR program whose pin timing and UART behaviour are known.
 from __future__ import annotations
 
 import shutil
+import statistics
 import struct
 import subprocess
 import threading
@@ -21,7 +22,7 @@ import serial
 from cobs import cobs
 
 from services import avrsim
-from services.avrsim import AvrSim, Snapshot
+from services.avrsim import AvrSim, Pulse, Snapshot
 from shared import wire
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -142,37 +143,45 @@ def set_targets(link: Link, pulses: tuple[int, int, int, int]) -> wire.State:
     return _answer(link.request(wire.SetTargets(pulses)), wire.State)
 
 
+# Pulses are edges set by an interrupt, so another interrupt running at a compare match delays an
+# edge by a few µs. The target is checked on the median of several pulses, each single pulse
+# against a looser jitter bound; a wrong width (an unclamped target, a refused frame applied) is
+# hundreds of µs off either way.
+JITTER_US = 10.0
+
+
+def _widths_ok(pulses: list[Pulse], width: float, tol_us: float) -> bool:
+    widths = [p.width_us for p in pulses]
+    return abs(statistics.median(widths) - width) <= tol_us and all(abs(w - width) <= JITTER_US for w in widths)
+
+
 def pins_show(
-    sim: AvrSim, expected: dict[int, float], tol_us: float = 5.0, timeout_s: float = 0.5, stable: int = 3
-) -> Snapshot:
-    """Wait until each pin's last `stable` pulses, all ended after now, are expected ± tol_us wide
-    at a 20 ms ± 0.5 ms period."""
+    sim: AvrSim, expected: dict[int, float], tol_us: float = 5.0, timeout_s: float = 0.5, count: int = 5
+) -> None:
+    """Wait until the last `count` pulses of each pin, all ended after now, are expected ± tol_us
+    wide (median) at a 20 ms ± 0.5 ms period."""
     start = sim.now_us
 
     def ok(_: Snapshot) -> bool:
         for pin, width in expected.items():
-            recent = sim.pulses(pin, since_us=start)[-stable:]
-            if len(recent) < stable:
+            recent = sim.pulses(pin, since_us=start)[-count:]
+            if len(recent) < count or not _widths_ok(recent, width, tol_us):
                 return False
-            for p in recent:
-                if abs(p.width_us - width) > tol_us:
-                    return False
-                if p.period_us is None or abs(p.period_us - PERIOD_US) > 500:
-                    return False
+            if any(p.period_us is None or abs(p.period_us - PERIOD_US) > 500 for p in recent):
+                return False
         return True
 
-    return sim.wait_for(ok, timeout_s)
+    sim.wait_for(ok, timeout_s)
 
 
 def assert_pins_hold(sim: AvrSim, expected: dict[int, float], seconds: float, tol_us: float = 5.0) -> None:
-    """For `seconds` emulated, every pulse on every pin stays expected ± tol_us wide, without gaps."""
+    """For `seconds` emulated, every pin keeps pulsing every frame at the expected width."""
     start = sim.now_us
     sim.wait_emulated(seconds)
     for pin, width in expected.items():
         pulses = sim.pulses(pin, since_us=start)
         assert len(pulses) >= int(seconds * 1e6 / PERIOD_US) - 1, f"pin {pin} stopped pulsing: {len(pulses)}"
-        bad = [p for p in pulses if abs(p.width_us - width) > tol_us]
-        assert not bad, f"pin {pin} changed from {width} us: {bad[:3]}"
+        assert _widths_ok(pulses, width, tol_us), f"pin {pin} changed from {width} us: {pulses[:3]}"
 
 
 # --- the harness against a program with known behaviour -------------------------------------
