@@ -6,7 +6,7 @@ shoulder-elbow-wrist chain (a2, a3, a4); any lengths of that structure are solve
 The pitch φ is the end effector's angle in the arm's plane, the sum of the DH angles of joints 2-4
 (θ2+θ3+θ4 when the arm has no theta offsets, as the seed arm).
 
-IK branches, always four and always in this order (`BRANCHES`):
+IK branches, always four and always in this order:
   0 facing / elbow a   θ1 = atan2(y, x),      sin θ3 ≤ 0
   1 facing / elbow b   θ1 = atan2(y, x),      sin θ3 ≥ 0
   2 away / elbow a     θ1 = atan2(y, x) − π,  sin θ3 ≤ 0
@@ -18,6 +18,7 @@ from shoulder to wrist.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -32,23 +33,26 @@ LIMIT_TOLERANCE = 1e-9  # rad: a solution this close to a limit counts as on it 
 REACH_TOLERANCE = 1e-12  # |cos θ3| may exceed 1 by rounding alone this much
 ABOVE_BASE_RADIUS = 1e-9  # m: closer than this to the base axis, θ1 is undefined
 BASE_NAMES = ("facing", "away")
-_R_SIGN = np.array([1.0, 1.0, -1.0, -1.0])
-_S3_SIGN = np.array([-1.0, 1.0, -1.0, 1.0])
-
-_SCALAR = SimpleNamespace(
-    sqrt=math.sqrt, atan2=math.atan2, cos=math.cos, sin=math.sin, clip=lambda v, lo, hi: min(max(v, lo), hi)
-)
-_VECTOR = SimpleNamespace(sqrt=np.sqrt, atan2=np.arctan2, cos=np.cos, sin=np.sin, clip=np.clip)
+BATCH_CHUNK = 2048  # poses per pass of ik_batch: its temporaries then stay in the CPU cache
+_BASE_SIGN = np.array([1.0, -1.0])  # the arm's plane points at the target (facing) or away from it
+_ALL_FOUR = 0x01010101  # four True bytes read as one uint32, whatever the byte order
 
 
-def wrap_into(q: Any, lower: Any, upper: Any) -> tuple[Any, Any]:
+
+def _clip(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else hi if v > hi else v
+
+
+_SCALAR = SimpleNamespace(sqrt=math.sqrt, atan2=math.atan2, cos=math.cos, sin=math.sin, floor=math.floor, clip=_clip)
+_VECTOR = SimpleNamespace(sqrt=np.sqrt, atan2=np.arctan2, cos=np.cos, sin=np.sin, floor=np.floor, clip=np.clip)
+
+
+def wrap_into(q: Any, lower: Any, upper: Any, xp: Any = _SCALAR) -> tuple[Any, Any]:
     """The 2π-equivalent of q that lies in [lower, upper] (clamped onto a limit within tolerance),
-    and whether one exists. Works on floats and arrays alike."""
-    shifted = (q - lower + LIMIT_TOLERANCE) % TAU - LIMIT_TOLERANCE + lower
+    and whether one exists. Floats with xp = _SCALAR, arrays with xp = _VECTOR."""
+    shifted = q - TAU * xp.floor((q - (lower - LIMIT_TOLERANCE)) * (1.0 / TAU))
     ok = shifted <= upper + LIMIT_TOLERANCE
-    if isinstance(shifted, np.ndarray):
-        return np.clip(shifted, lower, upper), ok
-    return min(max(shifted, lower), upper), ok
+    return xp.clip(shifted, lower, upper), ok
 
 
 def _nearest_outside(q: float, lower: float, upper: float) -> float:
@@ -119,18 +123,46 @@ class IkBatch:
     solution: np.ndarray  # (N, 4) the chosen q, NaN where none
 
 
-def _as_joint_array(q: Any, name: str = "q") -> np.ndarray:
-    if isinstance(q, str | bytes):
+def _as_array(value: Any, name: str, ndims: tuple[int, ...], what: str) -> np.ndarray:
+    """A finite float array with a last axis of 4, or a ValueError that says what was wrong."""
+    if isinstance(value, str | bytes):
         raise ValueError(f"{name} must be numbers, got a string")
     try:
-        arr = np.asarray(q, dtype=float)
+        arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be numbers") from exc
-    if arr.ndim not in (1, 2) or arr.shape[-1] != 4:
-        raise ValueError(f"{name} must have shape (4,) or (N, 4), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if arr.ndim not in ndims or arr.shape[-1] != 4:
+        raise ValueError(f"{name} must have shape {what}, got {arr.shape}")
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite (no NaN or infinity)")
     return arr
+
+
+def _as_joint_array(q: Any, name: str = "q") -> np.ndarray:
+    return _as_array(q, name, (1, 2), "(4,) or (N, 4)")
+
+
+def _real(value: Any) -> bool:
+    return type(value) is float or (not isinstance(value, bool) and isinstance(value, numbers.Real))
+
+
+def _four_numbers(value: Any, name: str) -> list[float]:
+    """Four finite floats from a sequence or array (the plain-Python path: one pose needs speed)."""
+    values = value.tolist() if isinstance(value, np.ndarray) else value
+    if isinstance(values, str | bytes) or not isinstance(values, Sequence) or len(values) != 4:
+        raise ValueError(f"{name} must be 4 numbers, got {value!r}")
+    if not all(_real(v) for v in values):
+        raise ValueError(f"{name} must be numbers, got {value!r}")
+    floats = [float(v) for v in values]
+    if not all(math.isfinite(v) for v in floats):
+        raise ValueError(f"{name} must be finite (no NaN or infinity)")
+    return floats
+
+
+def _elbow_name(elbow: int, rw: float) -> str:
+    """"up" when the elbow lies above the shoulder-wrist line: elbow a (sin θ3 ≤ 0) bends that way
+    exactly when the wrist is ahead of the shoulder in the arm's plane."""
+    return "up" if (elbow == 0) == (rw >= 0) else "down"
 
 
 class ArmModel:
@@ -147,12 +179,14 @@ class ArmModel:
         self.lower = np.array([j.min for j in joints])
         self.upper = np.array([j.max for j in joints])
         self.home = np.array([j.home for j in joints])
-        self._lower_list = self.lower.tolist()
-        self._upper_list = self.upper.tolist()
         self._offset_list = self.offset.tolist()
+        self._joint_limits = tuple(zip(self._offset_list, self.lower.tolist(), self.upper.tolist(), strict=True))
         self._home_list = self.home.tolist()
-        self._a_list = self.a.tolist()
+        a1, a2, a3, a4 = self.a.tolist()
+        self._a1, self._a2, self._a3, self._a4 = a1, a2, a3, a4
         self._d1 = float(self.d[0])
+        self._c3_shift = a2 * a2 + a3 * a3
+        self._c3_scale = 1.0 / (2.0 * a2 * a3)
 
     @classmethod
     def from_config(cls, config: ArmConfig) -> ArmModel:
@@ -199,7 +233,7 @@ class ArmModel:
 
     @staticmethod
     def pose_of(transform: np.ndarray) -> np.ndarray:
-        """(x, y, z, φ) of end-effector transform(s): (4,) or (N, 4)."""
+        """(x, y, z, φ) of end-effector transform(s): (4,) or (N, 4); φ in (−π, π]."""
         t = np.asarray(transform, dtype=float)
         phi = np.arctan2(t[..., 2, 0], t[..., 2, 1])
         return np.concatenate([t[..., :3, 3], phi[..., None]], axis=-1)
@@ -220,7 +254,7 @@ class ArmModel:
 
     def manipulability(self, q: Any) -> np.ndarray | float:
         """|det| of the 4×4 task Jacobian (vx, vy, vz, φ̇): zero exactly at a singularity (elbow
-        straight, wrist on the base axis), larger the farther from one. Unit m³."""
+        straight or folded, or the tool point on the base axis), larger the farther from one. Unit m³."""
         j = self.jacobian(q)
         task = np.concatenate([j[..., :3, :], np.broadcast_to([0.0, 1.0, 1.0, 1.0], (*j.shape[:-2], 1, 4))], axis=-2)
         value = np.abs(np.linalg.det(task))
@@ -228,111 +262,145 @@ class ArmModel:
 
     # ---------------------------------------------------------------- inverse kinematics
 
-    def _planar(self, rho: Any, z: Any, phi: Any, r_sign: Any, s3_sign: Any, xp: Any) -> tuple[Any, ...]:
-        """DH angles θ2, θ3, θ4 of one branch, and cos θ3 before clipping (|·| > 1: out of reach).
+    def _planar(self, rho: Any, z: Any, cphi: Any, sphi: Any, phi: Any, r_sign: Any, xp: Any) -> tuple[Any, ...]:
+        """The one IK formula, for one base branch: DH angles (θ2, θ3, θ4) of elbow a (sin θ3 ≤ 0) and
+        of elbow b (sin θ3 ≥ 0), cos θ3 before clipping (|·| > 1: out of reach) and the wrist point
+        (rw, zw) in the arm's plane.
 
-        The one IK formula: written with operators and `xp` functions only, it serves floats
-        (xp = math, for speed on one pose) and arrays (xp = numpy, for batches) alike."""
-        a1, a2, a3, a4 = self._a_list
-        d1 = self._d1
-        r = r_sign * rho
-        rw = r - a1 - a4 * xp.cos(phi)
-        zw = z - d1 - a4 * xp.sin(phi)
-        c3_raw = (rw * rw + zw * zw - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
+        Written with operators and `xp` functions only, it serves floats (xp = _SCALAR, for speed on
+        one pose) and arrays (xp = _VECTOR, every base branch of many poses at once) alike."""
+        a3 = self._a3
+        rw = r_sign * rho - self._a1 - self._a4 * cphi
+        zw = z - self._d1 - self._a4 * sphi
+        c3_raw = (rw * rw + zw * zw - self._c3_shift) * self._c3_scale
         c3 = xp.clip(c3_raw, -1.0, 1.0)
-        s3 = s3_sign * xp.sqrt((1.0 - c3) * (1.0 + c3))
+        s3 = xp.sqrt((1.0 - c3) * (1.0 + c3))
         t3 = xp.atan2(s3, c3)
-        t2 = xp.atan2(zw, rw) - xp.atan2(a3 * s3, a2 + a3 * c3)
-        t4 = phi - t2 - t3
-        return t2, t3, t4, c3_raw, rw, zw
+        gamma = xp.atan2(zw, rw)
+        beta = xp.atan2(a3 * s3, self._a2 + a3 * c3)
+        t2a = gamma + beta
+        t2b = gamma - beta
+        return (t2a, -t3, phi - t2a + t3), (t2b, t3, phi - t2b - t3), c3_raw, rw, zw
 
     def _out_of_reach_mm(self, rho: float, z: float, phi: float) -> float:
         """How far (mm) the wrist point lies outside the shoulder's reachable annulus, nearest base branch."""
-        a2, a3 = float(self.a[1]), float(self.a[2])
+        cphi, sphi = math.cos(phi), math.sin(phi)
         excess = []
-        for sign in (1.0, -1.0):
-            *_, rw, zw = self._planar(rho, z, phi, sign, 1.0, _SCALAR)
+        for sign in _BASE_SIGN.tolist():
+            *_, rw, zw = self._planar(rho, z, cphi, sphi, phi, sign, _SCALAR)
             dist = math.hypot(rw, zw)
-            excess.append(max(dist - (a2 + a3), abs(a2 - a3) - dist))
+            excess.append(max(dist - (self._a2 + self._a3), abs(self._a2 - self._a3) - dist))
         return 1000.0 * min(excess)
 
     def ik(self, x: float, y: float, z: float, phi: float, current: Sequence[float] | None = None) -> IkResult:
         """Every branch for one pose, each checked against the limits, and the valid one nearest to
         `current` (the home configuration when absent)."""
-        values = (x, y, z, phi)
-        if any(isinstance(v, bool) or not isinstance(v, int | float) for v in values):
-            raise ValueError("x, y, z and phi must be numbers")
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError("x, y, z and phi must be finite (no NaN or infinity)")
-        x, y, z, phi = (float(v) for v in values)
-        reference = self._home_list if current is None else _as_joint_array(current, "current").tolist()
-        if len(reference) != 4:
-            raise ValueError("current must have 4 joint angles")
+        x, y, z, phi = _four_numbers((x, y, z, phi), "x, y, z and phi")
+        reference = self._home_list if current is None else _four_numbers(current, "current")
         rho = math.hypot(x, y)
-        above_base = rho < ABOVE_BASE_RADIUS
         note = None
-        if above_base:
+        if rho < ABOVE_BASE_RADIUS:
             t1_facing = reference[0] + self._offset_list[0]
             note = f"directly above the base: θ1 is undefined, kept at the current {math.degrees(reference[0]):.1f}°"
         else:
             t1_facing = math.atan2(y, x)
+        cphi, sphi = math.cos(phi), math.sin(phi)
         branches = []
-        for k in range(4):
-            r_sign, s3_sign = float(_R_SIGN[k]), float(_S3_SIGN[k])
-            t2, t3, t4, c3_raw, rw, _ = self._planar(rho, z, phi, r_sign, s3_sign, _SCALAR)
-            elbow = "up" if (s3_sign < 0) == (rw >= 0) else "down"
-            base = BASE_NAMES[k // 2]
-            if abs(c3_raw) > 1.0 + REACH_TOLERANCE:
-                branches.append(IkBranch(k, base, elbow, False, None, ()))
-                continue
-            theta = (t1_facing if k < 2 else t1_facing - math.pi, t2, t3, t4)
-            q, violations = [], []
-            for i in range(4):
-                raw = theta[i] - self._offset_list[i]
-                lo, hi = self._lower_list[i], self._upper_list[i]
-                wrapped, ok = wrap_into(raw, lo, hi)
-                q.append(wrapped)
-                if not ok:
-                    violations.append(LimitViolation(i + 1, self.names[i], _nearest_outside(raw, lo, hi), lo, hi))
-            branches.append(IkBranch(k, base, elbow, True, tuple(q), tuple(violations)))
-        valid = [b for b in branches if b.valid]
-        chosen = None
-        reason = None
-        if valid:
-            chosen = min(valid, key=lambda b: sum((u - v) ** 2 for u, v in zip(b.q, reference, strict=True))).index
-        elif not any(b.reachable for b in branches):
-            reason = f"out of reach by {self._out_of_reach_mm(rho, z, phi):.1f} mm"
-        else:
-            details = "; ".join(
-                f"{b.name}: " + ", ".join(v.describe() for v in b.violations) for b in branches if b.reachable
-            )
-            reason = f"reachable only by violating joint limits ({details})"
+        chosen, best = None, math.inf
+        for base, sign in enumerate(_BASE_SIGN.tolist()):
+            elbow_a, elbow_b, c3_raw, rw, _ = self._planar(rho, z, cphi, sphi, phi, sign, _SCALAR)
+            reachable = abs(c3_raw) <= 1.0 + REACH_TOLERANCE
+            for elbow, planar in enumerate((elbow_a, elbow_b)):
+                index = 2 * base + elbow
+                name = _elbow_name(elbow, rw)
+                if not reachable:
+                    branches.append(IkBranch(index, BASE_NAMES[base], name, False, None, ()))
+                    continue
+                theta = (t1_facing - math.pi * base, *planar)
+                q, violations = [], []
+                distance = 0.0
+                for i, (offset, lo, hi) in enumerate(self._joint_limits):
+                    raw = theta[i] - offset
+                    wrapped, ok = wrap_into(raw, lo, hi)
+                    q.append(wrapped)
+                    distance += (wrapped - reference[i]) ** 2
+                    if not ok:
+                        violations.append(LimitViolation(i + 1, self.names[i], _nearest_outside(raw, lo, hi), lo, hi))
+                branches.append(IkBranch(index, BASE_NAMES[base], name, True, tuple(q), tuple(violations)))
+                if not violations and distance < best:
+                    chosen, best = index, distance
+        reason = None if chosen is not None else self._why_none(branches, rho, z, phi)
         return IkResult((x, y, z, phi), tuple(branches), chosen, reason, note)
 
+    def _why_none(self, branches: Sequence[IkBranch], rho: float, z: float, phi: float) -> str:
+        """Why no branch was chosen, in words: how far out of reach, or which joints stand in the way."""
+        if not any(b.reachable for b in branches):
+            return f"out of reach by {self._out_of_reach_mm(rho, z, phi):.1f} mm"
+        details = "; ".join(
+            f"{b.name}: " + ", ".join(v.describe() for v in b.violations) for b in branches if b.reachable
+        )
+        return f"reachable only by violating joint limits ({details})"
+
     def ik_batch(self, poses: Any, current: Any = None) -> IkBatch:
-        """Every branch for N poses (N, 4) of x, y, z, φ at once; current (4,) or (N, 4) or None (home)."""
-        p = np.asarray(poses, dtype=float)
-        if p.ndim != 2 or p.shape[1] != 4:
-            raise ValueError(f"poses must have shape (N, 4), got {p.shape}")
-        if not np.all(np.isfinite(p)):
-            raise ValueError("poses must be finite (no NaN or infinity)")
+        """Every branch for N poses (N, 4) of x, y, z, φ at once; current (4,) or (N, 4) or None (home).
+        The same answers as `ik` pose by pose."""
+        p = _as_array(poses, "poses", (2,), "(N, 4)")
+        n = len(p)
         reference = self.home if current is None else _as_joint_array(current, "current")
-        x, y, z, phi = (p[:, i : i + 1] for i in range(4))
+        if reference.ndim == 2 and reference.shape[0] != n:
+            raise ValueError(f"current must have shape (4,) or ({n}, 4), got {reference.shape}")
+        reference = np.broadcast_to(reference, (n, 4))
+        out = IkBatch(
+            q=np.empty((n, 4, 4)),
+            reachable=np.empty((n, 4), dtype=bool),
+            violations=np.empty((n, 4, 4), dtype=bool),
+            valid=np.empty((n, 4), dtype=bool),
+            chosen=np.empty(n, dtype=np.intp),
+            solution=np.empty((n, 4)),
+        )
+        for start in range(0, n, BATCH_CHUNK):
+            part = slice(start, min(start + BATCH_CHUNK, n))
+            self._ik_chunk(p[part], reference[part], out, part)
+        return out
+
+    def _ik_chunk(self, p: np.ndarray, reference: np.ndarray, out: IkBatch, part: slice) -> None:
+        """ik_batch on a cache-sized block of poses, written into `out[part]`."""
+        n = len(p)
+        x, y, z, phi = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
         rho = np.hypot(x, y)
-        above_base = rho < ABOVE_BASE_RADIUS
-        ref_t1 = np.broadcast_to(reference, p.shape)[:, :1] + self.offset[0]
-        t1_facing = np.where(above_base, ref_t1, np.arctan2(y, x))
-        t2, t3, t4, c3_raw, _, _ = self._planar(rho, z, phi, _R_SIGN, _S3_SIGN, _VECTOR)
-        t1 = np.where(np.arange(4) < 2, t1_facing, t1_facing - math.pi)
-        theta = np.stack([t1, t2, t3, t4], axis=-1)
-        wrapped, ok = wrap_into(theta - self.offset, self.lower, self.upper)
-        reachable = np.abs(c3_raw) <= 1.0 + REACH_TOLERANCE
-        q = np.where(reachable[..., None], wrapped, np.nan)
-        violations = ~ok & reachable[..., None]
-        valid = reachable & ~violations.any(axis=-1)
-        ref = np.broadcast_to(reference, p.shape)[:, None, :]
-        distance = np.where(valid, np.sum((wrapped - ref) ** 2, axis=-1), np.inf)
-        best = np.argmin(distance, axis=-1)
-        chosen = np.where(valid.any(axis=-1), best, -1)
-        solution = np.where((chosen >= 0)[:, None], q[np.arange(len(p)), np.maximum(chosen, 0)], np.nan)
-        return IkBatch(q, reachable, violations, valid, chosen, solution)
+        t1 = np.arctan2(y, x)
+        above = rho < ABOVE_BASE_RADIUS
+        if above.any():
+            t1[above] = reference[above, 0] + self.offset[0]
+        col = (slice(None), None)
+        elbow_a, elbow_b, c3_raw, _, _ = self._planar(
+            rho[col], z[col], np.cos(phi)[col], np.sin(phi)[col], phi[col], _BASE_SIGN, _VECTOR
+        )
+        theta = out.q[part]
+        by_branch = theta.reshape(n, 2, 2, 4)  # (pose, base, elbow, joint)
+        by_branch[:, 0, :, 0] = t1[col]
+        by_branch[:, 1, :, 0] = (t1 - math.pi)[col]
+        for elbow, planar in enumerate((elbow_a, elbow_b)):
+            for joint in (1, 2, 3):
+                by_branch[:, :, elbow, joint] = planar[joint - 1]
+        theta -= self.offset
+        wrapped, ok = wrap_into(theta, self.lower, self.upper, _VECTOR)
+        reachable = out.reachable[part]
+        reachable.reshape(n, 2, 2)[:] = (np.abs(c3_raw) <= 1.0 + REACH_TOLERANCE)[..., None]
+        unreachable = ~reachable
+        np.copyto(wrapped, np.nan, where=unreachable[..., None])
+        theta[:] = wrapped
+        np.logical_and(~ok, reachable[..., None], out=out.violations[part])
+        valid = out.valid[part]
+        np.logical_and(ok.view(np.uint32)[..., 0] == _ALL_FOUR, reachable, out=valid)
+        diff = theta - reference[:, None, :]
+        diff *= diff
+        distance = diff[..., 0] + diff[..., 1] + diff[..., 2] + diff[..., 3]
+        np.copyto(distance, np.inf, where=~valid)
+        best = distance.argmin(axis=-1)
+        rows = np.arange(n)
+        found = distance[rows, best] < np.inf
+        out.chosen[part] = np.where(found, best, -1)
+        solution = theta[rows, best]
+        np.copyto(solution, np.nan, where=~found[:, None])
+        out.solution[part] = solution
