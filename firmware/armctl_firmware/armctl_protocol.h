@@ -1,0 +1,159 @@
+/*
+ * armctl serial protocol, device side: COBS framing, CRC-16/XMODEM, the byte-at-a-time receiver
+ * and the command dispatcher (e-stop, watchdog, clamping, STATE reporting).
+ *
+ * Plain C99 without hardware access so the same file builds for the Uno (avr-gcc) and for the
+ * host unit and fuzz tests (gcc). Byte layout: docs/serial-protocol.md.
+ */
+#ifndef ARMCTL_PROTOCOL_H
+#define ARMCTL_PROTOCOL_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define ARMCTL_PROTOCOL_VERSION 1
+#define ARMCTL_JOINTS 4
+#define ARMCTL_BUILD_ID_LEN 8
+#define ARMCTL_MAX_PAYLOAD 32
+#define ARMCTL_MIN_FRAME 5                                /* type + seq + crc */
+#define ARMCTL_MAX_FRAME (ARMCTL_MIN_FRAME + ARMCTL_MAX_PAYLOAD)
+#define ARMCTL_MAX_ENCODED (ARMCTL_MAX_FRAME + 1)          /* COBS adds one byte below 254 */
+#define ARMCTL_MAX_WIRE (ARMCTL_MAX_ENCODED + 1)           /* plus the 0x00 delimiter */
+
+#define ARMCTL_STATE_PERIOD_MS 50
+#define ARMCTL_DEFAULT_WATCHDOG_MS 500
+#define ARMCTL_DEFAULT_MIN_US 1000
+#define ARMCTL_DEFAULT_MAX_US 2000
+#define ARMCTL_PULSE_LIMIT_MIN_US 400
+#define ARMCTL_PULSE_LIMIT_MAX_US 2600
+#define ARMCTL_WATCHDOG_MIN_MS 50
+#define ARMCTL_WATCHDOG_MAX_MS 10000
+
+enum armctl_type {
+    ARMCTL_PING = 0x01,
+    ARMCTL_HELLO_REQ = 0x02,
+    ARMCTL_SET_TARGETS = 0x03,
+    ARMCTL_ESTOP = 0x04,
+    ARMCTL_RESET = 0x05,
+    ARMCTL_CONFIGURE = 0x06,
+    ARMCTL_PONG = 0x81,
+    ARMCTL_HELLO = 0x82,
+    ARMCTL_STATE = 0x83,
+    ARMCTL_ERROR = 0x8F
+};
+
+enum armctl_flag {
+    ARMCTL_FLAG_ESTOP = 0x01,
+    ARMCTL_FLAG_WATCHDOG = 0x02,
+    ARMCTL_FLAG_UNARMED = 0x04
+};
+
+enum armctl_error_code {
+    ARMCTL_ERR_UNKNOWN_TYPE = 1,
+    ARMCTL_ERR_BAD_LENGTH = 2,
+    ARMCTL_ERR_ESTOP = 3,
+    ARMCTL_ERR_BAD_CONFIGURE = 4
+};
+
+#define ARMCTL_SET_TARGETS_LEN (2 * ARMCTL_JOINTS)
+#define ARMCTL_CONFIGURE_LEN (2 + 4 * ARMCTL_JOINTS)
+#define ARMCTL_HELLO_LEN (2 + ARMCTL_BUILD_ID_LEN)
+#define ARMCTL_STATE_LEN (2 * ARMCTL_JOINTS + 1 + 4 * 4 + 2)
+#define ARMCTL_ERROR_LEN 3
+
+/* CRC-16/XMODEM: poly 0x1021, init 0, no reflection, xorout 0 (0x31C3 for "123456789"). */
+uint16_t armctl_crc16(const uint8_t *data, size_t len);
+
+/* COBS-encode len bytes; out must hold len + len / 254 + 1 bytes. Returns the encoded length. */
+size_t armctl_cobs_encode(const uint8_t *in, size_t len, uint8_t *out);
+
+/* COBS-decode; out must hold len bytes. Returns 0 and sets *out_len, or -1 on malformed input. */
+int armctl_cobs_decode(const uint8_t *in, size_t len, uint8_t *out, size_t *out_len);
+
+/* Build type|seq|payload|crc, COBS-encode it and append 0x00. out must hold ARMCTL_MAX_WIRE
+ * bytes and len must be <= ARMCTL_MAX_PAYLOAD. Returns the number of wire bytes. */
+uint8_t armctl_encode_frame(uint8_t type, uint16_t seq, const uint8_t *payload, uint8_t len,
+                            uint8_t *out);
+
+/* A frame that passed the COBS, length and CRC checks. */
+typedef struct {
+    uint8_t type;
+    uint16_t seq;
+    uint8_t len;
+    uint8_t payload[ARMCTL_MAX_PAYLOAD];
+} armctl_frame_t;
+
+typedef enum {
+    ARMCTL_RX_PENDING = 0, /* no complete frame yet (or an empty one) */
+    ARMCTL_RX_FRAME,       /* *frame is filled in */
+    ARMCTL_RX_FRAMING,     /* COBS error, bad length or receive buffer overflow */
+    ARMCTL_RX_CRC          /* decodable frame with a wrong CRC */
+} armctl_rx_result_t;
+
+/* Receiver state: holds at most ARMCTL_MAX_ENCODED encoded bytes; never writes beyond them. */
+typedef struct {
+    uint8_t buf[ARMCTL_MAX_ENCODED];
+    uint8_t len;
+    uint8_t spoiled; /* bytes of the frame in progress were lost: it is a framing error */
+    uint32_t frames_good;
+    uint32_t crc_errors;
+    uint32_t framing_errors;
+    uint32_t overruns;
+} armctl_rx_t;
+
+void armctl_rx_init(armctl_rx_t *rx);
+
+/* Feed one byte from the UART. */
+armctl_rx_result_t armctl_rx_byte(armctl_rx_t *rx, uint8_t byte, armctl_frame_t *frame);
+
+/* Report count bytes lost before the next byte (UART data overrun or full receive ring). */
+void armctl_rx_lost(armctl_rx_t *rx, uint16_t count);
+
+/* Output hooks: send whole wire frames; apply new servo pulses (0 = channel not pulsed). */
+typedef void (*armctl_send_fn)(void *ctx, const uint8_t *data, uint8_t len);
+typedef void (*armctl_pulses_fn)(void *ctx, const uint16_t pulses_us[ARMCTL_JOINTS]);
+
+typedef struct {
+    armctl_rx_t rx;
+    uint16_t pulses_us[ARMCTL_JOINTS]; /* what the servos are given; 0 until armed */
+    uint16_t min_us[ARMCTL_JOINTS];
+    uint16_t max_us[ARMCTL_JOINTS];
+    uint16_t watchdog_ms;
+    uint8_t flags;
+    uint16_t last_seq;
+    uint16_t unsolicited_seq;
+    uint32_t last_rx_ms;
+    uint32_t last_state_ms;
+    char build_id[ARMCTL_BUILD_ID_LEN];
+    armctl_send_fn send;
+    armctl_pulses_fn set_pulses;
+    void *ctx;
+} armctl_device_t;
+
+/* build_id: up to 8 ASCII chars (longer is cut). Starts unarmed with the power-up defaults. */
+void armctl_device_init(armctl_device_t *dev, const char *build_id, uint32_t now_ms,
+                        armctl_send_fn send, armctl_pulses_fn set_pulses, void *ctx);
+
+/* Feed one received byte; a completed frame is dispatched and answered at once. */
+void armctl_device_rx_byte(armctl_device_t *dev, uint8_t byte, uint32_t now_ms);
+
+/* Bytes were lost on the way in (see armctl_rx_lost). */
+void armctl_device_rx_lost(armctl_device_t *dev, uint16_t count);
+
+/* Call often: trips the watchdog and sends the periodic STATE. */
+void armctl_device_poll(armctl_device_t *dev, uint32_t now_ms);
+
+/* Payload packers used for the replies (exposed for the host tests). */
+uint8_t armctl_pack_state(const armctl_device_t *dev, uint8_t *out);
+uint8_t armctl_pack_hello(const armctl_device_t *dev, uint8_t *out);
+uint8_t armctl_pack_error(uint8_t code, uint16_t seq, uint8_t *out);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif

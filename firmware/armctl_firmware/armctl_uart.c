@@ -1,0 +1,87 @@
+/* USART0 rings; see armctl_uart.h. */
+#include "armctl_uart.h"
+
+#include <avr/interrupt.h>
+#include <avr/io.h>
+
+#define RX_RING 64u /* powers of two */
+#define TX_RING 64u
+
+static volatile uint16_t rx_ring[RX_RING]; /* low byte: data, high byte: bytes lost before it */
+static volatile uint8_t rx_head;
+static volatile uint8_t rx_tail;
+static uint8_t rx_pending_lost; /* ISR only */
+static volatile uint8_t tx_ring[TX_RING];
+static volatile uint8_t tx_head;
+static volatile uint8_t tx_tail;
+
+void uart_init(uint32_t baud)
+{
+    /* Double speed mode: 16 MHz / (8 * 17) = 117647 baud for 115200 (+2.1%, as the Arduino core). */
+    uint16_t ubrr = (uint16_t)((F_CPU / 4u / baud - 1u) / 2u);
+    UCSR0A = _BV(U2X0);
+    UBRR0H = (uint8_t)(ubrr >> 8);
+    UBRR0L = (uint8_t)ubrr;
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00); /* 8N1 */
+    UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+}
+
+static void note_lost(void)
+{
+    if (rx_pending_lost < 255) {
+        rx_pending_lost++;
+    }
+}
+
+ISR(USART_RX_vect)
+{
+    uint8_t status = UCSR0A;
+    uint8_t data = UDR0;
+    if (status & _BV(DOR0)) {
+        note_lost();
+    }
+    uint8_t next = (uint8_t)((rx_head + 1u) & (RX_RING - 1u));
+    if (next == rx_tail) {
+        note_lost();
+        return;
+    }
+    rx_ring[rx_head] = (uint16_t)((uint16_t)rx_pending_lost << 8 | data);
+    rx_pending_lost = 0;
+    rx_head = next;
+}
+
+uint8_t uart_read(uint8_t *byte, uint8_t *lost_before)
+{
+    uint8_t tail = rx_tail;
+    if (tail == rx_head) {
+        return 0;
+    }
+    uint16_t entry = rx_ring[tail]; /* the ISR never writes the slot at rx_tail */
+    *byte = (uint8_t)entry;
+    *lost_before = (uint8_t)(entry >> 8);
+    rx_tail = (uint8_t)((tail + 1u) & (RX_RING - 1u));
+    return 1;
+}
+
+void uart_write(const uint8_t *data, uint8_t len)
+{
+    for (uint8_t i = 0; i < len; i++) {
+        uint8_t next = (uint8_t)((tx_head + 1u) & (TX_RING - 1u));
+        while (next == tx_tail) {
+        }
+        tx_ring[tx_head] = data[i];
+        tx_head = next;
+        UCSR0B |= _BV(UDRIE0);
+    }
+}
+
+ISR(USART_UDRE_vect)
+{
+    uint8_t tail = tx_tail;
+    if (tail == tx_head) {
+        UCSR0B &= (uint8_t)~_BV(UDRIE0);
+        return;
+    }
+    UDR0 = tx_ring[tail];
+    tx_tail = (uint8_t)((tail + 1u) & (TX_RING - 1u));
+}

@@ -1,0 +1,257 @@
+/*
+ * Deterministic fuzz test of the device receiver and dispatcher (built with ASan + UBSan).
+ *
+ * Phase 1 feeds random bytes (half uniform, half rich in 0x00 so that short frames and COBS
+ * edge cases are common) and checks that nothing is ever applied, every reply is well formed and
+ * the link counters match an independent count of the stream. Phase 2 sends mutated SET_TARGETS
+ * frames, each followed by a valid one: no mutated frame may move a servo, and the valid frame
+ * after it must always be applied exactly (clamped). Usage: fuzz_protocol <random byte count>
+ */
+#include "test_util.h"
+
+static uint64_t rng_state = 0x9E3779B97F4A7C15ull;
+
+static uint32_t rnd(void)
+{
+    rng_state ^= rng_state >> 12;
+    rng_state ^= rng_state << 25;
+    rng_state ^= rng_state >> 27;
+    return (uint32_t)((rng_state * 0x2545F4914F6CDD1Dull) >> 32);
+}
+
+static uint32_t below(uint32_t n)
+{
+    return rnd() % n;
+}
+
+static armctl_device_t dev;
+static recorder_t rec;
+static uint32_t now_ms;
+
+/* Stream bookkeeping done here, independently of the receiver. */
+static unsigned long chunk_len;
+static unsigned long chunks;
+static unsigned long dropped;
+static unsigned long bytes_fed;
+
+static void feed(uint8_t byte)
+{
+    bytes_fed++;
+    if (byte == 0) {
+        chunks += chunk_len > 0;
+        dropped += chunk_len > ARMCTL_MAX_ENCODED ? chunk_len - ARMCTL_MAX_ENCODED : 0;
+        chunk_len = 0;
+    } else {
+        chunk_len++;
+    }
+    armctl_device_rx_byte(&dev, byte, now_ms);
+    CHECK(dev.rx.len <= ARMCTL_MAX_ENCODED, "receive buffer holds %u bytes", dev.rx.len);
+}
+
+static void feed_all(const uint8_t *data, size_t n)
+{
+    for (size_t i = 0; i < n; i++) {
+        feed(data[i]);
+    }
+}
+
+static void check_counters(const char *phase)
+{
+    const armctl_rx_t *rx = &dev.rx;
+    unsigned long counted = rx->frames_good + rx->crc_errors + rx->framing_errors;
+    CHECK(counted == chunks, "%s: %lu frames counted, stream has %lu", phase, counted, chunks);
+    CHECK(rx->overruns == dropped, "%s: %lu overruns, stream dropped %lu", phase,
+          (unsigned long)rx->overruns, dropped);
+    CHECK(rec.bad_replies == 0, "%s: %d malformed replies", phase, rec.bad_replies);
+}
+
+static void check_pulses_in_range(void)
+{
+    for (int j = 0; j < ARMCTL_JOINTS; j++) {
+        CHECK(rec.pulses[j] >= dev.min_us[j] && rec.pulses[j] <= dev.max_us[j],
+              "joint %d pulse %u outside %u..%u", j, rec.pulses[j], dev.min_us[j], dev.max_us[j]);
+    }
+}
+
+static void random_phase(unsigned long count)
+{
+    for (unsigned long i = 0; i < count; i++) {
+        uint8_t b = (uint8_t)rnd();
+        if (i >= count / 2 && below(16) == 0) {
+            b = 0;
+        }
+        feed(b);
+        if (i % 12 == 0) {
+            now_ms++;
+            armctl_device_poll(&dev, now_ms);
+        }
+    }
+    feed(0);
+    CHECK(rec.pulse_calls == 0, "random bytes moved a servo %d times", rec.pulse_calls);
+    check_counters("random");
+}
+
+/* Decoded SET_TARGETS frame (type|seq|payload|crc) with random pulses. */
+static size_t make_targets(uint8_t *raw, uint16_t pulses[ARMCTL_JOINTS])
+{
+    raw[0] = ARMCTL_SET_TARGETS;
+    uint16_t seq = (uint16_t)rnd();
+    raw[1] = (uint8_t)seq;
+    raw[2] = (uint8_t)(seq >> 8);
+    for (int j = 0; j < ARMCTL_JOINTS; j++) {
+        pulses[j] = (uint16_t)(800 + below(1400));
+        raw[3 + 2 * j] = (uint8_t)pulses[j];
+        raw[4 + 2 * j] = (uint8_t)(pulses[j] >> 8);
+    }
+    uint16_t crc = armctl_crc16(raw, 3 + ARMCTL_SET_TARGETS_LEN);
+    raw[3 + ARMCTL_SET_TARGETS_LEN] = (uint8_t)crc;
+    raw[4 + ARMCTL_SET_TARGETS_LEN] = (uint8_t)(crc >> 8);
+    return ARMCTL_MIN_FRAME + ARMCTL_SET_TARGETS_LEN;
+}
+
+static void send_raw(const uint8_t *raw, size_t len)
+{
+    uint8_t enc[128];
+    size_t n = armctl_cobs_encode(raw, len, enc);
+    feed(0);
+    feed_all(enc, n);
+    feed(0);
+}
+
+/* Mutations the CRC is guaranteed to catch (or that break the fixed SET_TARGETS length). */
+static size_t mutate_decoded(uint8_t *raw, size_t len, int kind)
+{
+    switch (kind) {
+    case 0: { /* 1..3 bit flips (CRC-16/XMODEM has Hamming distance 4 at this length) */
+        uint32_t flips = 1 + below(3);
+        uint32_t done[3];
+        for (uint32_t k = 0; k < flips; k++) {
+            uint32_t bit;
+            int repeat;
+            do {
+                bit = below((uint32_t)len * 8);
+                repeat = 0;
+                for (uint32_t m = 0; m < k; m++) {
+                    repeat |= done[m] == bit;
+                }
+            } while (repeat);
+            done[k] = bit;
+            raw[bit / 8] ^= (uint8_t)(1u << (bit % 8));
+        }
+        return len;
+    }
+    case 1: { /* one burst of at most 16 bits */
+        uint32_t start = below((uint32_t)len * 8 - 15);
+        uint32_t pattern = 1 + below(0xFFFF); /* any non-zero 16-bit error pattern */
+        for (uint32_t b = 0; b < 16; b++) {
+            if (pattern & (1u << b)) {
+                raw[(start + b) / 8] ^= (uint8_t)(1u << ((start + b) % 8));
+            }
+        }
+        return len;
+    }
+    case 2: /* truncated */
+        return len - 1 - below((uint32_t)len - 1);
+    default: { /* extended with random bytes */
+        size_t extra = 1 + below(ARMCTL_MAX_PAYLOAD - ARMCTL_SET_TARGETS_LEN + 4);
+        for (size_t i = 0; i < extra; i++) {
+            raw[len + i] = (uint8_t)rnd();
+        }
+        return len + extra;
+    }
+    }
+}
+
+/* Mutations of the COBS bytes: substitute, delete or insert a byte (0x00 splits the frame). */
+static size_t mutate_encoded(uint8_t *enc, size_t n)
+{
+    size_t pos = below((uint32_t)n);
+    switch (below(3)) {
+    case 0: {
+        uint8_t v;
+        do {
+            v = (uint8_t)rnd();
+        } while (v == enc[pos]);
+        enc[pos] = v;
+        return n;
+    }
+    case 1:
+        memmove(enc + pos, enc + pos + 1, n - pos - 1);
+        return n - 1;
+    default: /* strictly inside: a 0x00 before or after the frame would just be a delimiter */
+        pos = 1 + below((uint32_t)n - 1);
+        memmove(enc + pos + 1, enc + pos, n - pos);
+        enc[pos] = (uint8_t)rnd();
+        return n + 1;
+    }
+}
+
+static void expect_applied(const uint16_t pulses[ARMCTL_JOINTS], int calls_before, const char *what)
+{
+    CHECK(rec.pulse_calls == calls_before + 1, "%s: valid frame not applied", what);
+    for (int j = 0; j < ARMCTL_JOINTS; j++) {
+        uint16_t want = pulses[j] < dev.min_us[j]   ? dev.min_us[j]
+                        : pulses[j] > dev.max_us[j] ? dev.max_us[j]
+                                                    : pulses[j];
+        CHECK(rec.pulses[j] == want, "%s: joint %d got %u want %u", what, j, rec.pulses[j], want);
+    }
+}
+
+static void mutation_phase(unsigned long rounds)
+{
+    uint8_t reset_frame[ARMCTL_MAX_WIRE];
+    uint8_t reset_len = armctl_encode_frame(ARMCTL_RESET, 1, NULL, 0, reset_frame);
+    uint8_t raw[64];
+    uint8_t enc[128];
+    uint16_t pulses[ARMCTL_JOINTS];
+    unsigned long before_chunks = chunks;
+    for (unsigned long r = 0; r < rounds; r++) {
+        size_t len = make_targets(raw, pulses);
+        int calls = rec.pulse_calls;
+        if (r % 2 == 0) {
+            send_raw(raw, mutate_decoded(raw, len, (int)(r / 2 % 4)));
+        } else {
+            size_t n = armctl_cobs_encode(raw, len, enc);
+            n = mutate_encoded(enc, n);
+            feed(0);
+            feed_all(enc, n);
+            feed(0);
+        }
+        CHECK(rec.pulse_calls == calls, "round %lu: mutated SET_TARGETS moved a servo", r);
+        /* RESET (in case a mutation happened to form a valid ESTOP), then a valid target. */
+        feed_all(reset_frame, reset_len);
+        len = make_targets(raw, pulses);
+        send_raw(raw, len);
+        expect_applied(pulses, calls, "after mutation");
+        check_pulses_in_range();
+        now_ms += 1;
+        armctl_device_poll(&dev, now_ms);
+        if (failures > 20) {
+            break;
+        }
+    }
+    check_counters("mutation");
+    printf("fuzz_protocol: %lu mutated + %lu valid frames in %lu frames\n", rounds, rounds,
+           chunks - before_chunks);
+}
+
+int main(int argc, char **argv)
+{
+    if (argc != 2) {
+        fprintf(stderr, "usage: %s <random byte count>\n", argv[0]);
+        return 2;
+    }
+    unsigned long count = strtoul(argv[1], NULL, 10);
+    recorder_start(&rec, &dev, "fuzz", 0);
+    random_phase(count);
+    printf("fuzz_protocol: %lu random bytes: %lu good, %lu crc, %lu framing, %lu overruns\n",
+           count, (unsigned long)dev.rx.frames_good, (unsigned long)dev.rx.crc_errors,
+           (unsigned long)dev.rx.framing_errors, (unsigned long)dev.rx.overruns);
+    mutation_phase(count / 10);
+    if (failures != 0) {
+        fprintf(stderr, "fuzz_protocol: %d failures\n", failures);
+        return 1;
+    }
+    printf("fuzz_protocol: passed, %lu bytes fed in total\n", bytes_fed);
+    return 0;
+}
