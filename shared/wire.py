@@ -188,9 +188,7 @@ class Hello:
         _check_uint("joint_count", self.joint_count, 8)
         bid = self.build_id
         if not isinstance(bid, str) or not bid.isascii() or len(bid) > BUILD_ID_LEN or "\x00" in bid:
-            raise ValueError(
-                f"build_id must be a str of at most {BUILD_ID_LEN} ASCII chars without NUL, got {bid!r}"
-            )
+            raise ValueError(f"build_id must be a str of at most {BUILD_ID_LEN} ASCII chars without NUL, got {bid!r}")
         return struct.pack("<BB8s", self.protocol_version, self.joint_count, bid.encode("ascii"))
 
 
@@ -296,8 +294,7 @@ def configure_error(cfg: Configure) -> str | None:
     for i, (lo, hi) in enumerate(zip(cfg.min_us, cfg.max_us, strict=True)):
         if not PULSE_LIMIT_MIN_US <= lo <= hi <= PULSE_LIMIT_MAX_US:
             return (
-                f"joint {i} range {lo}..{hi} us must satisfy "
-                f"{PULSE_LIMIT_MIN_US} <= min <= max <= {PULSE_LIMIT_MAX_US}"
+                f"joint {i} range {lo}..{hi} us must satisfy {PULSE_LIMIT_MIN_US} <= min <= max <= {PULSE_LIMIT_MAX_US}"
             )
     return None
 
@@ -351,9 +348,7 @@ class FrameError(ValueError):
     and :attr:`error_code` is the ERROR code a device answers with.
     """
 
-    def __init__(
-        self, kind: ErrorKind, reason: str, msg_type: int | None = None, seq: int | None = None
-    ) -> None:
+    def __init__(self, kind: ErrorKind, reason: str, msg_type: int | None = None, seq: int | None = None) -> None:
         super().__init__(f"{kind.value}: {reason}")
         self.kind = kind
         self.reason = reason
