@@ -24,6 +24,7 @@ from cobs import cobs
 from services import avrsim
 from services.avrsim import AvrSim, Pulse, Snapshot
 from shared import wire
+from tests.conftest import Processes
 
 ROOT = Path(__file__).resolve().parent.parent
 ECHO_ELF = ROOT / "firmware" / "sim" / "build" / "echo_pulses.elf"
@@ -349,3 +350,54 @@ def test_corrupted_and_truncated_frames_are_rejected(armed: tuple[AvrSim, Link])
     assert after.frames_good == before.frames_good
     assert after.pulses_us == held
     assert after.last_seq == before.last_seq
+
+
+# --- the wrapper itself -----------------------------------------------------------------------
+
+
+def test_parse_line_reads_every_harness_line() -> None:
+    first = avrsim.parse_line("PULSE pin=3 width_us=1472.000 period_us=nan t_us=100.5\n")
+    assert first == Pulse(3, 1472.0, None, 100.5)
+    assert avrsim.parse_line("PULSE pin=9 width_us=1.5 period_us=20000.0 t_us=7") == Pulse(9, 1.5, 20000.0, 7.0)
+    assert avrsim.parse_line("TIME t_us=10000.000 wall_us=5000.0") == avrsim.Tick(10000.0, 5000.0)
+    assert avrsim.parse_line("EVENT name=rx_overrun t_us=3") == avrsim.Event("rx_overrun", 3.0)
+    assert avrsim.parse_line("EXIT reason=signal t_us=1 wall_us=2 speed=0.5") == avrsim.Exit("signal", 1, 2, 0.5)
+    assert avrsim.parse_line("PTY /dev/pts/3") is None
+    with pytest.raises(ValueError, match="malformed"):
+        avrsim.parse_line("PULSE pin=3 width_us=oops")
+
+
+def test_missing_builds_say_what_to_build_and_install(tmp_path: Path) -> None:
+    harness = tmp_path / "armctl_sim"
+    with pytest.raises(avrsim.AvrSimUnavailable, match=r"make -C firmware/sim.*apt-get install gcc-avr avr-libc"):
+        avrsim.check_available(tmp_path / "fw.elf", harness)
+    harness.write_text("#!/bin/sh\n")
+    harness.chmod(0o755)
+    with pytest.raises(avrsim.AvrSimUnavailable, match=r"make -C firmware`.*libsimavr-dev"):
+        avrsim.check_available(tmp_path / "fw.elf", harness)
+
+
+def test_standalone_serves_the_pty_until_sigterm(built: None, processes: Processes, tmp_path: Path) -> None:
+    link_path = tmp_path / "ttyARMCTL"
+    proc = processes.start("services.avrsim", "--elf", str(avrsim.FIRMWARE_ELF), "--fast", "--link", str(link_path))
+    first = proc.stdout.readline().split()
+    assert first[0] == "PTY" and Path(first[1]).exists(), first
+    assert link_path.resolve() == Path(first[1])
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+    assert len(children) == 1, "one harness process"
+    port = serial.Serial(str(link_path), 115200, timeout=1.0)
+    try:
+        port.write(b"\x00" + wire.encode_frame(wire.HelloRequest(), 7))
+        decoder = wire.FrameDecoder()
+        hello = []
+        for _ in range(20):
+            hello = [f for f in decoder.feed(port.read(64)) if isinstance(f.msg, wire.Hello)]
+            if hello:
+                break
+        assert hello and hello[0].seq == 7
+    finally:
+        port.close()
+    processes.stop(proc)
+    assert proc.returncode == 0
+    assert not link_path.exists() and not link_path.is_symlink()
+    assert not Path(f"/proc/{children[0]}").exists(), "the harness outlived its wrapper"

@@ -16,8 +16,9 @@
  *       period_us is rising edge to previous rising edge on that pin (nan for the first pulse)
  *   TIME t_us=<f> wall_us=<f>                   every --tick-ms of emulated time
  *   EVENT name=rx_overrun t_us=<f>              a pty byte was lost to a UART overrun
- *   EVENT name=tx_dropped t_us=<f>              nobody read the pty, firmware output dropped
- *   EXIT reason=<signal|done|crashed|limit> t_us=<f> wall_us=<f> speed=<emulated/wall>
+ *   EVENT name=tx_dropped t_us=<f>              nobody reads the pty: firmware output is being
+ *                                               dropped (one line per run of lost bytes)
+ *   EXIT reason=<signal|done|crashed|limit|orphaned> t_us=<f> wall_us=<f> speed=<emulated/wall>
  * A pin counts as high only while its DDR bit makes it an output and it is driven high (by
  * PORT or by a timer compare output); a pulled-up input is not a servo pulse.
  */
@@ -31,7 +32,6 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <sys/prctl.h>
 #include <termios.h>
 #include <time.h>
 #include <unistd.h>
@@ -43,12 +43,15 @@
 
 #define MAX_PINS 8
 #define QUEUE_SIZE 65536u
+/* Firmware output beyond what the pty buffer takes: kept small so a client that connects late
+ * reads little stale output (a real Uno's USB bridge drops bytes nobody reads, too). */
+#define TX_BACKLOG 1024u
 #define CHUNK_US 250u
 #define RX_HOLD_BYTES 3u /* 2-byte receive buffer + receive shift register */
 
 typedef struct byte_queue_t {
 	uint8_t data[QUEUE_SIZE];
-	size_t head, tail, count;
+	size_t head, tail, count, limit;
 } byte_queue_t;
 
 typedef struct pin_watch_t {
@@ -71,8 +74,9 @@ static avr_irq_t *uart_in;
 static pin_watch_t pins[MAX_PINS];
 static int pin_count;
 
-static byte_queue_t to_avr;   /* pty -> firmware RX */
-static byte_queue_t from_avr; /* firmware TX -> pty */
+static byte_queue_t to_avr = {.limit = QUEUE_SIZE};    /* pty -> firmware RX */
+static byte_queue_t from_avr = {.limit = TX_BACKLOG}; /* firmware TX -> pty */
+static int tx_dropping;
 static int injector_armed;
 static avr_cycle_count_t next_rx_start;
 
@@ -86,7 +90,7 @@ static double cycles_to_us(avr_cycle_count_t c)
 
 static int queue_push(byte_queue_t *q, uint8_t b)
 {
-	if (q->count == QUEUE_SIZE)
+	if (q->count == q->limit)
 		return 0;
 	q->data[q->head] = b;
 	q->head = (q->head + 1) % QUEUE_SIZE;
@@ -175,8 +179,12 @@ static void uart_output(struct avr_irq_t *irq, uint32_t value, void *param)
 {
 	(void)irq;
 	(void)param;
-	if (!queue_push(&from_avr, (uint8_t)value))
+	if (queue_push(&from_avr, (uint8_t)value)) {
+		tx_dropping = 0;
+	} else if (!tx_dropping) {
+		tx_dropping = 1; /* one line per run of dropped bytes */
 		printf("EVENT name=tx_dropped t_us=%.3f\n", cycles_to_us(avr->cycle));
+	}
 }
 
 static int pin_is_output(const pin_watch_t *p, uint8_t ddr)
@@ -371,7 +379,6 @@ int main(int argc, char **argv)
 	sigemptyset(&sa.sa_mask);
 	sigaction(SIGTERM, &sa, NULL);
 	sigaction(SIGINT, &sa, NULL);
-	prctl(PR_SET_PDEATHSIG, SIGTERM);
 	avr_global_logger_set(log_to_stderr);
 
 	elf_firmware_t fw;
@@ -441,6 +448,7 @@ int main(int argc, char **argv)
 	const uint64_t wall0 = wall_ns();
 	const char *reason = "signal";
 	int rc = 0;
+	const pid_t parent = getppid();
 
 	while (!stop_requested) {
 		const avr_cycle_count_t chunk_end = avr->cycle + chunk;
@@ -461,6 +469,10 @@ int main(int argc, char **argv)
 		}
 		if (ferror(stdout))
 			break;
+		if (getppid() != parent) {
+			reason = "orphaned"; /* whoever started us is gone: nobody will stop us */
+			break;
+		}
 		if (limit && avr->cycle >= limit) {
 			reason = "limit";
 			break;
