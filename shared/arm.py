@@ -33,9 +33,8 @@ LIMIT_TOLERANCE = 1e-9  # rad: a solution this close to a limit counts as on it 
 REACH_TOLERANCE = 1e-12  # |cos θ3| may exceed 1 by rounding alone this much
 ABOVE_BASE_RADIUS = 1e-9  # m: closer than this to the base axis, θ1 is undefined
 BASE_NAMES = ("facing", "away")
-BATCH_CHUNK = 2048  # poses per pass of ik_batch: its temporaries then stay in the CPU cache
+BATCH_CHUNK = 4096  # poses per pass of ik_batch: its temporaries then stay in the CPU cache
 _BASE_SIGN = np.array([1.0, -1.0])  # the arm's plane points at the target (facing) or away from it
-_ALL_FOUR = 0x01010101  # four True bytes read as one uint32, whatever the byte order
 
 
 
@@ -44,15 +43,22 @@ def _clip(v: float, lo: float, hi: float) -> float:
 
 
 _SCALAR = SimpleNamespace(sqrt=math.sqrt, atan2=math.atan2, cos=math.cos, sin=math.sin, floor=math.floor, clip=_clip)
-_VECTOR = SimpleNamespace(sqrt=np.sqrt, atan2=np.arctan2, cos=np.cos, sin=np.sin, floor=np.floor, clip=np.clip)
+
+
+def _clip_array(v: np.ndarray, lo: Any, hi: Any) -> np.ndarray:
+    """np.clip without its Python-level overhead (it shows on cache-sized blocks)."""
+    return np.minimum(np.maximum(v, lo), hi)
+
+
+_VECTOR = SimpleNamespace(sqrt=np.sqrt, atan2=np.arctan2, cos=np.cos, sin=np.sin, floor=np.floor, clip=_clip_array)
 
 
 def wrap_into(q: Any, lower: Any, upper: Any, xp: Any = _SCALAR) -> tuple[Any, Any]:
     """The 2π-equivalent of q that lies in [lower, upper] (clamped onto a limit within tolerance),
-    and whether one exists. Floats with xp = _SCALAR, arrays with xp = _VECTOR."""
+    and whether none does (q violates the limits). Floats with xp = _SCALAR, arrays with xp = _VECTOR."""
     shifted = q - TAU * xp.floor((q - (lower - LIMIT_TOLERANCE)) * (1.0 / TAU))
-    ok = shifted <= upper + LIMIT_TOLERANCE
-    return xp.clip(shifted, lower, upper), ok
+    outside = shifted > upper + LIMIT_TOLERANCE
+    return xp.clip(shifted, lower, upper), outside
 
 
 def _nearest_outside(q: float, lower: float, upper: float) -> float:
@@ -180,6 +186,10 @@ class ArmModel:
         self.upper = np.array([j.max for j in joints])
         self.home = np.array([j.home for j in joints])
         self._offset_list = self.offset.tolist()
+        column = (slice(None), None, None)  # per-joint values against (joint, branch, pose) blocks
+        self._offset_column = self.offset[column]
+        self._lower_column = self.lower[column]
+        self._upper_column = self.upper[column]
         self._joint_limits = tuple(zip(self._offset_list, self.lower.tolist(), self.upper.tolist(), strict=True))
         self._home_list = self.home.tolist()
         a1, a2, a3, a4 = self.a.tolist()
@@ -321,10 +331,10 @@ class ArmModel:
                 distance = 0.0
                 for i, (offset, lo, hi) in enumerate(self._joint_limits):
                     raw = theta[i] - offset
-                    wrapped, ok = wrap_into(raw, lo, hi)
+                    wrapped, outside = wrap_into(raw, lo, hi)
                     q.append(wrapped)
                     distance += (wrapped - reference[i]) ** 2
-                    if not ok:
+                    if outside:
                         violations.append(LimitViolation(i + 1, self.names[i], _nearest_outside(raw, lo, hi), lo, hi))
                 branches.append(IkBranch(index, BASE_NAMES[base], name, True, tuple(q), tuple(violations)))
                 if not violations and distance < best:
@@ -364,43 +374,44 @@ class ArmModel:
         return out
 
     def _ik_chunk(self, p: np.ndarray, reference: np.ndarray, out: IkBatch, part: slice) -> None:
-        """ik_batch on a cache-sized block of poses, written into `out[part]`."""
+        """ik_batch on a cache-sized block of poses, written into `out[part]`.
+
+        Works joint-major, (joint, branch, pose): numpy is fast on long inner axes, slow on axes of 4."""
         n = len(p)
-        x, y, z, phi = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
+        x, y, z, phi = np.ascontiguousarray(p.T)
+        ref = np.ascontiguousarray(reference.T)
         rho = np.hypot(x, y)
         t1 = np.arctan2(y, x)
         above = rho < ABOVE_BASE_RADIUS
         if above.any():
-            t1[above] = reference[above, 0] + self.offset[0]
-        col = (slice(None), None)
+            t1[above] = ref[0, above] + self.offset[0]
         elbow_a, elbow_b, c3_raw, _, _ = self._planar(
-            rho[col], z[col], np.cos(phi)[col], np.sin(phi)[col], phi[col], _BASE_SIGN, _VECTOR
-        )
-        theta = out.q[part]
-        by_branch = theta.reshape(n, 2, 2, 4)  # (pose, base, elbow, joint)
-        by_branch[:, 0, :, 0] = t1[col]
-        by_branch[:, 1, :, 0] = (t1 - math.pi)[col]
+            rho, z, np.cos(phi), np.sin(phi), phi, _BASE_SIGN[:, None], _VECTOR
+        )  # each (base, pose)
+        theta = np.empty((4, 2, 2, n))  # (joint, base, elbow, pose)
+        theta[0, 0] = t1
+        theta[0, 1] = t1 - math.pi
         for elbow, planar in enumerate((elbow_a, elbow_b)):
             for joint in (1, 2, 3):
-                by_branch[:, :, elbow, joint] = planar[joint - 1]
-        theta -= self.offset
-        wrapped, ok = wrap_into(theta, self.lower, self.upper, _VECTOR)
-        reachable = out.reachable[part]
-        reachable.reshape(n, 2, 2)[:] = (np.abs(c3_raw) <= 1.0 + REACH_TOLERANCE)[..., None]
-        unreachable = ~reachable
-        np.copyto(wrapped, np.nan, where=unreachable[..., None])
-        theta[:] = wrapped
-        np.logical_and(~ok, reachable[..., None], out=out.violations[part])
-        valid = out.valid[part]
-        np.logical_and(ok.view(np.uint32)[..., 0] == _ALL_FOUR, reachable, out=valid)
-        diff = theta - reference[:, None, :]
-        diff *= diff
-        distance = diff[..., 0] + diff[..., 1] + diff[..., 2] + diff[..., 3]
-        np.copyto(distance, np.inf, where=~valid)
-        best = distance.argmin(axis=-1)
-        rows = np.arange(n)
-        found = distance[rows, best] < np.inf
+                theta[joint, :, elbow] = planar[joint - 1]
+        theta = theta.reshape(4, 4, n)  # (joint, branch, pose)
+        theta -= self._offset_column
+        q, outside = wrap_into(theta, self._lower_column, self._upper_column, _VECTOR)
+        reachable = np.repeat(np.abs(c3_raw) <= 1.0 + REACH_TOLERANCE, 2, axis=0)  # (branch, pose)
+        if not reachable.all():
+            q[:, ~reachable] = np.nan
+            outside &= reachable
+        valid = ~(outside[0] | outside[1] | outside[2] | outside[3]) & reachable
+        distance = sum((q[j] - ref[j]) ** 2 for j in range(4))
+        distance[~valid] = np.inf
+        best = distance.argmin(axis=0)
+        found = valid.any(axis=0)
+        columns = np.arange(n)
+        solution = q[:, best, columns]
+        solution[:, ~found] = np.nan
+        out.q[part] = q.transpose(2, 1, 0)
+        out.violations[part] = outside.transpose(2, 1, 0)
+        out.reachable[part] = reachable.T
+        out.valid[part] = valid.T
         out.chosen[part] = np.where(found, best, -1)
-        solution = theta[rows, best]
-        np.copyto(solution, np.nan, where=~found[:, None])
-        out.solution[part] = solution
+        out.solution[part] = solution.T
