@@ -1,0 +1,320 @@
+"""`armctl up | router | service | status | state | secure init`: run the stack, or any part of it
+on any machine, and see what is on the network."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from services import bus, launcher, router
+from shared import codec
+from shared.arm import ArmModel
+from shared.config import load_config
+from shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
+from shared.messages.joints import DeviceStatus, JointState
+
+SCOUT_TIMEOUT_S = 3.0
+STATUS_WAIT_S = 1.5  # the gateway publishes device/status at least once a second
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    up = sub.add_parser("up", help="start a router, the services and a device; supervise them until Ctrl-C")
+    up.add_argument("--config", metavar="FILE", help="arm file (TOML); the seed arm when omitted")
+    up.add_argument("--arm", metavar="ID", help="arm id (default: the arm file's arm_id)")
+    device = up.add_mutually_exclusive_group()
+    device.add_argument(
+        "--sim",
+        nargs="?",
+        const="python",
+        choices=("python", "avr"),
+        help="simulated device: the Python one (default) or `avr`, the real firmware in simavr",
+    )
+    device.add_argument("--port", metavar="PORT", help="serial port of a real board (a path, socket://…, or auto)")
+    up.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="router endpoint (repeatable; default: the arm file's, tcp/127.0.0.1:7447). "
+        "Listening on the network is explicit: --listen tcp/0.0.0.0:7447",
+    )
+    up.add_argument("--tui", action="store_true", help="run the TUI on top; the services' logs then go to a file")
+    up.add_argument(
+        "--log", metavar="FILE", type=Path, help=f"log file with --tui (default {launcher.default_log_file()})"
+    )
+    up.add_argument("--secure", metavar="DIR", type=Path, help="authentication + access control from DIR")
+    up.add_argument("--timeout", type=float, default=launcher.READY_TIMEOUT_S, help="seconds to wait for the services")
+    up.set_defaults(func=cmd_up)
+
+    rt = sub.add_parser("router", help="run a zenoh router alone (loopback only unless told)")
+    rt.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"default {router.DEFAULT_LISTEN}")
+    rt.add_argument("--auth", metavar="FILE", type=Path, help="user:password file; clients must log in")
+    rt.add_argument("--acl", metavar="FILE", type=Path, help="zenoh access_control file (JSON5)")
+    rt.set_defaults(func=cmd_router)
+
+    svc = sub.add_parser("service", help="run one service alone, joining a router (--connect, or found by scouting)")
+    svc.add_argument("name", choices=SERVICES)
+    svc.add_argument("args", nargs=argparse.REMAINDER, help="the service's own options (--config, --arm, --connect, …)")
+    svc.set_defaults(func=cmd_service)
+
+    st = sub.add_parser("status", help="every arm on the network: services, device link, e-stop")
+    st.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint (default: the arm file's)")
+    st.add_argument("--config", metavar="FILE", help="arm file whose zenoh endpoints to use")
+    st.add_argument("--json", action="store_true", help="one JSON document")
+    st.set_defaults(func=cmd_status)
+
+    sa = sub.add_parser("state", help="the measured joints (deg) and pose (mm, deg) of an arm")
+    bus.add_common_args(sa)
+    sa.add_argument("--json", action="store_true", help="one JSON document")
+    sa.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the gateway's state")
+    sa.set_defaults(func=cmd_state)
+
+    sec = sub.add_parser("secure", help="security set-up (docs/security.md)")
+    sec_sub = sec.add_subparsers(dest="secure_command", required=True)
+    init = sec_sub.add_parser("init", help="write users, random passwords, the ACL and client configs to DIR")
+    init.add_argument("dir", type=Path)
+    init.set_defaults(func=cmd_secure_init)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    port = args.port
+    if args.sim == "avr":
+        device = "avr"
+    elif args.sim or (port is None and config.serial.port in ("auto", "sim")):
+        device = "sim"
+    else:
+        device, port = "port", port or config.serial.port
+    opts = launcher.StackOptions(
+        arm=args.arm or config.arm_id,
+        config=args.config,
+        device=device,
+        port=port,
+        listen=tuple(args.listen or config.zenoh.listen),
+        tui=args.tui,
+        secure=args.secure,
+        log_file=args.log,
+        ready_timeout=args.timeout,
+    )
+    try:
+        return launcher.run_up(opts)
+    except launcher.LaunchError as exc:
+        print(f"armctl up: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _is_loopback(endpoint: str) -> bool:
+    host = endpoint.partition("/")[2].rpartition(":")[0]
+    return host.startswith("127.") or host in ("localhost", "[::1]")
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    listen = args.listen or [router.DEFAULT_LISTEN]
+    try:
+        extra = launcher.router_security(args.auth, args.acl)
+    except launcher.LaunchError as exc:
+        print(f"armctl router: error: {exc}", file=sys.stderr)
+        return 2
+    if not all(_is_loopback(e) for e in listen):
+        extra["scouting/multicast/enabled"] = True  # answer `armctl service`'s scouting on the network
+    router.run(listen, extra)
+    return 0
+
+
+def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
+    """The endpoints of the first zenoh router that answers multicast scouting (empty: none)."""
+    found: list[str] = []
+    done = threading.Event()
+
+    def hello(h: zenoh.Hello) -> None:
+        if not done.is_set():
+            found.extend(h.locators)
+            done.set()
+
+    scout = zenoh.scout(hello, what="router", config=bus.zenoh_config(mode="client"))
+    done.wait(timeout)
+    scout.stop()
+    return found
+
+
+def cmd_service(args: argparse.Namespace) -> int:
+    rest = list(args.args)
+    if "--connect" not in rest and not any(a.startswith("--connect=") for a in rest):
+        endpoints = scout_router()
+        if endpoints:
+            print(f"{args.name}: router found by scouting at {', '.join(endpoints)}", file=sys.stderr, flush=True)
+            for endpoint in endpoints:
+                rest += ["--connect", endpoint]
+        else:
+            print(f"{args.name}: no router answered scouting; using the arm file's endpoints", file=sys.stderr)
+    return int(importlib.import_module(f"services.{args.name}").main(rest) or 0)
+
+
+def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[dict[str, Any]]:
+    """Every arm with a liveliness token up: its services, its latest device status (None when
+    its gateway published none within `wait`) and its e-stop state."""
+    arms: dict[str, set[str]] = {}
+    for reply in session.liveliness().get(ALL_ARMS_ALIVE, timeout=1.0):
+        if reply.ok is not None and (parsed := parse_alive(str(reply.ok.key_expr))):
+            arms.setdefault(parsed[0], set()).add(parsed[1])
+    devices: dict[str, DeviceStatus] = {}
+    lock = threading.Lock()
+
+    def on_status(sample: zenoh.Sample) -> None:
+        arm = str(sample.key_expr).split("/")[1]
+        try:
+            status = DeviceStatus.from_message(codec.decode(sample.payload.to_bytes()))
+        except codec.MessageError:
+            return
+        with lock:
+            devices[arm] = status
+
+    subscriber = session.declare_subscriber(ArmKeys("*").device_status, on_status)
+    try:
+        want = {arm for arm, services in arms.items() if "gateway" in services}
+        deadline = time.monotonic() + wait
+        while time.monotonic() < deadline:
+            with lock:
+                if want <= devices.keys():
+                    break
+            time.sleep(0.02)
+    finally:
+        subscriber.undeclare()
+    with lock:
+        return [
+            _arm_status(arm, arms.get(arm, set()), devices.get(arm)) for arm in sorted(arms.keys() | devices.keys())
+        ]
+
+
+def _arm_status(arm: str, services: set[str], device: DeviceStatus | None) -> dict[str, Any]:
+    return {
+        "arm": arm,
+        "services": [s for s in SERVICES if s in services],
+        "missing": [s for s in SERVICES if s not in services],
+        "device": None if device is None else device.to_message(),
+        "estop": None if device is None else device.estop,
+    }
+
+
+def format_status(arms: list[dict[str, Any]]) -> str:
+    if not arms:
+        return "no arm on the network (no armctl liveliness token seen)"
+    lines = []
+    for a in arms:
+        missing = f" (missing: {', '.join(a['missing'])})" if a["missing"] else ""
+        lines.append(f"{a['arm']}: services {', '.join(a['services']) or 'none'}{missing}")
+        d = a["device"]
+        if d is None:
+            lines.append("  device: unknown (no device status from a gateway)")
+            continue
+        firmware = d["firmware"] or {}
+        flags = [name for name in ("watchdog",) if d[name]] + ([] if d["armed"] else ["not armed"])
+        lines.append(
+            f"  device: link {d['link']} on {d['port']}"
+            + (
+                f", firmware {firmware.get('build', '?')} (protocol {firmware.get('protocol', '?')})"
+                if firmware
+                else ""
+            )
+            + (f", {', '.join(flags)}" if flags else "")
+        )
+        lines.append(f"  e-stop: {'ENGAGED' if d['estop'] else 'released'}")
+        if d["message"]:
+            lines.append(f"  {d['message']}")
+    return "\n".join(lines)
+
+
+class Unreachable(Exception):
+    """No session to the router: the message says where and what to check."""
+
+
+def open_client(endpoints: list[str]) -> zenoh.Session:
+    try:
+        return bus.open_session(endpoints)
+    except zenoh.ZError as exc:
+        login = f"; if it asks for a login, set ${bus.ZENOH_CONFIG_ENV} (docs/security.md)"
+        raise Unreachable(f"no zenoh router reachable at {', '.join(endpoints)} ({exc}){login}") from None
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    try:
+        session = open_client(args.connect or list(load_config(args.config).zenoh.connect))
+    except Unreachable as exc:
+        print(f"armctl status: {exc}", file=sys.stderr)
+        return 1
+    try:
+        arms = gather_status(session)
+    finally:
+        session.close()
+    print(json.dumps({"arms": arms}, indent=2) if args.json else format_status(arms))
+    return 0 if arms else 1
+
+
+def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointState | None:
+    """The next joints/state sample of the arm, or None within `timeout`."""
+    box: list[JointState] = []
+    got = threading.Event()
+
+    def on_state(sample: zenoh.Sample) -> None:
+        if got.is_set():
+            return
+        try:
+            box.append(JointState.from_message(codec.decode(sample.payload.to_bytes())))
+            got.set()
+        except codec.MessageError:
+            pass
+
+    subscriber = session.declare_subscriber(keys.joints_state, on_state)
+    try:
+        got.wait(timeout)
+    finally:
+        subscriber.undeclare()
+    return box[0] if box else None
+
+
+def cmd_state(args: argparse.Namespace) -> int:
+    config, keys, connect = bus.resolve(args)
+    try:
+        session = open_client(connect)
+    except Unreachable as exc:
+        print(f"armctl state: {exc}", file=sys.stderr)
+        return 1
+    try:
+        state = read_state(session, keys, args.timeout)
+    finally:
+        session.close()
+    if state is None:
+        print(f"armctl state: no joints/state from {keys.arm} within {args.timeout:g} s (is its gateway up and armed?)")
+        return 1
+    model = ArmModel.from_config(config)
+    x, y, z, phi = (float(v) for v in model.pose(state.positions))
+    joints = {name: math.degrees(float(q)) for name, q in zip(model.names, state.positions, strict=True)}
+    pose = {"x_mm": x * 1e3, "y_mm": y * 1e3, "z_mm": z * 1e3, "phi_deg": math.degrees(phi)}
+    if args.json:
+        print(json.dumps({"arm": keys.arm, "stamp": state.stamp, "joints_deg": joints, "pose": pose}))
+    else:
+        print(f"{keys.arm} joints (deg): " + "  ".join(f"{n} {v:7.2f}" for n, v in joints.items()))
+        print(
+            f"{keys.arm} pose: x {pose['x_mm']:.1f} mm  y {pose['y_mm']:.1f} mm  z {pose['z_mm']:.1f} mm"
+            f"  phi {pose['phi_deg']:.2f} deg"
+        )
+    return 0
+
+
+def cmd_secure_init(args: argparse.Namespace) -> int:
+    try:
+        written = launcher.secure_init(args.dir)
+    except launcher.LaunchError as exc:
+        print(f"armctl secure init: error: {exc}", file=sys.stderr)
+        return 1
+    for path in written:
+        print(path)
+    return 0

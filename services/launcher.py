@@ -1,0 +1,531 @@
+"""`armctl up`: start a router, the three services and a device, supervise them, stop them all.
+
+Each part is its own OS process in its own process group (so a Ctrl-C at the terminal reaches only
+the launcher, which then stops the parts in order, and a part's own children go with it), with
+its stdout and stderr read line by line and prefixed with its name. A part that dies after the
+stack was ready is restarted with exponential back-off; one that dies before is reported and the
+launch fails, since that is a configuration error a restart will not fix. Every part is killed by
+its PID's process group: SIGTERM, then SIGKILL after a grace period. On Linux each part also asks
+the kernel for SIGTERM should the launcher itself die, so not even `kill -9` leaves a part behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import zenoh
+
+from services import bus
+from shared.keys import SERVICES, ArmKeys, parse_alive
+
+BACKOFF_START_S = 0.5
+BACKOFF_MAX_S = 30.0
+STABLE_S = 10.0  # a part that ran this long before dying starts its back-off afresh
+GRACE_S = 5.0
+MARKER_TIMEOUT_S = 20.0
+READY_TIMEOUT_S = 30.0
+TAIL_LINES = 20
+ROUTER_MARKER = "router: listening"
+PTY_MARKER = "PTY "
+FIRMWARE_ELF = Path(__file__).resolve().parent.parent / "firmware" / "build" / "armctl_firmware.elf"
+_PR_SET_PDEATHSIG = 1
+
+
+class LaunchError(RuntimeError):
+    """The stack could not be brought up; the message says which part and why."""
+
+
+@dataclass(frozen=True)
+class PartSpec:
+    """How to run one part: its name (the log prefix), its command line, the stdout line that
+    says it is serving (None: being started is enough) and whether it shares the terminal."""
+
+    name: str
+    argv: tuple[str, ...]
+    marker: str | None = None
+    foreground: bool = False
+
+
+def armctl_argv(*args: str) -> tuple[str, ...]:
+    """The command line of an `armctl ...` subcommand in this interpreter (works un-installed)."""
+    return (sys.executable, "-m", "services.cli", *args)
+
+
+def connect_endpoint(listen: str) -> str:
+    """Where a process on this host reaches a router listening on `listen` (wildcards -> loopback)."""
+    proto, _, rest = listen.partition("/")
+    host, sep, port = rest.rpartition(":")
+    if not sep:
+        return listen
+    if host == "0.0.0.0":
+        host = "127.0.0.1"
+    elif host in ("[::]", "::"):
+        host = "[::1]"
+    return f"{proto}/{host}:{port}"
+
+
+_LIBC = ctypes.CDLL(None, use_errno=True)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the launcher's (spawning) thread dies (Linux)."""
+    with contextlib.suppress(AttributeError):
+        _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+class LogSink:
+    """One writer for every part's lines, so lines never interleave mid-line."""
+
+    def __init__(self, stream: TextIO, width: int) -> None:
+        self.stream = stream
+        self.width = width
+        self._lock = threading.Lock()
+
+    def line(self, name: str, text: str) -> None:
+        with self._lock:
+            self.stream.write(f"{name:<{self.width}} | {text}\n")
+            self.stream.flush()
+
+    def say(self, text: str) -> None:
+        self.line("armctl", text)
+
+
+@dataclass
+class Part:
+    """A running (or waiting to restart) part and its supervision state."""
+
+    spec: PartSpec
+    proc: subprocess.Popen[str] | None = None
+    started: float = 0.0
+    restarts: int = 0
+    backoff: float = BACKOFF_START_S
+    restart_at: float | None = None
+    marker_seen: threading.Event = field(default_factory=threading.Event)
+    tail: deque[str] = field(default_factory=lambda: deque(maxlen=TAIL_LINES))
+    marker_line: str = ""
+
+
+class Supervisor:
+    """Start, watch, restart and stop parts. Call every method from one thread (the main one):
+    the death signal the kernel sends the parts is tied to the thread that forked them."""
+
+    def __init__(self, log: LogSink, env: dict[str, str] | None = None, *, grace: float = GRACE_S) -> None:
+        self.log = log
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.grace = grace
+        self.parts: list[Part] = []
+
+    def add(self, spec: PartSpec) -> Part:
+        part = Part(spec)
+        self.parts.append(part)
+        self._spawn(part)
+        return part
+
+    def _spawn(self, part: Part) -> None:
+        part.marker_seen.clear()
+        part.restart_at = None
+        part.started = time.monotonic()
+        if part.spec.foreground:
+            part.proc = subprocess.Popen(part.spec.argv, env=self.env, text=True)
+            return
+        part.proc = subprocess.Popen(
+            part.spec.argv,
+            env=self.env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+        threading.Thread(target=self._read, args=(part, part.proc), daemon=True, name=part.spec.name).start()
+
+    def _read(self, part: Part, proc: subprocess.Popen[str]) -> None:
+        assert proc.stdout is not None
+        for raw in proc.stdout:
+            text = raw.rstrip("\n")
+            part.tail.append(text)
+            if part.spec.marker and not part.marker_seen.is_set() and text.startswith(part.spec.marker):
+                part.marker_line = text
+                part.marker_seen.set()
+            self.log.line(part.spec.name, text)
+
+    def wait_marker(self, part: Part, stop: threading.Event, timeout: float = MARKER_TIMEOUT_S) -> str:
+        """Block until the part prints its marker line; LaunchError if it exits or takes too long."""
+        deadline = time.monotonic() + timeout
+        while not part.marker_seen.wait(0.05):
+            assert part.proc is not None
+            if part.proc.poll() is not None:
+                time.sleep(0.1)  # let the reader drain its last words
+                raise LaunchError(self.died(part))
+            if stop.is_set():
+                raise LaunchError("interrupted")
+            if time.monotonic() > deadline:
+                raise LaunchError(f"{part.spec.name} printed no '{part.spec.marker}' line within {timeout:g} s")
+        return part.marker_line
+
+    def died(self, part: Part) -> str:
+        assert part.proc is not None
+        last = " / ".join(list(part.tail)[-3:]) or "no output"
+        return f"{part.spec.name} exited with status {part.proc.returncode}: {last}"
+
+    def first_dead(self) -> Part | None:
+        return next((p for p in self.parts if p.proc is not None and p.proc.poll() is not None), None)
+
+    def supervise(self) -> None:
+        """Schedule a restart for every part that died, and restart those whose back-off is over."""
+        now = time.monotonic()
+        for part in self.parts:
+            assert part.proc is not None
+            if part.restart_at is None and part.proc.poll() is not None and not part.spec.foreground:
+                if now - part.started >= STABLE_S:
+                    part.backoff = BACKOFF_START_S
+                part.restart_at = now + part.backoff
+                self.log.say(
+                    f"{part.spec.name} exited with status {part.proc.returncode}; "
+                    f"restarting in {part.backoff:.1f} s (restart {part.restarts + 1})"
+                )
+                part.backoff = min(part.backoff * 2, BACKOFF_MAX_S)
+            elif part.restart_at is not None and now >= part.restart_at:
+                part.restarts += 1
+                self._spawn(part)
+                self.log.say(f"{part.spec.name} restarted (pid {part.proc.pid})")
+
+    def stop_all(self) -> None:
+        """SIGTERM every part, last started first in one sweep; SIGKILL what outlives the grace."""
+        live = [p for p in reversed(self.parts) if p.proc is not None and p.proc.poll() is None]
+        for part in live:
+            self._signal(part, signal.SIGTERM)
+        deadline = time.monotonic() + self.grace
+        for part in live:
+            assert part.proc is not None
+            try:
+                part.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.log.say(f"{part.spec.name} (pid {part.proc.pid}) ignored SIGTERM for {self.grace:g} s; killing it")
+                self._signal(part, signal.SIGKILL)
+                part.proc.wait()
+        for part in self.parts:  # a group outlives its leader when a grandchild lingers
+            if not part.spec.foreground:
+                self._signal(part, signal.SIGKILL)
+
+    @staticmethod
+    def _signal(part: Part, sig: int) -> None:
+        """Signal the part's process group (its PID: it leads its own), or the PID alone for the
+        foreground part, which shares the launcher's group and terminal."""
+        assert part.proc is not None
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            if part.spec.foreground:
+                os.kill(part.proc.pid, sig)
+            else:
+                os.killpg(part.proc.pid, sig)
+
+
+@dataclass(frozen=True)
+class StackOptions:
+    """What `armctl up` was asked for."""
+
+    arm: str
+    config: str | None = None
+    device: str = "sim"  # "sim" (the Python device), "avr" (the firmware in simavr) or "port"
+    port: str | None = None
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    tui: bool = False
+    secure: Path | None = None
+    log_file: Path | None = None
+    ready_timeout: float = READY_TIMEOUT_S
+
+
+@dataclass(frozen=True)
+class SecureFiles:
+    """The files of a `--secure DIR` set-up (written by `armctl secure init DIR`)."""
+
+    users: Path
+    acl: Path
+    service: Path
+
+    @classmethod
+    def of(cls, directory: Path) -> SecureFiles:
+        files = cls(directory / "users.txt", directory / "acl.json5", directory / "service.json5")
+        for path in (files.users, files.acl, files.service):
+            if not path.is_file():
+                raise LaunchError(f"{path} is missing: create the set-up with `armctl secure init {directory}`")
+        return files
+
+
+ACL_TEMPLATE = Path(__file__).resolve().parent.parent / "config" / "security" / "acl.json5"
+SERVICE_USER = "armctl-service"
+ROLES = (SERVICE_USER, "operator", "viewer")  # the names the ACL's subjects know
+
+
+def _zenoh_file(path: Path, what: str) -> zenoh.Config:
+    try:
+        return zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        raise LaunchError(f"{path}: not a usable zenoh {what} file: {exc}") from None
+
+
+def load_acl(path: Path) -> dict[str, Any]:
+    """The `access_control` object of an ACL file (JSON5), checked by zenoh's own config parser."""
+    try:
+        text = path.read_text(encoding="utf-8")
+        config = zenoh.Config.from_json5(f"{{access_control: {text}}}")
+    except (OSError, zenoh.ZError) as exc:
+        raise LaunchError(f"{path}: not a usable zenoh access_control file: {exc}") from None
+    return json.loads(config.get_json("access_control"))
+
+
+def router_security(users: Path | None, acl: Path | None) -> dict[str, Any]:
+    """The router config entries for user/password authentication and access control."""
+    extra: dict[str, Any] = {}
+    if users is not None:
+        if not users.is_file():
+            raise LaunchError(f"{users}: no such user/password file")
+        extra["transport/auth/usrpwd/dictionary_file"] = str(users.resolve())
+    if acl is not None:
+        extra["access_control"] = load_acl(acl)
+    return extra
+
+
+def service_credentials(path: Path) -> dict[str, Any]:
+    """The usrpwd entry of a client config file (the launcher's own session uses the services')."""
+    return json.loads(_zenoh_file(path, "client config").get_json("transport/auth/usrpwd"))
+
+
+def secure_init(directory: Path) -> list[Path]:
+    """Write a `--secure` set-up: a user/password file with a fresh random password per role, the
+    ACL, and one client config per role. Secrets are readable by their owner only."""
+    directory.mkdir(parents=True, exist_ok=True)
+    passwords = {role: secrets.token_urlsafe(18) for role in ROLES}
+    written = []
+
+    def write(name: str, text: str, private: bool) -> None:
+        path = directory / name
+        if path.exists():
+            raise LaunchError(f"{path} exists; refusing to overwrite a security set-up")
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600 if private else 0o644)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        written.append(path)
+
+    write("users.txt", "".join(f"{role}:{pw}\n" for role, pw in passwords.items()), True)
+    write("acl.json5", ACL_TEMPLATE.read_text(encoding="utf-8"), False)
+    for role, pw in passwords.items():
+        name = "service" if role == SERVICE_USER else role
+        usrpwd = json.dumps({"user": role, "password": pw})
+        write(
+            f"{name}.json5",
+            f"// zenoh client config for armctl's {role!r} role\n{{transport: {{auth: {{usrpwd: {usrpwd}}}}}}}\n",
+            True,
+        )
+    return written
+
+
+def service_argv(name: str, opts: StackOptions, connect: str, port: str | None) -> tuple[str, ...]:
+    args = ["service", name, "--arm", opts.arm, "--connect", connect]
+    if opts.config:
+        args += ["--config", opts.config]
+    if name == "gateway" and port:
+        args += ["--port", port]
+    return armctl_argv(*args)
+
+
+def device_spec(opts: StackOptions, link: Path) -> PartSpec | None:
+    """The simulated device part (None for a real port), behind a stable symlink to its pty so a
+    restarted device is found at the same path by the gateway."""
+    if opts.device == "sim":
+        argv = [sys.executable, "-m", "services.simdevice", "--link", str(link)]
+        if opts.config:
+            argv += ["--config", opts.config]
+        return PartSpec("simdevice", tuple(argv), PTY_MARKER)
+    if opts.device == "avr":
+        from services import avrsim
+
+        try:
+            avrsim.check_available(FIRMWARE_ELF)
+        except avrsim.AvrSimUnavailable as exc:
+            raise LaunchError(f"--sim avr: {exc}") from None
+        argv = (sys.executable, "-m", "services.avrsim", "--elf", str(FIRMWARE_ELF), "--link", str(link))
+        return PartSpec("avrsim", argv, PTY_MARKER)
+    return None
+
+
+def router_argv(listen: Sequence[str], secure: SecureFiles | None) -> tuple[str, ...]:
+    args = ["router"]
+    for endpoint in listen:
+        args += ["--listen", endpoint]
+    if secure:
+        args += ["--auth", str(secure.users), "--acl", str(secure.acl)]
+    return armctl_argv(*args)
+
+
+class AliveWatch:
+    """The set of this arm's services whose liveliness token is up, kept by a liveliness
+    subscriber (with history, so tokens declared before it count too)."""
+
+    def __init__(self, session: zenoh.Session, keys: ArmKeys, on_change: Callable[[str, bool], None]) -> None:
+        self.alive: set[str] = set()
+        self._lock = threading.Lock()
+        self._on_change = on_change
+        self.subscriber = session.liveliness().declare_subscriber(keys.alive_any, self._sample, history=True)
+
+    def _sample(self, sample: zenoh.Sample) -> None:
+        parsed = parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            changed = (parsed[1] in self.alive) != up
+            (self.alive.add if up else self.alive.discard)(parsed[1])
+        if changed:
+            self._on_change(parsed[1], up)
+
+    def all_up(self) -> bool:
+        with self._lock:
+            return set(SERVICES) <= self.alive
+
+
+def ready_line(router: str, arm: str, seconds: float) -> str:
+    return f"ready — router {router}, arm {arm} ({', '.join(SERVICES)}) in {seconds:.1f} s"
+
+
+def default_log_file() -> Path:
+    state = Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state")
+    return state / "armctl" / "up.log"
+
+
+def _install_stop_handlers(stop: threading.Event) -> dict[int, Any]:
+    return {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+class Stack:
+    """One `armctl up`: the parts, the launcher's own zenoh session and the way down."""
+
+    def __init__(self, opts: StackOptions, log: LogSink, stop: threading.Event) -> None:
+        self.opts = opts
+        self.log = log
+        self.stop = stop
+        self.secure = SecureFiles.of(opts.secure) if opts.secure else None
+        self.router = connect_endpoint(opts.listen[0])
+        self.workdir = Path(tempfile.mkdtemp(prefix="armctl-up-"))
+        self.sup = Supervisor(log, {bus.ZENOH_CONFIG_ENV: str(self.secure.service)} if self.secure else {})
+        self.session: zenoh.Session | None = None
+        self.watch: AliveWatch | None = None
+        self.ready = threading.Event()
+
+    def up(self) -> str:
+        """Start every part in order and wait for every liveliness token; the ready line."""
+        t0 = time.monotonic()
+        opts = self.opts
+        device = device_spec(opts, self.workdir / "tty")
+        self.sup.wait_marker(
+            self.sup.add(PartSpec("router", router_argv(opts.listen, self.secure), ROUTER_MARKER)), self.stop
+        )
+        port = opts.port
+        if device is not None:
+            self.sup.wait_marker(self.sup.add(device), self.stop)
+            port = str(self.workdir / "tty")
+        extra = None
+        if self.secure:
+            extra = {"transport/auth/usrpwd": service_credentials(self.secure.service)}
+        self.session = bus.open_session([self.router], extra=extra)
+        self.watch = AliveWatch(self.session, ArmKeys(opts.arm), self._on_change)
+        for name in SERVICES:
+            self.sup.add(PartSpec(name, service_argv(name, opts, self.router, port)))
+        deadline = time.monotonic() + opts.ready_timeout
+        while not self.watch.all_up():
+            dead = self.sup.first_dead()
+            if dead is not None:
+                time.sleep(0.1)
+                raise LaunchError(self.sup.died(dead))
+            if self.stop.is_set():
+                raise LaunchError("interrupted")
+            if time.monotonic() > deadline:
+                missing = ", ".join(sorted(set(SERVICES) - self.watch.alive))
+                raise LaunchError(f"no liveliness token from {missing} within {opts.ready_timeout:g} s")
+            time.sleep(0.05)
+        self.ready.set()
+        return ready_line(self.router, opts.arm, time.monotonic() - t0)
+
+    def _on_change(self, service: str, up: bool) -> None:
+        if self.ready.is_set():
+            self.log.say(f"{service} {'is back (liveliness token up)' if up else 'is gone (liveliness token lost)'}")
+
+    def start_tui(self) -> Part:
+        args = ["tui", "--arm", self.opts.arm, "--connect", self.router]
+        if self.opts.config:
+            args += ["--config", self.opts.config]
+        return self.sup.add(PartSpec("tui", armctl_argv(*args), foreground=True))
+
+    def supervise(self, foreground: Part | None) -> None:
+        """Restart crashed parts until a stop signal (or the foreground part's exit)."""
+        while not self.stop.is_set():
+            if foreground is not None and foreground.proc is not None and foreground.proc.poll() is not None:
+                return
+            self.sup.supervise()
+            self.stop.wait(0.1)
+
+    def down(self) -> None:
+        if self.watch is not None:
+            self.watch.subscriber.undeclare()
+        if self.session is not None:
+            self.session.close()
+        self.sup.stop_all()
+        with contextlib.suppress(OSError):
+            (self.workdir / "tty").unlink(missing_ok=True)
+            self.workdir.rmdir()
+
+
+def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
+    """Bring the stack up, keep it up until Ctrl-C / SIGTERM (or the TUI exits), bring it down."""
+    log_path = (opts.log_file or default_log_file()) if opts.tui else None
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        print(f"armctl: the services' logs go to {log_path}", file=out, flush=True)
+    names = ("armctl", "router", "simdevice", "avrsim", *SERVICES, "tui")
+    with contextlib.ExitStack() as files:
+        stream = files.enter_context(log_path.open("a", encoding="utf-8")) if log_path else out
+        log = LogSink(stream, max(map(len, names)))
+        stop = threading.Event()
+        previous = _install_stop_handlers(stop)
+        status = 0
+        stack: Stack | None = None
+        try:
+            stack = Stack(opts, log, stop)
+            text = stack.up()
+            log.say(text)
+            if log_path is not None:
+                print(f"armctl: {text}", file=out, flush=True)
+            stack.supervise(stack.start_tui() if opts.tui else None)
+        except LaunchError as exc:
+            if str(exc) != "interrupted":
+                log.say(f"error: {exc}")
+                if log_path is not None:
+                    print(f"armctl: error: {exc}", file=out, flush=True)
+                status = 1
+        finally:
+            log.say("stopping")
+            if stack is not None:
+                stack.down()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            log.say("stopped")
+    if log_path is not None:
+        print(f"armctl: stopped; the logs are in {log_path}", file=out, flush=True)
+    return status
