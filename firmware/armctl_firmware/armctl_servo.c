@@ -11,14 +11,31 @@
 #define FRAME_MS (SERVO_FRAME_US / 1000u)
 /* Time slot of a channel that is off: long enough for the ISR to finish before the next one. */
 #define IDLE_SLOT_TICKS (50u * TICKS_PER_US)
+/* The rising edge is written 8 cycles after the falling one of the same event, which shortens
+ * every pulse by half a microsecond; one extra tick per slot gives it back. */
+#define RISE_LAG_TICKS 1u
 
 static volatile uint8_t *port[SERVO_CHANNELS];
 static uint8_t mask[SERVO_CHANNELS];
-static volatile uint16_t pulse_ticks[SERVO_CHANNELS]; /* written by servo_set, read by the ISR */
-static uint8_t channel;                               /* SERVO_CHANNELS = gap until frame end */
-static uint16_t next_event;                           /* OCR1A value in flight */
-static volatile uint16_t frame_start;                 /* Timer1 count when this frame began */
-static volatile uint32_t frames;                      /* frames started since servo_init */
+static volatile uint16_t pending_ticks[SERVO_CHANNELS]; /* from servo_set, latched per frame */
+static uint16_t frame_ticks[SERVO_CHANNELS];            /* widths used in the current frame */
+
+/*
+ * A frame has SERVO_CHANNELS + 1 compare events: event k lowers channel k-1 and raises channel k
+ * (none below 0 or from SERVO_CHANNELS on). Each event's pin writes are prepared by the previous
+ * interrupt, so the ISR starts with nothing but the two writes: both edges of a pulse then lag
+ * their compare match by the same few cycles and the width is exact.
+ */
+static uint8_t no_pin; /* written instead of a port when an event has no edge */
+static volatile uint8_t *fall_port = &no_pin;
+static uint8_t fall_mask;
+static volatile uint8_t *rise_port = &no_pin;
+static uint8_t rise_mask;
+static uint8_t event_index;           /* k of the event OCR1A is set for */
+static uint16_t event_time;           /* its Timer1 count */
+static uint16_t slot;                 /* ticks from event k to event k+1 (k < SERVO_CHANNELS) */
+static volatile uint16_t frame_start; /* Timer1 count of the current frame's event 0 */
+static volatile uint32_t frames;      /* frames started since servo_init */
 
 void servo_init(const uint8_t pins[SERVO_CHANNELS])
 {
@@ -27,18 +44,20 @@ void servo_init(const uint8_t pins[SERVO_CHANNELS])
         digitalWrite(pins[c], LOW);
         port[c] = portOutputRegister(digitalPinToPort(pins[c]));
         mask[c] = digitalPinToBitMask(pins[c]);
-        pulse_ticks[c] = 0;
+        pending_ticks[c] = 0;
+        frame_ticks[c] = 0;
     }
     uint8_t sreg = SREG;
     cli();
     TCCR1A = 0; /* normal mode, output compare pins disconnected */
     TCCR1B = _BV(CS11);
     TCNT1 = 0;
-    frame_start = 0;
+    frame_start = 0; /* a frame without pulses "started" at 0; the first real one at 20 ms */
     frames = 0;
-    channel = SERVO_CHANNELS;
-    next_event = FRAME_TICKS;
-    OCR1A = next_event;
+    event_index = 0;
+    event_time = FRAME_TICKS;
+    slot = IDLE_SLOT_TICKS;
+    OCR1A = event_time;
     TIFR1 = _BV(OCF1A);
     TIMSK1 = _BV(OCIE1A);
     SREG = sreg;
@@ -53,42 +72,65 @@ void servo_set(const uint16_t pulses_us[SERVO_CHANNELS])
     uint8_t sreg = SREG;
     cli();
     for (uint8_t c = 0; c < SERVO_CHANNELS; c++) {
-        pulse_ticks[c] = ticks[c];
+        pending_ticks[c] = ticks[c];
     }
     SREG = sreg;
 }
 
 uint32_t servo_millis(void)
 {
-    uint8_t sreg = SREG;
-    cli();
-    uint32_t f = frames;
-    uint16_t elapsed = (uint16_t)(TCNT1 - frame_start);
-    SREG = sreg;
-    /* elapsed may exceed one frame if the compare interrupt is pending; still exact. */
-    return f * FRAME_MS + elapsed / TICKS_PER_MS;
+    /* Only the TCNT1 read runs with interrupts off (its high byte goes through the TEMP register
+     * the ISR also uses), so this call, made all the time by the main loop, barely delays the
+     * servo interrupt. A frame that starts meanwhile changes frames: read again. */
+    uint32_t f;
+    uint16_t start;
+    uint16_t now;
+    do {
+        f = frames;
+        start = frame_start;
+        uint8_t sreg = SREG;
+        cli();
+        now = TCNT1;
+        SREG = sreg;
+    } while (f != frames);
+    /* now - start may exceed one frame while the compare interrupt is pending; still exact. */
+    return f * FRAME_MS + (uint16_t)(now - start) / TICKS_PER_MS;
 }
 
 ISR(TIMER1_COMPA_vect)
 {
-    if (channel < SERVO_CHANNELS) {
-        *port[channel] &= (uint8_t)~mask[channel];
-        channel++;
-    } else {
-        channel = 0;
-        frame_start = next_event;
+    *fall_port &= (uint8_t)~fall_mask;
+    *rise_port |= rise_mask;
+
+    uint8_t k = event_index;
+    uint16_t next_time;
+    if (k == 0) {
+        frame_start = event_time;
         frames++;
     }
-    if (channel < SERVO_CHANNELS) {
-        uint16_t ticks = pulse_ticks[channel];
-        if (ticks != 0) {
-            *port[channel] |= mask[channel];
-            next_event += ticks;
-        } else {
-            next_event += IDLE_SLOT_TICKS;
-        }
+    if (k < SERVO_CHANNELS) {
+        next_time = (uint16_t)(event_time + slot);
+        k++;
     } else {
-        next_event = (uint16_t)(frame_start + FRAME_TICKS);
+        next_time = (uint16_t)(frame_start + FRAME_TICKS);
+        k = 0;
+        for (uint8_t c = 0; c < SERVO_CHANNELS; c++) {
+            frame_ticks[c] = pending_ticks[c]; /* a frame never mixes old and new widths */
+        }
     }
-    OCR1A = next_event;
+    fall_port = rise_port;
+    fall_mask = rise_mask;
+    uint16_t ticks = k < SERVO_CHANNELS ? frame_ticks[k] : 0;
+    if (ticks != 0) {
+        rise_port = port[k];
+        rise_mask = mask[k];
+        slot = (uint16_t)(ticks + RISE_LAG_TICKS);
+    } else {
+        rise_port = &no_pin;
+        rise_mask = 0;
+        slot = IDLE_SLOT_TICKS;
+    }
+    event_index = k;
+    event_time = next_time;
+    OCR1A = next_time;
 }

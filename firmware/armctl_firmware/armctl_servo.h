@@ -22,7 +22,7 @@ extern "C" {
 /* Configure the pins as outputs driven low and start Timer1. Takes over Timer1 entirely. */
 void servo_init(const uint8_t pins[SERVO_CHANNELS]);
 
-/* New pulse widths in us (1 us resolution, 0 = channel off); used from the next pulse on. */
+/* New pulse widths in us (1 us resolution, 0 = channel off), used from the next 20 ms frame on. */
 void servo_set(const uint16_t pulses_us[SERVO_CHANNELS]);
 
 /* Milliseconds since servo_init, derived from Timer1; wraps after 49.7 days. */
