@@ -32,6 +32,7 @@ SERVO_PINS = (3, 5, 6, 9)
 APT_PACKAGES = "gcc-avr avr-libc binutils-avr arduino-core-avr simavr libsimavr-dev"
 INSTALL_HINT = f"apt-get install {APT_PACKAGES}"
 HISTORY = 512  # pulses kept per pin: about 10 s at 50 Hz
+UART_HISTORY = 65536  # traced UART bytes kept
 
 
 class AvrSimUnavailable(RuntimeError):
@@ -65,6 +66,15 @@ class Event:
 
 
 @dataclass(frozen=True)
+class UartByte:
+    """With `trace_uart`: a byte's start bit reaching the RX pin (`rx`) or written to UDR0 (`tx`)."""
+
+    direction: str
+    byte: int
+    t_us: float
+
+
+@dataclass(frozen=True)
 class Exit:
     """The harness stopped: `signal`, `done` (firmware halted), `crashed` or `limit`."""
 
@@ -74,7 +84,7 @@ class Exit:
     speed: float
 
 
-Line = Pulse | Tick | Event | Exit
+Line = Pulse | Tick | Event | UartByte | Exit
 
 
 def parse_line(line: str) -> Line | None:
@@ -94,6 +104,8 @@ def parse_line(line: str) -> Line | None:
             return Tick(float(fields["t_us"]), float(fields["wall_us"]))
         if kind == "EVENT":
             return Event(fields["name"], float(fields["t_us"]))
+        if kind in ("RX", "TX"):
+            return UartByte(kind.lower(), int(fields["byte"], 16), float(fields["t_us"]))
         if kind == "EXIT":
             return Exit(fields["reason"], float(fields["t_us"]), float(fields["wall_us"]), float(fields["speed"]))
     except (KeyError, ValueError) as exc:
@@ -143,11 +155,13 @@ class AvrSim:
         fast: bool = False,
         pins: Sequence[int] = SERVO_PINS,
         harness: Path | str = HARNESS,
+        trace_uart: bool = False,
     ) -> None:
         self.elf = Path(elf)
         self.harness = Path(harness)
         self.fast = fast
         self.pins = tuple(pins)
+        self.trace_uart = trace_uart
         self.pty: str | None = None
         self.exit: Exit | None = None
         self._proc: subprocess.Popen[str] | None = None
@@ -156,6 +170,7 @@ class AvrSim:
         self._snap = Snapshot()
         self._history: dict[int, deque[Pulse]] = {pin: deque(maxlen=HISTORY) for pin in self.pins}
         self._stderr: deque[str] = deque(maxlen=20)
+        self._uart: deque[UartByte] = deque(maxlen=UART_HISTORY)
 
     def start(self, startup_timeout_s: float = 10.0) -> str:
         """Start the harness; returns the pty path once it is open."""
@@ -163,6 +178,8 @@ class AvrSim:
         cmd = [str(self.harness), "--pins", ",".join(map(str, self.pins))]
         if self.fast:
             cmd.append("--fast")
+        if self.trace_uart:
+            cmd.append("--trace-uart")
         cmd.append(str(self.elf))
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
         threading.Thread(target=self._drain_stderr, daemon=True).start()
@@ -213,6 +230,8 @@ class AvrSim:
             snap.wall_us = item.wall_us
         elif isinstance(item, Event):
             snap.events = (*snap.events, item)
+        elif isinstance(item, UartByte):
+            self._uart.append(item)
         elif isinstance(item, Exit):
             self.exit = item
             snap.now_us = max(snap.now_us, item.t_us)
@@ -230,6 +249,11 @@ class AvrSim:
         """The remembered pulses of `pin` that ended at or after emulated time `since_us`."""
         with self._cond:
             return [p for p in self._history.get(pin, ()) if p.t_us >= since_us]
+
+    def uart_bytes(self, direction: str) -> list[UartByte]:
+        """The traced UART bytes of `direction` ("rx" or "tx"); empty unless `trace_uart`."""
+        with self._cond:
+            return [b for b in self._uart if b.direction == direction]
 
     @property
     def now_us(self) -> float:

@@ -8,6 +8,7 @@ a small AVR program whose pin timing and UART behaviour are known.
 
 from __future__ import annotations
 
+import itertools
 import shutil
 import statistics
 import struct
@@ -189,26 +190,27 @@ def assert_pins_hold(sim: AvrSim, expected: dict[int, float], seconds: float, to
 
 
 def test_harness_measures_pins_and_paces_the_uart(built: None) -> None:
-    with AvrSim(ECHO_ELF, fast=True) as sim:
+    with AvrSim(ECHO_ELF, fast=True, trace_uart=True) as sim:
         sim.wait_emulated(0.1)
         assert not sim.snapshot().counts, "echo_pulses must not pulse before its first byte"
         port = serial.Serial(sim.pty, 115200, timeout=0.05)
         try:
             data = bytes(range(1, 256)) * 3
-            before = sim.now_us
             port.write(data)
             got = b""
             for _ in range(200):
                 got += port.read(len(data) - len(got))
                 if len(got) == len(data):
                     break
-            elapsed_us = sim.now_us - before
         finally:
             port.close()
         assert got == data, "a byte was lost or reordered between pty and UART"
         assert not sim.snapshot().events, sim.snapshot().events
-        # fed at the baud rate, not as fast as the pty delivers (TIME lines are 10 ms apart)
-        assert elapsed_us >= len(data) * UART_BYTE_US - 10_000
+        # fed one UART frame time apart although the pty delivered them in one burst
+        starts = [b.t_us for b in sim.uart_bytes("rx")]
+        assert bytes(b.byte for b in sim.uart_bytes("rx")) == data
+        assert min(b - a for a, b in itertools.pairwise(starts)) >= UART_BYTE_US - 0.1
+        assert starts[-1] - starts[0] < (len(data) - 1) * UART_BYTE_US + 1_000
         # 1472 us from the OC1A compare output, three pulses bit-banged by an interrupt
         pins_show(sim, {9: 1472.0}, tol_us=0.2)
         pins_show(sim, {3: 1000.0, 5: 1500.0, 6: 2000.0}, tol_us=2.0)
@@ -288,15 +290,18 @@ def test_watchdog_trips_and_pins_hold(armed: tuple[AvrSim, Link]) -> None:
     sim, link = armed
     targets = (1250, 1350, 1450, 1550)
     expected = dict(zip(PINS, map(float, targets), strict=True))
+    since = link.mark()
     state = set_targets(link, targets)
     assert not state.flags & wire.Flags.WATCHDOG
-    sent_us = sim.now_us
-    since = link.mark()
     tripped = link.wait_frame(
         lambda f: isinstance(f.msg, wire.State) and bool(f.msg.flags & wire.Flags.WATCHDOG), since, 1.5
     )
-    # 500 ms without a frame, seen within one 50 ms STATE period (timestamps are 10 ms coarse)
-    assert 0.44e6 <= tripped.t_us - sent_us <= 0.62e6, tripped.t_us - sent_us
+    # Timed on the device's own clock, immune to host scheduling: after the reply it sends an
+    # unsolicited STATE every 50 ms, so 9 or 10 of them before the trip mean 450..550 ms.
+    frames = [r.frame for r in link.received(since)]
+    before_trip = frames[: frames.index(tripped.frame)]
+    unsolicited = [f for f in before_trip if isinstance(f.msg, wire.State) and f.seq < HOST_SEQ_BASE]
+    assert 9 <= len(unsolicited) <= 10, len(unsolicited)
     assert tripped.frame.msg.pulses_us == targets
     assert_pins_hold(sim, expected, 0.3)
     # an applied SET_TARGETS clears the flag again
@@ -361,6 +366,7 @@ def test_parse_line_reads_every_harness_line() -> None:
     assert avrsim.parse_line("PULSE pin=9 width_us=1.5 period_us=20000.0 t_us=7") == Pulse(9, 1.5, 20000.0, 7.0)
     assert avrsim.parse_line("TIME t_us=10000.000 wall_us=5000.0") == avrsim.Tick(10000.0, 5000.0)
     assert avrsim.parse_line("EVENT name=rx_overrun t_us=3") == avrsim.Event("rx_overrun", 3.0)
+    assert avrsim.parse_line("RX byte=0a t_us=85.0") == avrsim.UartByte("rx", 10, 85.0)
     assert avrsim.parse_line("EXIT reason=signal t_us=1 wall_us=2 speed=0.5") == avrsim.Exit("signal", 1, 2, 0.5)
     assert avrsim.parse_line("PTY /dev/pts/3") is None
     with pytest.raises(ValueError, match="malformed"):

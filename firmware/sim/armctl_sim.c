@@ -16,6 +16,8 @@
  *       period_us is rising edge to previous rising edge on that pin (nan for the first pulse)
  *   TIME t_us=<f> wall_us=<f>                   every --tick-ms of emulated time
  *   EVENT name=rx_overrun t_us=<f>              a pty byte was lost to a UART overrun
+ *   RX byte=<hex> t_us=<f> / TX byte=<hex> t_us=<f>
+ *       with --trace-uart only: a byte's start bit reaching the RX pin / written to UDR0
  *   EVENT name=tx_dropped t_us=<f>              nobody reads the pty: firmware output is being
  *                                               dropped (one line per run of lost bytes)
  *   EXIT reason=<signal|done|crashed|limit|orphaned> t_us=<f> wall_us=<f> speed=<emulated/wall>
@@ -78,6 +80,7 @@ static byte_queue_t to_avr = {.limit = QUEUE_SIZE};    /* pty -> firmware RX */
 static byte_queue_t from_avr = {.limit = TX_BACKLOG}; /* firmware TX -> pty */
 static int tx_dropping;
 static int injector_armed;
+static int trace_uart;
 static avr_cycle_count_t next_rx_start;
 
 static avr_io_write_t ubrrl_write_orig;
@@ -157,6 +160,8 @@ static avr_cycle_count_t inject_next_byte(struct avr_t *a, avr_cycle_count_t whe
 	} else {
 		/* simavr raises RXC one frame after this, i.e. when the stop bit has arrived */
 		avr_raise_irq(uart_in, b);
+		if (trace_uart)
+			printf("RX byte=%02x t_us=%.3f\n", b, cycles_to_us(when));
 	}
 	next_rx_start = when + frame;
 	if (to_avr.count == 0) {
@@ -179,6 +184,8 @@ static void uart_output(struct avr_irq_t *irq, uint32_t value, void *param)
 {
 	(void)irq;
 	(void)param;
+	if (trace_uart)
+		printf("TX byte=%02x t_us=%.3f\n", value & 0xff, cycles_to_us(avr->cycle));
 	if (queue_push(&from_avr, (uint8_t)value)) {
 		tx_dropping = 0;
 	} else if (!tx_dropping) {
@@ -335,9 +342,10 @@ static void usage(void)
 {
 	fprintf(stderr,
 	        "usage: armctl_sim [--fast] [--mcu NAME] [--freq HZ] [--pins 3,5,6,9] [--tick-ms N]\n"
-	        "                  [--stop-after-ms N] FIRMWARE.elf\n"
+	        "                  [--stop-after-ms N] [--trace-uart] FIRMWARE.elf\n"
 	        "  --fast           run as fast as the host allows (default: paced to wall time)\n"
-	        "  --stop-after-ms  exit after N ms of emulated time (EXIT reason=limit)\n");
+	        "  --stop-after-ms  exit after N ms of emulated time (EXIT reason=limit)\n"
+	        "  --trace-uart     print an RX / TX line for every byte on UART0\n");
 }
 
 int main(int argc, char **argv)
@@ -352,7 +360,8 @@ int main(int argc, char **argv)
 		{"fast", no_argument, NULL, 'f'},       {"mcu", required_argument, NULL, 'm'},
 		{"freq", required_argument, NULL, 'F'}, {"pins", required_argument, NULL, 'p'},
 		{"tick-ms", required_argument, NULL, 't'},
-		{"stop-after-ms", required_argument, NULL, 's'}, {"help", no_argument, NULL, 'h'},
+		{"stop-after-ms", required_argument, NULL, 's'}, {"trace-uart", no_argument, NULL, 'u'},
+		{"help", no_argument, NULL, 'h'},
 		{NULL, 0, NULL, 0},
 	};
 	int c;
@@ -364,6 +373,7 @@ int main(int argc, char **argv)
 		case 'p': pin_spec = optarg; break;
 		case 't': tick_ms = atof(optarg); break;
 		case 's': stop_after_ms = atof(optarg); break;
+		case 'u': trace_uart = 1; break;
 		default: usage(); return 2;
 		}
 	}
