@@ -1,0 +1,356 @@
+"""The gateway as a real process between a zenoh router and a device on a pty.
+
+The simulated device prints one line per frame it receives (`--trace`), so what reaches the device
+is checked at the device, independently of what the gateway says about itself.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from services import bus
+from services.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
+from shared import codec
+from shared.keys import ArmKeys
+from shared.messages.joints import DeviceStatus, JointCommand, JointState
+from tests.conftest import Processes, wait_until
+
+KEYS = ArmKeys("arm0")
+HOME = np.radians([90.0, 90.0, -90.0, 0.0])
+HOME_PULSES = (1472, 1472, 1008, 1472)
+
+
+def drain(proc: subprocess.Popen, lines: list[str]) -> threading.Thread:
+    """Collect a process's output lines (and keep its pipe from filling up)."""
+
+    def run() -> None:
+        for line in proc.stdout:
+            lines.append(line.rstrip())
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+class Device:
+    """The simulated device process, behind a fixed symlink so it can vanish and come back."""
+
+    def __init__(self, processes: Processes, link: Path) -> None:
+        self.processes = processes
+        self.link = link
+        self.proc: subprocess.Popen | None = None
+        self.lines: list[str] = []
+
+    def start(self) -> str:
+        self.lines = []
+        self.proc = self.processes.start("services.simdevice", "--link", str(self.link), "--trace")
+        first = self.proc.stdout.readline().split()
+        assert first[0] == "PTY", first
+        drain(self.proc, self.lines)
+        return first[1]
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.kill()
+        self.proc.wait()
+
+    def targets(self) -> list[tuple[int, ...]]:
+        """Pulses of every SET_TARGETS the device applied or refused, in order."""
+        return [
+            tuple(int(v) for v in line.rsplit("pulses=", 1)[1].split(","))
+            for line in list(self.lines)
+            if line.startswith("RX SET_TARGETS")
+        ]
+
+    def received(self) -> list[str]:
+        """The frame types the device received, in order."""
+        return [line.split()[1] for line in list(self.lines) if line.startswith("RX ")]
+
+
+class Watch:
+    """What the gateway publishes: joint states and device statuses, as decoded."""
+
+    def __init__(self, session) -> None:
+        self.lock = threading.Lock()
+        self.states: list[JointState] = []
+        self.statuses: list[DeviceStatus] = []
+        self.declared = [
+            session.declare_subscriber(KEYS.joints_state, self._on_state),
+            session.declare_subscriber(KEYS.device_status, self._on_status),
+        ]
+
+    def _on_state(self, sample) -> None:
+        state = JointState.from_message(codec.decode(sample.payload.to_bytes()))
+        with self.lock:
+            self.states.append(state)
+
+    def _on_status(self, sample) -> None:
+        status = DeviceStatus.from_message(codec.decode(sample.payload.to_bytes()))
+        with self.lock:
+            self.statuses.append(status)
+
+    def status(self) -> DeviceStatus | None:
+        with self.lock:
+            return self.statuses[-1] if self.statuses else None
+
+    def state(self) -> JointState | None:
+        with self.lock:
+            return self.states[-1] if self.states else None
+
+    def wait_status(self, predicate, timeout: float = 5.0) -> DeviceStatus:
+        assert wait_until(lambda: (s := self.status()) is not None and predicate(s), timeout), self.status()
+        return self.status()
+
+    def close(self) -> None:
+        for entity in self.declared:
+            entity.undeclare()
+
+
+class Stream:
+    """A 50 Hz setpoint publisher, like the trajectory service's, in a thread."""
+
+    def __init__(self, session) -> None:
+        self.publisher = session.declare_publisher(KEYS.joints_command)
+        self.positions = HOME.copy()
+        self.seq = 0
+        self.running = threading.Event()
+        self.closed = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def publish(self, positions: np.ndarray, stamp: float | None = None) -> int:
+        self.seq += 1
+        cmd = JointCommand(self.seq, time.time() if stamp is None else stamp, positions, np.zeros(4))
+        self.publisher.put(codec.encode(cmd.to_message()))
+        return self.seq
+
+    def _run(self) -> None:
+        while not self.closed.is_set():
+            if self.running.wait(0.05):
+                self.publish(self.positions)
+                time.sleep(0.02)
+
+    def close(self) -> None:
+        self.running.clear()
+        self.closed.set()
+        self.thread.join()
+        self.publisher.undeclare()
+
+
+@pytest.fixture
+def device(processes: Processes, tmp_path: Path) -> Device:
+    dev = Device(processes, tmp_path / "arm-port")
+    dev.start()
+    return dev
+
+
+@pytest.fixture
+def gateway_log() -> list[str]:
+    return []
+
+
+@pytest.fixture
+def gateway(processes: Processes, router: str, device: Device, gateway_log: list[str]) -> subprocess.Popen:
+    proc = processes.start("services.gateway", "--connect", router, "--port", str(device.link))
+    drain(proc, gateway_log)
+    return proc
+
+
+@pytest.fixture
+def watch(client_session) -> Iterator[Watch]:
+    w = Watch(client_session)
+    yield w
+    w.close()
+
+
+@pytest.fixture
+def stream(client_session) -> Iterator[Stream]:
+    s = Stream(client_session)
+    yield s
+    s.close()
+
+
+def link_up(watch: Watch, timeout: float = 10.0) -> DeviceStatus:
+    return watch.wait_status(lambda s: s.link == "up", timeout)
+
+
+def settle(stream: Stream, watch: Watch, positions: np.ndarray, timeout: float = 5.0) -> JointState:
+    """Stream `positions` until the measured state is there (within one µs)."""
+    stream.positions = np.asarray(positions, dtype=float)
+    stream.running.set()
+    assert wait_until(
+        lambda: (s := watch.state()) is not None and np.max(np.abs(s.positions - positions)) < math.radians(0.1),
+        timeout,
+    ), watch.state()
+    return watch.state()
+
+
+def test_follows_commands_and_reports_status(gateway, device: Device, watch: Watch, stream: Stream) -> None:
+    status = link_up(watch)
+    assert status.firmware == {"protocol": 1, "build": "simdev01", "joints": 4}
+    assert status.port == str(device.link)
+    assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
+    assert watch.state() is None  # unarmed: no angle to report yet
+
+    state = settle(stream, watch, HOME)
+    assert state.pulses_us == HOME_PULSES
+    assert device.targets()[-1] == HOME_PULSES
+    assert state.command_seq is not None and state.command_seq <= stream.seq
+
+    step = HOME + np.radians([-60.0, 0.0, 0.0, 0.0])
+    stream.positions = step
+    moved = settle(stream, watch, step)
+    with watch.lock:
+        path = [s.positions[0] for s in watch.states if s.seq <= moved.seq]
+    between = [q for q in path if math.radians(31) < q < math.radians(89)]
+    assert between, "the servo jumped: measured state should lag the command"
+    written = len(device.targets()) + 3  # + HELLO_REQ, CONFIGURE, PING
+    status = watch.wait_status(lambda s: s.counters["frames_sent"] >= written)
+    assert status.armed and not status.watchdog and not status.estop
+    assert status.counters["rejected_commands"] == 0
+    assert status.counters["frames_good"] > 0 and status.counters["crc_errors"] == 0
+
+
+def test_refuses_out_of_limit_and_malformed(gateway, device: Device, watch: Watch, stream: Stream) -> None:
+    link_up(watch)
+    settle(stream, watch, HOME)
+    stream.running.clear()
+    time.sleep(0.1)
+    sent = len(device.targets())
+    pub = stream.publisher  # declared long ago: its route to the gateway is established
+    now = time.time()
+    good = JointCommand(1000, now, HOME, np.zeros(4)).to_message()
+    bad_payloads = [
+        codec.encode({**good, "positions": list(HOME + np.radians([91.0, 0, 0, 0]))}),  # joint 1 at 181°
+        codec.encode({**good, "positions": list(HOME + np.radians([0, 0, 91.0, 0]))}),  # elbow at +1°
+        msgpack.packb({**good, "positions": [math.nan, 1.5, -1.5, 0.0], "velocities": [0.0] * 4}),
+        codec.encode({**good, "positions": [1.0, 1.0, -1.0]}),  # 3 joints
+        codec.encode({**good, "speed": 1.0}),  # unknown field
+        b"\xc1 not msgpack",
+    ]
+    for payload in bad_payloads:
+        pub.put(payload)
+    status = watch.wait_status(lambda s: s.counters["rejected_commands"] == len(bad_payloads))
+    assert "refused command" in status.message
+    time.sleep(0.2)
+    assert len(device.targets()) == sent
+    assert watch.state().pulses_us == HOME_PULSES
+
+
+def test_estop_latches_refuses_and_resets(
+    gateway, device: Device, watch: Watch, stream: Stream, client_session
+) -> None:
+    link_up(watch)
+    settle(stream, watch, HOME)
+    replies = bus.call_all(client_session, KEYS.estop, {"action": "engage"})
+    assert {"service": "gateway", "engaged": True} in replies
+    watch.wait_status(lambda s: s.estop)
+    assert wait_until(lambda: "ESTOP" in device.received())
+    stream.positions = HOME + np.radians([-30.0, 0, 0, 0])
+    rejected = watch.status().counters["rejected_commands"]
+    watch.wait_status(lambda s: s.counters["rejected_commands"] > rejected + 5)
+    after = device.received()
+    assert "SET_TARGETS" not in after[after.index("ESTOP") :]
+    assert watch.state().pulses_us == HOME_PULSES
+
+    replies = bus.call_all(client_session, KEYS.estop, {"action": "reset"})
+    assert {"service": "gateway", "engaged": False} in replies
+    watch.wait_status(lambda s: not s.estop)
+    settle(stream, watch, stream.positions)
+    assert device.received().index("RESET") < len(device.received()) - 1
+
+
+def test_stale_stream_stops_writing_and_watchdog_holds(gateway, device: Device, watch: Watch, stream: Stream):
+    link_up(watch)
+    settle(stream, watch, HOME)
+    stream.running.clear()
+    status = watch.wait_status(lambda s: s.watchdog, timeout=3.0)
+    assert "stale" in status.message
+    sent = status.counters["frames_sent"]
+    count = len(device.targets())
+    time.sleep(0.3)
+    assert watch.status().counters["frames_sent"] == sent and len(device.targets()) == count
+    settle(stream, watch, HOME + np.radians([0, -10.0, 0, 0]))  # a new stream is taken up
+    watch.wait_status(lambda s: not s.watchdog)
+
+
+def test_trajectory_leaving_liveliness_stops_writing(
+    gateway, device: Device, watch: Watch, stream: Stream, client_session
+) -> None:
+    token = client_session.liveliness().declare_token(KEYS.alive("trajectory"))
+    link_up(watch)
+    settle(stream, watch, HOME)
+    token.undeclare()  # the publisher is gone, yet setpoints keep arriving (e.g. late from a buffer)
+    status = watch.wait_status(lambda s: s.watchdog, timeout=3.0)
+    assert "trajectory" in status.message
+    count = len(device.targets())
+    time.sleep(0.3)
+    assert len(device.targets()) == count
+    assert watch.status().counters["rejected_commands"] > 0
+    token = client_session.liveliness().declare_token(KEYS.alive("trajectory"))
+    settle(stream, watch, HOME + np.radians([10.0, 0, 0, 0]))
+    token.undeclare()
+
+
+def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, stream: Stream) -> None:
+    link_up(watch)
+    settle(stream, watch, HOME + np.radians([-20.0, 0, 0, 0]))
+    device.kill()
+    watch.wait_status(lambda s: s.link == "down", timeout=3.0)
+    time.sleep(1.0)  # the gateway retries with back-off meanwhile
+    stream.running.clear()
+    old_seq = stream.seq
+    device.start()
+    t0 = time.monotonic()
+    status = link_up(watch, timeout=2.0)
+    assert time.monotonic() - t0 < 2.0
+    assert "waiting for a fresh command stream" in status.message
+    assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
+    stale = JointCommand(old_seq, time.time() - 0.2, HOME, np.zeros(4))  # stamped before the re-sync
+    stream.publisher.put(codec.encode(stale.to_message()))
+    time.sleep(0.4)
+    assert device.targets() == []  # nothing replayed: the device is still unarmed
+    assert watch.status().armed is False
+    settle(stream, watch, HOME)
+    assert device.targets()[0] == HOME_PULSES
+
+
+def avr_unavailable() -> str | None:
+    try:
+        check_available(FIRMWARE_ELF)
+    except AvrSimUnavailable as exc:
+        return str(exc)
+    return None
+
+
+@pytest.mark.skipif(avr_unavailable() is not None, reason=avr_unavailable() or "")
+def test_same_gateway_drives_the_real_firmware_in_simavr(
+    processes: Processes, router: str, watch: Watch, stream: Stream
+) -> None:
+    with AvrSim(FIRMWARE_ELF) as sim:
+        log: list[str] = []
+        drain(processes.start("services.gateway", "--connect", router, "--port", sim.pty), log)
+        status = link_up(watch, timeout=15.0)
+        assert status.firmware["protocol"] == 1 and status.firmware["joints"] == 4
+        stream.positions = HOME
+        stream.running.set()
+        snap = sim.wait_for(lambda s: (p := s.pulse(3)) is not None and abs(p.width_us - 1472) <= 5, 5.0)
+        start = snap.now_us
+        sim.wait_emulated(0.2)
+        pulses = sim.pulses(3, since_us=start)
+        assert pulses and all(abs(p.width_us - 1472) <= 5 for p in pulses)
+        periods = [p.period_us for p in pulses if p.period_us is not None]
+        assert periods and all(abs(period - 20000) <= 100 for period in periods)
+        elbow = sim.snapshot().pulse(6)
+        assert elbow is not None and abs(elbow.width_us - 1008) <= 5
+        state = settle(stream, watch, HOME)
+        assert state.pulses_us[0] == pytest.approx(1472, abs=5)
