@@ -54,9 +54,6 @@ class MsgType(IntEnum):
     ERROR = 0x8F
 
 
-HOST_TO_DEVICE = frozenset(t for t in MsgType if t < 0x80)
-
-
 class Flags(IntFlag):
     """STATE flags byte."""
 
@@ -251,11 +248,6 @@ _PAYLOAD_LEN: dict[MsgType, int] = {
     MsgType.STATE: 2 * JOINT_COUNT + 1 + 4 * 4 + 2,
     MsgType.ERROR: 3,
 }
-
-
-def payload_length(msg_type: MsgType) -> int:
-    """Exact payload length in bytes a frame of ``msg_type`` must carry."""
-    return _PAYLOAD_LEN[msg_type]
 
 
 def _parse_payload(msg_type: MsgType, p: bytes) -> Message:

@@ -86,12 +86,18 @@ def test_bad_vectors_are_rejected_and_counted(row: list[str]) -> None:
     results = decoder.feed_detailed(encoded)
     assert len(results) == 1 and isinstance(results[0], wire.FrameError)
     assert results[0].kind is kind
-    counters = (decoder.frames_good, decoder.crc_errors, decoder.framing_errors, decoder.overruns)
+    counters = (
+        decoder.frames_good,
+        decoder.crc_errors,
+        decoder.framing_errors,
+        decoder.overruns,
+        decoder.protocol_errors,
+    )
     expected = {
-        wire.ErrorKind.FRAMING: (0, 0, 1, overruns),
-        wire.ErrorKind.CRC: (0, 1, 0, 0),
-        wire.ErrorKind.TYPE: (1, 0, 0, 0),
-        wire.ErrorKind.LENGTH: (1, 0, 0, 0),
+        wire.ErrorKind.FRAMING: (0, 0, 1, overruns, 0),
+        wire.ErrorKind.CRC: (0, 1, 0, 0, 0),
+        wire.ErrorKind.TYPE: (1, 0, 0, 0, 1),
+        wire.ErrorKind.LENGTH: (1, 0, 0, 0, 1),
     }[kind]
     assert counters == expected
 
