@@ -299,8 +299,9 @@ def test_watchdog_trips_and_pins_hold(armed: tuple[AvrSim, Link]) -> None:
     # Timed on the device's own clock, immune to host scheduling: after the reply it sends an
     # unsolicited STATE every 50 ms, so 9 or 10 of them before the trip mean 450..550 ms.
     frames = [r.frame for r in link.received(since)]
-    before_trip = frames[: frames.index(tripped.frame)]
-    unsolicited = [f for f in before_trip if isinstance(f.msg, wire.State) and f.seq < HOST_SEQ_BASE]
+    reply = next(i for i, f in enumerate(frames) if f.seq == link.seq)
+    between = frames[reply + 1 : frames.index(tripped.frame)]
+    unsolicited = [f for f in between if isinstance(f.msg, wire.State) and f.seq < HOST_SEQ_BASE]
     assert 9 <= len(unsolicited) <= 10, len(unsolicited)
     assert tripped.frame.msg.pulses_us == targets
     assert_pins_hold(sim, expected, 0.3)
