@@ -71,15 +71,14 @@ class ErrorCode(IntEnum):
     BAD_CONFIGURE = 4
 
 
-def _check_u16(name: str, value: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= 0xFFFF:
-        raise ValueError(f"{name} must be an integer in 0..65535, got {value!r}")
-
-
 def _check_uint(name: str, value: int, bits: int) -> None:
     limit = (1 << bits) - 1
     if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= limit:
         raise ValueError(f"{name} must be an integer in 0..{limit}, got {value!r}")
+
+
+def _check_u16(name: str, value: int) -> None:
+    _check_uint(name, value, 16)
 
 
 def _check_joints(name: str, values: tuple[int, ...]) -> None:
@@ -285,9 +284,8 @@ def configure_error(cfg: Configure) -> str | None:
         return f"watchdog_ms {cfg.watchdog_ms} outside {WATCHDOG_MIN_MS}..{WATCHDOG_MAX_MS}"
     for i, (lo, hi) in enumerate(zip(cfg.min_us, cfg.max_us, strict=True)):
         if not PULSE_LIMIT_MIN_US <= lo <= hi <= PULSE_LIMIT_MAX_US:
-            return (
-                f"joint {i} range {lo}..{hi} us must satisfy {PULSE_LIMIT_MIN_US} <= min <= max <= {PULSE_LIMIT_MAX_US}"
-            )
+            limits = f"{PULSE_LIMIT_MIN_US} <= min <= max <= {PULSE_LIMIT_MAX_US}"
+            return f"joint {i} range {lo}..{hi} us breaks {limits}"
     return None
 
 
