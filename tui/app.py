@@ -1,0 +1,540 @@
+"""`armctl tui`: the Textual app, a zenoh client of the running services.
+
+Threads: zenoh callbacks hand events to `deliver`, which only posts a Textual message (thread-safe);
+blocking queries run in thread workers and come back through `call_from_thread`. Widgets are touched
+on the app's own thread only.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+from textual import on, work
+from textual.app import App, ComposeResult, SystemCommand
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.message import Message
+from textual.screen import Screen
+from textual.widgets import Button, Footer, Input, Log, Select, TabbedContent, TabPane
+
+from services.bus import RemoteError
+from shared.arm import ArmModel
+from shared.config import ArmConfig, DHRow
+from shared.keys import SERVICES, ArmKeys
+from shared.messages.trajectory import GoalRequest, decode_goal_reply
+from tui import client as ev
+from tui.widgets import (
+    DH_FIELDS,
+    JOG_KEYS,
+    ArmView,
+    ConfirmReset,
+    DhEditor,
+    EstopBanner,
+    JointPlot,
+    JointsPanel,
+    MotionBar,
+    PoseEntry,
+    StatusBar,
+)
+
+HISTORY_S = 10.0
+ESTOP_KEY = "f12"
+_DH_CELL = re.compile(r"joint\[(\d)\]\.(a|alpha|d|theta_offset)\b")
+
+
+class Client(Protocol):
+    """What the app needs of its zenoh side (tui.client.ArmClient; tests may inject another)."""
+
+    keys: ArmKeys
+    endpoints: tuple[str, ...]
+
+    def start(self, sink: Callable[[Any], None]) -> None: ...
+    def stop(self) -> None: ...
+    def ik(self, x: float, y: float, z: float, phi: float, current: Any) -> dict[str, Any]: ...
+    def get_dh(self) -> tuple[tuple[DHRow, ...], Any]: ...
+    def set_dh(self, rows: Any) -> tuple[tuple[DHRow, ...], Any]: ...
+    def fk(self, q: Any) -> dict[str, Any]: ...
+    def goal(self, request: GoalRequest) -> dict[str, Any]: ...
+    def cancel(self) -> dict[str, Any]: ...
+    def estop(self, action: str) -> list[Any]: ...
+    def jog_press(self, joint: int, velocity: float) -> None: ...
+
+
+class ClientEvent(Message):
+    """An event of the zenoh side, on its way to the app's thread."""
+
+    def __init__(self, event: Any) -> None:
+        super().__init__()
+        self.event = event
+
+    def can_replace(self, message: Message) -> bool:
+        """A newer joint state or pose replaces one not yet shown (the UI keeps up at any rate)."""
+        return (
+            isinstance(message, ClientEvent)
+            and type(message.event) is type(self.event)
+            and isinstance(self.event, ev.JointsUpdate | ev.PoseUpdate)
+        )
+
+
+class MainScreen(Screen):
+    """Everything on one screen, in tabs; the status bar, progress and footer stay in view."""
+
+    def __init__(self, model: ArmModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def on_mount(self) -> None:
+        self.app.call_after_refresh(self.app.connect)
+
+    def compose(self) -> ComposeResult:
+        yield StatusBar(id="status")
+        yield EstopBanner("■ E-STOP ENGAGED — motion stopped ■   ctrl+r: reset", id="estop-banner")
+        with TabbedContent(id="tabs", initial="tab-arm"):
+            with TabPane("Arm", id="tab-arm"), Horizontal(classes="split"):
+                yield JointsPanel(self.model, id="joints")
+                with Vertical(classes="views"):
+                    yield ArmView(id="arm-view")
+                    yield JointPlot(HISTORY_S, id="plot")
+            with TabPane("Pose", id="tab-pose"), Horizontal(classes="split"):
+                yield PoseEntry(id="pose-entry")
+                yield ArmView(id="pose-view")
+            with TabPane("DH", id="tab-dh"):
+                yield DhEditor(self.model.names, id="dh")
+            with TabPane("Log", id="tab-log"):
+                yield Log(id="log", max_lines=2000)
+        yield MotionBar(id="motion")
+        yield Footer()
+
+
+class ArmApp(App):
+    """The armctl terminal UI."""
+
+    CSS_PATH = "app.tcss"
+    TITLE = "armctl"
+    BINDINGS: ClassVar[list[Binding]] = [
+        Binding(ESTOP_KEY, "estop", "E-STOP", priority=True, key_display="F12"),
+        Binding("ctrl+r", "reset_estop", "Reset e-stop", priority=True),
+        Binding("m", "move_joints", "Move"),
+        Binding("c", "cancel", "Cancel"),
+        Binding("h", "home", "Home"),
+        Binding("escape", "leave_input", "Jog keys", show=False),
+        *(
+            Binding(key, f"jog({joint + 1}, {sign})", f"jog {joint + 1}{'+' if sign > 0 else '-'}", show=False)
+            for joint, pair in enumerate(JOG_KEYS)
+            for key, sign in zip(pair, (1, -1), strict=True)
+        ),
+        Binding("1", "tab('tab-arm')", "Arm", show=False),
+        Binding("2", "tab('tab-pose')", "Pose", show=False),
+        Binding("3", "tab('tab-dh')", "DH", show=False),
+        Binding("4", "tab('tab-log')", "Log", show=False),
+    ]
+
+    def __init__(self, config: ArmConfig, client: Client) -> None:
+        super().__init__()
+        self.config = config
+        self.client = client
+        self.model = ArmModel.from_config(config)
+        self.measured: np.ndarray | None = None
+        self.target: np.ndarray | None = None
+        self.history: deque[tuple[float, np.ndarray]] = deque()
+        self.alive = dict.fromkeys(SERVICES, False)
+        self.estop_sources = {"device": False, "trajectory": False, "local": False}
+        self.pose_solution: np.ndarray | None = None
+        self.errors: list[str] = []
+        self.main = MainScreen(self.model)
+
+    # -------------------------------------------------------------- lifecycle
+
+    def get_default_screen(self) -> Screen:
+        return self.main
+
+    def connect(self) -> None:
+        """Once the main screen is up: show the arm file's table, then start the zenoh side."""
+        self.main.query_one(DhEditor).show_table(self.model.dh, "from the arm file")
+        self.main.query_one(JointsPanel).focus()
+        self._redraw()
+        self.client.start(self.deliver)
+        self.fetch_dh()
+
+    def on_unmount(self) -> None:
+        self.client.stop()
+
+    def deliver(self, event: Any) -> None:
+        """The client's sink; runs on zenoh and client threads, so it only posts a message."""
+        self.post_message(ClientEvent(event))
+
+    def log_line(self, line: str, error: bool = False) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        self.main.query_one("#log", Log).write_line(f"{stamp} {'ERROR ' if error else ''}{line}")
+        if error:
+            self.errors.append(line)
+
+    # -------------------------------------------------------------- events from the zenoh side
+
+    def on_client_event(self, message: ClientEvent) -> None:
+        event = message.event
+        status = self.main.query_one(StatusBar)
+        match event:
+            case ev.Connection(connected=connected, endpoints=endpoints, message=words):
+                status.show_connection(connected, endpoints, words)
+                self.log_line(f"router {'connected' if connected else 'disconnected'} {words}".strip())
+            case ev.Presence(service=service, alive=alive):
+                self.alive[service] = alive
+                status.show_presence(service, alive)
+                self.log_line(f"{service} {'present' if alive else 'absent'}")
+                if service == "gateway" and not alive:
+                    self._device(None)
+                if service == "kinematics" and alive:
+                    self.fetch_dh()
+            case ev.JointsUpdate(state=state):
+                self.measured = np.asarray(state.positions, dtype=float)
+                self.history.append((state.stamp, self.measured))
+                while self.history and self.history[0][0] < state.stamp - HISTORY_S:
+                    self.history.popleft()
+                self._redraw()
+            case ev.DeviceUpdate(status=device):
+                self._device(device)
+            case ev.TrajectoryUpdate(status=traj):
+                self.main.query_one(MotionBar).show(traj)
+                self._set_estop("trajectory", traj.state == "estop")
+            case ev.PoseUpdate(position=position, phi=phi):
+                self.main.query_one(JointsPanel).show_pose(position, phi)
+                self.main.query_one(DhEditor).show_fk(position, phi)
+            case ev.DhUpdate(rows=rows, version=version):
+                self._use_dh(rows, version)
+            case ev.BadMessage(key=key, error=error):
+                self.log_line(f"bad message on {key}: {error}", error=True)
+            case ev.JogProblem(message=words):
+                self.notify(words, severity="warning", timeout=3)
+                self.log_line(words, error=True)
+
+    def _device(self, device: Any) -> None:
+        self.main.query_one(StatusBar).show_device(device)
+        self._set_estop("device", bool(device and device.estop))
+
+    def _set_estop(self, source: str, engaged: bool) -> None:
+        """Sources: "local" (pressed here) until a service reports the e-stop itself; then the
+        reports of the device and trajectory decide (so a reset elsewhere shows here too)."""
+        if source != "local" and engaged:
+            self.estop_sources["local"] = False
+        self.estop_sources[source] = engaged
+        self.main.set_class(self.estop_engaged, "-estop")
+
+    @property
+    def estop_engaged(self) -> bool:
+        return any(self.estop_sources.values())
+
+    def _use_dh(self, rows: tuple[DHRow, ...], version: Any) -> None:
+        try:
+            self.model = ArmModel.from_config(self.config.with_dh(rows, "DH table from kinematics"))
+        except ValueError as exc:
+            self.log_line(f"kinematics announced a DH table the TUI cannot use: {exc}", error=True)
+            return
+        self.main.query_one(DhEditor).show_table(rows, version)
+        self._redraw()
+
+    def _redraw(self) -> None:
+        screen = self.main
+        screen.query_one(JointsPanel).show(self.measured, self.target)
+        screen.query_one("#arm-view", ArmView).show(self.model, self.measured, self.target)
+        ghost = self.pose_solution if self.pose_solution is not None else self.target
+        screen.query_one("#pose-view", ArmView).show(self.model, self.measured, ghost)
+        if self.history:
+            stamps = np.array([s for s, _ in self.history])
+            angles = np.array([q for _, q in self.history])
+        else:
+            stamps, angles = np.zeros(0), np.zeros((0, 4))
+        screen.query_one(JointPlot).show(self.model, stamps, angles)
+
+    # -------------------------------------------------------------- background queries
+
+    @work(thread=True, group="query")
+    def run_call(self, what: str, call: Callable[[], Any], done: Callable[[Any], None] | None = None) -> None:
+        """Run a blocking client call off the event loop; its result or error comes back on the UI thread."""
+        try:
+            result = call()
+        except RemoteError as exc:
+            self.call_from_thread(self._failed, what, exc)
+            return
+        except ValueError as exc:
+            self.call_from_thread(self._failed, what, RemoteError("malformed", str(exc)))
+            return
+        if done is not None:
+            self.call_from_thread(done, result)
+
+    def _failed(self, what: str, error: RemoteError) -> None:
+        self.log_line(f"{what}: {error.code}: {error.message}", error=True)
+        self.notify(f"{what}: {error.message}", title=error.code, severity="error", timeout=6)
+        if what.startswith("pose"):
+            self.main.query_one(PoseEntry).show_reason(error.message)
+
+    def fetch_dh(self) -> None:
+        self.run_call("DH table", self.client.get_dh, lambda result: self._use_dh(*result))
+
+    # -------------------------------------------------------------- e-stop
+
+    def action_estop(self) -> None:
+        """Engage at once (shown before any service answers), then ask every e-stop queryable."""
+        self._set_estop("local", True)
+        self.client.jog_release()
+        self.run_call("E-stop", lambda: self.client.estop("engage"), self._estop_engaged)
+
+    def _estop_engaged(self, replies: list[Any]) -> None:
+        confirmed = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
+        banner = self.main.query_one(EstopBanner)
+        if confirmed:
+            banner.update(f"■ E-STOP ENGAGED ({', '.join(confirmed)}) — motion stopped ■   ctrl+r: reset")
+        else:
+            banner.update("■ E-STOP PRESSED — NO SERVICE CONFIRMED IT: cut the power ■   ctrl+r: reset")
+        self.log_line(f"e-stop engaged; confirmed by {', '.join(confirmed) or 'nobody'}", error=not confirmed)
+
+    def action_reset_estop(self) -> None:
+        def answered(yes: bool | None) -> None:
+            if yes:
+                self.run_call("E-stop reset", lambda: self.client.estop("reset"), self._estop_reset)
+
+        self.push_screen(ConfirmReset(), answered)
+
+    def _estop_reset(self, replies: list[Any]) -> None:
+        still = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
+        errors = [r.message for r in replies if isinstance(r, RemoteError)]
+        if still or errors:
+            self.log_line(f"e-stop reset refused: {', '.join(still + errors)}", error=True)
+            return
+        self._set_estop("local", False)
+        self.log_line("e-stop reset")
+
+    # -------------------------------------------------------------- motion
+
+    def _number(self, selector: str, what: str, default: float | None = None) -> float | None:
+        """An Input's number; blank gives `default`; anything else is refused with words."""
+        text = self.main.query_one(selector, Input).value.strip()
+        if not text:
+            return default
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"{what}: {text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ValueError(f"{what} must be finite")
+        return value
+
+    def _motion_options(self) -> dict[str, Any]:
+        """Duration (blank: as fast as the joints' limits allow) and profile of the next move."""
+        duration = self._number("#duration", "duration")
+        if duration is not None and duration <= 0:
+            raise ValueError("duration must be > 0 s (blank: from the joints' speed limits)")
+        return {"duration": duration, "profile": str(self.main.query_one("#profile", Select).value)}
+
+    def _send_goal(self, request: GoalRequest, target: np.ndarray | None) -> None:
+        def accepted(reply: dict[str, Any]) -> None:
+            goal, duration = decode_goal_reply(reply)
+            self.target = target
+            if target is not None:
+                self.main.query_one(JointsPanel).show_target(target)
+            self._redraw()
+            self.log_line(f"goal {goal} accepted ({request.kind}, {duration:.2f} s)")
+
+        self.run_call(f"{request.kind} goal", lambda: self.client.goal(request), accepted)
+
+    def _refuse(self, words: str) -> None:
+        self.notify(words, severity="error", timeout=5)
+        self.log_line(words, error=True)
+
+    def action_move_joints(self) -> None:
+        """Move to the typed target angles (a blank one keeps the joint where it is)."""
+        try:
+            base = self.measured if self.measured is not None else self.model.home
+            values = [self._number(f"#target-{i + 1}", f"{self.model.names[i]} target") for i in range(4)]
+            target = np.array([base[i] if v is None else math.radians(v) for i, v in enumerate(values)])
+            request = GoalRequest("joints", positions=target, **self._motion_options())
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self._send_goal(request, target)
+
+    def action_home(self) -> None:
+        try:
+            request = GoalRequest("joints", positions=self.model.home.copy(), **self._motion_options())
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self._send_goal(request, self.model.home.copy())
+
+    def action_cancel(self) -> None:
+        self.client.jog_release()
+        self.run_call("cancel", self.client.cancel, lambda _: self.log_line("goal cancelled"))
+
+    def action_jog(self, joint: int, sign: int) -> None:
+        """One press or key repeat; the client refreshes the jog goal while presses keep coming."""
+        try:
+            speed = self._number("#jog-speed", "jog speed", 30.0)
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self.target = None
+        self.client.jog_press(joint, sign * math.radians(abs(speed or 0.0)))
+
+    def action_leave_input(self) -> None:
+        if isinstance(self.focused, Input):
+            self.main.query_one(JointsPanel).focus()
+
+    def action_tab(self, tab: str) -> None:
+        self.main.query_one(TabbedContent).active = tab
+
+    # -------------------------------------------------------------- pose entry
+
+    def _pose(self) -> tuple[float, float, float, float]:
+        values = [self._number(f"#pose-{n}", n) for n in ("x", "y", "z", "phi")]
+        if any(v is None for v in values):
+            raise ValueError("enter x, y, z (mm) and φ (°)")
+        x, y, z, phi = values
+        return x / 1000.0, y / 1000.0, z / 1000.0, math.radians(phi)
+
+    def _solve_then(self, then: Callable[[dict[str, Any]], None] | None) -> None:
+        try:
+            x, y, z, phi = self._pose()
+        except ValueError as exc:
+            self.main.query_one(PoseEntry).show_reason(str(exc))
+            return
+
+        def solved(reply: dict[str, Any]) -> None:
+            self.main.query_one(PoseEntry).show_solution(reply)
+            q = reply.get("q")
+            self.pose_solution = None if q is None else np.asarray(q, dtype=float)
+            self._redraw()
+            if then is not None and q is not None:
+                then(reply)
+
+        self.run_call("pose solve", lambda: self.client.ik(x, y, z, phi, self.measured), solved)
+
+    def action_solve(self) -> None:
+        self._solve_then(None)
+
+    def action_move_pose(self) -> None:
+        """Solve first (to show the branch and ghost it), then let trajectory move in joint space."""
+        self._move_pose("pose")
+
+    def action_move_line(self) -> None:
+        self._move_pose("line")
+
+    def _move_pose(self, kind: str) -> None:
+        try:
+            pose = self._pose()
+            options = self._motion_options()
+            if kind == "line":
+                speed = self._number("#line-speed", "line speed", 50.0)
+                if speed is None or speed <= 0:
+                    raise ValueError("line speed must be > 0 mm/s")
+                request = GoalRequest(kind, pose=pose, profile=options["profile"], speed=speed / 1000.0)
+            else:
+                request = GoalRequest(kind, pose=pose, **options)
+        except ValueError as exc:
+            self.main.query_one(PoseEntry).show_reason(str(exc))
+            return
+        self._solve_then(lambda reply: self._send_goal(request, np.asarray(reply["q"], dtype=float)))
+
+    # -------------------------------------------------------------- DH table
+
+    def action_apply_dh(self) -> None:
+        editor = self.main.query_one(DhEditor)
+        editor.clear_errors()
+        rows = []
+        for row in range(1, 5):
+            values = {}
+            for field, title, scale in DH_FIELDS:
+                selector = f"#dh-{row}-{field}"
+                try:
+                    value = self._number(selector, title)
+                except ValueError as exc:
+                    value, problem = None, str(exc)
+                else:
+                    problem = "" if value is not None else f"{title} is empty"
+                if value is None:
+                    editor.show_error(row, field, problem)
+                    return
+                values[field] = value / scale if scale else math.radians(value)
+            rows.append(DHRow(**values))
+
+        def applied(result: tuple[tuple[DHRow, ...], Any]) -> None:
+            self._use_dh(*result)
+            self.log_line(f"DH table applied (version {result[1]})")
+
+        self.run_call("DH table", lambda: self._set_dh(rows), applied)
+
+    def _set_dh(self, rows: list[DHRow]) -> tuple[tuple[DHRow, ...], Any]:
+        try:
+            return self.client.set_dh(rows)
+        except RemoteError as exc:
+            self.call_from_thread(self._dh_rejected, exc)
+            raise
+
+    def _dh_rejected(self, error: RemoteError) -> None:
+        match = _DH_CELL.search(error.message)
+        editor = self.main.query_one(DhEditor)
+        if match:
+            editor.show_error(int(match.group(1)), match.group(2), error.message.split(": ")[-1])
+        else:
+            editor.show_error(None, None, error.message)
+
+    def action_reload_dh(self) -> None:
+        self.fetch_dh()
+
+    # -------------------------------------------------------------- buttons, inputs, palette
+
+    @on(Button.Pressed)
+    def _button(self, event: Button.Pressed) -> None:
+        actions = {
+            "move-joints": self.action_move_joints,
+            "home": self.action_home,
+            "cancel": self.action_cancel,
+            "solve": self.action_solve,
+            "move-pose": self.action_move_pose,
+            "move-line": self.action_move_line,
+            "dh-apply": self.action_apply_dh,
+            "dh-reload": self.action_reload_dh,
+        }
+        if event.button.id in actions:
+            actions[event.button.id]()
+
+    @on(Input.Submitted)
+    def _submitted(self, event: Input.Submitted) -> None:
+        """Enter in a field does the obvious thing for its panel."""
+        name = event.input.id or ""
+        if name.startswith("target-") or name == "duration":
+            self.action_move_joints()
+        elif name.startswith("pose-"):
+            self.action_solve()
+        elif name.startswith("dh-"):
+            self.action_apply_dh()
+
+    def get_system_commands(self, screen: Screen) -> Iterable[SystemCommand]:
+        yield from super().get_system_commands(screen)
+        yield SystemCommand("E-stop", f"Stop all motion now ({ESTOP_KEY.upper()} on every screen)", self.action_estop)
+        yield SystemCommand("Reset e-stop", "Let the arm move again (asks first; ctrl+r)", self.action_reset_estop)
+        yield SystemCommand("Move joints", "Move to the typed target angles (m)", self.action_move_joints)
+        yield SystemCommand("Home", "Move every joint to its home angle (h)", self.action_home)
+        yield SystemCommand("Cancel goal", "Stop the running goal with a smooth ramp (c)", self.action_cancel)
+        yield SystemCommand("Solve pose", "List every IK branch of the typed pose", self.action_solve)
+        yield SystemCommand("Move to pose", "Move to the typed pose in joint space", self.action_move_pose)
+        yield SystemCommand("Move in a line", "Move to the typed pose along a straight line", self.action_move_line)
+        yield SystemCommand(
+            "Apply DH table", "Send the edited DH table to the kinematics service", self.action_apply_dh
+        )
+        yield SystemCommand("Reload DH table", "Fetch the DH table from the kinematics service", self.action_reload_dh)
+        for joint, (plus, minus) in enumerate(JOG_KEYS):
+            name = self.model.names[joint]
+            for key, sign in ((plus, 1), (minus, -1)):
+                yield SystemCommand(
+                    f"Jog {name} {'+' if sign > 0 else '-'}",
+                    f"A short jog of joint {joint + 1} (hold {key} to keep moving)",
+                    lambda j=joint + 1, s=sign: self.action_jog(j, s),
+                )
+        for tab, title in (("tab-arm", "Arm"), ("tab-pose", "Pose"), ("tab-dh", "DH"), ("tab-log", "Log")):
+            yield SystemCommand(f"Show {title} tab", f"Switch to the {title} tab", lambda t=tab: self.action_tab(t))
