@@ -42,7 +42,18 @@ def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
-_SCALAR = SimpleNamespace(sqrt=math.sqrt, atan2=math.atan2, cos=math.cos, sin=math.sin, floor=math.floor, clip=_clip)
+def _pick(condition: bool, if_true: float, if_false: float) -> float:
+    return if_true if condition else if_false
+
+
+def _pick_array(condition: np.ndarray, if_true: np.ndarray, if_false: np.ndarray) -> np.ndarray:
+    """np.where for finite values, by arithmetic: masked selection is several times slower here."""
+    return if_false + condition * (if_true - if_false)
+
+
+_SCALAR = SimpleNamespace(
+    sqrt=math.sqrt, atan2=math.atan2, cos=math.cos, sin=math.sin, floor=math.floor, clip=_clip, where=_pick
+)
 
 
 def _clip_array(v: np.ndarray, lo: Any, hi: Any) -> np.ndarray:
@@ -50,22 +61,20 @@ def _clip_array(v: np.ndarray, lo: Any, hi: Any) -> np.ndarray:
     return np.minimum(np.maximum(v, lo), hi)
 
 
-_VECTOR = SimpleNamespace(sqrt=np.sqrt, atan2=np.arctan2, cos=np.cos, sin=np.sin, floor=np.floor, clip=_clip_array)
+_VECTOR = SimpleNamespace(
+    sqrt=np.sqrt, atan2=np.arctan2, cos=np.cos, sin=np.sin, floor=np.floor, clip=_clip_array, where=_pick_array
+)
 
 
 def wrap_into(q: Any, lower: Any, upper: Any, xp: Any = _SCALAR) -> tuple[Any, Any]:
-    """The 2π-equivalent of q that lies in [lower, upper] (clamped onto a limit within tolerance),
-    and whether none does (q violates the limits). Floats with xp = _SCALAR, arrays with xp = _VECTOR."""
-    shifted = q - TAU * xp.floor((q - (lower - LIMIT_TOLERANCE)) * (1.0 / TAU))
+    """(angle, outside): the 2π-equivalent of q in [lower, upper] (clamped onto a limit within
+    tolerance) and False; or, when q has none, its 2π-equivalent nearest the range and True.
+    Floats with xp = _SCALAR, arrays with xp = _VECTOR."""
+    shifted = q - TAU * xp.floor((q - (lower - LIMIT_TOLERANCE)) * (1.0 / TAU))  # from lower − tol, one turn
     outside = shifted > upper + LIMIT_TOLERANCE
-    return xp.clip(shifted, lower, upper), outside
-
-
-def _nearest_outside(q: float, lower: float, upper: float) -> float:
-    """For a violating angle, its 2π-equivalent nearest to the allowed range (for messages)."""
-    above = (q - lower) % TAU + lower
-    below = above - TAU
-    return above if above - upper <= lower - below else below
+    gap_middle = 0.5 * (upper + lower + TAU)  # of the forbidden arc, from upper round to lower + 2π
+    nearest = shifted - TAU * (shifted > gap_middle)
+    return xp.where(outside, nearest, xp.clip(shifted, lower, upper)), outside
 
 
 @dataclass(frozen=True)
@@ -92,7 +101,7 @@ class IkBranch:
     base: str  # "facing" or "away"
     elbow: str  # "up" or "down"
     reachable: bool
-    q: tuple[float, ...] | None  # rad, inside the limits when valid
+    q: tuple[float, ...] | None  # rad; a violating joint holds its 2π-equivalent nearest its range
     violations: tuple[LimitViolation, ...]
 
     @property
@@ -119,7 +128,8 @@ class IkResult:
 
 @dataclass(frozen=True)
 class IkBatch:
-    """Every branch for N poses: q (N, 4 branches, 4 joints) rad, NaN where unreachable."""
+    """Every branch for N poses: q (N, 4 branches, 4 joints) rad, NaN where unreachable; as in
+    IkBranch, a violating joint holds its 2π-equivalent nearest its range."""
 
     q: np.ndarray
     reachable: np.ndarray  # (N, 4)
@@ -332,10 +342,10 @@ class ArmModel:
                 for i, (offset, lo, hi) in enumerate(self._joint_limits):
                     raw = theta[i] - offset
                     wrapped, outside = wrap_into(raw, lo, hi)
+                    if outside:
+                        violations.append(LimitViolation(i + 1, self.names[i], wrapped, lo, hi))
                     q.append(wrapped)
                     distance += (wrapped - reference[i]) ** 2
-                    if outside:
-                        violations.append(LimitViolation(i + 1, self.names[i], _nearest_outside(raw, lo, hi), lo, hi))
                 branches.append(IkBranch(index, BASE_NAMES[base], name, True, tuple(q), tuple(violations)))
                 if not violations and distance < best:
                     chosen, best = index, distance
@@ -353,30 +363,31 @@ class ArmModel:
 
     def ik_batch(self, poses: Any, current: Any = None) -> IkBatch:
         """Every branch for N poses (N, 4) of x, y, z, φ at once; current (4,) or (N, 4) or None (home).
-        The same answers as `ik` pose by pose."""
+        The same answers as `ik` pose by pose. The arrays are views of joint-major storage."""
         p = _as_array(poses, "poses", (2,), "(N, 4)")
         n = len(p)
         reference = self.home if current is None else _as_joint_array(current, "current")
         if reference.ndim == 2 and reference.shape[0] != n:
             raise ValueError(f"current must have shape (4,) or ({n}, 4), got {reference.shape}")
         reference = np.broadcast_to(reference, (n, 4))
-        out = IkBatch(
-            q=np.empty((n, 4, 4)),
-            reachable=np.empty((n, 4), dtype=bool),
-            violations=np.empty((n, 4, 4), dtype=bool),
-            valid=np.empty((n, 4), dtype=bool),
-            chosen=np.empty(n, dtype=np.intp),
-            solution=np.empty((n, 4)),
-        )
+        q = np.empty((4, 4, n))  # (joint, branch, pose)
+        violations = np.empty((4, 4, n), dtype=bool)
+        reachable = np.empty((4, n), dtype=bool)  # (branch, pose)
+        valid = np.empty((4, n), dtype=bool)
+        chosen = np.empty(n, dtype=np.intp)
+        solution = np.empty((4, n))  # (joint, pose)
         for start in range(0, n, BATCH_CHUNK):
             part = slice(start, min(start + BATCH_CHUNK, n))
-            self._ik_chunk(p[part], reference[part], out, part)
-        return out
+            block = self._ik_block(p[part], reference[part])
+            q[..., part], violations[..., part], reachable[:, part], valid[:, part], chosen[part], solution[:, part] = (
+                block
+            )
+        return IkBatch(q.transpose(2, 1, 0), reachable.T, violations.transpose(2, 1, 0), valid.T, chosen, solution.T)
 
-    def _ik_chunk(self, p: np.ndarray, reference: np.ndarray, out: IkBatch, part: slice) -> None:
-        """ik_batch on a cache-sized block of poses, written into `out[part]`.
-
-        Works joint-major, (joint, branch, pose): numpy is fast on long inner axes, slow on axes of 4."""
+    def _ik_block(self, p: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, ...]:
+        """ik_batch on a cache-sized block of poses, joint-major: q and violations (joint, branch,
+        pose), reachable and valid (branch, pose), chosen (pose,), solution (joint, pose).
+        Numpy is fast on long inner axes and slow on axes of 4, hence this layout."""
         n = len(p)
         x, y, z, phi = np.ascontiguousarray(p.T)
         ref = np.ascontiguousarray(reference.T)
@@ -406,12 +417,6 @@ class ArmModel:
         distance[~valid] = np.inf
         best = distance.argmin(axis=0)
         found = valid.any(axis=0)
-        columns = np.arange(n)
-        solution = q[:, best, columns]
+        solution = q[:, best, np.arange(n)]
         solution[:, ~found] = np.nan
-        out.q[part] = q.transpose(2, 1, 0)
-        out.violations[part] = outside.transpose(2, 1, 0)
-        out.reachable[part] = reachable.T
-        out.valid[part] = valid.T
-        out.chosen[part] = np.where(found, best, -1)
-        out.solution[part] = solution.T
+        return q, outside, reachable, valid, np.where(found, best, -1), solution
