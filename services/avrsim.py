@@ -211,7 +211,11 @@ class AvrSim:
     def _read_stdout(self) -> None:
         assert self._proc is not None and self._proc.stdout is not None
         for raw in self._proc.stdout:
-            item = parse_line(raw)
+            try:
+                item = parse_line(raw)
+            except ValueError as exc:  # keep reading: one bad line must not blind every waiter
+                self._stderr.append(str(exc))
+                continue
             with self._cond:
                 self._apply(item)
                 self._cond.notify_all()
