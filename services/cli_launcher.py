@@ -10,6 +10,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ from shared.arm import ArmModel
 from shared.config import load_config
 from shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointState
+from shared.messages.trajectory import TrajectoryStatus
 
 SCOUT_TIMEOUT_S = 3.0
 STATUS_WAIT_S = 1.5  # the gateway publishes device/status at least once a second
@@ -84,15 +86,19 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     init.set_defaults(func=cmd_secure_init)
 
 
+def choose_device(sim: str | None, port: str | None, file_port: str) -> tuple[str, str | None]:
+    """(device kind, port): --sim wins, then --port, then the arm file's port unless that is
+    "auto" or "sim" (with no port given, `armctl up` runs the simulated arm; `--port auto` finds a board)."""
+    if sim == "avr":
+        return "avr", None
+    if sim or (port is None and file_port in ("auto", "sim")):
+        return "sim", None
+    return "port", port or file_port
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     config = load_config(args.config)
-    port = args.port
-    if args.sim == "avr":
-        device = "avr"
-    elif args.sim or (port is None and config.serial.port in ("auto", "sim")):
-        device = "sim"
-    else:
-        device, port = "port", port or config.serial.port
+    device, port = choose_device(args.sim, args.port, config.serial.port)
     opts = launcher.StackOptions(
         arm=args.arm or config.arm_id,
         config=args.config,
@@ -158,49 +164,70 @@ def cmd_service(args: argparse.Namespace) -> int:
     return int(importlib.import_module(f"services.{args.name}").main(rest) or 0)
 
 
+class _LatestPerArm:
+    """The latest valid message per arm on a wildcard key (`armctl/*/...`)."""
+
+    def __init__(self, session: zenoh.Session, key: str, decode: Callable[[dict[str, Any]], Any]) -> None:
+        self.latest: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self._decode = decode
+        self.subscriber = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        try:
+            value = self._decode(codec.decode(sample.payload.to_bytes()))
+        except codec.MessageError:
+            return
+        with self._lock:
+            self.latest[str(sample.key_expr).split("/")[1]] = value
+
+    def has(self, arms: set[str]) -> bool:
+        with self._lock:
+            return arms <= self.latest.keys()
+
+    def get(self, arm: str) -> Any:
+        with self._lock:
+            return self.latest.get(arm)
+
+
 def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[dict[str, Any]]:
-    """Every arm with a liveliness token up: its services, its latest device status (None when
-    its gateway published none within `wait`) and its e-stop state."""
+    """Every arm with a liveliness token up: its services, its gateway's latest device status and
+    its trajectory service's latest status (None when none came within `wait`)."""
     arms: dict[str, set[str]] = {}
     for reply in session.liveliness().get(ALL_ARMS_ALIVE, timeout=1.0):
         if reply.ok is not None and (parsed := parse_alive(str(reply.ok.key_expr))):
             arms.setdefault(parsed[0], set()).add(parsed[1])
-    devices: dict[str, DeviceStatus] = {}
-    lock = threading.Lock()
-
-    def on_status(sample: zenoh.Sample) -> None:
-        arm = str(sample.key_expr).split("/")[1]
-        try:
-            status = DeviceStatus.from_message(codec.decode(sample.payload.to_bytes()))
-        except codec.MessageError:
-            return
-        with lock:
-            devices[arm] = status
-
-    subscriber = session.declare_subscriber(ArmKeys("*").device_status, on_status)
+    every = ArmKeys("*")
+    devices = _LatestPerArm(session, every.device_status, DeviceStatus.from_message)
+    trajectories = _LatestPerArm(session, every.trajectory_status, TrajectoryStatus.from_message)
     try:
-        want = {arm for arm, services in arms.items() if "gateway" in services}
+        with_gateway = {arm for arm, services in arms.items() if "gateway" in services}
+        with_trajectory = {arm for arm, services in arms.items() if "trajectory" in services}
         deadline = time.monotonic() + wait
-        while time.monotonic() < deadline:
-            with lock:
-                if want <= devices.keys():
-                    break
+        while time.monotonic() < deadline and not (devices.has(with_gateway) and trajectories.has(with_trajectory)):
             time.sleep(0.02)
     finally:
-        subscriber.undeclare()
-    with lock:
-        return [
-            _arm_status(arm, arms.get(arm, set()), devices.get(arm)) for arm in sorted(arms.keys() | devices.keys())
-        ]
+        devices.subscriber.undeclare()
+        trajectories.subscriber.undeclare()
+    return [
+        arm_status(arm, arms.get(arm, set()), devices.get(arm), trajectories.get(arm))
+        for arm in sorted(arms.keys() | devices.latest.keys())
+    ]
 
 
-def _arm_status(arm: str, services: set[str], device: DeviceStatus | None) -> dict[str, Any]:
+def arm_status(
+    arm: str, services: set[str], device: DeviceStatus | None, trajectory: TrajectoryStatus | None
+) -> dict[str, Any]:
+    """One arm's status as a map (the `--json` form); e-stop is engaged when the firmware latched
+    it or the trajectory service holds on it, None when neither is known."""
+    estops = [s for s in (device and device.estop, trajectory and trajectory.state == "estop") if s is not None]
     return {
         "arm": arm,
         "services": [s for s in SERVICES if s in services],
         "missing": [s for s in SERVICES if s not in services],
         "device": None if device is None else device.to_message(),
-        "estop": None if device is None else device.estop,
+        "trajectory": None if trajectory is None else trajectory.to_message(),
+        "estop": any(estops) if estops else None,
     }
 
 
@@ -214,21 +241,24 @@ def format_status(arms: list[dict[str, Any]]) -> str:
         d = a["device"]
         if d is None:
             lines.append("  device: unknown (no device status from a gateway)")
-            continue
-        firmware = d["firmware"] or {}
-        flags = [name for name in ("watchdog",) if d[name]] + ([] if d["armed"] else ["not armed"])
-        lines.append(
-            f"  device: link {d['link']} on {d['port']}"
-            + (
-                f", firmware {firmware.get('build', '?')} (protocol {firmware.get('protocol', '?')})"
-                if firmware
-                else ""
-            )
-            + (f", {', '.join(flags)}" if flags else "")
-        )
-        lines.append(f"  e-stop: {'ENGAGED' if d['estop'] else 'released'}")
-        if d["message"]:
-            lines.append(f"  {d['message']}")
+        else:
+            parts = [f"link {d['link']} on {d['port']}"]
+            if fw := d["firmware"]:
+                parts.append(f"firmware {fw.get('build', '?')} (protocol {fw.get('protocol', '?')})")
+            if d["watchdog"]:
+                parts.append("watchdog tripped")
+            if not d["armed"]:
+                parts.append("not armed")
+            lines.append("  device: " + ", ".join(parts))
+            if d["message"]:
+                lines.append(f"  gateway: {d['message']}")
+        t = a["trajectory"]
+        if t is not None:
+            goal = f", goal {t['goal']} {t['progress']:.0%}" if t["goal"] else ""
+            last = f", last goal {t['last']['outcome']}" if t["last"] else ""
+            lines.append(f"  trajectory: {t['state']}{goal}{last}")
+        estop = {None: "unknown", True: "ENGAGED", False: "released"}[a["estop"]]
+        lines.append(f"  e-stop: {estop}")
     return "\n".join(lines)
 
 

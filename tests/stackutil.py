@@ -1,0 +1,174 @@
+"""Helpers for the tests that run whole stacks: `armctl` as a process, latest-sample watchers."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from shared import codec
+from shared.messages.joints import JointCommand
+from tests.conftest import ROOT, Processes
+
+
+def armctl(*args: str, env: dict[str, str] | None = None, timeout: float = 30.0, prefix: Sequence[str] = ()):
+    """Run `armctl ARGS` (this checkout's, in this interpreter) to completion."""
+    return subprocess.run(
+        [*prefix, sys.executable, "-m", "services.cli", *args],
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def start_argv(procs: Processes, argv: Sequence[str], env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Start any command line as a process that `procs` stops (by PID) at teardown."""
+    proc = subprocess.Popen(
+        list(argv),
+        cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    procs.procs.append(proc)
+    return proc
+
+
+def read_until(proc: subprocess.Popen, prefix: str, timeout: float = 20.0) -> str:
+    """The first stdout line of `proc` starting with `prefix` (the lines before it are dropped)."""
+    box: list[str] = []
+
+    def read() -> None:
+        for line in proc.stdout:
+            if line.startswith(prefix):
+                box.append(line.strip())
+                return
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    reader.join(timeout)
+    if not box:
+        raise TimeoutError(f"no line starting with {prefix!r} from {proc.args} within {timeout} s")
+    drain(proc)
+    return box[0]
+
+
+def drain(proc: subprocess.Popen) -> None:
+    """Keep reading a process's output in the background, so a full pipe never blocks it."""
+
+    def read() -> None:
+        for _ in proc.stdout:
+            pass
+
+    threading.Thread(target=read, daemon=True).start()
+
+
+class Latest:
+    """The latest decoded sample on a key (a subscriber in the given session)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.count = 0
+        self.value: dict[str, Any] | None = None
+        self._lock = threading.Lock()
+        self.subscriber = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.value = codec.decode(sample.payload.to_bytes())
+            self.count += 1
+
+    def get(self) -> dict[str, Any] | None:
+        with self._lock:
+            return self.value
+
+    def close(self) -> None:
+        self.subscriber.undeclare()
+
+
+def stream_joint_command(session: zenoh.Session, key: str, deg: Sequence[float], n: int = 25, period: float = 0.02):
+    """Publish `n` fresh setpoints to one joint target (degrees), as a trajectory service would."""
+    positions = np.radians(np.asarray(deg, dtype=float))
+    for seq in range(n):
+        cmd = JointCommand(seq=seq, stamp=time.time(), positions=positions, velocities=np.zeros(4))
+        session.put(key, codec.encode(cmd.to_message()))
+        time.sleep(period)
+
+
+class Lines:
+    """Every output line of a process, collected in the background; wait for one that matches."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.proc = proc
+        self.lines: list[str] = []
+        self.closed = False
+        self._cond = threading.Condition()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            with self._cond:
+                self.lines.append(line.rstrip("\n"))
+                self._cond.notify_all()
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+
+    def wait(self, needle: str, timeout: float = 30.0, start: int = 0) -> str:
+        """The first line from index `start` on that contains `needle`."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for line in self.lines[start:]:
+                    if needle in line:
+                        return line
+                left = deadline - time.monotonic()
+                if left <= 0 or self.closed:
+                    raise TimeoutError(f"no line with {needle!r} within {timeout} s; got:\n" + "\n".join(self.lines))
+                self._cond.wait(min(left, 0.2))
+
+    def text(self) -> str:
+        with self._cond:
+            return "\n".join(self.lines)
+
+
+def children(pid: int) -> dict[int, str]:
+    """Every descendant of `pid` now: PID -> command line (from /proc)."""
+    parents: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            parents.setdefault(ppid, []).append(int(entry))
+    found: dict[int, str] = {}
+    todo = list(parents.get(pid, []))
+    while todo:
+        child = todo.pop()
+        try:
+            with open(f"/proc/{child}/cmdline", "rb") as f:
+                found[child] = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            continue
+        todo.extend(parents.get(child, []))
+    return found
+
+
+def running(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

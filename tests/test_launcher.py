@@ -1,0 +1,208 @@
+"""`armctl up` as a user runs it: one ready line, prefixed logs, restarts with back-off, a clean
+stop that leaves no process behind; `armctl status` / `state`; the loopback-only default."""
+
+from __future__ import annotations
+
+import json
+import os
+import pty
+import re
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from services import launcher
+from services.cli_launcher import choose_device
+from tests.conftest import ROOT, free_port, wait_until
+from tests.stackutil import Lines, armctl, children, running
+
+READY = re.compile(r"ready — router (\S+), arm (\S+) \(kinematics, trajectory, gateway\) in ([\d.]+) s")
+
+
+def start_up(*args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen(
+        launcher.armctl_argv("up", *args),
+        cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        stdout=kwargs.pop("stdout", subprocess.PIPE),
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kwargs,
+    )
+
+
+def stop_and_check(proc: subprocess.Popen, pids: dict[int, str], sig: int = signal.SIGTERM) -> float:
+    """Signal the launcher; it must exit 0 and take every process it started with it. Seconds taken."""
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    assert proc.wait(15) == 0
+    took = time.monotonic() - t0
+    left = {pid: cmd for pid, cmd in pids.items() if running(pid)}
+    assert not left, f"processes left behind: {left}"
+    return took
+
+
+def pid_of(proc: subprocess.Popen, needle: str) -> int:
+    (pid,) = [pid for pid, cmd in children(proc.pid).items() if needle in cmd]
+    return pid
+
+
+@pytest.fixture
+def up() -> Iterator[tuple[subprocess.Popen, Lines, str]]:
+    """`armctl up` (the simulated arm, the default) on a free loopback port, until ready."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_up("--listen", endpoint)
+    lines = Lines(proc)
+    try:
+        lines.wait("ready —", 60)
+        yield proc, lines, endpoint
+    finally:
+        if proc.poll() is None:
+            for pid in children(proc.pid):
+                os.kill(pid, signal.SIGKILL)
+            proc.kill()
+            proc.wait()
+
+
+def test_up_prints_one_ready_line_supervises_and_stops_cleanly(up: tuple[subprocess.Popen, Lines, str]) -> None:
+    proc, lines, endpoint = up
+    ready = READY.search(lines.wait("ready —"))
+    assert ready and ready.group(1) == endpoint and ready.group(2) == "arm0"
+    print(f"armctl up: ready in {ready.group(3)} s")
+    assert sum("ready —" in line for line in lines.lines) == 1
+    for name in ("router", "simdevice", "kinematics", "trajectory", "gateway"):
+        assert any(re.match(rf"{name}\s+\| ", line) for line in lines.lines), f"no log line prefixed {name}"
+    pids = children(proc.pid)
+    names = " ".join(pids.values())
+    for part in ("router", "simdevice", "service kinematics", "service trajectory", "service gateway"):
+        assert part in names, pids
+
+    status = armctl("status", "--json", "--connect", endpoint)
+    assert status.returncode == 0, status.stderr
+    (arm,) = json.loads(status.stdout)["arms"]
+    assert arm["services"] == ["kinematics", "trajectory", "gateway"] and arm["device"]["link"] == "up"
+    assert arm["estop"] is False
+    text = armctl("status", "--connect", endpoint)
+    assert "arm0: services kinematics, trajectory, gateway" in text.stdout and "e-stop: released" in text.stdout
+
+    # A crash is restarted with exponential back-off, and said so.
+    traj = pid_of(proc, "service trajectory")
+    mark = len(lines.lines)
+    t_kill = time.monotonic()
+    os.killpg(traj, signal.SIGKILL)
+    assert "restarting in 0.5 s (restart 1)" in lines.wait("trajectory exited with status -9", 10, mark)
+    lines.wait("trajectory is back", 20, mark)
+    back = time.monotonic() - t_kill
+    print(f"armctl up: trajectory back {back:.2f} s after a SIGKILL (back-off 0.5 s)")
+    mark = len(lines.lines)
+    traj = pid_of(proc, "service trajectory")
+    os.killpg(traj, signal.SIGKILL)
+    assert "restarting in 1.0 s (restart 2)" in lines.wait("trajectory exited with status -9", 10, mark)
+    lines.wait("trajectory is back", 20, mark)
+
+    took = stop_and_check(proc, children(proc.pid) | pids)
+    print(f"armctl up: stopped in {took:.2f} s")
+    assert "stopped" in lines.wait("stopped", 5)
+
+
+def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines, str]) -> None:
+    _, _, endpoint = up
+    done = armctl("state", "--json", "--connect", endpoint, "--timeout", "5")
+    assert done.returncode == 0, done.stdout + done.stderr
+    state = json.loads(done.stdout)
+    assert state["joints_deg"].keys() == {"base", "shoulder", "elbow", "wrist"}
+    assert state["pose"].keys() == {"x_mm", "y_mm", "z_mm", "phi_deg"}
+    text = armctl("state", "--connect", endpoint, "--timeout", "5")
+    assert "arm0 joints (deg): base" in text.stdout and "arm0 pose: x" in text.stdout
+
+
+def test_up_fails_clearly_when_the_router_port_is_taken() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    first = start_up("--listen", endpoint)
+    lines = Lines(first)
+    try:
+        lines.wait("ready —", 60)
+        second = start_up("--listen", endpoint)
+        out, _ = second.communicate(timeout=30)
+        assert second.returncode == 1
+        assert "error: router exited" in out, out
+        assert not children(second.pid)
+    finally:
+        stop_and_check(first, children(first.pid))
+
+
+def test_up_with_the_tui_logs_to_a_file_and_stops_with_the_tui(tmp_path: Path) -> None:
+    """`make run` is `armctl up --sim --tui`: the TUI in the foreground, the logs in a file, and
+    the whole stack going down when the TUI exits."""
+    log = tmp_path / "up.log"
+    master, slave = pty.openpty()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_up("--sim", "--tui", "--log", str(log), "--listen", endpoint, stdin=slave, stdout=slave)
+    os.close(slave)
+    try:
+        assert wait_until(lambda: log.exists() and "ready —" in log.read_text(), 60), log.read_text()
+        assert wait_until(lambda: any(" tui " in f" {cmd} " for cmd in children(proc.pid).values()), 10)
+        pids = children(proc.pid)
+        (tui,) = [pid for pid, cmd in pids.items() if cmd.endswith(f"tui --arm arm0 --connect {endpoint}")]
+        os.kill(tui, signal.SIGTERM)
+        assert proc.wait(20) == 0
+        assert not {pid: cmd for pid, cmd in pids.items() if running(pid)}
+        text = log.read_text()
+        assert re.search(r"^gateway\s+\| ", text, re.M) and "stopped" in text
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+
+
+def test_avr_sim_without_firmware_says_what_to_build(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setattr(launcher, "FIRMWARE_ELF", tmp_path / "missing.elf")
+    opts = launcher.StackOptions(arm="arm0", device="avr")
+    with pytest.raises(launcher.LaunchError, match=r"--sim avr: .*(make -C firmware|apt-get install)"):
+        launcher.device_spec(opts, tmp_path / "tty")
+
+
+def test_endpoints_for_local_processes() -> None:
+    assert launcher.connect_endpoint("tcp/0.0.0.0:7447") == "tcp/127.0.0.1:7447"
+    assert launcher.connect_endpoint("tcp/[::]:7447") == "tcp/[::1]:7447"
+    assert launcher.connect_endpoint("tcp/10.0.0.5:7447") == "tcp/10.0.0.5:7447"
+
+
+def _listening(port: int) -> set[str]:
+    """The local addresses (hex, as in /proc/net/tcp) listening on `port`."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            for row in f.readlines()[1:]:
+                local, state = row.split()[1], row.split()[3]
+                if state == "0A" and int(local.rsplit(":", 1)[1], 16) == port:
+                    found.add(local.rsplit(":", 1)[0])
+    return found
+
+
+def test_router_listens_on_loopback_only_by_default() -> None:
+    if _listening(7447):
+        pytest.skip("port 7447 is in use on this machine (another router?)")
+    proc = subprocess.Popen(
+        launcher.armctl_argv("router"), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    try:
+        assert "router: listening on tcp/127.0.0.1:7447" in proc.stdout.readline()
+        assert wait_until(lambda: bool(_listening(7447)), 5)
+        assert _listening(7447) == {"0100007F"}, "the default router must listen on 127.0.0.1 only"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_up_runs_the_simulated_arm_unless_a_port_is_given() -> None:
+    assert choose_device(None, None, "auto") == ("sim", None)
+    assert choose_device("python", "/dev/ttyACM0", "auto") == ("sim", None)
+    assert choose_device("avr", None, "auto") == ("avr", None)
+    assert choose_device(None, "/dev/ttyACM0", "auto") == ("port", "/dev/ttyACM0")
+    assert choose_device(None, None, "/dev/ttyUSB0") == ("port", "/dev/ttyUSB0")
