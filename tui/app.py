@@ -83,7 +83,11 @@ class ClientEvent(Message):
 
 
 class MainScreen(Screen):
-    """Everything on one screen, in tabs; the status bar, progress and footer stay in view."""
+    """Everything on one screen, in tabs; the status bar, progress and footer stay in view.
+
+    Nothing has focus at first, so the jog keys work at once (Escape leaves an input again)."""
+
+    AUTO_FOCUS = None
 
     def __init__(self, model: ArmModel) -> None:
         super().__init__()
@@ -157,7 +161,6 @@ class ArmApp(App):
     def connect(self) -> None:
         """Once the main screen is up: show the arm file's table, then start the zenoh side."""
         self.main.query_one(DhEditor).show_table(self.model.dh, "from the arm file")
-        self.main.query_one(JointsPanel).focus()
         self._redraw()
         self.client.start(self.deliver)
         self.fetch_dh()
@@ -382,8 +385,9 @@ class ArmApp(App):
         self.client.jog_press(joint, sign * math.radians(abs(speed or 0.0)))
 
     def action_leave_input(self) -> None:
+        """Escape: out of a text field, so the letter keys jog again."""
         if isinstance(self.focused, Input):
-            self.main.query_one(JointsPanel).focus()
+            self.set_focus(None)
 
     def action_tab(self, tab: str) -> None:
         self.main.query_one(TabbedContent).active = tab
