@@ -378,6 +378,7 @@ class Gateway:
             changed = self._link != "down" or self._message != why
             self._link = "down"
             self._pending = None
+            self._last_command_at = None  # the link's reason, not a stale stream, is the news now
             self._flags = None
             self._message = why
             self._wake.notify_all()

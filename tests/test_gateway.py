@@ -7,7 +7,9 @@ is checked at the device, independently of what the gateway says about itself.
 from __future__ import annotations
 
 import math
+import socket
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -18,11 +20,14 @@ import numpy as np
 import pytest
 
 from services import bus
+from services import gateway as gw
 from services.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
+from services.simdevice import DeviceCore
 from shared import codec
+from shared.config import load_config
 from shared.keys import ArmKeys
 from shared.messages.joints import DeviceStatus, JointCommand, JointState
-from tests.conftest import Processes, wait_until
+from tests.conftest import Processes, free_port, wait_until
 
 KEYS = ArmKeys("arm0")
 HOME = np.radians([90.0, 90.0, -90.0, 0.0])
@@ -354,3 +359,69 @@ def test_same_gateway_drives_the_real_firmware_in_simavr(
         assert elbow is not None and abs(elbow.width_us - 1008) <= 5
         state = settle(stream, watch, HOME)
         assert state.pulses_us[0] == pytest.approx(1472, abs=5)
+
+
+class FakePort:
+    def __init__(self, device: str, vid: int | None, pid: int | None) -> None:
+        self.device, self.vid, self.pid = device, vid, pid
+
+
+def test_auto_finds_an_uno_or_a_ch340_by_usb_id(monkeypatch: pytest.MonkeyPatch) -> None:
+    ports = [FakePort("/dev/ttyS0", None, None), FakePort("/dev/ttyUSB3", 0x1A86, 0x7523)]
+    monkeypatch.setattr(gw.list_ports, "comports", lambda: ports)
+    assert gw.find_board() == "/dev/ttyUSB3"
+    ports.append(FakePort("/dev/ttyACM0", 0x2341, 0x0043))
+    assert gw.find_board() == "/dev/ttyACM0"
+    ports[1:] = []
+    with pytest.raises(gw.LinkError, match=r"no Arduino Uno or CH340 adapter found .*2341:0043"):
+        gw.open_port("auto", 115200)
+    with pytest.raises(gw.LinkError, match="armctl up --sim"):
+        gw.open_port("sim", 115200)
+
+
+def test_an_arm_file_the_firmware_cannot_take_is_refused_at_start(tmp_path: Path) -> None:
+    text = Path(load_config().source).read_text().replace("watchdog_ms = 500", "watchdog_ms = 20000")
+    (tmp_path / "arm.toml").write_text(text)
+    with pytest.raises(ValueError, match=r"watchdog_ms 20000 outside 50\.\.10000"):
+        gw.check_config(load_config(tmp_path / "arm.toml"))
+    done = subprocess.run(
+        [sys.executable, "-m", "services.gateway", "--config", str(tmp_path / "arm.toml"), "--port", "/nonexistent"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert done.returncode == 2 and "watchdog_ms 20000" in done.stderr
+
+
+def serve_socket(server: socket.socket, stop: threading.Event) -> None:
+    """The sim device's core behind a TCP socket, as a serial-to-network bridge would expose a board."""
+    conn, _ = server.accept()
+    core = DeviceCore.for_joints(load_config().joints, time.monotonic())
+    conn.settimeout(0.005)
+    with conn:
+        while not stop.is_set():
+            try:
+                data = conn.recv(4096)
+                if not data:
+                    return
+            except TimeoutError:
+                data = b""
+            now = time.monotonic()
+            conn.sendall(core.receive(data, now) + core.tick(now))
+
+
+def test_socket_url_port(processes: Processes, router: str, watch: Watch, stream: Stream) -> None:
+    port = free_port()
+    stop = threading.Event()
+    with socket.create_server(("127.0.0.1", port)) as server:
+        thread = threading.Thread(target=serve_socket, args=(server, stop), daemon=True)
+        thread.start()
+        proc = processes.start("services.gateway", "--connect", router, "--port", f"socket://127.0.0.1:{port}")
+        drain(proc, [])
+        try:
+            assert link_up(watch).port == f"socket://127.0.0.1:{port}"
+            assert settle(stream, watch, HOME).pulses_us == HOME_PULSES
+        finally:
+            stop.set()
+            processes.stop(proc)
+            thread.join(5)
