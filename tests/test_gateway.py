@@ -23,7 +23,7 @@ from services import bus
 from services import gateway as gw
 from services.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
 from services.simdevice import DeviceCore
-from shared import codec
+from shared import codec, wire
 from shared.config import load_config
 from shared.keys import ArmKeys
 from shared.messages.joints import DeviceStatus, JointCommand, JointState
@@ -425,3 +425,48 @@ def test_socket_url_port(processes: Processes, router: str, watch: Watch, stream
             stop.set()
             processes.stop(proc)
             thread.join(5)
+
+
+class RecordingPort:
+    """Stands in for the serial port: keeps every byte written."""
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+
+    def write(self, data: bytes) -> int:
+        self.data += data
+        return len(data)
+
+
+class FakeSample:
+    def __init__(self, payload: bytes) -> None:
+        self.payload = self
+        self._bytes = payload
+
+    def to_bytes(self) -> bytes:
+        return self._bytes
+
+
+def test_estop_goes_out_before_any_queued_target() -> None:
+    """The ordering the e-stop relies on, without processes: engage drops the queued setpoint, and a
+    setpoint the writer took just before is refused under the same write lock."""
+    gate = gw.Gateway(load_config(), KEYS, "unused", lambda _: None)
+    port = RecordingPort()
+    gate._port, gate._ready, gate._link = port, True, "up"
+    gate._on_command(FakeSample(codec.encode(JointCommand(1, time.time(), HOME, np.zeros(4)).to_message())))
+    assert gate._pending == gw.Target(1, HOME_PULSES)
+    taken = gate._pending
+    gate._on_estop({"action": "engage"})
+    assert gate._pending is None
+    gate._write_target(taken)
+    gate._on_command(FakeSample(codec.encode(JointCommand(2, time.time(), HOME, np.zeros(4)).to_message())))
+    assert gate._pending is None and gate._counters["rejected_commands"] == 1
+    assert [type(f.msg) for f in wire.FrameDecoder().feed(bytes(port.data))] == [wire.Estop]
+    gate._on_estop({"action": "reset"})
+    gate._on_command(FakeSample(codec.encode(JointCommand(3, time.time(), HOME, np.zeros(4)).to_message())))
+    gate._write_target(gate._pending)
+    assert [type(f.msg) for f in wire.FrameDecoder().feed(bytes(port.data))] == [
+        wire.Estop,
+        wire.Reset,
+        wire.SetTargets,
+    ]
