@@ -166,9 +166,9 @@ class TrajectoryService:
                 return
             self.gateway_alive = alive
             log(f"gateway {'up' if alive else 'gone'}")
+            self.measured = None  # the stream (re)starts from a state the gateway sends from now on
             if not alive:
                 self._stop_stream("the gateway went away", now)
-                self.measured = None
                 self._status(now, force=True)
 
     def on_dh(self, rows: Sequence[Any]) -> None:
