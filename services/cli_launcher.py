@@ -322,7 +322,11 @@ def cmd_state(args: argparse.Namespace) -> int:
     finally:
         session.close()
     if state is None:
-        print(f"armctl state: no joints/state from {keys.arm} within {args.timeout:g} s (is its gateway up and armed?)")
+        print(
+            f"armctl state: no joints/state from {keys.arm} within {args.timeout:g} s "
+            "(is its gateway up, and the arm armed by a first move?)",
+            file=sys.stderr,
+        )
         return 1
     model = ArmModel.from_config(config)
     x, y, z, phi = (float(v) for v in model.pose(state.positions))

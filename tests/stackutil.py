@@ -13,9 +13,15 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from services import bus
 from shared import codec
+from shared.config import load_config
+from shared.keys import ArmKeys
 from shared.messages.joints import JointCommand
+from shared.messages.trajectory import GoalRequest
 from tests.conftest import ROOT, Processes
+
+HOME_DEG = tuple(float(np.degrees(j.home)) for j in load_config().joints)
 
 
 def armctl(*args: str, env: dict[str, str] | None = None, timeout: float = 30.0, prefix: Sequence[str] = ()):
@@ -172,3 +178,27 @@ def running(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def wake(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
+    """Arm an unarmed device with its first target, at the arm file's home.
+
+    Needed while the trajectory service refuses goals until it has a measured joint state and the
+    gateway publishes one only once the firmware is armed (docs/protocol.md); a no-op once armed.
+    """
+    keys = ArmKeys(arm)
+    state = Latest(session, keys.joints_state)
+    try:
+        deadline = time.monotonic() + timeout
+        while state.count == 0:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{arm}: no joints/state after {timeout} s of first targets")
+            stream_joint_command(session, keys.joints_command, HOME_DEG, n=5)
+    finally:
+        state.close()
+
+
+def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float = 0.5) -> dict[str, Any]:
+    """A joint goal through the trajectory service; its reply."""
+    goal = GoalRequest("joints", positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
+    return bus.call(session, ArmKeys(arm).trajectory_goal, goal.to_message())

@@ -13,12 +13,15 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from services import launcher
-from services.cli_launcher import choose_device
+from services import bus, launcher
+from services.cli_launcher import choose_device, read_state
+from shared.arm import ArmModel
+from shared.keys import ArmKeys
 from tests.conftest import ROOT, free_port, wait_until
-from tests.stackutil import Lines, armctl, children, running
+from tests.stackutil import Lines, armctl, children, move, running, wake
 
 READY = re.compile(r"ready — router (\S+), arm (\S+) \(kinematics, trajectory, gateway\) in ([\d.]+) s")
 
@@ -111,13 +114,30 @@ def test_up_prints_one_ready_line_supervises_and_stops_cleanly(up: tuple[subproc
 
 def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines, str]) -> None:
     _, _, endpoint = up
+    unarmed = armctl("state", "--connect", endpoint, "--timeout", "0.5")
+    assert unarmed.returncode == 1 and "no joints/state from arm0" in unarmed.stderr
+    target = (100.0, 80.0, -70.0, 10.0)
+    session = bus.open_session([endpoint])
+    try:
+        wake(session, "arm0")
+        move(session, "arm0", target)
+        assert wait_until(
+            lambda: np.allclose(np.degrees(read_state(session, ArmKeys("arm0"), 1).positions), target, atol=1.0), 10
+        )
+    finally:
+        session.close()
     done = armctl("state", "--json", "--connect", endpoint, "--timeout", "5")
     assert done.returncode == 0, done.stdout + done.stderr
     state = json.loads(done.stdout)
-    assert state["joints_deg"].keys() == {"base", "shoulder", "elbow", "wrist"}
-    assert state["pose"].keys() == {"x_mm", "y_mm", "z_mm", "phi_deg"}
+    assert list(state["joints_deg"]) == ["base", "shoulder", "elbow", "wrist"]
+    assert np.allclose(list(state["joints_deg"].values()), target, atol=1.0)
+    x, y, z, phi = ArmModel.seed().pose(np.radians(list(state["joints_deg"].values())))
+    assert np.allclose(
+        [state["pose"][k] for k in ("x_mm", "y_mm", "z_mm", "phi_deg")], [x * 1e3, y * 1e3, z * 1e3, np.degrees(phi)]
+    )
     text = armctl("state", "--connect", endpoint, "--timeout", "5")
-    assert "arm0 joints (deg): base" in text.stdout and "arm0 pose: x" in text.stdout
+    assert re.search(r"arm0 joints \(deg\): base +(99\.9\d|100\.0\d) +shoulder", text.stdout), text.stdout
+    assert re.search(r"arm0 pose: x -?[\d.]+ mm +y -?[\d.]+ mm +z -?[\d.]+ mm +phi -?[\d.]+ deg", text.stdout)
 
 
 def test_up_fails_clearly_when_the_router_port_is_taken() -> None:

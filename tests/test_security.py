@@ -19,6 +19,7 @@ import zenoh
 
 from services import bus, launcher
 from shared.keys import ArmKeys
+from shared.messages.trajectory import GoalRequest
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Latest, armctl, drain, read_until, start_argv, stream_joint_command
 
@@ -142,7 +143,7 @@ def trajectory(stack: tuple[str, Processes], secure: Path, viewer: zenoh.Session
 
 
 def goal(deg: tuple[float, ...]) -> dict:
-    return {"joints": [float(np.radians(d)) for d in deg], "duration": 0.5}
+    return GoalRequest("joints", positions=np.radians(deg), duration=0.5).to_message()
 
 
 def test_a_viewers_goal_and_estop_are_dropped_an_operators_goal_moves(
