@@ -29,7 +29,7 @@ import numpy as np
 from shared.config import ArmConfig, DHRow, JointConfig, load_config, validate_dh
 
 TAU = 2.0 * math.pi
-LIMIT_TOLERANCE = 1e-9  # rad: a solution this close to a limit counts as on it (and is clamped onto it)
+LIMIT_TOLERANCE = 1e-10  # rad: a solution this close to a limit counts as on it (and is clamped onto it)
 REACH_TOLERANCE = 1e-12  # |cos θ3| may exceed 1 by rounding alone this much
 ABOVE_BASE_RADIUS = 1e-9  # m: closer than this to the base axis, θ1 is undefined
 BASE_NAMES = ("facing", "away")
@@ -144,9 +144,12 @@ def _as_array(value: Any, name: str, ndims: tuple[int, ...], what: str) -> np.nd
     if isinstance(value, str | bytes):
         raise ValueError(f"{name} must be numbers, got a string")
     try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:  # ragged nesting
         raise ValueError(f"{name} must be numbers") from exc
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be numbers, got {arr.dtype.name} values")
+    arr = arr.astype(float, copy=False)
     if arr.ndim not in ndims or arr.shape[-1] != 4:
         raise ValueError(f"{name} must have shape {what}, got {arr.shape}")
     if not np.isfinite(arr).all():
