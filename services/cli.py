@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 # Each module defines `add_commands(subparsers)`; its commands set `func(args) -> int`.
-COMMAND_MODULES = ("services.cli_kinematics", "services.cli_launcher", "services.cli_tui")
+COMMAND_MODULES = ("services.cli_kinematics", "services.cli_launcher", "services.cli_tui", "services.cli_trajectory")
 
 
 class OneLineParser(argparse.ArgumentParser):

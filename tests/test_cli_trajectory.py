@@ -1,0 +1,111 @@
+"""`armctl move | moveto | jog | cancel | estop | reset` against the real trajectory service process
+and the fake gateway of tests/test_trajectory_service.py."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from services import bus, cli_trajectory
+from services.cli import OneLineParser
+from tests.test_trajectory_service import HOME, MODEL, Stack, stack, streaming
+
+__all__ = ["stack"]  # the fixture, shared with the service tests
+
+
+def armctl(stack: Stack, *argv: str) -> int:
+    parser = OneLineParser(prog="armctl")
+    cli_trajectory.add_commands(parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser))
+    args = parser.parse_args([*argv, "--connect", stack.router, "--arm", stack.keys.arm])
+    return args.func(args)
+
+
+@pytest.fixture
+def running(stack: Stack) -> Stack:
+    fake = stack.gateway()
+    stack.start_service()
+    assert streaming(fake)
+    return stack
+
+
+def degrees(q: np.ndarray) -> list[str]:
+    return [f"{v:.3f}" for v in np.degrees(q)]
+
+
+def test_move_prints_progress_and_succeeds(running, capsys):
+    target = HOME + np.radians([20.0, -10.0, 10.0, 5.0])
+    assert armctl(running, "move", *degrees(target), "--profile", "quintic", "--duration", "1") == 0
+    out = capsys.readouterr().out
+    assert "accepted: joints, 1.00 s" in out and "%" in out and "succeeded" in out
+    np.testing.assert_allclose(running.gateways[0].received()[-1].positions, target, atol=1e-4)
+
+
+def test_moveto_pose_and_line(running, capsys):
+    q = np.radians([70.0, 80.0, -70.0, 10.0])
+    x, y, z, phi = MODEL.pose(q)
+    pose = [f"{1000 * x:.4f}", f"{1000 * y:.4f}", f"{1000 * z:.4f}", f"{math.degrees(phi):.4f}"]
+    assert armctl(running, "moveto", *pose) == 0
+    np.testing.assert_allclose(running.gateways[0].received()[-1].positions, q, atol=1e-4)
+    line = [f"{1000 * x + 20:.4f}", pose[1], f"{1000 * z - 10:.4f}", pose[3]]
+    assert armctl(running, "moveto", *line, "--line", "--speed", "40") == 0
+    out = capsys.readouterr().out
+    assert "accepted: line" in out and out.count("succeeded") == 2
+
+
+def test_a_rejected_goal_exits_non_zero(running, capsys):
+    assert armctl(running, "move", "90", "90", "45", "0") == 1
+    assert "rejected (limit)" in capsys.readouterr().err
+    assert armctl(running, "moveto", "2000", "0", "100", "0") == 1
+    assert "rejected (unreachable)" in capsys.readouterr().err
+
+
+def test_jog_refreshes_for_the_time_then_releases(running, capsys):
+    assert armctl(running, "jog", "1", "30", "--for", "0.6") == 0
+    out = capsys.readouterr().out
+    assert "jogging 1 at 30" in out and "succeeded" in out
+    q = np.array([c.positions for c in running.gateways[0].received()])
+    assert math.degrees(q[-1][0] - q[0][0]) > 10.0
+    np.testing.assert_allclose(q[-1][1:], q[0][1:], atol=1e-12)
+
+
+def test_estop_reset_cancel_and_an_aborted_move(running, capsys):
+    assert armctl(running, "cancel") == 0
+    assert "no goal was running" in capsys.readouterr().out
+    timer = threading.Timer(0.5, lambda: bus.call_all(running.session, running.keys.estop, {"action": "engage"}))
+    timer.start()
+    try:
+        assert armctl(running, "move", *degrees(HOME + np.radians([60, 0, 0, 0])), "--duration", "3") == 1
+    finally:
+        timer.join()
+    assert "aborted: e-stop engaged" in capsys.readouterr().out
+    assert armctl(running, "estop") == 0
+    assert "trajectory: e-stop engaged" in capsys.readouterr().out
+    assert armctl(running, "move", *degrees(HOME)) == 1
+    assert "rejected (estop)" in capsys.readouterr().err
+    assert armctl(running, "reset") == 0
+    assert "trajectory: e-stop released" in capsys.readouterr().out
+    assert streaming(running.gateways[0])
+    assert armctl(running, "move", *degrees(HOME)) == 0
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ("move", "1", "2", "3"),
+        ("move", "1", "2", "3", "nan"),
+        ("move", "1", "2", "3", "4", "--duration", "-1"),
+        ("move", "1", "2", "3", "4", "--profile", "septic"),
+        ("jog", "7", "10"),
+        ("moveto", "1", "2", "3", "x"),
+    ],
+)
+def test_bad_arguments_exit_2(argv, capsys):
+    parser = OneLineParser(prog="armctl")
+    cli_trajectory.add_commands(parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser))
+    with pytest.raises(SystemExit) as exit_:
+        parser.parse_args(argv)
+    assert exit_.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
