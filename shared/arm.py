@@ -37,7 +37,6 @@ BATCH_CHUNK = 4096  # poses per pass of ik_batch: its temporaries then stay in t
 _BASE_SIGN = np.array([1.0, -1.0])  # the arm's plane points at the target (facing) or away from it
 
 
-
 def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
@@ -179,7 +178,7 @@ def _four_numbers(value: Any, name: str) -> list[float]:
 
 
 def _elbow_name(elbow: int, rw: float) -> str:
-    """"up" when the elbow lies above the shoulder-wrist line: elbow a (sin θ3 ≤ 0) bends that way
+    """The elbow is "up" when above the shoulder-wrist line: elbow a (sin θ3 ≤ 0) bends that way
     exactly when the wrist is ahead of the shoulder in the arm's plane."""
     return "up" if (elbow == 0) == (rw >= 0) else "down"
 

@@ -277,7 +277,7 @@ def test_near_singular_configurations_still_come_back(arm_q):
 
 @given(arm_and_q())
 def test_the_elbow_is_named_by_where_it_is(arm_q):
-    """"up" means the elbow lies above the line from shoulder to wrist, whatever the branch."""
+    """An elbow named "up" lies above the line from shoulder to wrist, whatever the branch."""
     model, q = arm_q
     radius = 0.5 * (model.a[1] + model.a[2])
     for branch in model.ik(*model.pose(q)).branches:
@@ -439,7 +439,9 @@ def test_out_of_reach_batch_marks_every_branch_unreachable():
 
 
 def test_only_limit_violating_branches_name_the_joints():
-    model = make_arm((0.013, 0.095, 0.12, 0.12, 0.125), [0.0] * 4, [(0.0, math.pi / 2), (0, math.pi), (-2.4, 0), (-1.6, 1.6)])
+    model = make_arm(
+        (0.013, 0.095, 0.12, 0.12, 0.125), [0.0] * 4, [(0.0, math.pi / 2), (0, math.pi), (-2.4, 0), (-1.6, 1.6)]
+    )
     target = model.pose(np.radians([150, 60, -60, 0]))  # base at 150° (or −30°): outside [0°, 90°]
     result = model.ik(*target)
     assert result.chosen is None
