@@ -15,7 +15,6 @@ import struct
 import subprocess
 import threading
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -49,12 +48,6 @@ def built() -> None:
         assert result.returncode == 0, f"make -C {directory} failed:\n{result.stdout}\n{result.stderr}"
 
 
-@dataclass(frozen=True)
-class Received:
-    t_us: float  # emulated time the host had seen when the frame arrived
-    frame: wire.Frame
-
-
 class Link:
     """The host side of the serial line: sends messages, decodes everything the device sends."""
 
@@ -64,7 +57,7 @@ class Link:
         self.port = serial.Serial(sim.pty, 115200, timeout=0.05)
         self.port.reset_input_buffer()
         self.decoder = wire.FrameDecoder()
-        self.frames: list[Received] = []
+        self.frames: list[wire.Frame] = []
         self.lock = threading.Lock()
         self.seq = HOST_SEQ_BASE
         self.closing = threading.Event()
@@ -77,10 +70,9 @@ class Link:
             data = self.port.read(256)
             if not data:
                 continue
-            now = self.sim.now_us
             frames = self.decoder.feed(data)
             with self.lock:
-                self.frames.extend(Received(now, f) for f in frames)
+                self.frames.extend(frames)
 
     def close(self) -> None:
         self.closing.set()
@@ -96,7 +88,7 @@ class Link:
     def send_raw(self, data: bytes) -> None:
         self.port.write(data)
 
-    def received(self, since: int = 0) -> list[Received]:
+    def received(self, since: int = 0) -> list[wire.Frame]:
         with self.lock:
             return self.frames[since:]
 
@@ -104,12 +96,12 @@ class Link:
         with self.lock:
             return len(self.frames)
 
-    def wait_frame(self, match: Callable[[wire.Frame], bool], since: int, timeout_s: float = 0.5) -> Received:
+    def wait_frame(self, match: Callable[[wire.Frame], bool], since: int, timeout_s: float = 0.5) -> wire.Frame:
         """The first frame after index `since` that `match`es, waiting in emulated time."""
-        found: list[Received] = []
+        found: list[wire.Frame] = []
 
         def seen(_: Snapshot) -> bool:
-            found[:] = [r for r in self.received(since) if match(r.frame)][:1]
+            found[:] = [f for f in self.received(since) if match(f)][:1]
             return bool(found)
 
         self.sim.wait_for(seen, timeout_s)
@@ -123,11 +115,11 @@ class Link:
             lambda f: f.seq == seq and isinstance(f.msg, wire.State | wire.Hello | wire.Error | wire.Pong),
             since,
             timeout_s,
-        ).frame
+        )
 
     def state(self, timeout_s: float = 0.5) -> wire.State:
         """The next STATE the device sends (unsolicited ones come at least every 50 ms)."""
-        msg = self.wait_frame(lambda f: isinstance(f.msg, wire.State), self.mark(), timeout_s).frame.msg
+        msg = self.wait_frame(lambda f: isinstance(f.msg, wire.State), self.mark(), timeout_s).msg
         assert isinstance(msg, wire.State)
         return msg
 
@@ -298,12 +290,12 @@ def test_watchdog_trips_and_pins_hold(armed: tuple[AvrSim, Link]) -> None:
     )
     # Timed on the device's own clock, immune to host scheduling: after the reply it sends an
     # unsolicited STATE every 50 ms, so 9 or 10 of them before the trip mean 450..550 ms.
-    frames = [r.frame for r in link.received(since)]
+    frames = link.received(since)
     reply = next(i for i, f in enumerate(frames) if f.seq == link.seq)
-    between = frames[reply + 1 : frames.index(tripped.frame)]
+    between = frames[reply + 1 : frames.index(tripped)]
     unsolicited = [f for f in between if isinstance(f.msg, wire.State) and f.seq < HOST_SEQ_BASE]
     assert 9 <= len(unsolicited) <= 10, len(unsolicited)
-    assert tripped.frame.msg.pulses_us == targets
+    assert tripped.msg.pulses_us == targets
     assert_pins_hold(sim, expected, 0.3)
     # an applied SET_TARGETS clears the flag again
     assert not set_targets(link, targets).flags & wire.Flags.WATCHDOG
