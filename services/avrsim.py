@@ -6,8 +6,9 @@ starts it, hands out the pty path, and keeps the latest pulse per pin with emula
 Every wait here is in *emulated* time: simavr runs at roughly real speed on a free core and
 slower on a busy one, so wall-clock timeouts would make tests flaky.
 
-`python -m services.avrsim --elf PATH` runs it standalone (used by `armctl up --sim avr`): it
-prints `PTY <path>` on its first stdout line and runs until SIGINT/SIGTERM.
+`python -m services.avrsim --elf PATH [--link LINK]` runs it standalone (used by `armctl up --sim
+avr`): it prints `PTY <path>` on its first stdout line, makes LINK a symlink to the pty if asked,
+and runs until SIGINT/SIGTERM, then stops the harness and removes the link.
 """
 
 from __future__ import annotations
