@@ -202,3 +202,12 @@ def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float
     """A joint goal through the trajectory service; its reply."""
     goal = GoalRequest("joints", positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
     return bus.call(session, ArmKeys(arm).trajectory_goal, goal.to_message())
+
+
+if __name__ == "__main__":  # `python -m tests.stackutil ENDPOINT ARM`: wake() from another host
+    endpoint, arm_id = sys.argv[1:3]
+    wake_session = bus.open_session([endpoint])
+    try:
+        wake(wake_session, arm_id)
+    finally:
+        wake_session.close()

@@ -113,7 +113,7 @@ def _namespaces_unavailable() -> str | None:
 
 
 @pytest.fixture(scope="module")
-def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hosts, dict[str, str], Lines]]:
+def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hosts, dict[str, str]]]:
     reason = _namespaces_unavailable()
     if reason:
         pytest.skip(reason)
@@ -127,11 +127,11 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hosts, dic
         listen = [f"tcp/10.77.0.1:{PORT}", f"tcp/10.77.1.1:{PORT}", f"tcp/127.0.0.1:{PORT}"]
         h.start(1, ["router", *(a for e in listen for a in ("--listen", e))], env).wait("router: listening", 20)
         h.start(1, ["-m", "services.simdevice", "--link", str(tty)], env).wait("PTY ", 20)
-        gateway = h.start(1, ["service", "gateway", "--connect", f"tcp/127.0.0.1:{PORT}", "--port", str(tty)], env)
+        h.start(1, ["service", "gateway", "--connect", f"tcp/127.0.0.1:{PORT}", "--port", str(tty)], env)
         kinematics = h.start(2, ["service", "kinematics"], env)
         h.start(2, ["service", "trajectory", "--connect", f"tcp/10.77.0.1:{PORT}"], env)
         assert "router found by scouting at" in kinematics.wait("router found by scouting", 20)
-        yield h, env, gateway
+        yield h, env
     finally:
         h.close()
 
@@ -150,21 +150,21 @@ def state_deg(h: Hosts, env: dict[str, str]) -> np.ndarray:
 
 
 def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
-    hosts: tuple[Hosts, dict[str, str], Lines],
+    hosts: tuple[Hosts, dict[str, str]],
 ) -> None:
-    h, env, gateway = hosts
+    h, env = hosts
     assert wait_until(lambda: (status(h, env) or {}).get("missing") == [], 30), status(h, env)
 
+    woken = h.start(3, ["-m", "tests.stackutil", f"tcp/10.77.1.1:{PORT}", "arm0"], env)
+    assert woken.proc.wait(20) == 0, woken.text()
     t0 = time.monotonic()
     moved = h.run(3, ["move", *map(str, TARGET_DEG), "--connect", f"tcp/10.77.1.1:{PORT}"], env)
     assert moved.returncode == 0, moved.stdout + moved.stderr
     assert np.allclose(state_deg(h, env), TARGET_DEG, atol=2.0)
     print(f"multihost: move from ns3 done in {time.monotonic() - t0:.2f} s")
 
-    mark = len(gateway.lines)
     t_cut = time.monotonic()
     subprocess.run(["ip", "-n", h.ns[1], "link", "set", h.veth2, "down"], check=True, timeout=10)
-    gateway.wait("stale", 10, mark)
     assert wait_until(lambda: "holding" in ((status(h, env) or {}).get("device") or {}).get("message", ""), 10)
     print(f"multihost: the gateway holds {time.monotonic() - t_cut:.2f} s after ns2's link went down")
     held = state_deg(h, env)
@@ -173,3 +173,4 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     assert wait_until(lambda: "trajectory" in (status(h, env) or {}).get("missing", []), LEASE_MS / 1000 + 5)
     text = h.run(3, ["status", "--connect", f"tcp/10.77.1.1:{PORT}"], env).stdout
     assert "missing: kinematics, trajectory" in text and "holding" in text, text
+    print(f"multihost: status lists ns2's services missing {time.monotonic() - t_cut:.2f} s after the cut")

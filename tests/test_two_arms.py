@@ -1,0 +1,94 @@
+"""Two arms on one network, one router: arm0 by `armctl up`, arm1 by `armctl service …` joining
+that router. Their ids keep them apart (a move on one never moves the other) and `armctl status`
+lists both."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from services import bus, launcher
+from services.cli_launcher import read_state
+from shared.keys import ArmKeys
+from tests.conftest import Processes, free_port, wait_until
+from tests.stackutil import HOME_DEG, Lines, armctl, children, drain, move, read_until, running, start_argv, wake
+
+TARGET_DEG = (60.0, 100.0, -100.0, -20.0)
+
+
+@pytest.fixture(scope="module")
+def network(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, zenoh.Session]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = Processes()
+    up = start_argv(procs, launcher.armctl_argv("up", "--arm", "arm0", "--listen", endpoint))
+    lines = Lines(up)
+    session = None
+    try:
+        lines.wait("ready —", 60)
+        tty = tmp_path_factory.mktemp("arm1") / "tty"
+        read_until(procs.start("services.simdevice", "--link", str(tty)), "PTY ")
+        for name in ("kinematics", "trajectory", "gateway"):
+            args = ["service", name, "--arm", "arm1", "--connect", endpoint]
+            drain(start_argv(procs, launcher.armctl_argv(*args, *(["--port", str(tty)] if name == "gateway" else []))))
+        session = bus.open_session([endpoint])
+        assert wait_until(lambda: len(bus.alive_services(session, ArmKeys("arm1"))) == 3, 20)
+        wake(session, "arm0")
+        wake(session, "arm1")
+        yield endpoint, session
+    finally:
+        if session is not None:
+            session.close()
+        pids = children(up.pid)
+        procs.stop_all()
+        assert not [pid for pid in pids if running(pid)], "armctl up left a process behind"
+
+
+def joints_deg(session: zenoh.Session, arm: str) -> np.ndarray:
+    state = read_state(session, ArmKeys(arm), 2.0)
+    assert state is not None, f"no joints/state from {arm}"
+    return np.degrees(state.positions)
+
+
+def test_status_lists_both_arms(network: tuple[str, zenoh.Session]) -> None:
+    endpoint, _ = network
+    done = armctl("status", "--json", "--connect", endpoint)
+    assert done.returncode == 0, done.stderr
+    arms = {a["arm"]: a for a in json.loads(done.stdout)["arms"]}
+    assert arms.keys() == {"arm0", "arm1"}
+    for arm in arms.values():
+        assert arm["services"] == ["kinematics", "trajectory", "gateway"]
+        assert arm["device"]["link"] == "up" and arm["estop"] is False
+    assert arms["arm0"]["device"]["port"] != arms["arm1"]["device"]["port"]
+    text = armctl("status", "--connect", endpoint).stdout
+    assert "arm0: services kinematics, trajectory, gateway" in text
+    assert "arm1: services kinematics, trajectory, gateway" in text
+
+
+@pytest.mark.parametrize(("moved", "still"), [("arm0", "arm1"), ("arm1", "arm0")])
+def test_a_move_on_one_arm_does_not_move_the_other(network: tuple[str, zenoh.Session], moved: str, still: str) -> None:
+    _, session = network
+    before = joints_deg(session, still)
+    target = TARGET_DEG if not np.allclose(joints_deg(session, moved), TARGET_DEG, atol=1) else HOME_DEG
+    reply = move(session, moved, target)
+    assert reply["accepted"], reply
+    assert wait_until(lambda: np.allclose(joints_deg(session, moved), target, atol=1.0), 10)
+    assert np.allclose(joints_deg(session, still), before, atol=0.2), f"{still} moved with {moved}"
+
+
+def test_the_arms_have_separate_command_streams(network: tuple[str, zenoh.Session]) -> None:
+    _, session = network
+    seen: dict[str, set[str]] = {"arm0": set(), "arm1": set()}
+
+    def on_command(sample: zenoh.Sample) -> None:
+        seen[str(sample.key_expr).split("/")[1]].add(str(sample.key_expr))
+
+    subscriber = session.declare_subscriber(ArmKeys("*").joints_command, on_command)
+    try:
+        assert wait_until(lambda: all(seen.values()), 3)
+    finally:
+        subscriber.undeclare()
+    assert seen == {arm: {ArmKeys(arm).joints_command} for arm in seen}
