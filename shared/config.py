@@ -191,6 +191,7 @@ class _Reader:
 
 
 _REQUIRED = object()
+_FILE_DH_KEYS = {"a": "a_mm", "alpha": "alpha_deg", "d": "d_mm", "theta_offset": "theta_offset_deg"}
 
 
 def _joint(table: Any, source: str, index: int) -> JointConfig:
@@ -256,7 +257,11 @@ def parse_config(data: Mapping[str, Any], source: str) -> ArmConfig:
         count = len(raw_joints) if isinstance(raw_joints, list) else 0
         raise ConfigError(source, "joint", f"needs exactly {JOINT_COUNT} [[joint]] tables, got {count}")
     joints = tuple(_joint(t, source, i) for i, t in enumerate(raw_joints))
-    validate_dh([j.dh for j in joints], source)
+    try:
+        validate_dh([j.dh for j in joints], source)
+    except ConfigError as exc:  # name the key as the file spells it
+        row, _, name = exc.key.partition(".")
+        raise ConfigError(source, f"{row}.{_FILE_DH_KEYS[name]}", exc.problem) from None
     pins = [j.servo.pin for j in joints]
     if len(set(pins)) != len(pins):
         raise ConfigError(source, "joint.servo.pin", f"every joint needs its own pin, got {pins}")

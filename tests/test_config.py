@@ -1,0 +1,131 @@
+"""The arm file: the seed loads into SI, and every bad file is refused naming file, key and problem."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from shared.config import SEED_ARM_FILE, ConfigError, DHRow, load_config, validate_dh
+
+SEED_TEXT = SEED_ARM_FILE.read_text(encoding="utf-8")
+
+
+def mutated(old: str, new: str, occurrence: int = 1) -> str:
+    """The seed file with the `occurrence`-th `old` (counting from 1) replaced by `new`."""
+    start = -1
+    for _ in range(occurrence):
+        start = SEED_TEXT.index(old, start + 1)
+    return SEED_TEXT[:start] + new + SEED_TEXT[start + len(old) :]
+
+
+def refused(tmp_path: Path, text: str) -> ConfigError:
+    path = tmp_path / "arm.toml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    error = info.value
+    assert error.source == str(path)
+    assert str(error).startswith(f"{path}: {error.key}: ")
+    return error
+
+
+def test_the_seed_arm_is_the_default_and_loads_in_si():
+    config = load_config()
+    assert config.source == str(SEED_ARM_FILE) and config.arm_id == "arm0"
+    assert [j.name for j in config.joints] == ["base", "shoulder", "elbow", "wrist"]
+    assert config.dh[0] == DHRow(a=0.013, alpha=math.pi / 2, d=0.095, theta_offset=0.0)
+    assert [row.a for row in config.dh[1:]] == [0.12, 0.12, 0.125]
+    elbow = config.joints[2]
+    assert (elbow.min, elbow.max, elbow.home) == (math.radians(-135), 0.0, math.radians(-90))
+    assert elbow.max_speed == pytest.approx(math.radians(90)) and elbow.max_accel == pytest.approx(math.radians(360))
+    assert elbow.servo.pin == 6 and elbow.servo.offset == pytest.approx(math.radians(135))
+    assert (config.serial.port, config.serial.baud, config.serial.watchdog) == ("auto", 115200, 0.5)
+    assert config.zenoh.connect == ("tcp/127.0.0.1:7447",)
+    assert config.trajectory.rate_hz == 50 and config.trajectory.state_timeout == 0.5
+
+
+def test_an_explicit_path_loads_the_same_arm(tmp_path):
+    path = tmp_path / "copy.toml"
+    path.write_text(SEED_TEXT, encoding="utf-8")
+    assert load_config(path).joints == load_config().joints
+
+
+BAD_FILES = [
+    (mutated("d_mm = 95.0\n", ""), "joint[1].d_mm", "is missing"),
+    (mutated("max_speed_deg_s = 90.0\n", "", 2), "joint[3].max_speed_deg_s", "is missing"),
+    (mutated("baud = 115200", 'baud = "fast"'), "serial.baud", "must be a whole number, got 'fast'"),
+    (mutated("a_mm = 120.0", 'a_mm = "long"'), "joint[2].a_mm", "must be a finite number"),
+    (mutated("a_mm = 120.0", "a_mm = nan"), "joint[2].a_mm", "must be a finite number"),
+    (mutated("a_mm = 120.0", "a_mm = true"), "joint[2].a_mm", "must be a finite number"),
+    (mutated('arm_id = "arm0"', "arm_id = 7"), "arm_id", "must be a non-empty string"),
+    (mutated('arm_id = "arm0"', 'arm_id = "arm 0/x"'), "arm_id", "may hold only letters"),
+    (mutated('connect = ["tcp/127.0.0.1:7447"]', "connect = [1]"), "zenoh.connect", "list of strings"),
+    (mutated("min_deg = 0.0", "min_deg = 180.0", 2), "joint[2].min_deg", "must be below max_deg (180 >= 180)"),
+    (mutated("min_deg = -90.0", "min_deg = 95.0"), "joint[4].min_deg", "must be below max_deg"),
+    (mutated("max_deg = 180.0", "max_deg = 400.0"), "joint[1].max_deg", "cannot exceed 360°"),
+    (mutated("home_deg = -90.0", "home_deg = 10.0"), "joint[3].home_deg", "outside [-135°, 0°]"),
+    (mutated("max_accel_deg_s2 = 480.0", "max_accel_deg_s2 = 0"), "joint[1].max_accel_deg_s2", "must be > 0"),
+    (mutated("watchdog_ms = 500", "watchdog_ms = 500\ncolour = 1"), "serial.colour", "not a known key (a typo?)"),
+    (mutated("rate_hz = 50", "rate_hz = 50\nrate = 60"), "trajectory.rate", "not a known key"),
+    (mutated('arm_id = "arm0"', 'arm_id = "arm0"\narmid = "x"'), "armid", "not a known key"),
+    (mutated('name = "elbow"', 'name = "elbow"\nlength_mm = 3'), "joint[3].length_mm", "not a known key"),
+    (mutated("direction = 1,", "direction = 1, dir = 1,", 2), "joint[2].servo.dir", "not a known key"),
+    (mutated("alpha_deg = 0.0", "alpha_deg = 90.0"), "joint[2].alpha_deg", "must be 0° for this arm's structure"),
+    (mutated("alpha_deg = 90.0", "alpha_deg = 0.0"), "joint[1].alpha_deg", "must be 90° for this arm's structure"),
+    (mutated("d_mm = 0.0", "d_mm = 5.0", 2), "joint[3].d_mm", "must be 0"),
+    (mutated("a_mm = 120.0", "a_mm = 0.0", 2), "joint[3].a_mm", "must be > 0"),
+    (mutated("a_mm = 125.0", "a_mm = -1.0"), "joint[4].a_mm", "must be >= 0"),
+    (mutated("pin = 5", "pin = 3"), "joint.servo.pin", "every joint needs its own pin, got [3, 3, 6, 9]"),
+    (mutated("pin = 9", "pin = 25"), "joint[4].servo.pin", "between 0 and 19"),
+    (mutated("direction = 1", "direction = 0"), "joint[1].servo.direction", "must be 1 or -1"),
+    (mutated("min_pulse_us = 544", "min_pulse_us = 2500"), "joint[1].servo.min_pulse_us", "below max_pulse_us"),
+    (mutated("rate_hz = 50", "rate_hz = 500"), "trajectory.rate_hz", "at most 200"),
+    (mutated("[serial]", "serial = 5\n[serial_]"), "serial", "must be a table"),
+    (SEED_TEXT[: SEED_TEXT.rindex("[[joint]]")], "joint", "needs exactly 4 [[joint]] tables, got 3"),
+    (SEED_TEXT.replace("[[joint]]", "[[link]]"), "joint", "needs exactly 4 [[joint]] tables, got 0"),
+    (mutated("[serial]", "[serial"), "(syntax)", ""),
+    (
+        SEED_TEXT[: SEED_TEXT.index("\n[[joint]]")].replace("\n[serial]", "joint = [1, 2, 3, 4]\n[serial]"),
+        "joint[1]",
+        "must be a table",
+    ),
+    (mutated("servo = { pin = 3,", "servo = { "), "joint[1].servo.pin", "is missing"),
+]
+
+
+@pytest.mark.parametrize(("text", "key", "words"), BAD_FILES, ids=[case[1] for case in BAD_FILES])
+def test_a_bad_arm_file_names_the_key_and_the_problem(tmp_path, text, key, words):
+    error = refused(tmp_path, text)
+    assert error.key == key
+    assert words in error.problem
+
+
+def test_a_missing_file_says_it_cannot_be_read(tmp_path):
+    path = tmp_path / "nowhere.toml"
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.key == "(file)" and "cannot be read" in str(info.value) and str(path) in str(info.value)
+
+
+def test_with_dh_validates_like_the_file():
+    config = load_config()
+    longer = [DHRow(0.02, math.pi / 2, 0.1, 0.0), DHRow(0.2, 0.0, 0.0, 0.1), DHRow(0.15, 0.0, 0.0, 0.0)]
+    longer.append(DHRow(0.05, 0.0, 0.0, 0.0))
+    changed = config.with_dh(longer)
+    assert changed.dh == tuple(longer) and changed.joints[0].servo == config.joints[0].servo
+    assert config.dh[1].a == 0.12  # the original is untouched
+    with pytest.raises(ConfigError, match=r"new table: joint\[2\]\.alpha: must be 0°"):
+        config.with_dh([longer[0], DHRow(0.2, 0.5, 0.0, 0.0), *longer[2:]], source="new table")
+    with pytest.raises(ConfigError, match="needs 4 rows, got 3"):
+        config.with_dh(longer[:3])
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), True, "0.1", None])
+def test_validate_dh_refuses_non_numbers(bad):
+    rows = list(load_config().dh)
+    rows[3] = DHRow(bad, 0.0, 0.0, 0.0)
+    with pytest.raises(ConfigError) as info:
+        validate_dh(rows, "DH table")
+    assert info.value.key == "joint[4].a" and "finite number" in info.value.problem
