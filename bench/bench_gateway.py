@@ -8,7 +8,9 @@ for `--sweep-seconds`, then counts how many were answered with their STATE and w
 counters say about lost bytes. "Sustained" means every frame answered and no overrun or framing
 error. Against the firmware in simavr (`--device avr`, the default when it is built) the UART is
 paced at the real baud rate by the harness; the pure-Python sim device (`--device sim`) does not
-pace bytes, so its sweep only shows the host side and is labelled so.
+pace bytes, so its sweep only shows the host side and is labelled so. Open-loop steps fail on a
+busy host when the emulator stalls and then receives the queued frames back to back; the closed-loop
+run (a bounded number of frames in flight, throughput in device time) is the load-proof figure.
 
 The round trip runs router, gateway and device as separate processes; a client publishes
 setpoints at 50 Hz and times each one to the first joints/state whose command_seq is its seq.
@@ -68,7 +70,7 @@ class PortClient:
         self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
         tty.setraw(self.fd)
         self.decoder = wire.FrameDecoder()
-        self.lock = threading.Lock()
+        self.lock = threading.Condition()
         self.frames: list[tuple[float, wire.Frame]] = []
         self.closed = threading.Event()
         self.thread = threading.Thread(target=self._read, daemon=True)
@@ -84,12 +86,16 @@ class PortClient:
                 now = time.monotonic()
                 with self.lock:
                     self.frames += [(now, f) for f in self.decoder.feed(data)]
+                    self.lock.notify_all()
 
     def write(self, data: bytes) -> None:
         os.write(self.fd, data)
 
-    def take(self) -> list[tuple[float, wire.Frame]]:
+    def take(self, wait: float = 0.0) -> list[tuple[float, wire.Frame]]:
+        """The frames received since the last call, waiting up to `wait` s for the first."""
         with self.lock:
+            if not self.frames and wait > 0:
+                self.lock.wait(wait)
             frames, self.frames = self.frames, []
         return frames
 
@@ -165,6 +171,48 @@ def sweep(pty: str, rates: list[float], seconds: float, clock: Clock | None) -> 
                 f"{'yes' if ok else 'no'}"
             )
         print(f"highest sustained SET_TARGETS rate in this sweep: {max(sustained, default=0):.0f} frames/s")
+    finally:
+        client.close()
+
+
+def windowed(pty: str, windows: list[int], seconds: float, clock: Clock | None) -> None:
+    """Closed loop: keep `window` SET_TARGETS in flight, send the next as each STATE answers one.
+    Throughput is counted in the device's own time (emulated time for simavr), so a busy host that
+    slows the emulator down does not lower it, and a bounded window cannot burst the receiver."""
+    client = PortClient(pty)
+    now = (lambda: clock()[0] / 1e6) if clock is not None else time.monotonic
+    try:
+        client.write(wire.DELIMITER)
+        latest_state(client)
+        print(f"{'window':>8} {'answered':>8} {'device s':>8} {'frames/s':>8} {'lost':>5} {'overruns':>8}")
+        seq = 100
+        for window in windows:
+            before = latest_state(client)
+            outstanding: dict[int, float] = {}
+            answered = lost = 0
+            last: wire.State = before
+            t0, deadline = now(), time.monotonic() + 4 * seconds + 5
+            while now() - t0 < seconds and time.monotonic() < deadline:
+                while len(outstanding) < window:
+                    seq = seq % 0xFFFF + 1
+                    outstanding[seq] = time.monotonic()
+                    client.write(wire.encode_frame(wire.SetTargets((1400 + seq % 200,) * 4), seq))
+                for _, frame in client.take(wait=0.1):
+                    if isinstance(frame.msg, wire.State):
+                        last = frame.msg
+                        if outstanding.pop(frame.seq, None) is not None:
+                            answered += 1
+                stuck = [k for k, t in outstanding.items() if time.monotonic() - t > 0.5]
+                for k in stuck:
+                    del outstanding[k]
+                    lost += 1
+            elapsed = now() - t0
+            print(
+                f"{window:8d} {answered:8d} {elapsed:8.2f} {answered / elapsed:8.0f} {lost:5d} "
+                f"{last.overruns - before.overruns:8d}"
+            )
+            time.sleep(0.3)
+            client.take()
     finally:
         client.close()
 
@@ -297,6 +345,10 @@ def main() -> int:
     print(f"rate sweep against {label}, {args.sweep_seconds:g} s per step:")
     with device(kind) as (pty, clock):
         sweep(pty, [float(r) for r in args.rates.split(",")], args.sweep_seconds, clock)
+    print()
+    print(f"closed loop against {label}, {args.sweep_seconds:g} s of device time per window:")
+    with device(kind) as (pty, clock):
+        windowed(pty, [1, 2, 3, 4], args.sweep_seconds, clock)
     print()
     print(f"round trip against {label}:")
     with device(kind) as (pty, _):
