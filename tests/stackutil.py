@@ -204,6 +204,21 @@ def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float
     return bus.call(session, ArmKeys(arm).trajectory_goal, goal.to_message())
 
 
+def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: float = 10.0, atol: float = 1.0) -> bool:
+    """Whether the arm's measured joints come within `atol` degrees of `deg` within `timeout`."""
+    from services.cli_launcher import read_state
+
+    def near() -> bool:
+        state = read_state(session, ArmKeys(arm), 1.0)
+        return state is not None and bool(np.allclose(np.degrees(state.positions), deg, atol=atol))
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if near():
+            return True
+    return False
+
+
 if __name__ == "__main__":  # `python -m tests.stackutil ENDPOINT ARM`: wake() from another host
     endpoint, arm_id = sys.argv[1:3]
     wake_session = bus.open_session([endpoint])

@@ -17,11 +17,10 @@ import numpy as np
 import pytest
 
 from services import bus, launcher
-from services.cli_launcher import choose_device, read_state
+from services.cli_launcher import choose_device
 from shared.arm import ArmModel
-from shared.keys import ArmKeys
 from tests.conftest import ROOT, free_port, wait_until
-from tests.stackutil import Lines, armctl, children, move, running, wake
+from tests.stackutil import Lines, armctl, children, move, reaches, running, wake
 
 READY = re.compile(r"ready — router (\S+), arm (\S+) \(kinematics, trajectory, gateway\) in ([\d.]+) s")
 
@@ -121,9 +120,7 @@ def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines
     try:
         wake(session, "arm0")
         move(session, "arm0", target)
-        assert wait_until(
-            lambda: np.allclose(np.degrees(read_state(session, ArmKeys("arm0"), 1).positions), target, atol=1.0), 10
-        )
+        assert reaches(session, "arm0", target)
     finally:
         session.close()
     done = armctl("state", "--json", "--connect", endpoint, "--timeout", "5")
@@ -226,3 +223,31 @@ def test_up_runs_the_simulated_arm_unless_a_port_is_given() -> None:
     assert choose_device("avr", None, "auto") == ("avr", None)
     assert choose_device(None, "/dev/ttyACM0", "auto") == ("port", "/dev/ttyACM0")
     assert choose_device(None, None, "/dev/ttyUSB0") == ("port", "/dev/ttyUSB0")
+
+
+def test_up_with_the_firmware_in_simavr_moves_the_arm() -> None:
+    """`armctl up --sim avr`: the real firmware elf behind the same gateway."""
+    from services import avrsim
+
+    try:
+        avrsim.check_available(launcher.FIRMWARE_ELF)
+    except avrsim.AvrSimUnavailable as exc:
+        pytest.skip(str(exc))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_up("--sim", "avr", "--listen", endpoint)
+    lines = Lines(proc)
+    pids: dict[int, str] = {}
+    try:
+        lines.wait("ready —", 60)
+        pids = children(proc.pid)
+        assert any("services.avrsim" in cmd for cmd in pids.values()) and any("armctl_sim" in c for c in pids.values())
+        session = bus.open_session([endpoint])
+        try:
+            wake(session, "arm0")
+            target = (80.0, 100.0, -100.0, -10.0)
+            move(session, "arm0", target)
+            assert reaches(session, "arm0", target, 15)
+        finally:
+            session.close()
+    finally:
+        stop_and_check(proc, pids)

@@ -15,7 +15,19 @@ from services import bus, launcher
 from services.cli_launcher import read_state
 from shared.keys import ArmKeys
 from tests.conftest import Processes, free_port, wait_until
-from tests.stackutil import HOME_DEG, Lines, armctl, children, drain, move, read_until, running, start_argv, wake
+from tests.stackutil import (
+    HOME_DEG,
+    Lines,
+    armctl,
+    children,
+    drain,
+    move,
+    reaches,
+    read_until,
+    running,
+    start_argv,
+    wake,
+)
 
 TARGET_DEG = (60.0, 100.0, -100.0, -20.0)
 
@@ -75,7 +87,7 @@ def test_a_move_on_one_arm_does_not_move_the_other(network: tuple[str, zenoh.Ses
     target = TARGET_DEG if not np.allclose(joints_deg(session, moved), TARGET_DEG, atol=1) else HOME_DEG
     reply = move(session, moved, target)
     assert reply["accepted"], reply
-    assert wait_until(lambda: np.allclose(joints_deg(session, moved), target, atol=1.0), 10)
+    assert reaches(session, moved, target)
     assert np.allclose(joints_deg(session, still), before, atol=0.2), f"{still} moved with {moved}"
 
 
