@@ -106,6 +106,14 @@ def check_config(config: ArmConfig) -> wire.Configure:
     return frame
 
 
+def error_name(code: int) -> str:
+    """The name of an ERROR frame's code, also for codes this gateway does not know."""
+    try:
+        return wire.ErrorCode(code).name
+    except ValueError:
+        return f"code {code}"
+
+
 @dataclass(frozen=True)
 class Target:
     """An accepted setpoint, converted: what the control thread writes next."""
@@ -152,6 +160,7 @@ class Gateway:
         self._message = "starting"
         self._logged: tuple[str, float] = ("", 0.0)
         self._threads: list[threading.Thread] = []
+        self._came_up = False
         self._state_pub: zenoh.Publisher | None = None
         self._status_pub: zenoh.Publisher | None = None
 
@@ -189,7 +198,7 @@ class Gateway:
         try:
             cmd = JointCommand.from_message(codec.decode(sample.payload.to_bytes()))
         except codec.MessageError as exc:
-            self._reject(None, exc.message)
+            self._reject(None, f"malformed: {exc.message}")
             return
         problems = limit_violations(self.joints, cmd.positions)
         if problems:
@@ -353,13 +362,13 @@ class Gateway:
     def _link_loop(self) -> None:
         backoff = BACKOFF_MIN_S
         while not self._stop.is_set():
-            was_up = False
+            self._came_up = False
             try:
                 port, device = open_port(self.port_spec, self.config.serial.baud)
                 with self._wake:
                     self._device = device if device == self.port_spec else f"{self.port_spec} -> {device}"
                 try:
-                    was_up = self._serve(port)
+                    self._serve(port)
                 finally:
                     with self._write_lock:
                         self._port = None
@@ -367,9 +376,11 @@ class Gateway:
                     port.close()
             except (LinkError, serial.SerialException, OSError) as exc:
                 self._link_down(str(exc))
+            except Exception as exc:  # a bug must not end the link for good: report, back off, retry
+                self._link_down(f"internal error: {type(exc).__name__}: {exc}")
             if self._stop.is_set():
                 break
-            backoff = BACKOFF_MIN_S if was_up else min(2 * backoff, BACKOFF_MAX_S)
+            backoff = BACKOFF_MIN_S if self._came_up else min(2 * backoff, BACKOFF_MAX_S)
             self._stop.wait(backoff)
         self._link_down("gateway stopped")
 
@@ -385,9 +396,8 @@ class Gateway:
         if changed:
             self._log_limited(f"link down: {why}")
 
-    def _serve(self, port: serial.SerialBase) -> bool:
-        """Handshake, then read reports until the link fails (raises) or the gateway stops.
-        Returns whether the link got up."""
+    def _serve(self, port: serial.SerialBase) -> None:
+        """Handshake, then read reports until the link fails (raises) or the gateway stops."""
         decoder = wire.FrameDecoder()
         port.reset_input_buffer()
         with self._write_lock:
@@ -426,7 +436,7 @@ class Gateway:
                     if up and not configured and configure is None and wire.Flags.ESTOP not in msg.flags:
                         configure = self._send_configure(now)  # the e-stop that refused it was reset
                 elif isinstance(msg, wire.Error):
-                    self._log_limited(f"device refused frame seq {msg.seq}: {wire.ErrorCode(msg.code).name}")
+                    self._log_limited(f"device refused frame seq {msg.seq}: {error_name(msg.code)}")
             if not up and configure is None:
                 if now - start > HELLO_TIMEOUT_S:
                     raise LinkError(f"no HELLO from the device within {HELLO_TIMEOUT_S:g} s")
@@ -438,7 +448,6 @@ class Gateway:
                 raise LinkError("the device did not answer CONFIGURE")
             if up and now - last_report > REPORT_TIMEOUT_S:
                 raise LinkError(f"no state report from the device for {REPORT_TIMEOUT_S:g} s")
-        return up
 
     def _check_hello(self, hello: wire.Hello) -> None:
         info = {"protocol": hello.protocol_version, "build": hello.build_id, "joints": hello.joint_count}
@@ -466,9 +475,10 @@ class Gateway:
             with self._wake:
                 self._message = "the firmware's e-stop is latched: reset it to configure and move"
             return False
-        raise LinkError(f"the firmware refused CONFIGURE ({wire.ErrorCode(refused).name})")
+        raise LinkError(f"the firmware refused CONFIGURE ({error_name(refused)})")
 
     def _link_up(self) -> None:
+        self._came_up = True  # the link thread's own flag: retry at once after this link fails
         with self._write_lock:
             self._ready = True
             latched = self._estop_latched
