@@ -317,7 +317,9 @@ def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, str
     device.start()
     t0 = time.monotonic()
     status = link_up(watch, timeout=2.0)
-    assert time.monotonic() - t0 < 2.0
+    back = time.monotonic() - t0
+    assert back < 2.0
+    print(f"gateway: link up {back:.2f} s after the device returned")
     assert "waiting for a fresh command stream" in status.message
     assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
     stale = JointCommand(old_seq, time.time() - 0.2, HOME, np.zeros(4))  # stamped before the re-sync
