@@ -19,8 +19,8 @@ import pytest
 from services import bus, launcher
 from services.cli_launcher import choose_device
 from shared.arm import ArmModel
-from tests.conftest import ROOT, free_port, wait_until
-from tests.stackutil import Lines, armctl, children, move, reaches, running, wake
+from tests.conftest import ROOT, Processes, free_port, wait_until
+from tests.stackutil import Lines, armctl, children, move, reaches, read_until, running, wake
 
 READY = re.compile(r"ready — router (\S+), arm (\S+) \(kinematics, trajectory, gateway\) in ([\d.]+) s")
 
@@ -249,5 +249,24 @@ def test_up_with_the_firmware_in_simavr_moves_the_arm() -> None:
             assert reaches(session, "arm0", target, 15)
         finally:
             session.close()
+    finally:
+        stop_and_check(proc, pids)
+
+
+def test_up_with_a_port_drives_that_device_and_starts_no_simulator(processes: Processes, tmp_path: Path) -> None:
+    """`armctl up --port PORT` (a pty here, as a board's /dev/ttyACM0 would be)."""
+    tty = tmp_path / "tty"
+    read_until(processes.start("services.simdevice", "--link", str(tty)), "PTY ")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_up("--port", str(tty), "--listen", endpoint)
+    lines = Lines(proc)
+    pids: dict[int, str] = {}
+    try:
+        lines.wait("ready —", 60)
+        pids = children(proc.pid)
+        assert not any("simdevice" in cmd or "avrsim" in cmd for cmd in pids.values()), pids
+        done = armctl("status", "--json", "--connect", endpoint)
+        (arm,) = json.loads(done.stdout)["arms"]
+        assert arm["device"]["port"] == str(tty) and arm["device"]["link"] == "up"
     finally:
         stop_and_check(proc, pids)

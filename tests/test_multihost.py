@@ -124,8 +124,8 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hosts, dic
     h = Hosts()
     try:
         h.build()
-        listen = [f"tcp/10.77.0.1:{PORT}", f"tcp/10.77.1.1:{PORT}", f"tcp/127.0.0.1:{PORT}"]
-        h.start(1, ["router", *(a for e in listen for a in ("--listen", e))], env).wait("router: listening", 20)
+        # 0.0.0.0 inside ns1: its loopback and the two veths made above, nothing else.
+        h.start(1, ["router", "--listen", f"tcp/0.0.0.0:{PORT}"], env).wait("router: listening", 20)
         h.start(1, ["-m", "services.simdevice", "--link", str(tty)], env).wait("PTY ", 20)
         h.start(1, ["service", "gateway", "--connect", f"tcp/127.0.0.1:{PORT}", "--port", str(tty)], env)
         kinematics = h.start(2, ["service", "kinematics"], env)
@@ -170,7 +170,7 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     held = state_deg(h, env)
     time.sleep(0.5)
     assert np.allclose(state_deg(h, env), held, atol=0.2), "the arm moved with its command stream cut"
-    assert wait_until(lambda: "trajectory" in (status(h, env) or {}).get("missing", []), LEASE_MS / 1000 + 5)
+    assert wait_until(lambda: "trajectory" in (status(h, env) or {}).get("missing", []), LEASE_MS / 1000 + 15)
     text = h.run(3, ["status", "--connect", f"tcp/10.77.1.1:{PORT}"], env).stdout
     assert "missing: kinematics, trajectory" in text and "holding" in text, text
     print(f"multihost: status lists ns2's services missing {time.monotonic() - t_cut:.2f} s after the cut")

@@ -21,7 +21,18 @@ from services import bus, launcher
 from shared.keys import ArmKeys
 from shared.messages.trajectory import GoalRequest
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
-from tests.stackutil import Latest, armctl, drain, read_until, start_argv, stream_joint_command
+from tests.stackutil import (
+    HOME_DEG,
+    Latest,
+    Lines,
+    armctl,
+    drain,
+    reaches,
+    read_until,
+    start_argv,
+    stream_joint_command,
+    wake,
+)
 
 KEYS = ArmKeys("arm0")
 TARGET_DEG = (110.0, 75.0, -70.0, 15.0)  # inside every limit, far from home (90, 90, -90, 0)
@@ -61,7 +72,8 @@ def stack(secure: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tu
         tty = tmp_path_factory.mktemp("dev") / "tty"
         read_until(procs.start("services.simdevice", "--link", str(tty)), "PTY ")
         service_env = {bus.ZENOH_CONFIG_ENV: str(secure / "service.json5")}
-        drain(procs.start("services.gateway", "--connect", endpoint, "--port", str(tty), env=service_env))
+        gateway = launcher.armctl_argv("service", "gateway", "--connect", endpoint, "--port", str(tty))
+        drain(start_argv(procs, gateway, env=service_env))
         yield endpoint, procs
     finally:
         procs.stop_all()
@@ -138,7 +150,7 @@ def test_a_viewers_joint_commands_never_reach_the_gateway(
 def trajectory(stack: tuple[str, Processes], secure: Path, viewer: zenoh.Session) -> None:
     endpoint, procs = stack
     service_env = {bus.ZENOH_CONFIG_ENV: str(secure / "service.json5")}
-    drain(procs.start("services.trajectory", "--connect", endpoint, env=service_env))
+    drain(start_argv(procs, launcher.armctl_argv("service", "trajectory", "--connect", endpoint), env=service_env))
     assert wait_until(lambda: "trajectory" in bus.alive_services(viewer, KEYS), 15)
 
 
@@ -167,3 +179,30 @@ def test_a_viewers_goal_and_estop_are_dropped_an_operators_goal_moves(
         assert wait_until(lambda: np.allclose(np.degrees(state.get()["positions"]), home, atol=1.0), 10), state.get()
     finally:
         state.close()
+
+
+def test_up_secure_runs_the_stack_logged_in_and_only_operators_move_it(secure: Path) -> None:
+    """`armctl up --secure DIR`: the launcher and its services log in as the services' role;
+    the CLI moves the arm with the operator's config and is dropped with the viewer's."""
+    procs = Processes()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    as_viewer = {bus.ZENOH_CONFIG_ENV: str(secure / "viewer.json5")}
+    as_operator = {bus.ZENOH_CONFIG_ENV: str(secure / "operator.json5")}
+    try:
+        up = Lines(start_argv(procs, launcher.armctl_argv("up", "--secure", str(secure), "--listen", endpoint)))
+        up.wait("ready —", 60)
+        anonymous = armctl("status", "--connect", endpoint)
+        assert anonymous.returncode == 1 and bus.ZENOH_CONFIG_ENV in anonymous.stderr
+        operator = login(endpoint, secure / "operator.json5")
+        try:
+            wake(operator, "arm0")
+            refused = armctl("move", *map(str, TARGET_DEG), "--connect", endpoint, env=as_viewer)
+            assert refused.returncode != 0
+            assert reaches(operator, "arm0", HOME_DEG, 1.0), "a viewer's move moved the arm"
+            moved = armctl("move", *map(str, TARGET_DEG), "--connect", endpoint, env=as_operator)
+            assert moved.returncode == 0, moved.stdout + moved.stderr
+            assert reaches(operator, "arm0", TARGET_DEG)
+        finally:
+            operator.close()
+    finally:
+        procs.stop_all()
