@@ -1,0 +1,183 @@
+"""`armctl fk J1 J2 J3 J4` and `armctl ik X Y Z PHI`: the arm model offline, from the arm file.
+
+Degrees and millimetres here (the human edge). A readable table by default, `--json` for scripts
+(the same units, named in the keys). Exit status 0 when solved, 1 when ik finds no valid branch,
+2 for a bad argument or a bad arm file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from shared.arm import ArmModel, IkBranch, IkResult
+from shared.config import ConfigError, load_config
+
+MM = 1000.0
+# argparse takes "-90" for a number but "-1e3" or "-.5e1" for an option; angles and mm may be either
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser._negative_number_matcher = NEGATIVE_NUMBER  # the one knob argparse has for this
+    parser.add_argument("--config", metavar="FILE", help="arm file (TOML); the seed arm when omitted")
+    parser.add_argument("--json", action="store_true", help="one JSON object on stdout, for scripts")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    fk = sub.add_parser("fk", help="forward kinematics: the tool pose of joint angles J1 J2 J3 J4 (degrees)")
+    fk.add_argument("joints", nargs=4, type=_finite, metavar="J", help="joint angles, degrees, base first")
+    _common(fk)
+    fk.set_defaults(func=cmd_fk)
+
+    ik = sub.add_parser("ik", help="inverse kinematics: joint angles for X Y Z (mm) and pitch PHI (degrees)")
+    ik.add_argument("pose", nargs=4, type=_finite, metavar="V", help="X Y Z in mm, PHI in degrees")
+    ik.add_argument("--all", action="store_true", help="list every branch, valid or not")
+    ik.add_argument(
+        "--current",
+        nargs=4,
+        type=_finite,
+        metavar="J",
+        help="the arm's present joint angles, degrees: the nearest valid branch is chosen (default: home)",
+    )
+    _common(ik)
+    ik.set_defaults(func=cmd_ik)
+
+
+def _model(args: argparse.Namespace) -> ArmModel | None:
+    try:
+        return ArmModel.from_config(load_config(args.config))
+    except ConfigError as exc:
+        print(f"armctl {args.command}: error: {exc}", file=sys.stderr)
+        return None
+
+
+def _deg(values: Sequence[float]) -> list[float]:
+    return [math.degrees(v) for v in values]
+
+
+def _row(values: Sequence[float], width: int = 8) -> str:
+    return "".join(f"{v:{width}.1f}" for v in values)
+
+
+def cmd_fk(args: argparse.Namespace) -> int:
+    model = _model(args)
+    if model is None:
+        return 2
+    q = np.radians(args.joints)
+    transform = model.fk(q)
+    x, y, z, phi = model.pose_of(transform).tolist()
+    outside = [
+        f"{name} {deg:.1f}° is outside [{math.degrees(lo):.1f}°, {math.degrees(hi):.1f}°]"
+        for name, deg, value, lo, hi in zip(model.names, args.joints, q, model.lower, model.upper, strict=True)
+        if not lo <= value <= hi
+    ]
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "joints_deg": list(args.joints),
+                    "position_mm": [x * MM, y * MM, z * MM],
+                    "phi_deg": math.degrees(phi),
+                    "T": transform.tolist(),
+                    "outside_limits": outside,
+                }
+            )
+        )
+        return 0
+    print(f"{'':14}{'x mm':>10}{'y mm':>10}{'z mm':>10}{'φ °':>10}")
+    print(f"{'tool':14}{x * MM:10.1f}{y * MM:10.1f}{z * MM:10.1f}{math.degrees(phi):10.1f}")
+    for line in outside:
+        print(f"note: {line} (the arm cannot go there)")
+    return 0
+
+
+def _branch_json(branch: IkBranch) -> dict[str, Any]:
+    return {
+        "name": branch.name,
+        "reachable": branch.reachable,
+        "valid": branch.valid,
+        "joints_deg": None if branch.q is None else _deg(branch.q),
+        "violations": [
+            {
+                "joint": v.joint,
+                "name": v.name,
+                "value_deg": math.degrees(v.value),
+                "lower_deg": math.degrees(v.lower),
+                "upper_deg": math.degrees(v.upper),
+            }
+            for v in branch.violations
+        ],
+    }
+
+
+def _ik_json(result: IkResult, every: bool) -> dict[str, Any]:
+    x, y, z, phi = result.target
+    chosen = None if result.chosen is None else result.branches[result.chosen]
+    out: dict[str, Any] = {
+        "target": {"x_mm": x * MM, "y_mm": y * MM, "z_mm": z * MM, "phi_deg": math.degrees(phi)},
+        "chosen": result.chosen,
+        "branch": None if chosen is None else chosen.name,
+        "joints_deg": None if result.q is None else _deg(result.q),
+        "reason": result.reason,
+        "note": result.note,
+    }
+    if every:
+        out["branches"] = [_branch_json(b) for b in result.branches]
+    return out
+
+
+def _why_not(branch: IkBranch) -> str:
+    if not branch.reachable:
+        return "out of reach"
+    return "; ".join(
+        f"{v.name} {math.degrees(v.value):.1f}° outside [{math.degrees(v.lower):.1f}°, {math.degrees(v.upper):.1f}°]"
+        for v in branch.violations
+    )
+
+
+def _ik_table(result: IkResult, every: bool) -> list[str]:
+    header = f"  {'branch':<19}{'ok':<4}{'θ1 °':>8}{'θ2 °':>8}{'θ3 °':>8}{'θ4 °':>8}"
+    shown = result.branches if every else [b for b in result.branches if b.index == result.chosen]
+    lines = [header] if shown else []
+    for branch in shown:
+        mark = "▶ " if branch.index == result.chosen else "  "
+        angles = _row(_deg(branch.q)) if branch.q is not None else f"{'—':>8}" * 4
+        why = "" if branch.valid else f"   {_why_not(branch)}"
+        lines.append(f"{mark}{branch.name:<19}{'✓' if branch.valid else '✗':<4}{angles}{why}")
+    if result.note:
+        lines.append(f"note: {result.note}")
+    if result.reason:
+        lines.append(f"no solution: {result.reason}")
+    return lines
+
+
+def cmd_ik(args: argparse.Namespace) -> int:
+    model = _model(args)
+    if model is None:
+        return 2
+    x, y, z = (v / MM for v in args.pose[:3])
+    current = None if args.current is None else np.radians(args.current)
+    result = model.ik(x, y, z, math.radians(args.pose[3]), current=current)
+    if args.json:
+        print(json.dumps(_ik_json(result, args.all)))
+    else:
+        print("\n".join(_ik_table(result, args.all)))
+    return 0 if result.chosen is not None else 1
