@@ -129,6 +129,7 @@ class Mitm:
         self._device_fd: int | None = None
         self._master: int | None = None
         self._slave: int | None = None
+        self._closing: list[int] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -172,13 +173,20 @@ class Mitm:
         """Close the host-side pty and remove `link` (the USB cable pulled)."""
         self.plugged.clear()
         with self.lock:
-            master, slave = self._master, self._slave
+            self._closing += [fd for fd in (self._master, self._slave) if fd is not None]
             self._master = self._slave = None
             self.link.unlink(missing_ok=True)
             self.dirs[TO_DEVICE].held.clear()
-        for fd in (master, slave):
-            if fd is not None:
-                os.close(fd)
+        if self._thread is None or not self._thread.is_alive():
+            self._close_pending()
+
+    def _close_pending(self) -> None:
+        """Close unplugged fds; only the forwarding thread (or stop) does, so it never reads a
+        closed, or worse reused, descriptor."""
+        with self.lock:
+            closing, self._closing = self._closing, []
+        for fd in closing:
+            os.close(fd)
 
     def set_faults(self, plan: FaultPlan | None) -> None:
         """Start (or, with None, stop) corrupting; each direction draws from its own seeded RNG."""
@@ -206,6 +214,7 @@ class Mitm:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            self._close_pending()
             with self.lock:
                 master = self._master
             fds = [self._device_fd] + ([master] if master is not None else [])

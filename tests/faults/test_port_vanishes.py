@@ -1,0 +1,89 @@
+"""The serial port disappears mid-move (the pty closed, as when the USB cable is pulled) and comes back."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from shared import wire
+from tests.faults.conftest import HOME_DEG, WATCHDOG_MS, Stack, record
+from tests.faults.test_kill import TARGET_DEG, max_step
+
+GONE_S = 1.0
+HOLD_WINDOW_S = 0.5
+
+
+class ResumedFromStalePlan(AssertionError):
+    """The stream came back from the trajectory's own plan, not from where the arm is."""
+
+
+@pytest.mark.xfail(
+    raises=ResumedFromStalePlan,
+    strict=True,
+    reason="services/trajectory.py keeps streaming its own (braking) plan while the gateway's state is "
+    "stale; when the link returns the first target is that plan, not the measured state",
+)
+def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state(stack: Stack) -> None:
+    """With the port gone for 1 s in the middle of a 1.2 s move:
+    - the gateway reports the link down on device/status within 0.5 s;
+    - the device (still watched on its side of the line) flags its watchdog within its timeout
+      (250 ms) + 100 ms of the last target, and nothing reaches it while the port is gone;
+    - after the port returns the gateway reports the link up within 2 s, having said HELLO_REQ,
+      CONFIGURE, PING first and heard HELLO and a STATE;
+    - the first target after the return is within one step (one stream period at the speed limit)
+      of the device's measured pulses, the stream holds there for 0.5 s without a new goal, and
+      a new goal then succeeds."""
+    stack.wait_healthy()
+    config = stack.config
+    rec = stack.recorder
+    stack.goal(TARGET_DEG, 1.2)
+    time.sleep(0.5)
+    t_unplug = time.time()
+    stack.mitm.unplug()
+    down = rec.wait(
+        lambda: [s for s in rec.since(rec.devices, t_unplug) if s.value.link == "down"], 2.0, "link down on status"
+    )[0]
+    figures = {"link_down_reported_s": round(down.t - t_unplug, 3)}
+    assert down.t - t_unplug <= 0.5, down.value.message
+
+    def tripped() -> float | None:
+        trips = [t for t, s in stack.device_states(t_unplug) if wire.Flags.WATCHDOG in s.flags]
+        return trips[0] if trips else None
+
+    t_trip = rec.wait(tripped, 2.0, "the device's watchdog")
+    last_t, _ = stack.targets(t_unplug - 1.0)[-1]
+    figures["watchdog_after_last_target_s"] = round(t_trip - last_t, 3)
+    assert t_trip - last_t <= WATCHDOG_MS / 1000 + 0.1
+    time.sleep(max(0.0, t_unplug + GONE_S - time.time()))
+    assert not stack.targets(last_t + 1e-6), "a target reached the device while the port was gone"
+
+    t_plug = time.time()
+    stack.mitm.plug()
+    up = rec.wait(lambda: [s for s in rec.since(rec.devices, t_plug) if s.value.link == "up"], 5.0, "link up")[0]
+    figures["reconnected_s"] = round(up.t - t_plug, 3)
+    assert up.t - t_plug <= 2.0
+    sent = [type(s.frame.msg).__name__ for s in stack.mitm.frames("to_device", since=t_plug)]
+    assert sent[:3] == ["HelloRequest", "Configure", "Ping"], sent[:5]
+    heard = [type(s.frame.msg).__name__ for s in stack.mitm.frames("to_host", since=t_plug)]
+    assert "Hello" in heard and "State" in heard[heard.index("Hello") :]
+
+    first_t, first = rec.wait(lambda: stack.targets(t_plug), 5.0, "targets after the return")[0]
+    figures["targets_resumed_after_return_s"] = round(first_t - t_plug, 3)
+    measured = [s.pulses_us for t, s in stack.device_states(t_plug) if t < first_t][-1]
+    figures["first_target_vs_measured_steps"] = round(max_step(config, first, measured), 3)
+    time.sleep(HOLD_WINDOW_S)
+    hold = [p for t, p in stack.targets(first_t) if t <= first_t + HOLD_WINDOW_S]
+    figures["held_targets_distinct"] = len(set(hold))
+    assert len(hold) >= 10 and set(hold) == {first}, "the arm moved without a new goal"
+
+    reply = stack.goal(HOME_DEG, 1.0)
+    assert stack.outcome(reply["goal"]).outcome == "succeeded"
+    record(
+        "serial port gone for 1 s mid-move",
+        "link down reported; watchdog holds; link up ≤ 2 s after return with HELLO/CONFIGURE/PING; "
+        "resumes from the measured state (≤ 1 step), holds until a new goal",
+        figures,
+    )
+    if figures["first_target_vs_measured_steps"] > 1.0:
+        raise ResumedFromStalePlan(f"resumed at {first} µs, the arm is at {measured} µs")
