@@ -89,7 +89,9 @@ def pose_of(app: ArmApp, degrees: list[float]) -> ev.PoseUpdate:
 
 
 async def settle(pilot) -> None:
+    """Every query answered, every event handled, and the drawing redrawn (it follows at 20 Hz)."""
     await pilot.app.workers.wait_for_complete()
+    await pilot.pause(0.2)
     await pilot.pause()
 
 
@@ -136,4 +138,3 @@ def test_main_screen_mid_move(snap_compare) -> None:
     goal = app.client.requests[0][1]
     assert goal.kind == "joints"
     assert np.allclose(np.degrees(goal.positions), TARGET)
-

@@ -7,6 +7,7 @@ on the app's own thread only.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import time
@@ -19,6 +20,7 @@ from textual import on, work
 from textual.app import App, ComposeResult, SystemCommand
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
+from textual.css.query import NoMatches
 from textual.message import Message
 from textual.screen import Screen
 from textual.widgets import Button, Footer, Input, Log, Select, TabbedContent, TabPane
@@ -44,6 +46,7 @@ from tui.widgets import (
 )
 
 HISTORY_S = 10.0
+REDRAW_HZ = 20.0
 ESTOP_KEY = "f12"
 _DH_CELL = re.compile(r"joint\[(\d)\]\.(a|alpha|d|theta_offset)\b")
 
@@ -145,12 +148,14 @@ class ArmApp(App):
         self.client = client
         self.model = ArmModel.from_config(config)
         self.measured: np.ndarray | None = None
+        self.pose: ev.PoseUpdate | None = None  # as the kinematics service computes it
         self.target: np.ndarray | None = None
         self.history: deque[tuple[float, np.ndarray]] = deque()
         self.alive = dict.fromkeys(SERVICES, False)
         self.estop_sources = {"device": False, "trajectory": False, "local": False}
         self.pose_solution: np.ndarray | None = None
         self.errors: list[str] = []
+        self._stale_drawing = False
         self.main = MainScreen(self.model)
 
     # -------------------------------------------------------------- lifecycle
@@ -162,6 +167,7 @@ class ArmApp(App):
         """Once the main screen is up: show the arm file's table, then start the zenoh side."""
         self.main.query_one(DhEditor).show_table(self.model.dh, "from the arm file")
         self._redraw()
+        self.set_interval(1.0 / REDRAW_HZ, self._redraw_if_stale)
         self.client.start(self.deliver)
         self.fetch_dh()
 
@@ -181,7 +187,10 @@ class ArmApp(App):
     # -------------------------------------------------------------- events from the zenoh side
 
     def on_client_event(self, message: ClientEvent) -> None:
-        event = message.event
+        with contextlib.suppress(NoMatches):  # arrived while the app is closing and its widgets are gone
+            self._handle(message.event)
+
+    def _handle(self, event: Any) -> None:
         status = self.main.query_one(StatusBar)
         match event:
             case ev.Connection(connected=connected, endpoints=endpoints, message=words):
@@ -200,15 +209,15 @@ class ArmApp(App):
                 self.history.append((state.stamp, self.measured))
                 while self.history and self.history[0][0] < state.stamp - HISTORY_S:
                     self.history.popleft()
-                self._redraw()
+                self._stale_drawing = True
             case ev.DeviceUpdate(status=device):
                 self._device(device)
             case ev.TrajectoryUpdate(status=traj):
                 self.main.query_one(MotionBar).show(traj)
                 self._set_estop("trajectory", traj.state == "estop")
-            case ev.PoseUpdate(position=position, phi=phi):
-                self.main.query_one(JointsPanel).show_pose(position, phi)
-                self.main.query_one(DhEditor).show_fk(position, phi)
+            case ev.PoseUpdate():
+                self.pose = event
+                self._stale_drawing = True
             case ev.DhUpdate(rows=rows, version=version):
                 self._use_dh(rows, version)
             case ev.BadMessage(key=key, error=error):
@@ -242,8 +251,18 @@ class ArmApp(App):
         self.main.query_one(DhEditor).show_table(rows, version)
         self._redraw()
 
+    def _redraw_if_stale(self) -> None:
+        """Joint states and poses come at the gateway's rate; the screen follows at REDRAW_HZ at most."""
+        if self._stale_drawing:
+            with contextlib.suppress(NoMatches):  # the app is closing and its widgets are gone
+                self._redraw()
+
     def _redraw(self) -> None:
+        self._stale_drawing = False
         screen = self.main
+        position, phi = (None, None) if self.pose is None else (self.pose.position, self.pose.phi)
+        screen.query_one(JointsPanel).show_pose(position, phi)
+        screen.query_one(DhEditor).show_fk(position, phi)
         screen.query_one(JointsPanel).show(self.measured, self.target)
         screen.query_one("#arm-view", ArmView).show(self.model, self.measured, self.target)
         ghost = self.pose_solution if self.pose_solution is not None else self.target
@@ -483,7 +502,7 @@ class ArmApp(App):
         match = _DH_CELL.search(error.message)
         editor = self.main.query_one(DhEditor)
         if match:
-            editor.show_error(int(match.group(1)), match.group(2), error.message.split(": ")[-1])
+            editor.show_error(int(match.group(1)), match.group(2), error.message[match.end() :].lstrip(": "))
         else:
             editor.show_error(None, None, error.message)
 

@@ -7,7 +7,6 @@ drawing code is testable on its own; the widgets turn `cells()` into styled text
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -38,22 +37,32 @@ class BrailleCanvas:
         return self.height * 4
 
     def dot(self, x: float, y: float, layer: str) -> None:
-        xi, yi = round(x), round(y)
-        if 0 <= xi < self.dot_width and 0 <= yi < self.dot_height:
-            self._dots[layer][yi, xi] = True
+        self.dots(np.array([x]), np.array([y]), layer)
+
+    def dots(self, xs: np.ndarray, ys: np.ndarray, layer: str) -> None:
+        """Many dots at once; those off the canvas (or not finite) are dropped."""
+        xi, yi = np.rint(np.asarray(xs, dtype=float)), np.rint(np.asarray(ys, dtype=float))
+        inside = np.isfinite(xi) & np.isfinite(yi) & (xi >= 0) & (xi < self.dot_width) & (yi >= 0)
+        inside &= yi < self.dot_height
+        self._dots[layer][yi[inside].astype(int), xi[inside].astype(int)] = True
 
     def line(self, x0: float, y0: float, x1: float, y1: float, layer: str) -> None:
-        """Every dot on the segment (clipped to the canvas by `dot`)."""
-        if not np.all(np.isfinite([x0, y0, x1, y1])):
-            return
-        steps = int(max(abs(x1 - x0), abs(y1 - y0))) + 1
-        steps = min(steps, 4 * (self.dot_width + self.dot_height) + 1)
-        for t in np.linspace(0.0, 1.0, steps + 1):
-            self.dot(x0 + (x1 - x0) * t, y0 + (y1 - y0) * t, layer)
+        self.polyline([(x0, y0), (x1, y1)], layer)
 
     def polyline(self, points: Sequence[tuple[float, float]], layer: str) -> None:
-        for (x0, y0), (x1, y1) in itertools.pairwise(points):
-            self.line(x0, y0, x1, y1, layer)
+        """Every dot on each segment, sampled at least once per dot of its length."""
+        p = np.asarray(points, dtype=float).reshape(-1, 2)
+        if len(p) < 2:
+            if len(p) == 1:
+                self.dots(p[:, 0], p[:, 1], layer)
+            return
+        start, delta = p[:-1], np.diff(p, axis=0)
+        length = np.nan_to_num(np.abs(delta).max(axis=1), nan=0.0)
+        steps = np.minimum(np.ceil(length), 4 * (self.dot_width + self.dot_height)).astype(int) + 1
+        segment = np.repeat(np.arange(len(steps)), steps + 1)
+        offsets = np.concatenate([np.arange(n + 1) / n for n in steps])
+        xy = start[segment] + delta[segment] * offsets[:, None]
+        self.dots(xy[:, 0], xy[:, 1], layer)
 
     def circle(self, cx: float, cy: float, radius: float, layer: str) -> None:
         n = max(int(2 * np.pi * radius), 8)

@@ -27,6 +27,7 @@ from shared import codec
 from shared.config import DHRow
 from shared.keys import SERVICES, ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointState
+from shared.messages.kinematics import Pose, dh_rows_message
 from shared.messages.trajectory import GoalRequest, JogCommand, TrajectoryStatus, decode_dh_change
 from tui.jog import Jog, JogHold
 
@@ -104,15 +105,6 @@ def decode_dh(message: dict[str, Any]) -> tuple[tuple[DHRow, ...], Any]:
     """The DH table of a config/dh reply or publication: rows in SI, and the version."""
     rows, version = decode_dh_change(message)
     return tuple(rows), version
-
-
-def dh_message(rows: Sequence[DHRow]) -> dict[str, Any]:
-    return {"dh": [{"a": r.a, "alpha": r.alpha, "d": r.d, "theta_offset": r.theta_offset} for r in rows]}
-
-
-def decode_pose(message: dict[str, Any]) -> PoseUpdate:
-    position = codec.array(message, "position", (3,))
-    return PoseUpdate(codec.number(message, "stamp"), tuple(position.tolist()), codec.number(message, "phi"))
 
 
 # ------------------------------------------------------------------ the client
@@ -239,7 +231,8 @@ class ArmClient:
         return TrajectoryUpdate(TrajectoryStatus.from_message(message))
 
     def _pose(self, message: dict[str, Any]) -> PoseUpdate:
-        return decode_pose(message)
+        pose = Pose.from_message(message)
+        return PoseUpdate(pose.stamp, tuple(pose.position.tolist()), pose.phi)
 
     def _dh(self, message: dict[str, Any]) -> DhUpdate:
         return DhUpdate(*decode_dh(message))
@@ -276,7 +269,7 @@ class ArmClient:
         return decode_dh(self.call(self.keys.config_dh, {}))
 
     def set_dh(self, rows: Sequence[DHRow]) -> tuple[tuple[DHRow, ...], Any]:
-        return decode_dh(self.call(self.keys.config_dh, dh_message(rows)))
+        return decode_dh(self.call(self.keys.config_dh, {"dh": dh_rows_message(rows)}))
 
     def goal(self, request: GoalRequest) -> dict[str, Any]:
         return self.call(self.keys.trajectory_goal, request.to_message())

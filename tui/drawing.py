@@ -103,8 +103,8 @@ def draw_plot(
     keep = stamps >= newest - window
     xs = w - (newest - stamps[keep]) / window * w
     ys = h - (np.clip(angles_deg[keep], lo, hi) - lo) / (hi - lo) * h
+    # one sample per dot column is all the canvas can show (the newest always among them)
+    _, first = np.unique(np.rint(xs[::-1]), return_index=True)
+    pick = np.sort(len(xs) - 1 - first)
     for j in range(min(angles_deg.shape[1], JOINT_COLOURS)):
-        layer = f"j{j + 1}"
-        if len(xs) == 1:
-            canvas.dot(xs[0], ys[0, j], layer)
-        canvas.polyline(list(zip(xs.tolist(), ys[:, j].tolist(), strict=True)), layer)
+        canvas.polyline(np.column_stack([xs[pick], ys[pick, j]]), f"j{j + 1}")

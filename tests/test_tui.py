@@ -1,0 +1,346 @@
+"""The TUI against the real services, each its own process on loopback (router, kinematics,
+trajectory, gateway + simulated device), driven by Textual's Pilot like a person at the keyboard.
+
+One stack serves the module (starting it costs seconds); tests that disturb it (e-stop, a stopped
+service) put it back as they found it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services import bus
+from shared import codec
+from shared.arm import ArmModel
+from shared.config import load_config
+from shared.keys import ArmKeys
+from tests.conftest import Processes, free_port, wait_for_port, wait_until
+from tests.stackutil import Lines, wake
+from tui.app import ArmApp
+from tui.client import ArmClient
+from tui.jog import Jog, JogHold
+
+KEYS = ArmKeys("arm0")
+SERVICES = ("kinematics", "trajectory", "gateway")
+
+
+@dataclass
+class Stack:
+    endpoint: str
+    procs: Processes
+    parts: dict[str, object]
+    logs: dict[str, Lines]
+
+    def start_service(self, name: str) -> None:
+        proc = self.procs.start(f"services.{name}", "--connect", self.endpoint)
+        self.parts[name] = proc
+        self.logs[name] = Lines(proc)
+
+    def stop_service(self, name: str) -> None:
+        self.procs.stop(self.parts[name])
+
+
+def bring_up(endpoint: str, timeout: float = 15.0) -> set[str]:
+    """Wait for every service, then arm the device (its first target, at home): until armed the
+    gateway publishes no joint state, and without one the trajectory service refuses goals."""
+    session = bus.open_session([endpoint])
+    try:
+        wait_until(lambda: bus.alive_services(session, KEYS, 0.5) >= set(SERVICES), timeout)
+        wake(session, KEYS.arm)
+        return bus.alive_services(session, KEYS, 0.5)
+    finally:
+        session.close()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    procs = Processes()
+    try:
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        procs.start("services.router", "--listen", endpoint)
+        wait_for_port(port)
+        link = Path(tmp_path_factory.mktemp("tui")) / "tty"
+        device = procs.start("services.simdevice", "--link", str(link))
+        assert device.stdout.readline().startswith("PTY "), "the simulated device did not start"
+        logs = {"simdevice": Lines(device)}
+        gateway = procs.start("services.gateway", "--connect", endpoint, "--port", str(link))
+        logs["gateway"] = Lines(gateway)
+        result = Stack(endpoint, procs, {"gateway": gateway}, logs)
+        for name in ("kinematics", "trajectory"):
+            result.start_service(name)
+        assert bring_up(endpoint) >= set(SERVICES), "the services did not come up"
+        yield result
+    finally:
+        procs.stop_all()
+
+
+def make_app(endpoint: str) -> ArmApp:
+    return ArmApp(load_config(), ArmClient(KEYS, [endpoint]))
+
+
+async def until(pilot, predicate: Callable[[], bool], what: str, timeout: float = 10.0) -> None:
+    """Let the app run until `predicate` holds (checked on the app's own loop)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        await pilot.pause(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+async def ready(pilot, app: ArmApp) -> None:
+    await until(pilot, lambda: all(app.alive.values()), "every service's liveliness token")
+    await until(pilot, lambda: app.measured is not None, "a measured joint state")
+    await until(pilot, lambda: app.estop_sources["trajectory"] is False, "the trajectory status")
+
+
+def text(app: ArmApp, selector: str) -> str:
+    return str(app.main.query_one(selector).content)
+
+
+async def move_and_wait(pilot, app: ArmApp, degrees: list[float]) -> None:
+    """Type target angles into the joints panel and move there (1 s), waiting for the arrival."""
+    for joint, value in enumerate(degrees, start=1):
+        app.main.query_one(f"#target-{joint}").value = f"{value:g}"
+    app.main.query_one("#duration").value = "1"
+    await press(pilot, "m")
+    target = np.radians(degrees)
+    await until(pilot, lambda: np.allclose(app.measured, target, atol=math.radians(2.5)), f"the arm at {degrees}")
+    app.main.query_one("#duration").value = ""
+
+
+HOME = [90.0, 90.0, -90.0, 0.0]
+
+
+def reset_estop(endpoint: str) -> None:
+    session = bus.open_session([endpoint])
+    try:
+        bus.call_all(session, KEYS.estop, {"action": "reset"})
+    finally:
+        session.close()
+
+
+# Pilot.press and Pilot.click wait (up to 1 s, twice) for the app to go idle after each input, which a
+# live 50 Hz joint stream never lets it do; so keys go in as the terminal driver would send them,
+# through App.simulate_key, and buttons are pressed through Button.press, both without that wait.
+
+
+async def press(pilot, *keys: str) -> None:
+    for key in keys:
+        pilot.app.simulate_key(key)
+        await pilot.pause(0.05)
+
+
+async def click(pilot, selector: str) -> None:
+    pilot.app.main.query_one(selector).press()
+    await pilot.pause(0.05)
+
+
+async def hold(pilot, key: str, seconds: float, rate_hz: float = 25.0) -> None:
+    """A held key as a terminal sends it: one press, then repeats at the repeat rate."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        pilot.app.simulate_key(key)
+        await pilot.pause(1.0 / rate_hz)
+
+
+# ------------------------------------------------------------------ end to end
+
+
+async def test_jog_moves_the_measured_angle_while_held_and_stops_on_release(stack: Stack) -> None:
+    app = make_app(stack.endpoint)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await ready(pilot, app)
+        await move_and_wait(pilot, app, HOME)
+        start = float(app.measured[0])
+        await hold(pilot, "q", 1.0)
+        moved = math.degrees(float(app.measured[0]) - start)
+        assert moved > 8.0, f"base moved only {moved:.1f}° while q was held"
+        await pilot.pause(1.2)  # released: ramps down and stops
+        settled = float(app.measured[0])
+        await pilot.pause(0.5)
+        assert abs(math.degrees(float(app.measured[0]) - settled)) < 0.5, "still moving after release"
+        assert math.degrees(settled - start) < 60.0
+        # the joint below on the same key pair jogs the other way
+        before = float(app.measured[1])
+        await hold(pilot, "s", 0.6)
+        await until(pilot, lambda: math.degrees(before - float(app.measured[1])) > 3.0, "shoulder moving down")
+
+
+async def test_pose_entry_solves_every_branch_and_the_arm_arrives(stack: Stack) -> None:
+    model = ArmModel.seed()
+    q_goal = np.radians([60.0, 70.0, -60.0, -20.0])
+    x, y, z, phi = model.pose(q_goal)
+    app = make_app(stack.endpoint)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await ready(pilot, app)
+        await press(pilot, "2")
+        for name, value in (("x", x * 1000), ("y", y * 1000), ("z", z * 1000), ("phi", math.degrees(phi))):
+            app.main.query_one(f"#pose-{name}").value = f"{value:.3f}"
+        await click(pilot, "#solve")
+        table = app.main.query_one("#branches")
+        await until(pilot, lambda: table.row_count == 4, "four IK branches listed")
+        first_cells = [str(table.get_row_at(i)[0]) for i in range(4)]
+        assert sum(cell.startswith("▶") for cell in first_cells) == 1, first_cells
+        assert "chosen" in text(app, "#ik-reason")
+        await click(pilot, "#move-pose")
+        await until(pilot, lambda: app.target is not None, "the pose goal accepted")
+        assert np.allclose(app.target, q_goal, atol=1e-6)  # the branch nearest the measured angles
+        await until(pilot, lambda: "succeeded" in text(app, "#motion-text"), "the goal's outcome")
+        await pilot.pause(0.5)
+        reached = model.pose(app.measured)
+        assert np.allclose(reached[:3], (x, y, z), atol=0.006), (reached, (x, y, z))
+        # an unreachable pose is refused in words, and nothing moves
+        app.main.query_one("#pose-x").value = "900"
+        await click(pilot, "#move-pose")
+        await until(pilot, lambda: "out of reach" in text(app, "#ik-reason"), "the reason in words")
+
+
+async def test_dh_edit_changes_fk_and_a_bad_table_is_refused_beside_the_cell(stack: Stack) -> None:
+    app = make_app(stack.endpoint)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await ready(pilot, app)
+        await move_and_wait(pilot, app, HOME)  # tool straight out forward: x = 0, y = a1 + a3 + a4
+        await until(pilot, lambda: "y 258.0" in text(app, "#pose-readout"), "the pose of home")
+        await press(pilot, "3")
+        wrist_a = app.main.query_one("#dh-4-a")
+        assert wrist_a.value == "125"
+        try:
+            wrist_a.value = "150"
+            await click(pilot, "#dh-apply")
+            await until(pilot, lambda: "y 283.0" in text(app, "#pose-readout"), "FK with the longer wrist")
+            assert "y 283.0" in text(app, "#dh-fk")
+            # a table this arm's IK cannot solve: refused, reason beside the row, FK unchanged
+            app.main.query_one("#dh-2-alpha").value = "10"
+            await click(pilot, "#dh-apply")
+            await until(pilot, lambda: "alpha" in text(app, "#dh-err-2") or "0°" in text(app, "#dh-err-2"), "why")
+            assert app.main.query_one("#dh-2-alpha").has_class("-invalid")
+            await pilot.pause(0.3)
+            assert "y 283.0" in text(app, "#pose-readout")
+        finally:
+            app.main.query_one("#dh-2-alpha").value = "0"
+            wrist_a.value = "125"
+            await click(pilot, "#dh-apply")
+            await until(pilot, lambda: "y 258.0" in text(app, "#pose-readout"), "the seed table back")
+
+
+async def test_estop_stops_motion_shows_unmistakably_and_reset_asks_first(stack: Stack) -> None:
+    app = make_app(stack.endpoint)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await ready(pilot, app)
+        await move_and_wait(pilot, app, HOME)
+        for joint, value in enumerate([20.0, 40.0, -30.0, 60.0], start=1):
+            app.main.query_one(f"#target-{joint}").value = f"{value:g}"
+        app.main.query_one("#duration").value = "4"
+        await press(pilot, "m")
+        start = app.measured.copy()
+        await until(pilot, lambda: np.abs(app.measured - start).max() > math.radians(5), "the arm moving")
+        try:
+            await press(pilot, "f12")
+            assert app.main.has_class("-estop")  # shown at once, before any service answers
+            banner = app.main.query_one("#estop-banner")
+            assert banner.display
+            await until(pilot, lambda: "ENGAGED (" in str(banner.content), "the e-stop confirmed by a service")
+            await until(pilot, lambda: app.estop_sources["trajectory"], "trajectory reporting its e-stop")
+            await pilot.pause(0.3)
+            stopped = app.measured.copy()
+            await pilot.pause(0.6)
+            assert np.abs(app.measured - stopped).max() < math.radians(1.0), "the arm kept moving after the e-stop"
+            assert np.abs(app.measured - np.radians([20.0, 40.0, -30.0, 60.0])).max() > math.radians(10)
+            # a goal is refused while engaged
+            await press(pilot, "h")
+            await until(pilot, lambda: any("estop" in e for e in app.errors), "the goal refused")
+            # reset asks first: "n" keeps it engaged, "y" resets
+            await press(pilot, "ctrl+r")
+            assert type(app.screen).__name__ == "ConfirmReset"
+            await press(pilot, "n")
+            await pilot.pause(0.3)
+            assert app.main.has_class("-estop")
+            await press(pilot, "ctrl+r", "y")
+            await until(pilot, lambda: not app.main.has_class("-estop"), "the e-stop reset")
+        finally:  # never leave the shared stack stopped
+            reset_estop(stack.endpoint)
+        app.main.query_one("#duration").value = ""
+
+
+async def test_the_app_survives_garbage_on_every_key_it_subscribes_to(stack: Stack) -> None:
+    app = make_app(stack.endpoint)
+    keys = (KEYS.joints_state, KEYS.device_status, KEYS.trajectory_status, KEYS.pose, KEYS.config_dh)
+    garbage = (b"\xc1\xff not msgpack", codec.encode({"positions": "left"}), b"\x93\x01\x02\x03")
+    async with app.run_test(size=(100, 30)) as pilot:
+        await ready(pilot, app)
+        session = bus.open_session([stack.endpoint])
+        token = None
+        try:
+            for key in keys:
+                for payload in garbage:
+                    session.put(key, payload)
+            token = session.liveliness().declare_token(f"armctl/{KEYS.arm}/alive/intruder")
+            await until(pilot, lambda: all(any(key in e for e in app.errors) for key in keys), "an error per key")
+            await until(pilot, lambda: any("intruder" in e for e in app.errors), "the unknown token logged")
+        finally:
+            if token is not None:
+                token.undeclare()
+            session.close()
+        log = "\n".join(str(line) for line in app.main.query_one("#log").lines)
+        assert "bad message on " + KEYS.joints_state in log
+        seq = app.measured.copy()
+        await move_and_wait(pilot, app, [100.0, 90.0, -90.0, 0.0])  # still live and in control
+        assert not np.allclose(seq, app.measured)
+        await move_and_wait(pilot, app, HOME)
+
+
+async def test_a_stopped_service_shows_as_absent_and_back(stack: Stack) -> None:
+    app = make_app(stack.endpoint)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await ready(pilot, app)
+        assert "●" in text(app, "#st-kinematics")
+        stack.stop_service("kinematics")
+        await until(pilot, lambda: "absent" in text(app, "#st-kinematics"), "kinematics shown absent")
+        assert app.main.query_one("#st-kinematics").has_class("-bad")
+        assert app.alive["trajectory"] and app.alive["gateway"]
+        stack.start_service("kinematics")
+        await until(pilot, lambda: app.alive["kinematics"], "kinematics back", timeout=15)
+
+
+async def test_a_lost_router_shows_disconnected_and_the_app_reconnects(processes: Processes) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    app = make_app(endpoint)
+    async with app.run_test(size=(100, 30)) as pilot:
+        await until(pilot, lambda: "disconnected" in text(app, "#st-router"), "no router yet")
+        router = processes.start("services.router", "--listen", endpoint)
+        wait_for_port(port)
+        await until(pilot, lambda: app.client.connected and "●" in text(app, "#st-router"), "connected")
+        processes.stop(router)
+        await until(pilot, lambda: "disconnected" in text(app, "#st-router"), "the router lost")
+        processes.start("services.router", "--listen", endpoint)
+        await until(pilot, lambda: "●" in text(app, "#st-router"), "reconnected by itself", timeout=15)
+
+
+# ------------------------------------------------------------------ the pieces on their own
+
+
+def test_a_held_key_is_key_repeat_and_silence_is_release() -> None:
+    hold = JogHold(first_grace=0.6, release_after=0.3)
+    jog = Jog(1, 0.5)
+    hold.press(jog, 0.0)
+    assert hold.held(0.5) == jog  # inside the terminal's repeat delay
+    for t in (0.55, 0.6, 0.65, 0.7):  # repeats
+        hold.press(jog, t)
+    assert hold.held(0.95) == jog
+    assert hold.held(1.01) is None  # 0.31 s without a repeat: released
+    hold.press(jog, 2.0)
+    assert hold.held(2.61) is None  # a single tap jogs for the grace only
+    hold.press(jog, 3.0)
+    other = Jog(2, -0.5)
+    hold.press(other, 3.1)
+    assert hold.held(3.2) == other  # another key takes over at once
