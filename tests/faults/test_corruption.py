@@ -1,0 +1,239 @@
+"""Corruption on the serial line, both ways, at a set rate: rejected, counted, and never obeyed.
+
+The man-in-the-middle corrupts a seeded-random 8 % of the frames of each direction (bit flips,
+dropped bytes, inserted garbage, truncation) while a stream of setpoints cycles through five poses
+whose pulses are far apart, so a corrupted target that got through would show as a pulse no pose has.
+It runs against the simulated device and against the real firmware in simavr.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.avrsim import FIRMWARE_ELF, SERVO_PINS, AvrSim, AvrSimUnavailable, check_available
+from shared import codec, wire
+from shared.calibration import angles_to_pulses
+from shared.config import load_config
+from shared.messages.joints import JointCommand
+from tests.conftest import Processes
+from tests.faults.conftest import KEYS, Device, Recorder, record, write_arm_file
+from tests.faults.mitm import KINDS, TO_DEVICE, TO_HOST, FaultPlan, Mitm
+
+RATE = 0.08
+SEED = 20261212
+POSES_DEG = [(60.0 + 15 * i, 90.0 - 10 * i, -90.0 + 12 * i, -20.0 + 10 * i) for i in range(5)]
+PER_POSE = 5  # setpoints per pose: 100 ms at 50 Hz
+PERIOD_S = 0.02
+CLEAN_S = 0.6
+FAULTY_S = 5.0
+PIN_JITTER_US = 10.0  # the firmware's ISR jitter bound per pulse (as in test_firmware_sim)
+
+
+def avr_unavailable() -> str | None:
+    try:
+        check_available(FIRMWARE_ELF)
+    except AvrSimUnavailable as exc:
+        return str(exc)
+    return None
+
+
+class Streamer:
+    """Setpoints at 50 Hz cycling through POSES_DEG, in a thread; what it published is kept."""
+
+    def __init__(self, session) -> None:
+        self.publisher = session.declare_publisher(KEYS.joints_command)
+        self.seq = 0
+        self.sent: set[tuple[float, ...]] = set()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            pose = np.radians(POSES_DEG[(self.seq // PER_POSE) % len(POSES_DEG)])
+            self.seq += 1
+            self.publisher.put(codec.encode(JointCommand(self.seq, time.time(), pose, np.zeros(4)).to_message()))
+            self.sent.add(tuple(pose))
+            time.sleep(PERIOD_S)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.publisher.undeclare()
+
+
+class PinLog:
+    """Every pulse on the servo pins of the firmware in simavr, collected before the harness forgets it."""
+
+    def __init__(self, sim: AvrSim) -> None:
+        self.sim = sim
+        self.widths: dict[int, list[float]] = {pin: [] for pin in SERVO_PINS}
+        self._since = dict.fromkeys(SERVO_PINS, 0.0)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _collect(self) -> None:
+        for pin in SERVO_PINS:
+            pulses = [p for p in self.sim.pulses(pin, self._since[pin]) if p.t_us > self._since[pin]]
+            self.widths[pin] += [p.width_us for p in pulses]
+            if pulses:
+                self._since[pin] = pulses[-1].t_us
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.5):
+            self._collect()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._collect()
+
+
+@pytest.fixture
+def arm(tmp_path: Path) -> Path:
+    return write_arm_file(tmp_path)
+
+
+def run_corruption(processes: Processes, router: str, session, arm: Path, device_pty: str, link: Path) -> dict:
+    """Gateway behind the proxy; clean stream, then faults, then clean again; returns what was seen."""
+    config = load_config(arm)
+    recorder = Recorder(session)
+    log: list[str] = []
+    with Mitm(device_pty, link) as mitm:
+        gateway = processes.start("services.gateway", "--config", str(arm), "--connect", router, "--port", str(link))
+        threading.Thread(target=lambda: log.extend(line.rstrip() for line in gateway.stdout), daemon=True).start()
+        recorder.wait(lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0, "link up")
+        stream = Streamer(session)
+        try:
+            time.sleep(CLEAN_S)
+            mitm.set_faults(FaultPlan(RATE, SEED))
+            time.sleep(FAULTY_S)
+            mitm.set_faults(None)
+            time.sleep(CLEAN_S)
+        finally:
+            stream.close()
+        t_quiet = time.time() + 0.3
+        recorder.wait(lambda: [s for s in mitm.frames(TO_HOST, wire.State) if s.t > t_quiet], 5.0, "a quiet STATE")
+        status = recorder.wait(
+            lambda: [s.value for s in recorder.since(recorder.devices, t_quiet)],
+            3.0,
+            "a device status after the faults",
+        )[-1]
+        fw = mitm.last_state().frame.msg
+        commanded = {tuple(int(p) for p in angles_to_pulses(config.joints, np.array(q))) for q in stream.sent}
+        written = {s.frame.msg.pulses_us for s in mitm.frames(TO_DEVICE, wire.SetTargets)}
+        result = {
+            "mitm": mitm,
+            "firmware": fw,
+            "status": status,
+            "commanded": commanded,
+            "written": written,
+            "setpoints": stream.seq,
+        }
+    recorder.close()
+    processes.stop(gateway)
+    assert gateway.returncode == 0, "\n".join(log[-20:])
+    return result
+
+
+def check_counts(seen: dict, device_name: str) -> dict:
+    """Every injected fault rejected and counted by the far end exactly as the shadow receiver says;
+    returns the figures."""
+    mitm: Mitm = seen["mitm"]
+    fw: wire.State = seen["firmware"]
+    status = seen["status"]
+    down, up = mitm.dirs[TO_DEVICE], mitm.dirs[TO_HOST]
+    for d in (down, up):
+        assert sum(d.injected.values()) >= 8, f"too few faults injected {d.name}: {dict(d.injected)}"
+        assert set(d.injected) == set(KINDS), d.injected
+        assert sum(d.rejected_as.values()) == sum(d.injected.values())
+    expected = down.counts()
+    got = {"frames_good": fw.frames_good, "crc_errors": fw.crc_errors, "framing_errors": fw.framing_errors}
+    got["overruns"] = fw.overruns
+    assert got == expected, f"{device_name} counts {got}, the line carried {expected}"
+    assert fw.crc_errors == down.rejected_as["crc"] and fw.framing_errors == down.rejected_as["framing"]
+    c = status.counters
+    assert c["rx_crc_errors"] == up.rejected_as["crc"] and c["rx_framing_errors"] == up.rejected_as["framing"], (c, up)
+    assert seen["written"] <= seen["commanded"], "the gateway wrote a target nobody commanded"
+    return {
+        "device": device_name,
+        "rate": RATE,
+        "seed": SEED,
+        "setpoints": seen["setpoints"],
+        "frames_to_device": down.frames,
+        "frames_to_host": up.frames,
+        "injected_to_device": dict(down.injected),
+        "injected_to_host": dict(up.injected),
+        "device_crc_errors": fw.crc_errors,
+        "device_framing_errors": fw.framing_errors,
+        "device_overruns": fw.overruns,
+        "gateway_rx_crc_errors": c["rx_crc_errors"],
+        "gateway_rx_framing_errors": c["rx_framing_errors"],
+        "redrawn": down.redrawn + up.redrawn,
+    }
+
+
+def test_corruption_against_the_simulated_device(
+    processes: Processes, router: str, client_session, arm: Path, tmp_path
+):
+    """At 8 % of frames each way (seed 20261212), over 5 s of a 50 Hz stream:
+    - every corrupted frame is rejected: the device's crc_errors / framing_errors / frames_good /
+      overruns equal those of a shadow receiver fed the very bytes the device got, and their sum of
+      errors equals the number of frames corrupted towards it; the gateway's rx_crc_errors /
+      rx_framing_errors equal those corrupted towards it;
+    - no servo is set to a value that was not commanded: every SET_TARGETS the device applied (its
+      trace) and every one the gateway wrote is the calibrated pulse set of a published setpoint."""
+    device = Device(arm, tmp_path / "device")
+    try:
+        seen = run_corruption(processes, router, client_session, arm, device.pty, tmp_path / "port")
+    finally:
+        device.stop()
+    figures = check_counts(seen, "simdevice")
+    applied = set(device.applied())
+    assert applied and applied <= seen["commanded"], applied - seen["commanded"]
+    dropped = [line for line in device.lines if line.startswith("RX error=")]
+    assert len(dropped) == figures["device_crc_errors"] + figures["device_framing_errors"]
+    figures["targets_applied_distinct"] = len(applied)
+    record(
+        "serial corruption, simulated device",
+        "bit flips, dropped bytes, garbage, truncation both ways: every corrupted frame rejected by CRC or "
+        "framing and counted exactly (device and gateway); only commanded targets applied",
+        figures,
+    )
+
+
+@pytest.mark.skipif(avr_unavailable() is not None, reason=avr_unavailable() or "")
+def test_corruption_against_the_firmware_in_simavr(
+    processes: Processes, router: str, client_session, arm: Path, tmp_path
+):
+    """The same faults against the real firmware in simavr: its STATE counters equal the shadow
+    receiver's, the gateway's rx counters equal what was corrupted towards it, and every pulse
+    measured on a servo pin is within the ISR jitter (10 µs) of a commanded pulse for that joint."""
+    with AvrSim(FIRMWARE_ELF) as sim:
+        pins = PinLog(sim)
+        try:
+            seen = run_corruption(processes, router, client_session, arm, sim.pty, tmp_path / "port")
+        finally:
+            pins.close()
+    figures = check_counts(seen, "firmware in simavr")
+    commanded = np.array(sorted(seen["commanded"]), dtype=float)
+    worst = 0.0
+    for j, pin in enumerate(SERVO_PINS):
+        widths = np.array(pins.widths[pin])
+        assert widths.size > 100, f"pin {pin}: only {widths.size} pulses measured"
+        off = np.min(np.abs(widths[:, None] - commanded[None, :, j]), axis=1)
+        worst = max(worst, float(off.max()))
+        assert off.max() <= PIN_JITTER_US, f"pin {pin}: a pulse of {widths[np.argmax(off)]:.1f} µs was never commanded"
+    figures["pin_pulses_measured"] = sum(len(w) for w in pins.widths.values())
+    figures["worst_pulse_off_commanded_us"] = round(worst, 2)
+    record(
+        "serial corruption, firmware in simavr",
+        "as for the simulated device; every pin pulse within 10 µs of a commanded pulse",
+        figures,
+    )
