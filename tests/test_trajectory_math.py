@@ -211,12 +211,14 @@ def test_a_bad_line_is_rejected_with_the_reason_and_the_first_bad_point(start_de
     np.testing.assert_allclose(point, p_a[:3] + along * (p_b[:3] - p_a[:3]), atol=1e-4)
 
 
-def test_line_too_fast_for_a_joint_is_rejected():
-    q0 = np.radians([24.1, 72.6, -107.5, -42.8])
-    target = pose_of(np.radians([135.1, 50.5, -69.5, 86.5]))
+def test_line_too_fast_for_a_joint_is_rejected_and_slower_accepted():
+    # past the base axis at 50 mm: the base turns fast there
+    q0 = np.asarray(MODEL.ik(0.15, 0.05, 0.25, 0.0, current=MODEL.home).q)
+    target = (-0.15, 0.05, 0.25, 0.0)
+    assert tr.line(MODEL, q0, target, 0.05, LIMITS).duration == pytest.approx(1.5 * 0.3 / 0.05)
     with pytest.raises(tr.PlanError) as err:
-        tr.line(MODEL, q0, target, 0.05, LIMITS)
-    assert err.value.code == "path" and "exceeds the speed of elbow (joint 3)" in err.value.message
+        tr.line(MODEL, q0, target, 0.2, LIMITS)
+    assert err.value.code == "path" and "exceeds the speed of base (joint 1)" in err.value.message
 
 
 @SETTINGS

@@ -153,7 +153,15 @@ def decode_dh_request(m: dict[str, Any], config: ArmConfig) -> ArmConfig | None:
     codec.check_fields(m, {"dh"})
     if "dh" not in m:
         return None
-    table = m["dh"]
+    rows = decode_dh_rows(m["dh"])
+    try:
+        return config.with_dh(rows, source="DH table")
+    except ConfigError as exc:
+        raise codec.MessageError("invalid_dh", f"{exc.key}: {exc.problem}") from None
+
+
+def decode_dh_rows(table: Any) -> list[DHRow]:
+    """The 4 rows of a "dh" field, SI, each a map of a, alpha, d, theta_offset (not yet validated)."""
     if not isinstance(table, list) or len(table) != JOINTS:
         raise codec.MessageError("malformed", f"field 'dh' must be a list of {JOINTS} rows (base first)")
     rows = []
@@ -166,10 +174,7 @@ def decode_dh_request(m: dict[str, Any], config: ArmConfig) -> ArmConfig | None:
             rows.append(DHRow(*(codec.number(row, name) for name in DH_FIELDS)))
         except codec.MessageError as exc:
             raise codec.MessageError(exc.code, f"{where}: {exc.message}") from None
-    try:
-        return config.with_dh(rows, source="DH table")
-    except ConfigError as exc:
-        raise codec.MessageError("invalid_dh", f"{exc.key}: {exc.problem}") from None
+    return rows
 
 
 # ------------------------------------------------------------------ pose

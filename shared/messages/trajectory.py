@@ -8,7 +8,6 @@ config/dh          publication by kinematics, read here: {"dh": [4 rows], "versi
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,6 +16,7 @@ import numpy as np
 from shared import codec
 from shared.config import DHRow
 from shared.messages.joints import JOINTS
+from shared.messages.kinematics import decode_dh_rows
 
 GOAL_KINDS = ("joints", "pose", "line", "jog")
 PROFILES = ("cubic", "quintic")
@@ -212,22 +212,9 @@ class TrajectoryStatus:
 
 
 def decode_dh_change(m: dict[str, Any]) -> tuple[list[DHRow], Any]:
-    """A DH table announced on config/dh: four rows of a, alpha, d, theta_offset (m, rad), and the
-    publisher's version tag (passed through)."""
+    """A DH table announced on config/dh by kinematics: four rows of a, alpha, d, theta_offset
+    (m, rad), and the publisher's version (passed through). Not yet validated: ArmConfig.with_dh."""
     codec.check_fields(m, {"dh", "version"})
-    rows = m.get("dh")
-    if not isinstance(rows, list) or len(rows) != JOINTS:
-        raise codec.MessageError("malformed", f"field 'dh' must be a list of {JOINTS} rows")
-    table = []
-    for i, row in enumerate(rows):
-        if not isinstance(row, dict):
-            raise codec.MessageError("malformed", f"dh row {i + 1} must be a map of a, alpha, d, theta_offset")
-        codec.check_fields(row, {"a", "alpha", "d", "theta_offset"})
-        values = {k: codec.number(row, k) for k in ("a", "alpha", "d", "theta_offset")}
-        table.append(DHRow(**values))
-    return table, m.get("version")
-
-
-def degrees_text(q: np.ndarray) -> str:
-    """Joint angles for people, in degrees."""
-    return " ".join(f"{math.degrees(float(v)):.1f}°" for v in q)
+    if "dh" not in m:
+        raise codec.MessageError("malformed", "missing field 'dh'")
+    return decode_dh_rows(m["dh"]), m.get("version")
