@@ -106,9 +106,38 @@ def test_up_prints_one_ready_line_supervises_and_stops_cleanly(up: tuple[subproc
     assert "restarting in 1.0 s (restart 2)" in lines.wait("trajectory exited with status -9", 10, mark)
     lines.wait("trajectory is back", 20, mark)
 
+    # So is the router; the services reconnect to the new one by themselves.
+    mark = len(lines.lines)
+    os.killpg(pid_of(proc, "cli router"), signal.SIGKILL)
+    lines.wait("router restarted", 10, mark)
+    for name in ("kinematics", "trajectory", "gateway"):
+        lines.wait(f"{name} is back", 20, mark)
+
     took = stop_and_check(proc, children(proc.pid) | pids)
     print(f"armctl up: stopped in {took:.2f} s")
     assert "stopped" in lines.wait("stopped", 5)
+
+
+def test_killing_the_launcher_outright_still_takes_every_part_down() -> None:
+    """Even `kill -9 armctl-up` leaves nothing behind: each part asked the kernel for SIGTERM
+    on the launcher's death."""
+    proc = start_up("--listen", f"tcp/127.0.0.1:{free_port()}")
+    pids: dict[int, str] = {}
+    try:
+        Lines(proc).wait("ready —", 60)
+        pids = children(proc.pid)
+        proc.kill()
+        proc.wait()
+        assert wait_until(lambda: not any(running(pid) for pid in pids), 10), {
+            pid: cmd for pid, cmd in pids.items() if running(pid)
+        }
+    finally:
+        for pid in pids:
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines, str]) -> None:
