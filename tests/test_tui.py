@@ -209,27 +209,27 @@ async def test_dh_edit_changes_fk_and_a_bad_table_is_refused_beside_the_cell(sta
     async with app.run_test(size=(100, 30)) as pilot:
         await ready(pilot, app)
         await move_and_wait(pilot, app, HOME)  # tool straight out forward: x = 0, y = a1 + a3 + a4
-        await until(pilot, lambda: "y 258.0" in text(app, "#pose-readout"), "the pose of home")
+        await until(pilot, lambda: "y 258.0 " in text(app, "#pose-readout"), "the pose of home")
         await press(pilot, "3")
         wrist_a = app.main.query_one("#dh-4-a")
         assert wrist_a.value == "125"
         try:
             wrist_a.value = "150"
             await click(pilot, "#dh-apply")
-            await until(pilot, lambda: "y 283.0" in text(app, "#pose-readout"), "FK with the longer wrist")
-            assert "y 283.0" in text(app, "#dh-fk")
+            await until(pilot, lambda: "y 283.0 " in text(app, "#pose-readout"), "FK with the longer wrist")
+            assert "y 283.0 " in text(app, "#dh-fk")
             # a table this arm's IK cannot solve: refused, reason beside the row, FK unchanged
             app.main.query_one("#dh-2-alpha").value = "10"
             await click(pilot, "#dh-apply")
             await until(pilot, lambda: "alpha" in text(app, "#dh-err-2") or "0°" in text(app, "#dh-err-2"), "why")
             assert app.main.query_one("#dh-2-alpha").has_class("-invalid")
             await pilot.pause(0.3)
-            assert "y 283.0" in text(app, "#pose-readout")
+            assert "y 283.0 " in text(app, "#pose-readout")
         finally:
             app.main.query_one("#dh-2-alpha").value = "0"
             wrist_a.value = "125"
             await click(pilot, "#dh-apply")
-            await until(pilot, lambda: "y 258.0" in text(app, "#pose-readout"), "the seed table back")
+            await until(pilot, lambda: "y 258.0 " in text(app, "#pose-readout"), "the seed table back")
 
 
 async def test_estop_stops_motion_shows_unmistakably_and_reset_asks_first(stack: Stack) -> None:

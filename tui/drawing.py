@@ -7,6 +7,7 @@ Each configuration is projected onto its own plane, so a ghosted target compares
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -36,17 +37,34 @@ def top_points(model: ArmModel, q: Sequence[float]) -> list[tuple[float, float]]
     return [(float(p[0]), float(p[1])) for p in joint_points(model, q)]
 
 
-def _extent(model: ArmModel) -> float:
-    return float(model.a.sum() + 0.02)
+SAMPLES_PER_JOINT = 11
+
+
+@functools.lru_cache(maxsize=8)
+def workspace(model: ArmModel) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+    """Where any part of the arm can be within its joint limits: (r, z) extent of the side view and
+    the (x, y) half-width of the top view, m, from a grid over the limits (cached per model)."""
+    grid = [np.linspace(lo, hi, SAMPLES_PER_JOINT) for lo, hi in zip(model.lower, model.upper, strict=True)]
+    q = np.stack(np.meshgrid(*grid, indexing="ij"), axis=-1).reshape(-1, 4)
+    frames = model.frames(q)
+    points = frames[:, :, :3, 3]
+    direction = frames[:, 1, :3, 0]
+    horizontal = direction[:, :2] / np.maximum(np.linalg.norm(direction[:, :2], axis=1), 1e-12)[:, None]
+    r = np.einsum("nfk,nk->nf", points[:, :, :2], horizontal)
+    margin = 0.05 * float(np.ptp(points[..., 2]) + 1e-3)
+    side_r = (float(r.min()) - margin, float(r.max()) + margin)
+    side_z = (min(float(points[..., 2].min()), 0.0) - margin, float(points[..., 2].max()) + margin)
+    reach = float(np.abs(points[..., :2]).max()) + margin
+    return side_r, side_z, (reach, reach)
 
 
 def draw_side(
     canvas: BrailleCanvas, model: ArmModel, measured: Sequence[float] | None, target: Sequence[float] | None
 ) -> None:
-    reach = _extent(model)
+    (r0, r1), z_range, _ = workspace(model)
     d1 = float(model.d[0])
-    view = Viewport(canvas, (-reach, reach), (min(0.0, d1 - reach), d1 + reach))
-    canvas.line(*view(-reach, 0.0), *view(reach, 0.0), "frame")  # the floor
+    view = Viewport(canvas, (r0, r1), z_range)
+    canvas.line(*view(r0, 0.0), *view(r1, 0.0), "frame")  # the floor
     canvas.line(*view(0.0, 0.0), *view(0.0, d1 * 0.2), "frame")
     _draw_chain(canvas, view, side_points, model, measured, target)
 
@@ -54,7 +72,7 @@ def draw_side(
 def draw_top(
     canvas: BrailleCanvas, model: ArmModel, measured: Sequence[float] | None, target: Sequence[float] | None
 ) -> None:
-    reach = _extent(model)
+    *_, (reach, _) = workspace(model)
     view = Viewport(canvas, (-reach, reach), (-reach, reach))
     cx, cy = view(0.0, 0.0)
     canvas.circle(cx, cy, max(view.scale * float(model.a[0] + 0.015), 1.5), "frame")

@@ -18,11 +18,13 @@ from textual.widget import Widget
 from textual.widgets import Button, DataTable, Input, Label, ProgressBar, Select, Static
 
 from shared.arm import ArmModel
+from shared.keys import SERVICES
 from shared.messages.joints import DeviceStatus
 from shared.messages.trajectory import TrajectoryStatus
 from tui.canvas import BrailleCanvas
 from tui.drawing import ARM_LAYERS, PLOT_LAYERS, draw_plot, draw_side, draw_top, plot_range
 
+SHORT = {"kinematics": "kin", "trajectory": "traj", "gateway": "gw"}
 JOG_KEYS = (("q", "a"), ("w", "s"), ("e", "d"), ("r", "f"))  # (+, -) per joint, base first
 DH_FIELDS = (("a", "a mm", 1000.0), ("alpha", "α °", None), ("d", "d mm", 1000.0), ("theta_offset", "θoff °", None))
 
@@ -39,23 +41,23 @@ class StatusBar(Horizontal):
 
     def compose(self) -> ComposeResult:
         yield Label("router: connecting", id="st-router", classes="-warn")
-        for service in ("kinematics", "trajectory", "gateway"):
-            yield Label(f"{service[:4]} ○", id=f"st-{service}", classes="-bad")
-        yield Label("device —", id="st-device", classes="-warn")
+        for service in SERVICES:
+            yield Label(f"{SHORT[service]} absent", id=f"st-{service}", classes="-bad")
+        yield Label("dev —", id="st-device", classes="-warn")
         yield Label("", id="st-flags")
 
     def show_connection(self, connected: bool, endpoints: Sequence[str], message: str) -> None:
         label = self.query_one("#st-router", Label)
         where = ", ".join(endpoints)
-        label.update(f"router {where} {'●' if connected else '✗ disconnected'}")
-        label.tooltip = message or None
+        label.update(f"{where} {'●' if connected else '✗ disconnected'}")
+        label.tooltip = f"zenoh router {where}" + (f": {message}" if message else "")
         label.set_class(connected, "-ok")
         label.set_class(not connected, "-bad")
         label.remove_class("-warn")
 
     def show_presence(self, service: str, alive: bool) -> None:
         label = self.query_one(f"#st-{service}", Label)
-        label.update(f"{service[:4]} {'●' if alive else '○ absent'}")
+        label.update(f"{SHORT[service]} {'●' if alive else 'absent'}")
         label.set_class(alive, "-ok")
         label.set_class(not alive, "-bad")
 
@@ -63,15 +65,15 @@ class StatusBar(Horizontal):
         device = self.query_one("#st-device", Label)
         flags = self.query_one("#st-flags", Label)
         if status is None:
-            device.update("device —")
+            device.update("dev —")
             device.set_classes("-warn")
             flags.update("")
             flags.set_classes("")
             return
         up = status.link == "up"
         firmware = status.firmware or {}
-        version = f" fw {firmware.get('protocol', '?')}/{firmware.get('build', '?')}" if firmware else ""
-        device.update(f"device {'up' if up else 'down'}{version}")
+        version = f" fw{firmware.get('protocol', '?')} {firmware.get('build', '?')}" if firmware else ""
+        device.update(f"dev {'up' if up else 'down'}{version}")
         device.set_classes("-ok" if up else "-bad")
         device.tooltip = status.message or None
         words = [name for name, on in (("E-STOP", status.estop), ("WATCHDOG", status.watchdog)) if on]
@@ -299,7 +301,7 @@ class JointsPanel(Vertical):
             label.update("pose —")
             return
         x, y, z = (1000.0 * v for v in position)
-        label.update(f"pose x {x:.1f} y {y:.1f} z {z:.1f} mm  φ {math.degrees(phi):.1f}°")
+        label.update(f"pose x {x:.1f}  y {y:.1f}  z {z:.1f} mm\n     φ {math.degrees(phi):.1f}°")
 
 
 class MotionBar(Horizontal):
