@@ -110,11 +110,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         log_file=args.log,
         ready_timeout=args.timeout,
     )
-    try:
-        return launcher.run_up(opts)
-    except launcher.LaunchError as exc:
-        print(f"armctl up: error: {exc}", file=sys.stderr)
-        return 1
+    return launcher.run_up(opts)
 
 
 def _is_loopback(endpoint: str) -> bool:

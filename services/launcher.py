@@ -1,7 +1,7 @@
 """`armctl up`: start a router, the three services and a device, supervise them, stop them all.
 
 Each part is its own OS process in its own process group (so a Ctrl-C at the terminal reaches only
-the launcher, which then stops the parts in order, and a part's own children go with it), with
+the launcher, which then stops every part, and a part's own children go with it), with
 its stdout and stderr read line by line and prefixed with its name. A part that dies after the
 stack was ready is restarted with exponential back-off; one that dies before is reported and the
 launch fails, since that is a configuration error a restart will not fix. Every part is killed by
@@ -48,6 +48,13 @@ _PR_SET_PDEATHSIG = 1
 
 class LaunchError(RuntimeError):
     """The stack could not be brought up; the message says which part and why."""
+
+
+class Interrupted(LaunchError):
+    """Ctrl-C or SIGTERM came while the stack was coming up: not an error, just the way down."""
+
+    def __init__(self) -> None:
+        super().__init__("interrupted")
 
 
 @dataclass(frozen=True)
@@ -175,7 +182,7 @@ class Supervisor:
                 time.sleep(0.1)  # let the reader drain its last words
                 raise LaunchError(self.died(part))
             if stop.is_set():
-                raise LaunchError("interrupted")
+                raise Interrupted
             if time.monotonic() > deadline:
                 raise LaunchError(f"{part.spec.name} printed no '{part.spec.marker}' line within {timeout:g} s")
         return part.marker_line
@@ -444,7 +451,10 @@ class Stack:
         extra = None
         if self.secure:
             extra = {"transport/auth/usrpwd": service_credentials(self.secure.service)}
-        self.session = bus.open_session([self.router], extra=extra)
+        try:
+            self.session = bus.open_session([self.router], extra=extra)
+        except zenoh.ZError as exc:
+            raise LaunchError(f"the launcher cannot join its own router at {self.router}: {exc}") from None
         self.watch = AliveWatch(self.session, ArmKeys(opts.arm), self._on_change)
         for name in SERVICES:
             self.sup.add(PartSpec(name, service_argv(name, opts, self.router, port)))
@@ -455,7 +465,7 @@ class Stack:
                 time.sleep(0.1)
                 raise LaunchError(self.sup.died(dead))
             if self.stop.is_set():
-                raise LaunchError("interrupted")
+                raise Interrupted
             if time.monotonic() > deadline:
                 missing = ", ".join(sorted(set(SERVICES) - self.watch.alive))
                 raise LaunchError(f"no liveliness token from {missing} within {opts.ready_timeout:g} s")
@@ -513,12 +523,13 @@ def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
             if log_path is not None:
                 print(f"armctl: {text}", file=out, flush=True)
             stack.supervise(stack.start_tui() if opts.tui else None)
+        except Interrupted:
+            pass
         except LaunchError as exc:
-            if str(exc) != "interrupted":
-                log.say(f"error: {exc}")
-                if log_path is not None:
-                    print(f"armctl: error: {exc}", file=out, flush=True)
-                status = 1
+            log.say(f"error: {exc}")
+            if log_path is not None:
+                print(f"armctl: error: {exc}", file=out, flush=True)
+            status = 1
         finally:
             log.say("stopping")
             if stack is not None:
