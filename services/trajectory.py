@@ -37,7 +37,7 @@ from shared.arm import ArmModel
 from shared.config import MAX_RATE_HZ, ArmConfig, ConfigError
 from shared.keys import ArmKeys
 from shared.messages import trajectory as msg
-from shared.messages.joints import JointCommand, JointState, decode_estop_request, estop_reply
+from shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
 
 SERVICE = "trajectory"
 SETTLE_TIMEOUT_S = 1.0  # after the plan ends, the measured state has this long to come within tolerance
@@ -89,6 +89,7 @@ class TrajectoryService:
         self.gateway_alive = False
         self.measured: JointState | None = None
         self.measured_at = -math.inf  # monotonic s
+        self.device: DeviceStatus | None = None  # the gateway's latest device/status
         self.streaming = False
         self.q = np.zeros(4)  # last commanded position, rad
         self.v = np.zeros(4)  # and velocity, rad/s
@@ -163,6 +164,10 @@ class TrajectoryService:
             self.measured = state
             self.measured_at = now
 
+    def on_device(self, status: DeviceStatus) -> None:
+        with self.lock:
+            self.device = status
+
     def on_gateway(self, alive: bool, now: float) -> None:
         with self.lock:
             if alive == self.gateway_alive:
@@ -170,6 +175,7 @@ class TrajectoryService:
             self.gateway_alive = alive
             log(f"gateway {'up' if alive else 'gone'}")
             self.measured = None  # the stream (re)starts from a state the gateway sends from now on
+            self.device = None
             if not alive:
                 self._stop_stream("the gateway went away", now)
                 self._status(now, force=True)
@@ -301,6 +307,21 @@ class TrajectoryService:
         self.history.clear()
         log("stream starts from the measured state")
 
+    def _unarmed(self) -> bool:
+        """The device is up but has never had a target: it reports no joint state until it has one."""
+        d = self.device
+        return d is not None and d.link == "up" and not d.armed and not d.estop
+
+    def _seed_home(self) -> None:
+        """An unarmed arm has no measured state to start from: hobby servos have no position
+        feedback and go to their first pulse whatever is sent, so the first target is the arm
+        file's home (where IK and the seed expect the arm). Goals wait for the state that follows."""
+        self.q = self.model.home.copy()
+        self.v = np.zeros(4)
+        self.streaming = True
+        self.history.clear()
+        log("device unarmed: the stream starts at the arm file's home")
+
     def _state_at(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """What the stream commands at `now`: the running motion's sample, else the last command."""
         motion, start = self._current_motion()
@@ -323,8 +344,11 @@ class TrajectoryService:
         with self.lock:
             dt = min(max(now - self.last_tick, 0.0), MAX_CATCH_UP_PERIODS * self.period)
             self.last_tick = now
-            if not self.estop and not self.streaming and self.gateway_alive and self.fresh(now):
-                self._seed()
+            if not self.estop and not self.streaming and self.gateway_alive:
+                if self.fresh(now):
+                    self._seed()
+                elif self._unarmed():
+                    self._seed_home()
             if self.streaming and not self.estop:
                 self._advance(now, dt or self.period)
                 self._check(now)
@@ -461,6 +485,9 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     def on_state(m: dict[str, Any]) -> None:
         service.on_joint_state(JointState.from_message(m), time.monotonic())
 
+    def on_device(m: dict[str, Any]) -> None:
+        service.on_device(DeviceStatus.from_message(m))
+
     def on_dh(m: dict[str, Any]) -> None:
         service.on_dh(msg.decode_dh_change(m)[0])
 
@@ -470,6 +497,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     declared: list[Any] = [
         session.declare_subscriber(keys.joints_state, _subscriber_callback("joints/state", on_state)),
         session.declare_subscriber(keys.config_dh, _subscriber_callback("config/dh", on_dh)),
+        session.declare_subscriber(keys.device_status, _subscriber_callback("device/status", on_device)),
         session.liveliness().declare_subscriber(keys.alive("gateway"), on_alive, history=True),
         session.declare_queryable(keys.trajectory_goal, bus.serve(service.on_goal, "goal", log)),
         session.declare_queryable(keys.trajectory_cancel, bus.serve(service.on_cancel, "cancel", log)),

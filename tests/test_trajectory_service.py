@@ -23,7 +23,7 @@ from shared import trajectory as tr
 from shared.arm import ArmModel
 from shared.config import DHRow, load_config
 from shared.keys import ArmKeys
-from shared.messages.joints import JointCommand, JointState
+from shared.messages.joints import DeviceStatus, JointCommand, JointState
 from shared.messages.trajectory import TrajectoryStatus
 from tests.conftest import Processes, wait_until
 
@@ -37,7 +37,7 @@ GOAL_TOL = CONFIG.trajectory.goal_tolerance
 class FakeGateway:
     """Test double of the gateway: token, command subscriber, lagged echo of the commands as state."""
 
-    def __init__(self, endpoint: str, keys: ArmKeys, start: np.ndarray, lag: float = 0.04) -> None:
+    def __init__(self, endpoint: str, keys: ArmKeys, start: np.ndarray, lag: float = 0.04, armed: bool = True) -> None:
         self.session = bus.open_session([endpoint])
         self.keys = keys
         self.lag = lag
@@ -45,10 +45,12 @@ class FakeGateway:
         self.position = np.array(start, dtype=float)
         self.commands: list[tuple[float, JointCommand]] = []  # (receive time monotonic, command)
         self.publishing = True
+        self.armed = armed  # an unarmed device reports no joint state until its first target
         self.token: Any = None
         self.stop = threading.Event()
         self.subscriber = self.session.declare_subscriber(keys.joints_command, self._on_command)
         self.state_pub = self.session.declare_publisher(keys.joints_state)
+        self.status_pub = self.session.declare_publisher(keys.device_status)
         self.thread = threading.Thread(target=self._publish_loop, daemon=True)
         self.thread.start()
 
@@ -62,6 +64,11 @@ class FakeGateway:
         while not self.stop.wait(0.02):
             with self.lock:
                 if not self.publishing:
+                    continue
+                self.armed = self.armed or bool(self.commands)
+                if not self.armed:
+                    status = DeviceStatus(time.time(), "up", "fake", None, False, False, False)
+                    self.status_pub.put(codec.encode(status.to_message()))
                     continue
                 now = time.monotonic()
                 followed = [c for t, c in self.commands if t <= now - self.lag]
@@ -97,7 +104,7 @@ class FakeGateway:
     def close(self) -> None:
         self.stop.set()
         self.thread.join()
-        entities = [self.subscriber, self.state_pub] + ([self.token] if self.token else [])
+        entities = [self.subscriber, self.state_pub, self.status_pub] + ([self.token] if self.token else [])
         bus.close_all(self.session, entities)
 
 
@@ -321,6 +328,19 @@ def test_no_gateway_no_goal_and_no_stream(stack):
     fake.up()
     assert streaming(fake)
     assert stack.goal(request)["accepted"] is True
+
+
+def test_an_unarmed_device_gets_its_first_target_at_home_then_goals_work(stack):
+    fake = stack.gateway(start=np.radians([10.0, 20.0, -30.0, 40.0]))
+    fake.armed = False
+    stack.start_service()
+    assert streaming(fake)
+    np.testing.assert_allclose(fake.received()[0].positions, HOME, atol=1e-12)
+    assert wait_until(lambda: np.allclose(fake.position, HOME), 5.0)
+    target = HOME + np.radians([10.0, 0.0, 0.0, 0.0])
+    assert wait_until(lambda: stack.watcher.latest() is not None and stack.watcher.latest().state == "holding")
+    reply = stack.goal({"kind": "joints", "positions": target.tolist()})
+    assert stack.watcher.outcome(reply["goal"])[0] == "succeeded"
 
 
 def test_stale_state_aborts_and_holds(stack):
