@@ -190,6 +190,7 @@ def wake(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
     state = Latest(session, keys.joints_state)
     try:
         deadline = time.monotonic() + timeout
+        time.sleep(0.5)  # the state of an armed device comes every 50 ms or faster
         while state.count == 0:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"{arm}: no joints/state after {timeout} s of first targets")

@@ -142,8 +142,8 @@ def test_killing_the_launcher_outright_still_takes_every_part_down() -> None:
 
 def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines, str]) -> None:
     _, _, endpoint = up
-    unarmed = armctl("state", "--connect", endpoint, "--timeout", "0.5")
-    assert unarmed.returncode == 1 and "no joints/state from arm0" in unarmed.stderr
+    nobody = armctl("state", "--arm", "arm9", "--connect", endpoint, "--timeout", "0.5")
+    assert nobody.returncode == 1 and "no joints/state from arm9 within 0.5 s" in nobody.stderr
     target = (100.0, 80.0, -70.0, 10.0)
     session = bus.open_session([endpoint])
     try:
