@@ -195,6 +195,12 @@ class Mitm:
                 d.plan = plan
                 d.rng = None if plan is None else random.Random(plan.seed * 2 + i)
 
+    def send_to_device(self, data: bytes) -> None:
+        """Write bytes straight to the device, bypassing the gateway (a test's own frame)."""
+        with self.lock:
+            assert self._device_fd is not None
+            os.write(self._device_fd, data)
+
     def frames(self, direction: str, kind: type | None = None, since: float = 0.0) -> list[Seen]:
         """Clean-side frames of one direction (of one message type), arrived at or after `since`."""
         with self.lock:

@@ -1,0 +1,184 @@
+"""E-stop from a second client during a move, and two clients sending goals at once."""
+
+from __future__ import annotations
+
+import itertools
+import random
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services import bus
+from shared import codec, wire
+from shared.calibration import angles_to_pulses
+from shared.messages.joints import JointCommand
+from shared.messages.trajectory import OUTCOMES
+from tests.faults.conftest import HOME_DEG, KEYS, Stack, record
+from tests.faults.test_kill import TARGET_DEG, max_step
+
+LATCH_WINDOW_S = 1.0
+GOALS_PER_CLIENT = 8
+
+
+def test_estop_from_a_second_client_stops_within_one_period_and_latches_until_reset(stack: Stack) -> None:
+    """An e-stop query from a second client 0.4 s into a 1.2 s move:
+    - the replies say engaged, and the trajectory's status says e-stop;
+    - the ESTOP frame is on the line within one stream period (20 ms) of the request, and no
+      target follows it until the reset;
+    - for 1 s the device's every STATE has the e-stop flag, goals from either client are refused
+      with code "estop", setpoints published straight onto joints/command are refused by the
+      gateway, and a SET_TARGETS frame written straight to the device (bypassing the gateway) is
+      refused by it with ERROR 3 and not applied;
+    - after a reset the e-stop flag clears, the stream resumes within one step of the measured
+      state, and a new goal succeeds."""
+    stack.wait_healthy()
+    config = stack.config
+    period = 1.0 / config.trajectory.rate_hz
+    second = stack.open_client()
+    stack.goal(TARGET_DEG, 1.2)
+    time.sleep(0.4)
+    t_request = time.time()
+    replies = bus.call_all(second, KEYS.estop, {"action": "engage"})
+    assert replies and all(isinstance(r, dict) and r["engaged"] for r in replies), replies
+    stopped = stack.recorder.wait(
+        lambda: [s for s in stack.recorder.since(stack.recorder.trajectories, t_request) if s.value.state == "estop"],
+        1.0,
+        "the trajectory service in e-stop",
+    )
+    figures = {"trajectory_estop_status_ms": round((stopped[0].t - t_request) * 1000, 2)}
+    estops = stack.mitm.frames("to_device", wire.Estop, t_request)
+    assert estops, "no ESTOP frame reached the device"
+    t_estop = estops[0].t
+    figures["estop_frame_after_request_ms"] = round((t_estop - t_request) * 1000, 2)
+    assert t_estop - t_request <= period
+
+    refused = 0
+    for client in (stack.session, second):
+        try:
+            stack.goal(HOME_DEG, 1.0, session=client)
+        except bus.RemoteError as exc:
+            assert exc.code == "estop", exc
+            refused += 1
+    figures["goals_refused"] = refused
+    assert refused == 2
+    rejected_before = stack.recorder.latest(stack.recorder.devices).counters["rejected_commands"]
+    publisher = second.declare_publisher(KEYS.joints_command)
+    home = np.radians(HOME_DEG)
+    for seq in range(10):
+        publisher.put(codec.encode(JointCommand(10_000 + seq, time.time(), home, np.zeros(4)).to_message()))
+        time.sleep(period)
+    publisher.undeclare()
+    pulses = tuple(int(p) for p in angles_to_pulses(config.joints, home))
+    stack.mitm.send_to_device(wire.encode_frame(wire.SetTargets(pulses), 54321))
+    time.sleep(max(0.0, t_estop + LATCH_WINDOW_S - time.time()))
+
+    errors = [s.frame for s in stack.mitm.frames("to_host", wire.Error, t_estop) if s.frame.seq == 54321]
+    assert errors and errors[0].msg.code == wire.ErrorCode.ESTOP_LATCHED
+    states = stack.device_states(t_estop + 0.05)
+    assert len(states) >= 15 and all(wire.Flags.ESTOP in s.flags for _, s in states)
+    assert all(s.last_seq != 54321 for _, s in states), "the device applied a target while stopped"
+    assert not stack.targets(t_estop), "a target reached the device during the e-stop"
+    rejected = stack.recorder.latest(stack.recorder.devices).counters["rejected_commands"] - rejected_before
+    figures["setpoints_refused_by_gateway"] = rejected
+    assert rejected >= 10
+    figures["latched_states_seen"] = len(states)
+
+    t_reset = time.time()
+    replies = bus.call_all(second, KEYS.estop, {"action": "reset"})
+    assert replies and all(isinstance(r, dict) and not r["engaged"] for r in replies), replies
+    first_t, first = stack.recorder.wait(lambda: stack.targets(t_reset), 5.0, "targets after the reset")[0]
+    measured = [s.pulses_us for t, s in stack.device_states(t_reset) if t < first_t][-1]
+    figures["resume_vs_measured_steps"] = round(max_step(config, first, measured), 3)
+    assert figures["resume_vs_measured_steps"] <= 1.0
+    assert not any(wire.Flags.ESTOP in s.flags for t, s in stack.device_states(first_t))
+    reply = stack.goal(HOME_DEG, 1.0)
+    assert stack.outcome(reply["goal"]).outcome == "succeeded"
+    record(
+        "e-stop from a second client mid-move",
+        "ESTOP on the line within one stream period; no target after it; latched in the device (STATE "
+        "flag, ERROR 3 to a direct target) until reset; goals refused; resumes from the measured state",
+        figures,
+    )
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="services/bus.py _replies: session.get uses the default (AUTO -> latest) consolidation, so call_all "
+    "keeps one reply per key and the e-stop caller hears only one of its two queryables",
+)
+def test_estop_query_hears_both_queryables(stack: Stack) -> None:
+    """An e-stop query (bus.call_all, as `armctl estop` and the TUI use) must return one reply from
+    each queryable on the key, the trajectory's and the gateway's, so the caller knows both stopped."""
+    stack.wait_healthy()
+    replies = bus.call_all(stack.session, KEYS.estop, {"action": "engage"})
+    try:
+        assert {"service": "gateway", "engaged": True} in replies
+        assert {"service": "trajectory", "engaged": True} in replies
+    finally:
+        bus.call_all(stack.session, KEYS.estop, {"action": "reset"})
+        stack.wait_healthy()
+
+
+def test_two_clients_sending_goals_at_once_one_active_every_goal_ends(stack: Stack) -> None:
+    """Two clients each send 8 joint goals (random targets within ±30° of home, 0.3-0.8 s) at
+    random 50-300 ms intervals, at the same time:
+    - at most one goal is active at any time: on trajectory/status and on joints/command the goal
+      ids form contiguous runs (no goal is active again once another has started);
+    - every accepted goal ends with one stated outcome (one of succeeded, preempted, cancelled,
+      aborted), a preempted one naming the goal that took over, which is the next one accepted;
+    - every refused goal got an error reply with a code."""
+    stack.wait_healthy()
+    t0 = time.time()
+    results: list[tuple[float, str, str]] = []  # (reply time, goal id or "", error code or "")
+    lock = threading.Lock()
+
+    def client(seed: int) -> None:
+        rng = random.Random(seed)
+        session = stack.open_client()
+        for _ in range(GOALS_PER_CLIENT):
+            target = tuple(h + rng.uniform(-30.0, 30.0) for h in HOME_DEG)
+            try:
+                reply = stack.goal(target, rng.uniform(0.3, 0.8), session=session)
+                item = (time.time(), reply["goal"], "")
+            except bus.RemoteError as exc:
+                item = (time.time(), "", exc.code)
+            with lock:
+                results.append(item)
+            time.sleep(rng.uniform(0.05, 0.3))
+
+    threads = [threading.Thread(target=client, args=(seed,)) for seed in (1, 2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    accepted = [goal for _, goal, _ in sorted(results) if goal]
+    refused = [code for _, goal, code in results if not goal]
+    assert len(results) == 2 * GOALS_PER_CLIENT and all(refused)
+    outcomes = {goal: stack.outcome(goal, 10.0) for goal in accepted}
+    assert all(o.outcome in OUTCOMES and o.outcome != "rejected" for o in outcomes.values())
+
+    statuses = stack.recorder.since(stack.recorder.trajectories, t0)
+    active_runs = [g for g, _ in itertools.groupby(s.value.goal for s in statuses) if g is not None]
+    command_runs = [
+        g for g, _ in itertools.groupby(s.value.goal for s in stack.recorder.since(stack.recorder.commands, t0)) if g
+    ]
+    assert len(active_runs) == len(set(active_runs)), f"a goal was active twice: {active_runs}"
+    assert len(command_runs) == len(set(command_runs)), f"setpoints of goals interleaved: {command_runs}"
+    assert set(command_runs) <= set(accepted)
+    ends = sorted((min(s.t for s in statuses if s.value.last and s.value.last.goal == g), g) for g in accepted)
+    order = [g for _, g in ends]
+    assert order == [g for g in active_runs if g in outcomes], "goals did not end in the order they ran"
+    for goal, after in itertools.pairwise(order):
+        if outcomes[goal].outcome == "preempted":
+            assert after in outcomes[goal].message, outcomes[goal]
+    counts = {name: sum(o.outcome == name for o in outcomes.values()) for name in OUTCOMES}
+    stack.go_home()
+    record(
+        "two clients sending goals at once",
+        "at most one goal active (status and setpoint goal ids in contiguous runs); every goal ends with a "
+        "stated outcome; preemptions name their successor",
+        {"goals_sent": len(results), "accepted": len(accepted), "refused": len(refused)}
+        | {k: v for k, v in counts.items() if v},
+    )
