@@ -146,6 +146,32 @@ def test_a_viewers_joint_commands_never_reach_the_gateway(
         state.close()
 
 
+def test_a_viewers_puts_on_command_keys_reach_nobody(stack: tuple[str, Processes], secure: Path) -> None:
+    """Not even a fake DH announcement or a put on the e-stop key gets past the router."""
+    guarded = (KEYS.joints_command, KEYS.trajectory_goal, KEYS.trajectory_cancel, KEYS.config_dh, KEYS.estop)
+    service = login(stack[0], secure / "service.json5")
+    viewer = login(stack[0], secure / "viewer.json5")
+    operator = login(stack[0], secure / "operator.json5")
+    heard: list[tuple[str, bytes]] = []
+    subscribers = [
+        service.declare_subscriber(key, lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())))
+        for key in guarded
+    ]
+    try:
+        time.sleep(0.3)
+        for key in guarded:
+            viewer.put(key, b"from the viewer")
+        operator.put(KEYS.config_dh, b"from the operator")  # undecodable: every reader ignores it
+        assert wait_until(lambda: (KEYS.config_dh, b"from the operator") in heard, 3), heard
+        time.sleep(0.3)
+        assert [h for h in heard if h[1] == b"from the viewer"] == []
+    finally:
+        for subscriber in subscribers:
+            subscriber.undeclare()
+        for session in (service, viewer, operator):
+            session.close()
+
+
 @pytest.fixture(scope="module")
 def trajectory(stack: tuple[str, Processes], secure: Path, viewer: zenoh.Session) -> None:
     endpoint, procs = stack
@@ -166,7 +192,13 @@ def test_a_viewers_goal_and_estop_are_dropped_an_operators_goal_moves(
         assert wait_until(lambda: state.get() is not None, 5)
         start = np.degrees(state.get()["positions"])
         home = (90.0, 90.0, -90.0, 0.0)
-        for key, request in ((KEYS.trajectory_goal, goal(home)), (KEYS.estop, {}), (KEYS.config_dh, None)):
+        queries = (
+            (KEYS.trajectory_goal, goal(home)),
+            (KEYS.trajectory_cancel, {}),
+            (KEYS.estop, {}),
+            (KEYS.config_dh, None),
+        )
+        for key, request in queries:
             with pytest.raises(bus.RemoteError) as refused:
                 bus.call(viewer, key, request, timeout=1.0)
             assert refused.value.code == "no_reply", f"{key} answered a viewer"
