@@ -53,9 +53,6 @@ class RecordingClient:
         self.requests.append(("ik", (x, y, z, phi)))
         return {"branches": [], "chosen": None, "q": None, "reason": "out of reach by 10.0 mm", "note": None}
 
-    def fk(self, q):
-        return {}
-
     def cancel(self):
         self.requests.append(("cancel", None))
         return {"cancelled": "g3"}

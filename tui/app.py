@@ -62,7 +62,6 @@ class Client(Protocol):
     def ik(self, x: float, y: float, z: float, phi: float, current: Any) -> dict[str, Any]: ...
     def get_dh(self) -> tuple[tuple[DHRow, ...], Any]: ...
     def set_dh(self, rows: Any) -> tuple[tuple[DHRow, ...], Any]: ...
-    def fk(self, q: Any) -> dict[str, Any]: ...
     def goal(self, request: GoalRequest) -> dict[str, Any]: ...
     def cancel(self) -> dict[str, Any]: ...
     def estop(self, action: str) -> list[Any]: ...
@@ -101,7 +100,7 @@ class MainScreen(Screen):
 
     def compose(self) -> ComposeResult:
         yield StatusBar(id="status")
-        yield EstopBanner("■ E-STOP ENGAGED — motion stopped ■   ctrl+r: reset", id="estop-banner")
+        yield EstopBanner(id="estop-banner")
         with TabbedContent(id="tabs", initial="tab-arm"):
             with TabPane("Arm", id="tab-arm"), Horizontal(classes="split"):
                 yield JointsPanel(self.model, id="joints")
@@ -153,6 +152,7 @@ class ArmApp(App):
         self.history: deque[tuple[float, np.ndarray]] = deque()
         self.alive = dict.fromkeys(SERVICES, False)
         self.estop_sources = {"device": False, "trajectory": False, "local": False}
+        self.estop_confirmed: list[str] | None = None  # services that confirmed this client's e-stop
         self.pose_solution: np.ndarray | None = None
         self.errors: list[str] = []
         self._stale_drawing = False
@@ -169,7 +169,6 @@ class ArmApp(App):
         self._redraw()
         self.set_interval(1.0 / REDRAW_HZ, self._redraw_if_stale)
         self.client.start(self.deliver)
-        self.fetch_dh()
 
     def on_unmount(self) -> None:
         self.client.stop()
@@ -236,7 +235,21 @@ class ArmApp(App):
         if source != "local" and engaged:
             self.estop_sources["local"] = False
         self.estop_sources[source] = engaged
-        self.main.set_class(self.estop_engaged, "-estop")
+        self._show_estop()
+
+    def _show_estop(self) -> None:
+        engaged = self.estop_engaged
+        self.main.set_class(engaged, "-estop")
+        if not engaged:
+            return
+        who = sorted({s for s in ("device", "trajectory") if self.estop_sources[s]} | set(self.estop_confirmed or ()))
+        if who:
+            words = f"E-STOP ENGAGED ({', '.join(who)}) — motion stopped"
+        elif self.estop_confirmed is None:
+            words = "E-STOP PRESSED — waiting for the services to confirm"
+        else:
+            words = "E-STOP PRESSED — NO SERVICE CONFIRMED IT: cut the power"
+        self.main.query_one(EstopBanner).update(f"■ {words} ■   ctrl+r: reset")
 
     @property
     def estop_engaged(self) -> bool:
@@ -303,18 +316,16 @@ class ArmApp(App):
 
     def action_estop(self) -> None:
         """Engage at once (shown before any service answers), then ask every e-stop queryable."""
+        self.estop_confirmed = None
         self._set_estop("local", True)
         self.client.jog_release()
         self.run_call("E-stop", lambda: self.client.estop("engage"), self._estop_engaged)
 
     def _estop_engaged(self, replies: list[Any]) -> None:
-        confirmed = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
-        banner = self.main.query_one(EstopBanner)
-        if confirmed:
-            banner.update(f"■ E-STOP ENGAGED ({', '.join(confirmed)}) — motion stopped ■   ctrl+r: reset")
-        else:
-            banner.update("■ E-STOP PRESSED — NO SERVICE CONFIRMED IT: cut the power ■   ctrl+r: reset")
-        self.log_line(f"e-stop engaged; confirmed by {', '.join(confirmed) or 'nobody'}", error=not confirmed)
+        self.estop_confirmed = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
+        self._show_estop()
+        confirmed = ", ".join(self.estop_confirmed) or "nobody"
+        self.log_line(f"e-stop engaged; confirmed by {confirmed}", error=not self.estop_confirmed)
 
     def action_reset_estop(self) -> None:
         def answered(yes: bool | None) -> None:
@@ -329,6 +340,7 @@ class ArmApp(App):
         if still or errors:
             self.log_line(f"e-stop reset refused: {', '.join(still + errors)}", error=True)
             return
+        self.estop_confirmed = []
         self._set_estop("local", False)
         self.log_line("e-stop reset")
 

@@ -25,7 +25,7 @@ import zenoh
 from services import bus
 from shared import codec
 from shared.config import DHRow
-from shared.keys import SERVICES, ArmKeys, parse_alive
+from shared.keys import ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointState
 from shared.messages.kinematics import Pose, dh_rows_message
 from shared.messages.trajectory import GoalRequest, JogCommand, TrajectoryStatus, decode_dh_change
@@ -94,8 +94,18 @@ class JogProblem:
     message: str
 
 
-Event = Connection | Presence | JointsUpdate | DeviceUpdate | TrajectoryUpdate | PoseUpdate | DhUpdate | BadMessage
-Sink = Callable[[Any], None]
+Event = (
+    Connection
+    | Presence
+    | JointsUpdate
+    | DeviceUpdate
+    | TrajectoryUpdate
+    | PoseUpdate
+    | DhUpdate
+    | BadMessage
+    | JogProblem
+)
+Sink = Callable[[Event], None]
 
 
 # ------------------------------------------------------------------ payload decoding
@@ -158,24 +168,27 @@ class ArmClient:
             self._sink(event)
 
     def _open(self) -> None:
+        """One attempt to open the session; once open (a client session is connected to a router),
+        queries may go out, then the subscriptions start delivering."""
         try:
             session = bus.open_session(self.endpoints, extra={"connect/timeout_ms": OPEN_TIMEOUT_MS})
         except Exception as exc:  # zenoh.ZError: router unreachable
             self._set_connected(False, f"cannot reach {', '.join(self.endpoints)}: {str(exc).split(' at ')[0]}")
             return
-        declared = [
-            session.declare_subscriber(self.keys.joints_state, self._on(self.keys.joints_state, self._joints)),
-            session.declare_subscriber(self.keys.device_status, self._on(self.keys.device_status, self._device)),
-            session.declare_subscriber(self.keys.trajectory_status, self._on(self.keys.trajectory_status, self._traj)),
-            session.declare_subscriber(self.keys.pose, self._on(self.keys.pose, self._pose)),
-            session.declare_subscriber(self.keys.config_dh, self._on(self.keys.config_dh, self._dh)),
-            session.liveliness().declare_subscriber(self.keys.alive_any, self._alive, history=True),
-        ]
         with self._lock:
-            if self._stop.is_set():
-                bus.close_all(session, declared)
-                return
-            self._session, self._declared = session, declared
+            self._session = session
+        self._set_connected(True)
+        subscriptions = (
+            (self.keys.joints_state, self._joints),
+            (self.keys.device_status, self._device),
+            (self.keys.trajectory_status, self._traj),
+            (self.keys.pose, self._pose),
+            (self.keys.config_dh, self._dh),
+        )
+        declared = [session.declare_subscriber(key, self._on(key, handle)) for key, handle in subscriptions]
+        declared.append(session.liveliness().declare_subscriber(self.keys.alive_any, self._alive, history=True))
+        with self._lock:
+            self._declared = declared
 
     def _set_connected(self, connected: bool, message: str = "") -> None:
         if (connected, message) != self._announced:
@@ -256,9 +269,6 @@ class ArmClient:
     def call(self, key: str, request: dict[str, Any], timeout: float = QUERY_TIMEOUT_S) -> dict[str, Any]:
         return bus.call(self._require(), key, request, timeout)
 
-    def fk(self, q: Sequence[float]) -> dict[str, Any]:
-        return self.call(self.keys.fk, {"q": [float(v) for v in q]})
-
     def ik(self, x: float, y: float, z: float, phi: float, current: Sequence[float] | None) -> dict[str, Any]:
         request: dict[str, Any] = {"x": x, "y": y, "z": z, "phi": phi}
         if current is not None:
@@ -280,9 +290,6 @@ class ArmClient:
     def estop(self, action: str) -> list[dict[str, Any] | bus.RemoteError]:
         """Engage or reset at every e-stop queryable (trajectory and gateway)."""
         return bus.call_all(self._require(), self.keys.estop, {"action": action}, QUERY_TIMEOUT_S)
-
-    def alive(self) -> set[str]:
-        return bus.alive_services(self._require(), self.keys) & set(SERVICES)
 
     # -------------------------------------------------------------- jogging
 
