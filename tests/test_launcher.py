@@ -178,7 +178,7 @@ def test_up_fails_clearly_when_the_router_port_is_taken() -> None:
         assert "error: router exited" in out, out
         assert not children(second.pid)
     finally:
-        stop_and_check(first, children(first.pid))
+        stop_and_check(first, children(first.pid), signal.SIGINT)  # Ctrl-C
 
 
 def test_up_with_the_tui_logs_to_a_file_and_stops_with_the_tui(tmp_path: Path) -> None:
