@@ -1,0 +1,206 @@
+"""Garbage on every zenoh key the services listen on: refused, logged, survived, and nothing moves."""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+from services.gateway import STALE_S
+from shared import codec
+from shared.calibration import limit_violations
+from shared.config import ConfigError
+from shared.messages import kinematics as kin
+from shared.messages import trajectory as traj
+from shared.messages.joints import JointCommand, JointState, decode_estop_request
+from tests.faults.conftest import HAVE_KINEMATICS, HOME_DEG, KEYS, Stack, record
+
+SEED = 7
+HOME = [math.radians(v) for v in HOME_DEG]
+HUGE = 100_000  # the codec's array limit: a 100 000-element array still decodes, then fails its shape
+Check = Callable[[dict[str, Any]], Any]
+
+
+def mutations(template: dict[str, Any]) -> Iterator[dict[str, Any]]:
+    """Each field of a valid request made wrong: wrong types, NaN and infinities, huge arrays,
+    negative durations, a bad nested row; and the valid request with an unknown field."""
+    yield {**template, "unknown_field": 1}
+    for key, value in template.items():
+        for bad in ("text", math.nan, math.inf, -math.inf, [[1.0, 2.0]], {"nested": True}):
+            yield {**template, key: bad}
+        if isinstance(value, list) and value and isinstance(value[0], int | float):
+            yield {**template, key: [math.nan, *value[1:]]}
+            yield {**template, key: [math.inf, *value[1:]]}
+            yield {**template, key: [0.0] * HUGE}
+        if isinstance(value, list) and value and isinstance(value[0], dict):
+            row = value[0]
+            first = next(iter(row))
+            for bad in (math.nan, "text", -math.inf):
+                yield {**template, key: [{**row, first: bad}, *value[1:]]}
+            yield {**template, key: [{**row, "unknown_field": 0.0}, *value[1:]]}
+            yield {**template, key: value * 1000}
+        if key in ("duration", "stamp"):
+            yield {**template, key: -1.0}
+
+
+def generic(rng: random.Random) -> Iterator[bytes]:
+    """Bytes that are not a msgpack map, msgpack values that are not maps, and an oversized payload."""
+    found = 0
+    while found < 4:
+        blob = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))
+        try:
+            codec.decode(blob)
+        except codec.MessageError:
+            found += 1
+            yield blob
+    for value in ([1, 2, 3], "goal", 3.5, None, True, [math.nan] * 4):
+        yield msgpack.packb(value)
+    yield bytes(rng.randrange(256) for _ in range(1_500_000))
+
+
+def refused(check: Check, payload: bytes) -> bool:
+    """Whether the service's own decoder refuses the payload (so it can never act on it)."""
+    try:
+        check(codec.decode(payload))
+    except (codec.MessageError, ConfigError, ValueError):
+        return True
+    return False
+
+
+def catalogue(template: dict[str, Any], check: Check, rng: random.Random) -> list[bytes]:
+    template = codec.decode(codec.encode(template))  # plain lists, as on the wire
+    payloads = list(generic(rng)) + [msgpack.packb(m, use_bin_type=True) for m in mutations(template)]
+    assert not refused(check, msgpack.packb(template)), "the template itself must be valid"
+    good = [p for p in payloads if refused(check, p)]
+    assert len(good) >= 15, len(good)
+    return good
+
+
+def command_check(stack: Stack) -> Check:
+    def check(m: dict[str, Any]) -> None:
+        cmd = JointCommand.from_message(m)
+        if limit_violations(stack.config.joints, cmd.positions) or time.time() - cmd.stamp > STALE_S:
+            raise ValueError("refused by the gateway")
+
+    return check
+
+
+def query_all(session: zenoh.Session, key: str, payload: bytes) -> list[zenoh.Reply]:
+    """Every reply from every queryable (no consolidation), within 3 s."""
+    return list(
+        session.get(
+            key,
+            payload=payload,
+            timeout=3.0,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+    )
+
+
+def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> None:
+    """Random bytes, non-map msgpack, NaN / infinite numbers, huge arrays, negative durations and
+    stamps, bad nested rows, unknown fields and a 1.5 MB payload, on every key a service listens on:
+    - each query gets only error replies with a code and a message, one from every queryable on
+      the key (two on the e-stop key);
+    - each put is rejected and counted: the gateway's rejected_commands rises by exactly the
+      number of bad joints/command samples; the trajectory (and kinematics) log one rejection per
+      bad joints/state sample, the trajectory one per bad config/dh sample;
+    - no service exits or restarts, every liveliness token stays up, no e-stop is engaged, no goal
+      becomes active and every target on the serial line stays the held one."""
+    stack.wait_healthy()
+    rng = random.Random(SEED)
+    rows = kin.dh_rows_message(stack.config.dh)
+    now = time.time()
+    queries: list[tuple[str, dict[str, Any], Check, int]] = [
+        (KEYS.trajectory_goal, {"kind": "joints", "positions": HOME, "duration": 0.5, "profile": "cubic"},
+         traj.GoalRequest.from_message, 1),
+        (KEYS.trajectory_cancel, {"goal": "nosuchgoal"}, traj.decode_cancel_request, 1),
+        (KEYS.estop, {"action": "engage"}, decode_estop_request, 2),
+    ]  # fmt: skip
+    if HAVE_KINEMATICS:
+        queries += [
+            (KEYS.fk, {"q": HOME}, kin.decode_joint_request, 1),
+            (KEYS.jacobian, {"q": HOME}, kin.decode_joint_request, 1),
+            (KEYS.ik, {"x": 0.2, "y": 0.0, "z": 0.15, "phi": 0.0}, kin.decode_ik_request, 1),
+            (KEYS.config_dh, {"dh": rows}, lambda m: kin.decode_dh_request(m, stack.config), 1),
+        ]
+    state = JointState(1, now, np.array(HOME), (1472, 1472, 1008, 1472), 1, 1).to_message()
+    command = JointCommand(1, now + 5.0, np.array(HOME), np.zeros(4)).to_message()  # fresh for a while
+    puts: list[tuple[str, dict[str, Any], Check]] = [
+        (KEYS.joints_command, command, command_check(stack)),
+        (KEYS.joints_state, state, JointState.from_message),
+        (KEYS.config_dh, {"dh": rows, "version": 1}, lambda m: stack.config.with_dh(traj.decode_dh_change(m)[0])),
+    ]
+    t0 = time.time()
+    mark = stack.log.mark()
+    held = stack.measured_pulses()
+    restarts = {name: stack.parts.part(name).restarts for name in stack.services}
+    rejected_before = stack.recorder.latest(stack.recorder.devices).counters["rejected_commands"]
+
+    figures: dict[str, int] = {}
+    for key, template, check, repliers in queries:
+        payloads = catalogue(template, check, rng)
+        for payload in payloads:
+            replies = query_all(stack.session, key, payload)
+            assert len(replies) == repliers, f"{key}: {len(replies)} replies to {payload[:40]!r}"
+            for reply in replies:
+                assert reply.ok is None, f"{key} accepted {payload[:60]!r}"
+                error = codec.decode(reply.err.payload.to_bytes())
+                assert isinstance(error.get("code"), str) and isinstance(error.get("message"), str), error
+        figures[key.split("/", 2)[2]] = len(payloads)
+
+    counts: dict[str, int] = {}
+    for key, template, check in puts:
+        payloads = catalogue(template, check, rng)
+        for payload in payloads:
+            stack.session.put(key, payload)
+            time.sleep(0.005)
+        counts[key] = len(payloads)
+        figures[f"put {key.split('/', 2)[2]}"] = len(payloads)
+
+    def logged(needle: str) -> int:
+        return sum(needle in line for _, line in stack.log.since(mark))
+
+    expected = {
+        "trajectory: joints/state: ignored a bad message": counts[KEYS.joints_state],
+        "trajectory: config/dh: ignored a bad message": counts[KEYS.config_dh],
+    }
+    if HAVE_KINEMATICS:
+        expected["kinematics: joints/state: ignored a bad sample"] = counts[KEYS.joints_state]
+    stack.recorder.wait(lambda: all(logged(k) >= v for k, v in expected.items()), 10.0, "every rejection logged")
+    assert {k: logged(k) for k in expected} == expected
+    rejected = stack.recorder.wait(
+        lambda: (
+            (
+                stack.recorder.latest(stack.recorder.devices).counters["rejected_commands"] - rejected_before
+                >= counts[KEYS.joints_command]
+            )
+            and stack.recorder.latest(stack.recorder.devices).counters["rejected_commands"] - rejected_before
+        ),
+        5.0,
+        "the gateway to count every bad command",
+    )
+    assert rejected == counts[KEYS.joints_command]
+
+    assert {name: stack.parts.part(name).restarts for name in stack.services} == restarts
+    assert all(stack.parts.part(name).proc.poll() is None for name in stack.services)
+    assert set(stack.services) <= stack.recorder.up()
+    assert not stack.recorder.latest(stack.recorder.devices).estop
+    assert all(s.value.goal is None for s in stack.recorder.since(stack.recorder.trajectories, t0))
+    targets = {p for _, p in stack.targets(t0)}
+    assert targets == {held}, f"the arm moved: targets {targets}, held at {held}"
+    stack.wait_healthy()
+    figures["total"] = sum(figures.values())
+    record(
+        "garbage on every zenoh key",
+        "random bytes, non-maps, NaN/inf, huge arrays, negative durations, unknown fields, 1.5 MB: every "
+        "query answered with an error, every put rejected and counted/logged; no exit, no motion",
+        figures,
+    )
