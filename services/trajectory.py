@@ -96,6 +96,7 @@ class TrajectoryService:
         self.seq = 0
         self.last_tick = -math.inf
         self.goal: Goal | None = None
+        self.version = 0  # +1 on every change of what the stream plays (goal, seed, stop)
         self.ramp: tuple[tr.Motion, float] | None = None  # a brake to rest outside any goal, and its start
         self.last: msg.LastOutcome | None = None
         self.history: OrderedDict[int, np.ndarray] = OrderedDict()
@@ -121,6 +122,7 @@ class TrajectoryService:
             return
         q, v = self._state_at(now)
         self.goal = None
+        self.version += 1
         self.last = msg.LastOutcome(goal.id, outcome, message)
         log(f"goal {goal.id} {outcome}: {message}")
         if outcome in ("cancelled", "aborted") and self.streaming and np.any(v != 0.0):
@@ -132,6 +134,7 @@ class TrajectoryService:
         self.streaming = False
         self.ramp = None
         self.v = np.zeros(4)
+        self.version += 1
 
     def _status(self, now: float, force: bool = False) -> None:
         goal = self.goal
@@ -214,20 +217,40 @@ class TrajectoryService:
 
     def on_goal(self, request: dict[str, Any]) -> dict[str, Any]:
         request_goal = msg.GoalRequest.from_message(request)
-        now = time.monotonic()
-        with self.lock:
-            try:
-                reply = self._accept(request_goal, now)
-            except (codec.MessageError, tr.PlanError) as exc:
+        try:
+            reply = self._line_from_rest(request_goal) if request_goal.kind == "line" else None
+            if reply is None:
+                with self.lock:
+                    reply = self._accept(request_goal, time.monotonic())
+        except (codec.MessageError, tr.PlanError) as exc:
+            with self.lock:
                 self.last = msg.LastOutcome(uuid.uuid4().hex[:12], "rejected", f"{exc.code}: {exc.message}")
-                self._status(now, force=True)
-                raise codec.MessageError(exc.code, exc.message) from None
+                self._status(time.monotonic(), force=True)
+            raise codec.MessageError(exc.code, exc.message) from None
         self.kick.set()
         return reply
 
     # ---------------------------------------------------------------- goals
 
-    def _accept(self, request: msg.GoalRequest, now: float) -> dict[str, Any]:
+    def _line_from_rest(self, request: msg.GoalRequest) -> dict[str, Any] | None:
+        """A line from an arm at rest, planned outside the lock (a slow line takes tens of ms of IK
+        and checks, which must not stall the stream). None when the arm moves, or anything changed
+        while planning: then the line is planned under the lock."""
+        with self.lock:
+            self._ready(time.monotonic())
+            if self.goal is not None or self.ramp is not None or np.any(self.v != 0.0):
+                return None
+            q0, version, model = self.q.copy(), self.version, self.model
+        path = tr.line(model, q0, request.pose, request.speed, self.limits, request.profile, request.duration)
+        with self.lock:
+            if self.version != version:
+                return None
+            goal = Goal(uuid.uuid4().hex[:12], "line", time.monotonic(), path.duration, path, path.q[-1])
+            self._take_over(goal, goal.start)
+            return msg.goal_reply(goal.id, path.duration)
+
+    def _ready(self, now: float) -> None:
+        """Refuse a goal while nothing may move; start the stream if it waits for a first goal."""
         if self.estop:
             raise codec.MessageError("estop", "the e-stop is engaged: reset it first (armctl reset)")
         if not self.gateway_alive or self.measured is None:
@@ -239,6 +262,9 @@ class TrajectoryService:
             )
         if not self.streaming:
             self._seed()
+
+    def _accept(self, request: msg.GoalRequest, now: float) -> dict[str, Any]:
+        self._ready(now)
         q0, v0 = self._state_at(now)
         if request.kind == "jog":
             return self._accept_jog(request.jog, q0, v0, now)
@@ -295,6 +321,7 @@ class TrajectoryService:
             self._finish("preempted", f"preempted by goal {goal.id}", now)
         self.ramp = None
         self.goal = goal
+        self.version += 1
         log(f"goal {goal.id} accepted: {goal.kind}, {goal.duration:.3f} s")
         self._status(now, force=True)
 
@@ -304,6 +331,7 @@ class TrajectoryService:
         self.q = self.limits.clip(np.asarray(self.measured.positions, dtype=float))
         self.v = np.zeros(4)
         self.streaming = True
+        self.version += 1
         self.history.clear()
         log("stream starts from the measured state")
 
@@ -319,6 +347,7 @@ class TrajectoryService:
         self.q = self.model.home.copy()
         self.v = np.zeros(4)
         self.streaming = True
+        self.version += 1
         self.history.clear()
         log("device unarmed: the stream starts at the arm file's home")
 

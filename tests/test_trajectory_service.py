@@ -472,6 +472,19 @@ def test_line_goal_and_a_rejected_line(stack):
     poses = MODEL.pose(np.array([c.positions for c in fake.received() if c.goal == reply["goal"]]))
     assert len(poses) > 20
     np.testing.assert_allclose(MODEL.pose(fake.received()[-1].positions), [x, y, z, phi], atol=1e-9)
+    # a line sent while the arm moves brakes to rest first, without a jump, then goes
+    moving = stack.goal(
+        {"kind": "joints", "positions": (start + np.radians([-30, 10, -10, 0])).tolist(), "duration": 2}
+    )
+    time.sleep(0.7)
+    reply = stack.goal({"kind": "line", "pose": {"x": x, "y": y, "z": z, "phi": phi}, "speed": 0.05})
+    assert stack.watcher.outcome(moving["goal"])[0] == "preempted"
+    assert stack.watcher.outcome(reply["goal"])[0] == "succeeded"
+    commands = fake.received()
+    switch = next(i for i, c in enumerate(commands) if c.goal == reply["goal"])
+    position_jump, velocity_jump = max_jumps(commands[switch - 10 : switch + 10])
+    assert np.all(position_jump <= 1.05) and np.all(velocity_jump <= 1.5)
+    np.testing.assert_allclose(MODEL.pose(commands[-1].positions), [x, y, z, phi], atol=1e-9)
     corner = np.radians([138.7, 19.6, -7.3, 31.4])
     assert stack.watcher.outcome(stack.goal({"kind": "joints", "positions": corner.tolist()})["goal"])[0] == "succeeded"
     bx, by, bz, bphi = MODEL.pose(np.radians([11.2, 150.7, -3.8, 60.8]))
