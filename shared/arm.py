@@ -22,7 +22,7 @@ import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -76,8 +76,7 @@ def wrap_into(q: Any, lower: Any, upper: Any, xp: Any = _SCALAR) -> tuple[Any, A
     return xp.where(outside, nearest, xp.clip(shifted, lower, upper)), outside
 
 
-@dataclass(frozen=True)
-class LimitViolation:
+class LimitViolation(NamedTuple):
     joint: int  # 1-based
     name: str
     value: float  # rad
@@ -94,8 +93,7 @@ class LimitViolation:
         )
 
 
-@dataclass(frozen=True)
-class IkBranch:
+class IkBranch(NamedTuple):
     index: int
     base: str  # "facing" or "away"
     elbow: str  # "up" or "down"
@@ -112,8 +110,7 @@ class IkBranch:
         return self.reachable and not self.violations
 
 
-@dataclass(frozen=True)
-class IkResult:
+class IkResult(NamedTuple):
     target: tuple[float, float, float, float]  # x, y, z (m), phi (rad)
     branches: tuple[IkBranch, ...]
     chosen: int | None
