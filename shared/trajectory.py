@@ -65,6 +65,7 @@ class Limits:
     upper: np.ndarray
     speed: np.ndarray
     accel: np.ndarray
+    names: tuple[str, ...] = ("joint1", "joint2", "joint3", "joint4")
 
     @classmethod
     def from_config(cls, config: ArmConfig) -> Limits:
@@ -74,17 +75,18 @@ class Limits:
             np.array([j.max for j in js]),
             np.array([j.max_speed for j in js]),
             np.array([j.max_accel for j in js]),
+            tuple(j.name for j in js),
         )
 
     def clip(self, q: np.ndarray) -> np.ndarray:
         return np.clip(q, self.lower, self.upper)
 
-    def violation(self, q: np.ndarray, names: Sequence[str]) -> str | None:
+    def violation(self, q: np.ndarray) -> str | None:
         """Words for the first joint of q outside its range, or None."""
         for i in range(len(q)):
             if not self.lower[i] <= q[i] <= self.upper[i]:
                 return (
-                    f"{names[i]} (joint {i + 1}) target {math.degrees(q[i]):.1f}° lies outside "
+                    f"{self.names[i]} (joint {i + 1}) at {math.degrees(q[i]):.1f}° lies outside "
                     f"[{math.degrees(self.lower[i]):.1f}°, {math.degrees(self.upper[i]):.1f}°]"
                 )
         return None
@@ -178,9 +180,8 @@ def move(
     v0 = np.zeros(4) if v0 is None else np.asarray(v0, dtype=float)
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
-    names = [f"joint {i + 1}" for i in range(4)]
     for what, q in (("target", q1), ("start", q0)):
-        problem = limits.violation(q, names)
+        problem = limits.violation(q)
         if problem:
             raise PlanError("limit", f"{what}: {problem}")
     t_min = rest_to_rest_duration(q1 - q0, limits, profile)

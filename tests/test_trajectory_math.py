@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -107,7 +109,7 @@ def test_targets_outside_the_range_are_refused():
     q1[2] = LIMITS.upper[2] + 0.01
     with pytest.raises(tr.PlanError) as err:
         tr.move(MODEL.home, q1, LIMITS)
-    assert err.value.code == "limit" and "joint 3" in err.value.message
+    assert err.value.code == "limit" and "elbow (joint 3) at 0.6° lies outside [-135.0°, 0.0°]" in err.value.message
 
 
 @SETTINGS
@@ -126,6 +128,21 @@ def test_preemption_continues_position_and_velocity_within_limits(f0, f1, f2, wh
     assert_within_limits(q2, v2, a2)
     # no jump anywhere: consecutive dense samples differ by at most speed·dt
     dt = second.duration / 3000
+    assert np.all(np.abs(np.diff(q2, axis=0)) <= LIMITS.speed * dt * (1 + 1e-6) + 1e-12)
+
+
+def test_a_preemption_no_single_polynomial_fits_brakes_first_without_a_jump():
+    first, _ = tr.move([1.23, 2.797, -1.821, 0.387], [math.pi, 0.184, -1.564, math.pi / 2], LIMITS, "quintic")
+    q, v, _ = first.sample(0.672 * first.duration)
+    target = np.array([math.pi, 0.624, 0.0, math.pi / 2])
+    second, _ = tr.move(q[0], target, LIMITS, "cubic", v0=v[0])
+    assert isinstance(second, tr.Plan)
+    q2, v2, a2 = dense(second, 20001)
+    np.testing.assert_allclose(q2[0], q[0], atol=1e-12)
+    np.testing.assert_allclose(v2[0], v[0], atol=1e-12)
+    np.testing.assert_allclose(q2[-1], target, atol=1e-12)
+    assert_within_limits(q2, v2, a2)
+    dt = second.duration / 20000
     assert np.all(np.abs(np.diff(q2, axis=0)) <= LIMITS.speed * dt * (1 + 1e-6) + 1e-12)
 
 
