@@ -150,7 +150,10 @@ def _follow(session: zenoh.Session, keys: ArmKeys, watch: StatusWatch, goal: str
     with Interrupt() as interrupted:
         while goal not in watch.outcomes and time.monotonic() < deadline:
             if interrupted.is_set():
-                bus.call(session, keys.trajectory_cancel, {"goal": goal})
+                try:
+                    bus.call(session, keys.trajectory_cancel, {"goal": goal})
+                except bus.RemoteError as exc:
+                    print(f"cancel failed ({exc.code}): {exc.message}", file=sys.stderr)
                 interrupted.clear()
                 deadline = time.monotonic() + OUTCOME_GRACE_S
             status = watch.wait(0.1)
