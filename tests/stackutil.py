@@ -181,11 +181,8 @@ def running(pid: int) -> bool:
 
 
 def wake(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
-    """Arm an unarmed device with its first target, at the arm file's home.
-
-    Needed while the trajectory service refuses goals until it has a measured joint state and the
-    gateway publishes one only once the firmware is armed (docs/protocol.md); a no-op once armed.
-    """
+    """Arm an unarmed device with its first target, at the arm file's home, for a gateway that
+    runs without a trajectory service (which arms it by itself); a no-op once a state comes."""
     keys = ArmKeys(arm)
     state = Latest(session, keys.joints_state)
     try:
@@ -197,6 +194,14 @@ def wake(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
             stream_joint_command(session, keys.joints_command, HOME_DEG, n=5)
     finally:
         state.close()
+
+
+def first_state(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
+    """Wait for the arm's first joints/state: from then on its trajectory service takes goals."""
+    from services.cli_launcher import read_state
+
+    if read_state(session, ArmKeys(arm), timeout) is None:
+        raise TimeoutError(f"{arm}: no joints/state within {timeout} s")
 
 
 def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float = 0.5) -> dict[str, Any]:
@@ -218,12 +223,3 @@ def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: flo
         if near():
             return True
     return False
-
-
-if __name__ == "__main__":  # `python -m tests.stackutil ENDPOINT ARM`: wake() from another host
-    endpoint, arm_id = sys.argv[1:3]
-    wake_session = bus.open_session([endpoint])
-    try:
-        wake(wake_session, arm_id)
-    finally:
-        wake_session.close()

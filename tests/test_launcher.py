@@ -20,7 +20,7 @@ from services import bus, launcher
 from services.cli_launcher import choose_device
 from shared.arm import ArmModel
 from tests.conftest import ROOT, Processes, free_port, wait_until
-from tests.stackutil import Lines, armctl, children, move, reaches, read_until, running, wake
+from tests.stackutil import Lines, armctl, children, first_state, move, reaches, read_until, running
 
 READY = re.compile(r"ready — router (\S+), arm (\S+) \(kinematics, trajectory, gateway\) in ([\d.]+) s")
 
@@ -147,7 +147,7 @@ def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines
     target = (100.0, 80.0, -70.0, 10.0)
     session = bus.open_session([endpoint])
     try:
-        wake(session, "arm0")
+        first_state(session, "arm0")
         move(session, "arm0", target)
         assert reaches(session, "arm0", target)
     finally:
@@ -272,7 +272,7 @@ def test_up_with_the_firmware_in_simavr_moves_the_arm() -> None:
         assert any("services.avrsim" in cmd for cmd in pids.values()) and any("armctl_sim" in c for c in pids.values())
         session = bus.open_session([endpoint])
         try:
-            wake(session, "arm0")
+            first_state(session, "arm0")
             target = (80.0, 100.0, -100.0, -10.0)
             move(session, "arm0", target)
             assert reaches(session, "arm0", target, 15)

@@ -155,8 +155,7 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     h, env = hosts
     assert wait_until(lambda: (status(h, env) or {}).get("missing") == [], 30), status(h, env)
 
-    woken = h.start(3, ["-m", "tests.stackutil", f"tcp/10.77.1.1:{PORT}", "arm0"], env)
-    assert woken.proc.wait(20) == 0, woken.text()
+    assert wait_until(lambda: h.run(3, ["state", "--connect", f"tcp/10.77.1.1:{PORT}"], env).returncode == 0, 20)
     t0 = time.monotonic()
     moved = h.run(3, ["move", *map(str, TARGET_DEG), "--connect", f"tcp/10.77.1.1:{PORT}"], env)
     assert moved.returncode == 0, moved.stdout + moved.stderr
@@ -170,7 +169,9 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     held = state_deg(h, env)
     time.sleep(0.5)
     assert np.allclose(state_deg(h, env), held, atol=0.2), "the arm moved with its command stream cut"
-    assert wait_until(lambda: "trajectory" in (status(h, env) or {}).get("missing", []), LEASE_MS / 1000 + 15)
+    # The router drops ns2's sessions a lease after the cut, or up to ~10 s later when its
+    # writes to the dead link are still blocked (seen: 5-14 s with a 3 s lease).
+    assert wait_until(lambda: "trajectory" in (status(h, env) or {}).get("missing", []), 30)
     text = h.run(3, ["status", "--connect", f"tcp/10.77.1.1:{PORT}"], env).stdout
     assert "missing: kinematics, trajectory" in text and "holding" in text, text
     print(f"multihost: status lists ns2's services missing {time.monotonic() - t_cut:.2f} s after the cut")

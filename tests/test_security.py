@@ -27,11 +27,11 @@ from tests.stackutil import (
     Lines,
     armctl,
     drain,
+    first_state,
     reaches,
     read_until,
     start_argv,
     stream_joint_command,
-    wake,
 )
 
 KEYS = ArmKeys("arm0")
@@ -227,7 +227,7 @@ def test_up_secure_runs_the_stack_logged_in_and_only_operators_move_it(secure: P
         assert anonymous.returncode == 1 and bus.ZENOH_CONFIG_ENV in anonymous.stderr
         operator = login(endpoint, secure / "operator.json5")
         try:
-            wake(operator, "arm0")
+            first_state(operator, "arm0")
             refused = armctl("move", *map(str, TARGET_DEG), "--connect", endpoint, env=as_viewer)
             assert refused.returncode != 0
             assert reaches(operator, "arm0", HOME_DEG, 1.0), "a viewer's move moved the arm"

@@ -21,12 +21,12 @@ from tests.stackutil import (
     armctl,
     children,
     drain,
+    first_state,
     move,
     reaches,
     read_until,
     running,
     start_argv,
-    wake,
 )
 
 TARGET_DEG = (60.0, 100.0, -100.0, -20.0)
@@ -48,8 +48,8 @@ def network(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, zen
             drain(start_argv(procs, launcher.armctl_argv(*args, *(["--port", str(tty)] if name == "gateway" else []))))
         session = bus.open_session([endpoint])
         assert wait_until(lambda: len(bus.alive_services(session, ArmKeys("arm1"))) == 3, 20)
-        wake(session, "arm0")
-        wake(session, "arm1")
+        first_state(session, "arm0")
+        first_state(session, "arm1")
         yield endpoint, session
     finally:
         if session is not None:
