@@ -354,7 +354,8 @@ class ArmModel:
     def _why_none(self, branches: Sequence[IkBranch], rho: float, z: float, phi: float) -> str:
         """Why no branch was chosen, in words: how far out of reach, or which joints stand in the way."""
         if not any(b.reachable for b in branches):
-            return f"out of reach by {self._out_of_reach_mm(rho, z, phi):.1f} mm"
+            mm = self._out_of_reach_mm(rho, z, phi)
+            return f"out of reach by {mm:.1f} mm" if mm < 1e6 else f"out of reach by {mm:.3g} mm"
         details = "; ".join(
             f"{b.name}: " + ", ".join(v.describe() for v in b.violations) for b in branches if b.reachable
         )
@@ -377,7 +378,8 @@ class ArmModel:
         solution = np.empty((4, n))  # (joint, pose)
         for start in range(0, n, BATCH_CHUNK):
             part = slice(start, min(start + BATCH_CHUNK, n))
-            block = self._ik_block(p[part], reference[part])
+            with np.errstate(over="ignore"):  # a pose light-years away is merely unreachable
+                block = self._ik_block(p[part], reference[part])
             q[..., part], violations[..., part], reachable[:, part], valid[:, part], chosen[part], solution[:, part] = (
                 block
             )

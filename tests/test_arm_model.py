@@ -5,6 +5,7 @@ and random DH tables of this arm's structure."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -431,6 +432,14 @@ def test_out_of_reach_says_by_how_many_mm():
     assert result.chosen is None and result.q is None
     assert not any(b.reachable for b in result.branches)
     assert result.reason == "out of reach by 50.0 mm"
+
+
+def test_a_target_absurdly_far_is_simply_out_of_reach():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow warnings either
+        assert SEED.ik(1e300, 1e300, 0.0, 0.0).reason == "out of reach by 1.41e+303 mm"
+        batch = SEED.ik_batch([[1e300, 1e300, 0.0, 0.0], [0.0, 0.258, 0.215, 0.0]])
+    assert batch.chosen.tolist() == [-1, 0]
 
 
 def test_out_of_reach_batch_marks_every_branch_unreachable():
