@@ -116,7 +116,8 @@ def serve(handler: Callable[[dict[str, Any]], dict[str, Any]], name: str, log: C
 
 def _replies(session: zenoh.Session, key: str, request: dict[str, Any] | None, timeout: float, target: Any):
     payload = codec.encode(request) if request is not None else None
-    return session.get(key, payload=payload, timeout=timeout, target=target)
+    # No consolidation: several queryables answer on the same key (e-stop), and AUTO keeps only one.
+    return session.get(key, payload=payload, timeout=timeout, target=target, consolidation=zenoh.ConsolidationMode.NONE)
 
 
 def _decode_reply(reply: zenoh.Reply) -> dict[str, Any]:

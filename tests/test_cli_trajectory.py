@@ -82,11 +82,13 @@ def test_estop_reset_cancel_and_an_aborted_move(running, capsys):
         timer.join()
     assert "aborted: e-stop engaged" in capsys.readouterr().out
     assert armctl(running, "estop") == 0
-    assert "trajectory: e-stop engaged" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "trajectory: e-stop engaged" in out and "gateway: e-stop engaged" in out, "every e-stop queryable"
     assert armctl(running, "move", *degrees(HOME)) == 1
     assert "rejected (estop)" in capsys.readouterr().err
     assert armctl(running, "reset") == 0
-    assert "trajectory: e-stop released" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "trajectory: e-stop released" in out and "gateway: e-stop released" in out
     assert streaming(running.gateways[0])
     assert armctl(running, "move", *degrees(HOME)) == 0
 

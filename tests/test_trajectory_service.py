@@ -23,7 +23,7 @@ from shared import trajectory as tr
 from shared.arm import ArmModel
 from shared.config import DHRow, load_config
 from shared.keys import ArmKeys
-from shared.messages.joints import DeviceStatus, JointCommand, JointState
+from shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
 from shared.messages.trajectory import TrajectoryStatus
 from tests.conftest import Processes, wait_until
 
@@ -51,6 +51,8 @@ class FakeGateway:
         self.subscriber = self.session.declare_subscriber(keys.joints_command, self._on_command)
         self.state_pub = self.session.declare_publisher(keys.joints_state)
         self.status_pub = self.session.declare_publisher(keys.device_status)
+        self.estop_queryable = self.session.declare_queryable(keys.estop, bus.serve(self._on_estop, "estop", print))
+        self.estop = False
         self.thread = threading.Thread(target=self._publish_loop, daemon=True)
         self.thread.start()
 
@@ -58,6 +60,10 @@ class FakeGateway:
         command = JointCommand.from_message(codec.decode(sample.payload.to_bytes()))
         with self.lock:
             self.commands.append((time.monotonic(), command))
+
+    def _on_estop(self, request: dict[str, Any]) -> dict[str, Any]:
+        self.estop = decode_estop_request(request) == "engage"
+        return estop_reply("gateway", self.estop)
 
     def _publish_loop(self) -> None:
         seq = 0
@@ -104,7 +110,8 @@ class FakeGateway:
     def close(self) -> None:
         self.stop.set()
         self.thread.join()
-        entities = [self.subscriber, self.state_pub, self.status_pub] + ([self.token] if self.token else [])
+        entities = [self.subscriber, self.state_pub, self.status_pub, self.estop_queryable]
+        entities += [self.token] if self.token else []
         bus.close_all(self.session, entities)
 
 
