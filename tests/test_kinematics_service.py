@@ -233,7 +233,7 @@ def test_a_new_dh_table_is_served_used_and_announced(kinematics, client_session,
     np.testing.assert_allclose(call(client_session, KEYS.ik, {"x": x, "y": y, "z": z, "phi": phi})["q"], q, atol=1e-12)
 
 
-def test_a_restarted_service_announces_its_table(processes, router, client_session, subscribe):
+def test_the_service_announces_its_table_when_it_starts(processes, router, client_session, subscribe):
     announcements = subscribe(KEYS.config_dh)
     time.sleep(0.3)
     processes.start("services.kinematics", "--connect", router)
