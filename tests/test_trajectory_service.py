@@ -223,6 +223,12 @@ def test_a_goal_streams_at_the_rate_with_increasing_seq_and_succeeds_on_the_meas
     assert ours and np.all(np.abs(np.array([c.positions for c in ours]) - HOME) <= np.abs(target - HOME) + 1e-9)
     np.testing.assert_allclose(commands[-1].positions, target, atol=1e-9)
     assert np.all(np.abs(fake.position - target) <= GOAL_TOL)
+    with stack.watcher.lock:
+        count = len(stack.watcher.statuses)
+    time.sleep(1.0)
+    with stack.watcher.lock:
+        assert 8 <= len(stack.watcher.statuses) - count <= 13, "status at 10 Hz"
+        assert stack.watcher.statuses[-1].state == "holding"
 
 
 def test_the_rate_option_and_pose_goal(stack):
@@ -236,6 +242,11 @@ def test_the_rate_option_and_pose_goal(stack):
     reply = stack.goal({"kind": "pose", "pose": {"x": x, "y": y, "z": z, "phi": phi}, "profile": "quintic"})
     assert stack.watcher.outcome(reply["goal"])[0] == "succeeded"
     np.testing.assert_allclose(fake.received()[-1].positions, q_target, atol=1e-9)
+    back = {"kind": "joints", "positions": HOME.tolist(), "duration": 0.05}  # too short: stretched
+    reply = stack.goal(back)
+    assert reply["duration"] == pytest.approx(tr.rest_to_rest_duration(HOME - q_target, LIMITS), rel=1e-9)
+    assert reply["duration"] > 0.05
+    assert stack.watcher.outcome(reply["goal"])[0] == "succeeded"
     code = stack.error(stack.keys.trajectory_goal, {"kind": "pose", "pose": {"x": 2.0, "y": 0.0, "z": 0.1, "phi": 0.0}})
     assert code == "unreachable"
     code = stack.error(stack.keys.trajectory_goal, {"kind": "joints", "positions": [0.0, 0.0, 1.0, 0.0]})
