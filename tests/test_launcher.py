@@ -64,10 +64,7 @@ def up() -> Iterator[tuple[subprocess.Popen, Lines, str]]:
         yield proc, lines, endpoint
     finally:
         if proc.poll() is None:
-            for pid in children(proc.pid):
-                os.kill(pid, signal.SIGKILL)
-            proc.kill()
-            proc.wait()
+            stop_and_check(proc, children(proc.pid))
 
 
 def test_up_prints_one_ready_line_supervises_and_stops_cleanly(up: tuple[subprocess.Popen, Lines, str]) -> None:
@@ -138,6 +135,11 @@ def test_killing_the_launcher_outright_still_takes_every_part_down() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        for cmd in pids.values():  # the launcher had no chance to remove its pty link's folder
+            if "--link " in cmd:
+                link = Path(cmd.split("--link ", 1)[1].split()[0])
+                link.unlink(missing_ok=True)
+                link.parent.rmdir()
 
 
 def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines, str]) -> None:
