@@ -131,14 +131,22 @@ class Supervisor:
     """Start, watch, restart and stop parts. Call every method from one thread (the main one):
     the death signal the kernel sends the parts is tied to the thread that forked them."""
 
-    def __init__(self, log: LogSink, env: dict[str, str] | None = None, *, grace: float = GRACE_S) -> None:
+    def __init__(
+        self,
+        log: LogSink,
+        env: dict[str, str] | None = None,
+        *,
+        grace: float = GRACE_S,
+        backoff_start: float = BACKOFF_START_S,
+    ) -> None:
         self.log = log
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.grace = grace
+        self.backoff_start = backoff_start
         self.parts: list[Part] = []
 
     def add(self, spec: PartSpec) -> Part:
-        part = Part(spec)
+        part = Part(spec, backoff=self.backoff_start)
         self.parts.append(part)
         self._spawn(part)
         return part
@@ -202,7 +210,7 @@ class Supervisor:
             assert part.proc is not None
             if part.restart_at is None and part.proc.poll() is not None and not part.spec.foreground:
                 if now - part.started >= STABLE_S:
-                    part.backoff = BACKOFF_START_S
+                    part.backoff = self.backoff_start
                 part.restart_at = now + part.backoff
                 self.log.say(
                     f"{part.spec.name} exited with status {part.proc.returncode}; "

@@ -3,12 +3,15 @@ stop that leaves no process behind; `armctl status` / `state`; the loopback-only
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import pty
 import re
 import signal
 import subprocess
+import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -301,3 +304,35 @@ def test_up_with_a_port_drives_that_device_and_starts_no_simulator(processes: Pr
         assert arm["device"]["port"] == str(tty) and arm["device"]["link"] == "up"
     finally:
         stop_and_check(proc, pids)
+
+
+class Collect(io.StringIO):
+    """A log stream to read back."""
+
+    def lines(self) -> list[str]:
+        return self.getvalue().splitlines()
+
+
+def test_back_off_doubles_while_a_part_keeps_crashing() -> None:
+    out = Collect()
+    sup = launcher.Supervisor(launcher.LogSink(out, 8), backoff_start=0.1)
+    part = sup.add(launcher.PartSpec("crasher", (sys.executable, "-c", "raise SystemExit(3)")))
+    try:
+        assert wait_until(lambda: (sup.supervise(), part.restarts)[1] >= 4, 10, 0.01)
+    finally:
+        sup.stop_all()
+    said = [line for line in out.lines() if "crasher exited with status 3" in line]
+    delays = [float(re.search(r"restarting in ([\d.]+) s \(restart (\d+)\)", line).group(1)) for line in said]
+    assert delays[:4] == [0.1, 0.2, 0.4, 0.8], said
+
+
+def test_a_part_that_ignores_sigterm_is_killed_after_the_grace() -> None:
+    out = Collect()
+    sup = launcher.Supervisor(launcher.LogSink(out, 8), grace=0.5)
+    stubborn = "import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('up', flush=True)\ntime.sleep(9)"
+    part = sup.add(launcher.PartSpec("stubborn", (sys.executable, "-c", stubborn), marker="up"))
+    sup.wait_marker(part, threading.Event())
+    t0 = time.monotonic()
+    sup.stop_all()
+    assert part.proc.returncode == -signal.SIGKILL and time.monotonic() - t0 < 3
+    assert any("ignored SIGTERM for 0.5 s; killing it" in line for line in out.lines())
