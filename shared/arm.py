@@ -363,7 +363,9 @@ class ArmModel:
 
     def ik_batch(self, poses: Any, current: Any = None) -> IkBatch:
         """Every branch for N poses (N, 4) of x, y, z, φ at once; current (4,) or (N, 4) or None (home).
-        The same answers as `ik` pose by pose. The arrays are views of joint-major storage."""
+        The same answers as `ik` pose by pose, to rounding: numpy's sin and cos may differ from the
+        math module's in the last bit, which shows only where rounding decides (elbow straight or
+        folded, a joint on a limit). The arrays are views of joint-major storage."""
         p = _as_array(poses, "poses", (2,), "(N, 4)")
         n = len(p)
         reference = self.home if current is None else _as_joint_array(current, "current")

@@ -160,11 +160,13 @@ def well_conditioned(model: ArmModel, q) -> bool:
 
 
 SEED = ArmModel.seed()
+# every @settings has deadline=None: timing belongs to bench/, and a loaded test machine is slow
 
 
 # ------------------------------------------------------------------ forward kinematics and Jacobian
 
 
+@settings(deadline=None)
 @given(st.lists(ANGLE, min_size=4, max_size=4))
 def test_fk_matches_the_seeds_printed_transform(q):
     ours = SEED.fk(q)
@@ -181,6 +183,7 @@ def test_fk_of_the_home_pose_by_hand():
     np.testing.assert_allclose(t[:3, 3], [0, 0.013 + 0.12 + 0.125, 0.095 + 0.12], atol=1e-15)
 
 
+@settings(deadline=None)
 @given(st.lists(ANGLE, min_size=4, max_size=4))
 def test_jacobian_matches_the_seeds_printed_jacobian(q):
     theirs = seed_jacobian_cm(q)
@@ -188,12 +191,14 @@ def test_jacobian_matches_the_seeds_printed_jacobian(q):
     np.testing.assert_allclose(SEED.jacobian(q), theirs, atol=1e-12)
 
 
+@settings(deadline=None)
 @given(arm_and_q())
 def test_jacobian_matches_finite_differences_on_any_arm(arm_q):
     model, q = arm_q
     np.testing.assert_allclose(model.jacobian(q), finite_difference_jacobian(model, q), atol=1e-8)
 
 
+@settings(deadline=None)
 @given(arms(), st.lists(st.lists(ANGLE, min_size=4, max_size=4), min_size=1, max_size=5))
 def test_batched_fk_and_jacobian_equal_one_by_one(model, qs):
     qs = np.array(qs)
@@ -204,6 +209,7 @@ def test_batched_fk_and_jacobian_equal_one_by_one(model, qs):
         np.testing.assert_allclose(jac[i], model.jacobian(q), atol=1e-15)
 
 
+@settings(deadline=None)
 @given(arm_and_q())
 def test_manipulability_is_reach_times_elbow_sine(arm_q):
     """|det| of the (vx, vy, vz, φ̇) Jacobian = ρ·a2·a3·|sin θ3|, ρ the tool's distance from the base axis."""
@@ -228,7 +234,7 @@ def test_manipulability_is_zero_at_singularities_and_positive_elsewhere():
 # ------------------------------------------------------------------ inverse kinematics: exactness
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(arm_and_q())
 def test_fk_of_every_reachable_branch_reproduces_the_target(arm_q):
     model, q = arm_q
@@ -242,7 +248,7 @@ def test_fk_of_every_reachable_branch_reproduces_the_target(arm_q):
         assert angle_gap(got[3], target[3]) < 1e-9
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(arm_and_q())
 def test_every_existing_branch_is_found(arm_q):
     model, q = arm_q
@@ -252,7 +258,7 @@ def test_every_existing_branch_is_found(arm_q):
     assert min(gaps) < 1e-9
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(arm_and_q(inside=True))
 def test_a_configuration_inside_the_limits_comes_back_as_a_valid_branch(arm_q):
     model, q = arm_q
@@ -263,7 +269,7 @@ def test_a_configuration_inside_the_limits_comes_back_as_a_valid_branch(arm_q):
     assert result.chosen is not None
 
 
-@settings(max_examples=100)
+@settings(max_examples=100, deadline=None)
 @given(arm_and_q())
 def test_near_singular_configurations_still_come_back(arm_q):
     """Where the elbow or the base angle is ill-conditioned, q is recovered to the square root of
@@ -276,6 +282,7 @@ def test_near_singular_configurations_still_come_back(arm_q):
     assert min(gaps) < 1e-6
 
 
+@settings(deadline=None)
 @given(arm_and_q())
 def test_the_elbow_is_named_by_where_it_is(arm_q):
     """An elbow named "up" lies above the line from shoulder to wrist, whatever the branch."""
@@ -305,7 +312,7 @@ def inside_limits(value: float, lo: float, hi: float, tolerance: float) -> bool:
     return value + k * TAU <= hi + tolerance
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(arm_and_q())
 def test_limit_filtering_names_the_violating_joints(arm_q):
     model, q = arm_q
@@ -337,7 +344,7 @@ def test_limit_filtering_names_the_violating_joints(arm_q):
             assert all(lo <= x <= hi for x, lo, hi in zip(branch.q, model.lower, model.upper, strict=True))
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(arm_and_q(), st.lists(ANGLE, min_size=4, max_size=4) | st.none())
 def test_the_chosen_branch_is_the_valid_one_nearest_to_current(arm_q, current):
     model, q = arm_q
@@ -384,7 +391,26 @@ def arm_and_poses(draw):
     return model, poses
 
 
-@settings(max_examples=200)
+def delicate(model: ArmModel, pose: np.ndarray, result) -> bool:
+    """Where rounding decides: the wrist at the edge of reach (elbow straight or folded, where θ3 is
+    known only to √ε), a joint on a limit, or the target on the base axis. numpy's and the math
+    module's sin/cos may differ in the last bit, so batch and single answers may differ there."""
+    x, y, z, phi = pose
+    rho = math.hypot(x, y)
+    a1, a2, a3, a4 = model.a
+    for sign in (1.0, -1.0):
+        d = math.hypot(sign * rho - a1 - a4 * math.cos(phi), z - model.d[0] - a4 * math.sin(phi))
+        if min(abs(d - (a2 + a3)), abs(d - abs(a2 - a3))) < 1e-7 * (a2 + a3):
+            return True
+    for branch in result.branches:
+        if branch.reachable:
+            for value, lo, hi in zip(branch.q, model.lower, model.upper, strict=True):
+                if min(angle_gap(value, lo), angle_gap(value, hi)) < 1e-6:
+                    return True
+    return rho < 1e-6
+
+
+@settings(max_examples=200, deadline=None)
 @given(arm_and_poses(), st.booleans())
 def test_batch_ik_equals_single_ik_pose_by_pose(arm_poses, per_pose_current):
     model, poses = arm_poses
@@ -393,6 +419,10 @@ def test_batch_ik_equals_single_ik_pose_by_pose(arm_poses, per_pose_current):
     assert batch.q.shape == (len(poses), 4, 4) and batch.solution.shape == (len(poses), 4)
     for i, pose in enumerate(poses):
         one = model.ik(*pose, current=None if current is None else current[i])
+        if delicate(model, pose, one):  # both still answer exactly in position
+            for k in np.flatnonzero(batch.reachable[i]):
+                np.testing.assert_allclose(model.pose(batch.q[i, k])[:3], pose[:3], rtol=0, atol=1e-9)
+            continue
         assert batch.chosen[i] == (-1 if one.chosen is None else one.chosen)
         for k, branch in enumerate(one.branches):
             assert batch.reachable[i, k] == branch.reachable
