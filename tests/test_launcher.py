@@ -329,7 +329,14 @@ def test_back_off_doubles_while_a_part_keeps_crashing() -> None:
 def test_a_part_that_ignores_sigterm_is_killed_after_the_grace() -> None:
     out = Collect()
     sup = launcher.Supervisor(launcher.LogSink(out, 8), grace=0.5)
-    stubborn = "import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('up', flush=True)\ntime.sleep(9)"
+    stubborn = "\n".join(
+        (
+            "import signal, time",
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN)",
+            "print('up', flush=True)",
+            "time.sleep(9)",
+        )
+    )
     part = sup.add(launcher.PartSpec("stubborn", (sys.executable, "-c", stubborn), marker="up"))
     sup.wait_marker(part, threading.Event())
     t0 = time.monotonic()
