@@ -53,7 +53,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--log", metavar="FILE", type=Path, help=f"log file with --tui (default {launcher.default_log_file()})"
     )
     up.add_argument("--secure", metavar="DIR", type=Path, help="authentication + access control from DIR")
-    up.add_argument("--timeout", type=float, default=launcher.READY_TIMEOUT_S, help="seconds to wait for the services")
+    up.add_argument(
+        "--timeout", type=float, metavar="S", default=launcher.READY_TIMEOUT_S, help="seconds to wait for the services"
+    )
     up.set_defaults(func=cmd_up)
 
     rt = sub.add_parser("router", help="run a zenoh router alone (loopback only unless told)")
@@ -149,7 +151,8 @@ def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
 
 def cmd_service(args: argparse.Namespace) -> int:
     rest = list(args.args)
-    if "--connect" not in rest and not any(a.startswith("--connect=") for a in rest):
+    asks_help = any(a in ("-h", "--help") for a in rest)
+    if not asks_help and "--connect" not in rest and not any(a.startswith("--connect=") for a in rest):
         endpoints = scout_router()
         if endpoints:
             print(f"{args.name}: router found by scouting at {', '.join(endpoints)}", file=sys.stderr, flush=True)
