@@ -23,9 +23,11 @@ from shared.config import load_config
 from shared.keys import ArmKeys
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Lines, wake
+from tests.test_tui_snapshots import RecordingClient
 from tui.app import ArmApp
 from tui.client import ArmClient
 from tui.jog import Jog, JogHold
+from tui.widgets import Readout
 
 KEYS = ArmKeys("arm0")
 SERVICES = ("kinematics", "trajectory", "gateway")
@@ -103,7 +105,8 @@ async def ready(pilot, app: ArmApp) -> None:
 
 
 def text(app: ArmApp, selector: str) -> str:
-    return str(app.main.query_one(selector).content)
+    widget = app.main.query_one(selector)
+    return widget.text if isinstance(widget, Readout) else str(widget.content)
 
 
 async def move_and_wait(pilot, app: ArmApp, degrees: list[float]) -> None:
@@ -344,3 +347,36 @@ def test_a_held_key_is_key_repeat_and_silence_is_release() -> None:
     other = Jog(2, -0.5)
     hold.press(other, 3.1)
     assert hold.held(3.2) == other  # another key takes over at once
+
+
+async def test_f12_stops_from_every_screen_and_letters_in_a_field_do_not_jog() -> None:
+    """No services needed: a recording stand-in for the zenoh side shows what the app asked for."""
+    client = RecordingClient()
+    app = ArmApp(load_config(), client)
+    async with app.run_test(size=(80, 24)) as pilot:
+        asked = lambda: [r for r in client.requests if r[0] in ("estop", "jog")]  # noqa: E731
+        await pilot.press("q")
+        assert asked()[-1] == ("jog", (1, pytest.approx(math.radians(30))))
+        await pilot.press("2")
+        await pilot.click("#pose-x")
+        await pilot.press("q", "1", "f12")  # a letter in a number field is refused there, not a jog
+        assert asked()[-1] == ("estop", "engage") and len(asked()) == 2
+        assert app.main.query_one("#pose-x").value == "1"
+        assert app.main.has_class("-estop")
+        await pilot.press("ctrl+r")
+        assert type(app.screen).__name__ == "ConfirmReset"
+        await pilot.press("f12")  # in the dialog
+        assert asked()[-1] == ("estop", "engage") and len(asked()) == 3
+        await pilot.press("escape")
+        assert app.main.has_class("-estop")  # escape keeps it engaged
+        await pilot.press("ctrl+p")
+        await pilot.press("f12")  # in the command palette
+        assert len(asked()) == 4
+        await pilot.press("escape")
+        await pilot.press("ctrl+r", "y")
+        await pilot.pause()
+        assert ("estop", "reset") in client.requests
+        titles = {command.title for command in app.get_system_commands(app.screen)}
+        for action in ("E-stop", "Reset e-stop", "Move joints", "Home", "Cancel goal", "Solve pose", "Move to pose"):
+            assert action in titles
+        assert {"Move in a line", "Apply DH table", "Jog base +", "Jog wrist -"} <= titles

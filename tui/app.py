@@ -47,6 +47,7 @@ from tui.widgets import (
 
 HISTORY_S = 10.0
 REDRAW_HZ = 20.0
+PLOT_HZ = 10.0
 ESTOP_KEY = "f12"
 _DH_CELL = re.compile(r"joint\[(\d)\]\.(a|alpha|d|theta_offset)\b")
 
@@ -156,6 +157,8 @@ class ArmApp(App):
         self.pose_solution: np.ndarray | None = None
         self.errors: list[str] = []
         self._stale_drawing = False
+        self._shown: tuple | None = None  # what the joints panel and drawings show now
+        self._plotted = -math.inf  # monotonic time of the latest plot
         self.main = MainScreen(self.model)
 
     # -------------------------------------------------------------- lifecycle
@@ -271,15 +274,25 @@ class ArmApp(App):
                 self._redraw()
 
     def _redraw(self) -> None:
+        """Show the latest state: readouts always (they repaint only on change), the joints and the
+        drawings when what they show changed, the scrolling plot at PLOT_HZ at most."""
         self._stale_drawing = False
         screen = self.main
         position, phi = (None, None) if self.pose is None else (self.pose.position, self.pose.phi)
         screen.query_one(JointsPanel).show_pose(position, phi)
         screen.query_one(DhEditor).show_fk(position, phi)
-        screen.query_one(JointsPanel).show(self.measured, self.target)
-        screen.query_one("#arm-view", ArmView).show(self.model, self.measured, self.target)
         ghost = self.pose_solution if self.pose_solution is not None else self.target
-        screen.query_one("#pose-view", ArmView).show(self.model, self.measured, ghost)
+        shown = (id(self.model), *(None if a is None else a.tobytes() for a in (self.measured, self.target, ghost)))
+        if shown != self._shown:
+            self._shown = shown
+            screen.query_one(JointsPanel).show(self.measured, self.target)
+            screen.query_one("#arm-view", ArmView).show(self.model, self.measured, self.target)
+            screen.query_one("#pose-view", ArmView).show(self.model, self.measured, ghost)
+        now = time.monotonic()
+        if now - self._plotted < 1.0 / PLOT_HZ:
+            self._stale_drawing = True  # plotted on a later tick
+            return
+        self._plotted = now
         if self.history:
             stamps = np.array([s for s, _ in self.history])
             angles = np.array([q for _, q in self.history])

@@ -5,6 +5,7 @@ Colours and sizes live in app.tcss: the canvases take their per-layer styles fro
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from typing import ClassVar
@@ -13,6 +14,7 @@ import numpy as np
 from rich.text import Text
 from textual.app import ComposeResult
 from textual.containers import Horizontal, Vertical
+from textual.reactive import reactive
 from textual.screen import ModalScreen
 from textual.widget import Widget
 from textual.widgets import Button, DataTable, Input, Label, ProgressBar, Select, Static
@@ -83,6 +85,20 @@ class StatusBar(Horizontal):
         flags.set_classes("-bad" if status.estop or status.watchdog else "")
 
 
+class Readout(Widget):
+    """Live text that changes many times a second: repaints on change only and never re-lays out
+    (its size is fixed in app.tcss), unlike Label.update."""
+
+    text = reactive("")
+
+    def __init__(self, text: str = "", **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.text = text
+
+    def render(self) -> str:
+        return self.text
+
+
 class EstopBanner(Static):
     """Shown only while an e-stop is engaged (the screen gets class -estop)."""
 
@@ -133,8 +149,8 @@ class CanvasWidget(Widget):
         for index, row in enumerate(canvas.cells()):
             if index:
                 text.append("\n")
-            for char, layer in row:
-                text.append(char, styles[layer] if layer else None)
+            for layer, run in itertools.groupby(row, key=lambda cell: cell[1]):
+                text.append("".join(char for char, _ in run), styles[layer] if layer else None)
         return text
 
 
@@ -260,7 +276,7 @@ class JointsPanel(Vertical):
             with Horizontal(classes="joint-row"):
                 yield Label(f"{name[:8]:<8}", classes="joint-name")
                 yield Label(f"{plus}/{minus}", classes="joint-keys")
-                yield Label("—", id=f"meas-{index + 1}", classes="joint-meas")
+                yield Readout("—", id=f"meas-{index + 1}", classes="joint-meas")
                 yield Input(
                     placeholder="—", id=f"target-{index + 1}", classes="joint-target", compact=True, type="number"
                 )
@@ -281,13 +297,13 @@ class JointsPanel(Vertical):
             yield Input("30", id="jog-speed", compact=True, type="number")
             yield Button("Home", id="home", compact=True)
             yield Button("Cancel", id="cancel", compact=True)
-        yield Label("pose —", id="pose-readout")
+        yield Readout("pose —", id="pose-readout")
 
     def show(self, measured: np.ndarray | None, target: np.ndarray | None) -> None:
         for index in range(4):
             m = None if measured is None else float(measured[index])
             t = None if target is None else float(target[index])
-            self.query_one(f"#meas-{index + 1}", Label).update(f"{fmt(None if m is None else math.degrees(m)):>7}")
+            self.query_one(f"#meas-{index + 1}", Readout).text = f"{fmt(None if m is None else math.degrees(m)):>7}"
             self.query_one(f"#bar-{index + 1}", LimitBar).show(m, t)
 
     def show_target(self, target: np.ndarray) -> None:
@@ -296,12 +312,12 @@ class JointsPanel(Vertical):
             self.query_one(f"#target-{index + 1}", Input).value = f"{math.degrees(float(target[index])):.1f}"
 
     def show_pose(self, position: Sequence[float] | None, phi: float | None) -> None:
-        label = self.query_one("#pose-readout", Label)
+        label = self.query_one("#pose-readout", Readout)
         if position is None or phi is None:
-            label.update("pose —")
+            label.text = "pose —"
             return
         x, y, z = (1000.0 * v for v in position)
-        label.update(f"pose x {x:.1f}  y {y:.1f}  z {z:.1f} mm\n     φ {math.degrees(phi):.1f}°")
+        label.text = f"pose x {x:.1f}  y {y:.1f}  z {z:.1f} mm\n     φ {math.degrees(phi):.1f}°"
 
 
 class MotionBar(Horizontal):
@@ -309,7 +325,7 @@ class MotionBar(Horizontal):
 
     def compose(self) -> ComposeResult:
         yield ProgressBar(total=100, show_eta=False, id="progress")
-        yield Label("idle", id="motion-text")
+        yield Readout("idle", id="motion-text")
 
     def show(self, status: TrajectoryStatus) -> None:
         bar = self.query_one("#progress", ProgressBar)
@@ -321,8 +337,8 @@ class MotionBar(Horizontal):
             text = status.state
             if last is not None:
                 text += f" · last {last.goal} {last.outcome}" + (f": {last.message}" if last.message else "")
-        label = self.query_one("#motion-text", Label)
-        label.update(text)
+        label = self.query_one("#motion-text", Readout)
+        label.text = text
         label.set_class(
             status.state == "estop" or (last is not None and last.outcome in ("aborted", "rejected")), "-bad"
         )
@@ -402,7 +418,7 @@ class DhEditor(Vertical):
             yield Button("Apply", id="dh-apply", compact=True)
             yield Button("Reload", id="dh-reload", compact=True)
             yield Label("", id="dh-status")
-        yield Label("FK —", id="dh-fk")
+        yield Readout("FK —", id="dh-fk")
 
     def show_table(self, rows: Sequence, version: object) -> None:
         for row, dh in enumerate(rows):
@@ -433,9 +449,9 @@ class DhEditor(Vertical):
         label.tooltip = words
 
     def show_fk(self, position: Sequence[float] | None, phi: float | None) -> None:
-        label = self.query_one("#dh-fk", Label)
+        label = self.query_one("#dh-fk", Readout)
         if position is None or phi is None:
-            label.update("FK —")
+            label.text = "FK —"
             return
         x, y, z = (1000.0 * v for v in position)
-        label.update(f"FK at the measured angles: x {x:.1f} y {y:.1f} z {z:.1f} mm  φ {math.degrees(phi):.1f}°")
+        label.text = f"FK at the measured angles: x {x:.1f} y {y:.1f} z {z:.1f} mm  φ {math.degrees(phi):.1f}°"
