@@ -30,6 +30,7 @@ import pytest
 import zenoh
 
 from services import bus, launcher
+from services.serial_mitm import TO_DEVICE, TO_HOST, Mitm
 from shared import codec, wire
 from shared.calibration import pulses_to_angles
 from shared.config import ArmConfig, load_config
@@ -37,7 +38,6 @@ from shared.keys import SERVICES, ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointCommand, JointState
 from shared.messages.trajectory import GoalRequest, TrajectoryStatus
 from tests.conftest import ROOT, free_port, wait_for_port
-from tests.faults.mitm import TO_DEVICE, TO_HOST, Mitm
 from tests.stackutil import wake
 
 SEED_ARM = ROOT / "config" / "seed-arm.toml"

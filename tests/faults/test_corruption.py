@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 
 from services.avrsim import FIRMWARE_ELF, SERVO_PINS, AvrSim, AvrSimUnavailable, check_available
+from services.serial_mitm import KINDS, TO_DEVICE, TO_HOST, FaultPlan, Mitm
 from shared import codec, wire
 from shared.calibration import angles_to_pulses
 from shared.config import load_config
 from shared.messages.joints import JointCommand
 from tests.conftest import Processes
 from tests.faults.conftest import KEYS, Device, Recorder, record, write_arm_file
-from tests.faults.mitm import KINDS, TO_DEVICE, TO_HOST, FaultPlan, Mitm
 
 RATE = 0.08
 SEED = 20261212

@@ -1,5 +1,7 @@
 """A man-in-the-middle pty between the gateway and a device: it watches, corrupts and unplugs the line.
 
+A test and bench instrument (tests/faults, bench/soak.py), not part of a running stack.
+
 The gateway opens `link`, a symlink to the slave of a pty this proxy owns; the proxy opens the
 device's pty and forwards whole frames (up to and including their 0x00 delimiter) both ways. On
 the clean side of each direction it decodes every frame (what the gateway really wrote, what the
@@ -118,10 +120,13 @@ def corrupt(body: bytes, kind: str, rng: random.Random) -> tuple[bytes, bytes]:
 class Mitm:
     """The proxy; `start()` opens both sides and runs the forwarding thread, `stop()` ends it."""
 
-    def __init__(self, device_pty: str, link: Path, observe: Callable[[str, Seen], None] | None = None) -> None:
+    def __init__(
+        self, device_pty: str, link: Path, observe: Callable[[str, Seen], None] | None = None, keep: bool = True
+    ) -> None:
         self.device_pty = device_pty
         self.link = link
         self.observe = observe
+        self.keep = keep  # keep every frame for `frames()`; a long soak only observes
         self.lock = threading.Lock()
         self.dirs = {TO_DEVICE: Direction(TO_DEVICE), TO_HOST: Direction(TO_HOST)}
         self.seen: dict[str, list[Seen]] = {TO_DEVICE: [], TO_HOST: []}
@@ -246,7 +251,8 @@ class Mitm:
         with self.lock:
             for item in d.clean.feed(data):
                 seen = Seen(now, item)
-                self.seen[d.name].append(seen)
+                if self.keep:
+                    self.seen[d.name].append(seen)
                 if self.observe is not None:
                     self.observe(d.name, seen)
             d.held += data
