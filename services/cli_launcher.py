@@ -12,7 +12,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -22,10 +22,13 @@ from shared.arm import ArmModel
 from shared.config import load_config
 from shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointState
+from shared.messages.kinematics import Pose
 from shared.messages.trajectory import TrajectoryStatus
 
 SCOUT_TIMEOUT_S = 3.0
 STATUS_WAIT_S = 1.5  # the gateway publishes device/status at least once a second
+POSE_WAIT_S = 0.5  # kinematics publishes a pose for every joints/state sample
+T = TypeVar("T")
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -287,21 +290,21 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0 if arms else 1
 
 
-def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointState | None:
-    """The next joints/state sample of the arm, or None within `timeout`."""
-    box: list[JointState] = []
+def first_sample(session: zenoh.Session, key: str, decode: Callable[[dict[str, Any]], T], timeout: float) -> T | None:
+    """The next valid sample on `key`, decoded, or None within `timeout`."""
+    box: list[T] = []
     got = threading.Event()
 
-    def on_state(sample: zenoh.Sample) -> None:
+    def on_sample(sample: zenoh.Sample) -> None:
         if got.is_set():
             return
         try:
-            box.append(JointState.from_message(codec.decode(sample.payload.to_bytes())))
+            box.append(decode(codec.decode(sample.payload.to_bytes())))
             got.set()
         except codec.MessageError:
             pass
 
-    subscriber = session.declare_subscriber(keys.joints_state, on_state)
+    subscriber = session.declare_subscriber(key, on_sample)
     try:
         got.wait(timeout)
     finally:
@@ -309,7 +312,14 @@ def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointSt
     return box[0] if box else None
 
 
+def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointState | None:
+    """The next joints/state sample of the arm, or None within `timeout`."""
+    return first_sample(session, keys.joints_state, JointState.from_message, timeout)
+
+
 def cmd_state(args: argparse.Namespace) -> int:
+    """The measured joints and the pose: the kinematics service's (its DH table may have been
+    changed at run time), or, when it does not publish, the arm file's forward kinematics."""
     config, keys, connect = bus.resolve(args)
     try:
         session = open_client(connect)
@@ -318,26 +328,30 @@ def cmd_state(args: argparse.Namespace) -> int:
         return 1
     try:
         state = read_state(session, keys, args.timeout)
+        published = None if state is None else first_sample(session, keys.pose, Pose.from_message, POSE_WAIT_S)
     finally:
         session.close()
     if state is None:
         print(
-            f"armctl state: no joints/state from {keys.arm} within {args.timeout:g} s "
-            "(is its gateway up, and the arm armed by a first move?)",
+            f"armctl state: no joints/state from {keys.arm} within {args.timeout:g} s (is its gateway up?)",
             file=sys.stderr,
         )
         return 1
     model = ArmModel.from_config(config)
-    x, y, z, phi = (float(v) for v in model.pose(state.positions))
-    joints = {name: math.degrees(float(q)) for name, q in zip(model.names, state.positions, strict=True)}
-    pose = {"x_mm": x * 1e3, "y_mm": y * 1e3, "z_mm": z * 1e3, "phi_deg": math.degrees(phi)}
+    if published is not None:
+        q, (x, y, z), phi, source = published.q, published.position, published.phi, "kinematics"
+    else:
+        q, (x, y, z, phi), source = state.positions, model.pose(state.positions), "arm file"
+    joints = {name: math.degrees(float(v)) for name, v in zip(model.names, q, strict=True)}
+    pose = {"x_mm": float(x) * 1e3, "y_mm": float(y) * 1e3, "z_mm": float(z) * 1e3, "phi_deg": math.degrees(phi)}
     if args.json:
-        print(json.dumps({"arm": keys.arm, "stamp": state.stamp, "joints_deg": joints, "pose": pose}))
+        report = {"arm": keys.arm, "stamp": state.stamp, "joints_deg": joints, "pose": pose, "pose_from": source}
+        print(json.dumps(report))
     else:
         print(f"{keys.arm} joints (deg): " + "  ".join(f"{n} {v:7.2f}" for n, v in joints.items()))
         print(
             f"{keys.arm} pose: x {pose['x_mm']:.1f} mm  y {pose['y_mm']:.1f} mm  z {pose['z_mm']:.1f} mm"
-            f"  phi {pose['phi_deg']:.2f} deg"
+            f"  phi {pose['phi_deg']:.2f} deg  (from the {source})"
         )
     return 0
 

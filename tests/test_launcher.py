@@ -160,7 +160,7 @@ def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines
     done = armctl("state", "--json", "--connect", endpoint, "--timeout", "5")
     assert done.returncode == 0, done.stdout + done.stderr
     state = json.loads(done.stdout)
-    assert list(state["joints_deg"]) == ["base", "shoulder", "elbow", "wrist"]
+    assert list(state["joints_deg"]) == ["base", "shoulder", "elbow", "wrist"] and state["pose_from"] == "kinematics"
     assert np.allclose(list(state["joints_deg"].values()), target, atol=1.0)
     x, y, z, phi = ArmModel.seed().pose(np.radians(list(state["joints_deg"].values())))
     assert np.allclose(
@@ -169,6 +169,7 @@ def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines
     text = armctl("state", "--connect", endpoint, "--timeout", "5")
     assert re.search(r"arm0 joints \(deg\): base +(99\.9\d|100\.0\d) +shoulder", text.stdout), text.stdout
     assert re.search(r"arm0 pose: x -?[\d.]+ mm +y -?[\d.]+ mm +z -?[\d.]+ mm +phi -?[\d.]+ deg", text.stdout)
+    assert "(from the kinematics)" in text.stdout
 
 
 def test_up_fails_clearly_when_the_router_port_is_taken() -> None:

@@ -18,6 +18,7 @@ import pytest
 import zenoh
 
 from services import bus, launcher
+from shared.arm import ArmModel
 from shared.keys import ArmKeys
 from shared.messages.trajectory import GoalRequest
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
@@ -185,7 +186,12 @@ def goal(deg: tuple[float, ...]) -> dict:
 
 
 def test_a_viewers_goal_and_estop_are_dropped_an_operators_goal_moves(
-    trajectory: None, viewer: zenoh.Session, operator: zenoh.Session, device: Latest
+    trajectory: None,
+    stack: tuple[str, Processes],
+    secure: Path,
+    viewer: zenoh.Session,
+    operator: zenoh.Session,
+    device: Latest,
 ) -> None:
     state = Latest(viewer, KEYS.joints_state)
     try:
@@ -205,6 +211,13 @@ def test_a_viewers_goal_and_estop_are_dropped_an_operators_goal_moves(
         time.sleep(1.0)
         assert np.allclose(np.degrees(state.get()["positions"]), start, atol=0.5), "a viewer's goal moved the arm"
         assert not device.get()["estop"]
+
+        as_viewer = {bus.ZENOH_CONFIG_ENV: str(secure / "viewer.json5")}
+        seen = json.loads(armctl("state", "--json", "--connect", stack[0], env=as_viewer).stdout)
+        assert np.allclose(list(seen["joints_deg"].values()), start, atol=0.5)
+        assert seen["pose_from"] == "arm file"  # no kinematics service in this stack
+        x, y, z, _ = ArmModel.seed().pose(np.radians(list(seen["joints_deg"].values())))
+        assert np.allclose([seen["pose"][k] for k in ("x_mm", "y_mm", "z_mm")], np.array([x, y, z]) * 1e3)
 
         reply = bus.call(operator, KEYS.trajectory_goal, goal(home))
         assert reply.get("goal"), reply
