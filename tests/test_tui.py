@@ -22,7 +22,7 @@ from shared.arm import ArmModel
 from shared.config import load_config
 from shared.keys import ArmKeys
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
-from tests.stackutil import Lines, wake
+from tests.stackutil import Lines, first_state
 from tests.test_tui_snapshots import RecordingClient
 from tui.app import ArmApp
 from tui.client import ArmClient
@@ -50,12 +50,11 @@ class Stack:
 
 
 def bring_up(endpoint: str, timeout: float = 15.0) -> set[str]:
-    """Wait for every service, then arm the device (its first target, at home): until armed the
-    gateway publishes no joint state, and without one the trajectory service refuses goals."""
+    """Wait for every service and the first joint state (the trajectory service arms the device)."""
     session = bus.open_session([endpoint])
     try:
         wait_until(lambda: bus.alive_services(session, KEYS, 0.5) >= set(SERVICES), timeout)
-        wake(session, KEYS.arm)
+        first_state(session, KEYS.arm)
         return bus.alive_services(session, KEYS, 0.5)
     finally:
         session.close()
@@ -201,6 +200,19 @@ async def test_pose_entry_solves_every_branch_and_the_arm_arrives(stack: Stack) 
         await pilot.pause(0.5)
         reached = model.pose(app.measured)
         assert np.allclose(reached[:3], (x, y, z), atol=0.006), (reached, (x, y, z))
+        # the same way up 40 mm along a straight line, at 30 mm/s
+        app.main.query_one("#pose-z").value = f"{z * 1000 + 40:.3f}"
+        app.main.query_one("#line-speed").value = "30"
+        done_before = text(app, "#motion-text")
+        await click(pilot, "#move-line")
+        await until(pilot, lambda: text(app, "#motion-text").startswith("line "), "the line running")
+        await until(
+            pilot,
+            lambda: "succeeded" in text(app, "#motion-text") and text(app, "#motion-text") != done_before,
+            "the line's end",
+        )
+        await pilot.pause(0.5)
+        assert np.allclose(model.pose(app.measured)[:3], (x, y, z + 0.04), atol=0.006)
         # an unreachable pose is refused in words, and nothing moves
         app.main.query_one("#pose-x").value = "900"
         await click(pilot, "#move-pose")
