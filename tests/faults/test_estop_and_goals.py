@@ -8,7 +8,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from services import bus
 from shared import codec, wire
@@ -24,7 +23,7 @@ GOALS_PER_CLIENT = 8
 
 def test_estop_from_a_second_client_stops_within_one_period_and_latches_until_reset(stack: Stack) -> None:
     """An e-stop query from a second client 0.4 s into a 1.2 s move:
-    - the replies say engaged, and the trajectory's status says e-stop;
+    - both e-stop queryables (gateway, trajectory) reply engaged, and the trajectory's status says e-stop;
     - the ESTOP frame is on the line within one stream period (20 ms) of the request, and no
       target follows it until the reset;
     - for 1 s the device's every STATE has the e-stop flag, goals from either client are refused
@@ -41,7 +40,7 @@ def test_estop_from_a_second_client_stops_within_one_period_and_latches_until_re
     time.sleep(0.4)
     t_request = time.time()
     replies = bus.call_all(second, KEYS.estop, {"action": "engage"})
-    assert replies and all(isinstance(r, dict) and r["engaged"] for r in replies), replies
+    assert sorted(replies, key=str) == [{"engaged": True, "service": s} for s in ("gateway", "trajectory")], replies
     stopped = stack.recorder.wait(
         lambda: [s for s in stack.recorder.since(stack.recorder.trajectories, t_request) if s.value.state == "estop"],
         1.0,
@@ -87,7 +86,7 @@ def test_estop_from_a_second_client_stops_within_one_period_and_latches_until_re
 
     t_reset = time.time()
     replies = bus.call_all(second, KEYS.estop, {"action": "reset"})
-    assert replies and all(isinstance(r, dict) and not r["engaged"] for r in replies), replies
+    assert sorted(replies, key=str) == [{"engaged": False, "service": s} for s in ("gateway", "trajectory")], replies
     first_t, first = stack.recorder.wait(lambda: stack.targets(t_reset), 5.0, "targets after the reset")[0]
     measured = [s.pulses_us for t, s in stack.device_states(t_reset) if t < first_t][-1]
     figures["resume_vs_measured_steps"] = round(max_step(config, first, measured), 3)
@@ -101,24 +100,6 @@ def test_estop_from_a_second_client_stops_within_one_period_and_latches_until_re
         "flag, ERROR 3 to a direct target) until reset; goals refused; resumes from the measured state",
         figures,
     )
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="services/bus.py _replies: session.get uses the default (AUTO -> latest) consolidation, so call_all "
-    "keeps one reply per key and the e-stop caller hears only one of its two queryables",
-)
-def test_estop_query_hears_both_queryables(stack: Stack) -> None:
-    """An e-stop query (bus.call_all, as `armctl estop` and the TUI use) must return one reply from
-    each queryable on the key, the trajectory's and the gateway's, so the caller knows both stopped."""
-    stack.wait_healthy()
-    replies = bus.call_all(stack.session, KEYS.estop, {"action": "engage"})
-    try:
-        assert {"service": "gateway", "engaged": True} in replies
-        assert {"service": "trajectory", "engaged": True} in replies
-    finally:
-        bus.call_all(stack.session, KEYS.estop, {"action": "reset"})
-        stack.wait_healthy()
 
 
 def test_two_clients_sending_goals_at_once_one_active_every_goal_ends(stack: Stack) -> None:
