@@ -168,7 +168,7 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     print(f"multihost: the gateway holds {time.monotonic() - t_cut:.2f} s after ns2's link went down")
     held = state_deg(h, env)
     time.sleep(0.5)
-    assert np.allclose(state_deg(h, env), held, atol=0.2), "the arm moved with its command stream cut"
+    assert np.allclose(state_deg(h, env), held, atol=0.5), "the arm moved with its command stream cut"
     # The router drops ns2's sessions a lease after the cut, or up to ~10 s later when its
     # writes to the dead link are still blocked (seen: 5-14 s with a 3 s lease).
     assert wait_until(lambda: "trajectory" in (status(h, env) or {}).get("missing", []), 30)

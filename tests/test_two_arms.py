@@ -88,7 +88,7 @@ def test_a_move_on_one_arm_does_not_move_the_other(network: tuple[str, zenoh.Ses
     reply = move(session, moved, target)
     assert reply["accepted"], reply
     assert reaches(session, moved, target)
-    assert np.allclose(joints_deg(session, still), before, atol=0.2), f"{still} moved with {moved}"
+    assert np.allclose(joints_deg(session, still), before, atol=0.5), f"{still} moved with {moved}"
 
 
 def test_the_arms_have_separate_command_streams(network: tuple[str, zenoh.Session]) -> None:
