@@ -67,6 +67,7 @@ class Client(Protocol):
     def cancel(self) -> dict[str, Any]: ...
     def estop(self, action: str) -> list[Any]: ...
     def jog_press(self, joint: int, velocity: float) -> None: ...
+    def jog_release(self) -> None: ...
 
 
 class ClientEvent(Message):
@@ -321,6 +322,8 @@ class ArmApp(App):
         self.notify(f"{what}: {error.message}", title=error.code, severity="error", timeout=6)
         if what.startswith("pose"):
             self.main.query_one(PoseEntry).show_reason(error.message)
+        if what == "E-stop":  # nobody could be asked (no router): say so on the banner
+            self._estop_engaged([])
 
     def fetch_dh(self) -> None:
         self.run_call("DH table", self.client.get_dh, lambda result: self._use_dh(*result))

@@ -434,6 +434,7 @@ class DhEditor(Vertical):
             cell.remove_class("-invalid")
         for label in self.query(".dh-err"):
             label.update("")
+        self.query_one("#dh-status", Label).remove_class("-bad")
 
     def show_error(self, row: int | None, field: str | None, words: str) -> None:
         """The reason beside the offending row (the status line when it names no cell)."""
