@@ -8,6 +8,7 @@ import json
 import os
 import pty
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -267,7 +268,11 @@ def test_up_with_the_firmware_in_simavr_moves_the_arm() -> None:
     try:
         avrsim.check_available(launcher.FIRMWARE_ELF)
     except avrsim.AvrSimUnavailable as exc:
-        pytest.skip(str(exc))
+        if shutil.which("avr-gcc") is None:
+            pytest.skip(str(exc))
+        for directory in ("firmware", "firmware/sim"):  # the toolchain is here: build what is missing
+            built = subprocess.run(["make", "-C", directory], cwd=ROOT, capture_output=True, text=True, timeout=300)
+            assert built.returncode == 0, built.stdout + built.stderr
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = start_up("--sim", "avr", "--listen", endpoint)
     lines = Lines(proc)
