@@ -49,6 +49,7 @@ HISTORY_S = 10.0
 REDRAW_HZ = 20.0
 PLOT_HZ = 10.0
 ESTOP_KEY = "f12"
+ERRORS_KEPT = 500  # a flood of bad messages must not grow memory without bound
 _DH_CELL = re.compile(r"joint\[(\d)\]\.(a|alpha|d|theta_offset)\b")
 
 
@@ -156,7 +157,7 @@ class ArmApp(App):
         self.estop_sources = {"device": False, "trajectory": False, "local": False}
         self.estop_confirmed: list[str] | None = None  # services that confirmed this client's e-stop
         self.pose_solution: np.ndarray | None = None
-        self.errors: list[str] = []
+        self.errors: deque[str] = deque(maxlen=ERRORS_KEPT)  # the latest, for tests and the curious
         self._stale_drawing = False
         self._shown: tuple | None = None  # what the joints panel and drawings show now
         self._plotted = -math.inf  # monotonic time of the latest plot
