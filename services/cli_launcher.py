@@ -19,7 +19,7 @@ import zenoh
 from services import bus, launcher, router
 from shared import codec
 from shared.arm import ArmModel
-from shared.config import load_config
+from shared.config import ConfigError, load_config
 from shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointState
 from shared.messages.kinematics import Pose
@@ -102,7 +102,11 @@ def choose_device(sim: str | None, port: str | None, file_port: str) -> tuple[st
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    config = load_config(args.config)
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"armctl up: error: {exc}", file=sys.stderr)
+        return 2
     device, port = choose_device(args.sim, args.port, config.serial.port)
     opts = launcher.StackOptions(
         arm=args.arm or config.arm_id,
@@ -137,7 +141,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
-    """The endpoints of the first zenoh router that answers multicast scouting (empty: none)."""
+    """The endpoints of the first zenoh router that answers multicast scouting (empty: none).
+    Its loopback endpoints are left out when it has others: on another host they would name
+    whatever listens on this host's loopback."""
     found: list[str] = []
     done = threading.Event()
 
@@ -149,7 +155,8 @@ def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
     scout = zenoh.scout(hello, what="router", config=bus.zenoh_config(mode="client"))
     done.wait(timeout)
     scout.stop()
-    return found
+    reachable = [e for e in found if not _is_loopback(e)]
+    return reachable or found
 
 
 def cmd_service(args: argparse.Namespace) -> int:
@@ -279,6 +286,9 @@ def open_client(endpoints: list[str]) -> zenoh.Session:
 def cmd_status(args: argparse.Namespace) -> int:
     try:
         session = open_client(args.connect or list(load_config(args.config).zenoh.connect))
+    except ConfigError as exc:
+        print(f"armctl status: error: {exc}", file=sys.stderr)
+        return 2
     except Unreachable as exc:
         print(f"armctl status: {exc}", file=sys.stderr)
         return 1
@@ -320,7 +330,11 @@ def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointSt
 def cmd_state(args: argparse.Namespace) -> int:
     """The measured joints and the pose: the kinematics service's (its DH table may have been
     changed at run time), or, when it does not publish, the arm file's forward kinematics."""
-    config, keys, connect = bus.resolve(args)
+    try:
+        config, keys, connect = bus.resolve(args)
+    except ConfigError as exc:
+        print(f"armctl state: error: {exc}", file=sys.stderr)
+        return 2
     try:
         session = open_client(connect)
     except Unreachable as exc:

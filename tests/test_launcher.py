@@ -350,3 +350,12 @@ def test_a_part_that_ignores_sigterm_is_killed_after_the_grace() -> None:
     sup.stop_all()
     assert part.proc.returncode == -signal.SIGKILL and time.monotonic() - t0 < 3
     assert any("ignored SIGTERM for 0.5 s; killing it" in line for line in out.lines())
+
+
+def test_a_bad_arm_file_is_one_line_and_status_2(tmp_path: Path) -> None:
+    bad = tmp_path / "arm.toml"
+    bad.write_text("arm_id = 5\n")
+    for command in ("up", "status", "state"):
+        done = armctl(command, "--config", str(bad))
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.strip() == f"armctl {command}: error: {bad}: arm_id: must be a non-empty string, got 5"
