@@ -73,17 +73,36 @@ def cell(s: str) -> str:
 
 
 def faults_table(results: dict[str, Any]) -> list[str]:
-    lines = ["## Faults", "", "| fault | what was checked | figures measured | date |", "| --- | --- | --- | --- |"]
+    lines = [
+        "## Faults",
+        "",
+        "| fault | what was checked | verdict | figures measured | date |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for fault in sorted(results):
         entry = results[fault]
         figures = "; ".join(f"{k} = {text(v)}" for k, v in sorted(entry["figures"].items()))
-        lines.append(f"| {cell(fault)} | {cell(entry['checked'])} | {cell(figures)} | {entry['date']} |")
+        verdict = f"**fails**: {entry['problem']}" if entry.get("problem") else "holds"
+        row = (fault, entry["checked"], verdict, figures, entry["date"])
+        lines.append("| " + " | ".join(cell(c) for c in row) + " |")
     return lines
+
+
+def soak_verdict(soak: dict[str, Any]) -> str:
+    """Whether nothing was lost, reordered or duplicated; if something was, where it went missing."""
+    bad = {k: soak[k] for k in ("lost", "reordered", "duplicated") if soak[k]}
+    if not bad:
+        return "holds: nothing lost, reordered or duplicated"
+    not_written = soak["sent"] - soak["written_by_gateway"] - soak["refused_by_gateway"]
+    return (
+        f"**fails**: {text(bad)}; {not_written} never written by the gateway (taken over by a newer setpoint "
+        f"before it was written), {soak['lost'] - not_written} written and applied but not mapped back"
+    )
 
 
 def soak_table(soak: dict[str, Any]) -> list[str]:
     title = f"### {soak['minutes']:g} min, {soak['device']} device, {soak['rate_hz']} Hz ({soak['date']})"
-    lines = [title, "", "| figure | value |", "| --- | --- |"]
+    lines = [title, "", soak_verdict(soak), "", "| figure | value |", "| --- | --- |"]
     lines += [f"| {label} | {text(soak[key])} |" for key, label in SOAK_ROWS if key in soak]
     if soak.get("lost_seqs"):
         gaps = text(soak.get("lost_next_gap_ms", []))

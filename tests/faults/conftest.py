@@ -58,17 +58,23 @@ def write_arm_file(directory: Path) -> Path:
     return path
 
 
-def record(fault: str, checked: str, figures: dict[str, Any]) -> None:
+def record(fault: str, checked: str, figures: dict[str, Any], problem: str | None = None) -> None:
     """Add one fault's figures to the results file named by $ARMCTL_FAULT_RESULTS, if set (the
-    report renders the latest per fault); always print them, for `pytest -s`."""
-    print(f"{fault}: {json.dumps(figures, sort_keys=True)}")
+    report renders the latest per fault); always print them, for `pytest -s`. `problem` says what
+    did not hold, for a known bug the test then shows (xfail)."""
+    print(f"{fault}: {json.dumps(figures, sort_keys=True)}" + (f" PROBLEM: {problem}" if problem else ""))
     path = os.environ.get(RESULTS_ENV)
     if not path:
         return
     results = Path(path)
     results.parent.mkdir(parents=True, exist_ok=True)
     data = json.loads(results.read_text(encoding="utf-8")) if results.is_file() else {}
-    data[fault] = {"checked": checked, "figures": figures, "date": datetime.date.today().isoformat()}
+    data[fault] = {
+        "checked": checked,
+        "figures": figures,
+        "problem": problem,
+        "date": datetime.date.today().isoformat(),
+    }
     results.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 

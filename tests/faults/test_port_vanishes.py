@@ -79,11 +79,19 @@ def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state
 
     reply = stack.goal(HOME_DEG, 1.0)
     assert stack.outcome(reply["goal"]).outcome == "succeeded"
+    steps = figures["first_target_vs_measured_steps"]
+    problem = None
+    if steps > 1.0:
+        problem = (
+            f"the first target after the return is {steps:.1f} steps from the measured state: "
+            "services/trajectory.py goes on streaming its own plan while the gateway's state is stale"
+        )
     record(
         "serial port gone for 1 s mid-move",
         "link down reported; watchdog holds; link up ≤ 2 s after return with HELLO/CONFIGURE/PING; "
         "resumes from the measured state (≤ 1 step), holds until a new goal",
         figures,
+        problem,
     )
-    if figures["first_target_vs_measured_steps"] > 1.0:
+    if problem:
         raise ResumedFromStalePlan(f"resumed at {first} µs, the arm is at {measured} µs")

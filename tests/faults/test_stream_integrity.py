@@ -62,5 +62,8 @@ def test_back_to_back_setpoints_each_reach_the_device(
         "back-to-back setpoints",
         "every setpoint of 20 bursts of 3 written to the line or counted as refused",
         {"published": len(published), "written": len(written), "refused": refused, "vanished": len(missing)},
+        None
+        if len(missing) <= refused
+        else f"{len(missing)} setpoints vanished uncounted: services/gateway.py writes only the latest pending one",
     )
     assert len(missing) <= refused, f"{len(missing)} of {len(published)} setpoints vanished uncounted"
