@@ -530,7 +530,11 @@ def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
             log.say(text)
             if log_path is not None:
                 print(f"armctl: {text}", file=out, flush=True)
-            stack.supervise(stack.start_tui() if opts.tui else None)
+            tui = stack.start_tui() if opts.tui else None
+            stack.supervise(tui)
+            if tui is not None and tui.proc is not None and tui.proc.returncode and tui.proc.returncode > 0:
+                log.say(f"the TUI exited with status {tui.proc.returncode}")
+                status = 1
         except Interrupted:
             pass
         except LaunchError as exc:
