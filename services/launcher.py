@@ -532,7 +532,7 @@ def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
                 print(f"armctl: {text}", file=out, flush=True)
             tui = stack.start_tui() if opts.tui else None
             stack.supervise(tui)
-            if tui is not None and tui.proc is not None and tui.proc.returncode and tui.proc.returncode > 0:
+            if tui is not None and tui.proc is not None and (tui.proc.returncode or 0) > 0:
                 log.say(f"the TUI exited with status {tui.proc.returncode}")
                 status = 1
         except Interrupted:
