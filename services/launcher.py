@@ -125,6 +125,7 @@ class Part:
     marker_seen: threading.Event = field(default_factory=threading.Event)
     tail: deque[str] = field(default_factory=lambda: deque(maxlen=TAIL_LINES))
     marker_line: str = ""
+    reader: threading.Thread | None = None
 
 
 class Supervisor:
@@ -169,7 +170,8 @@ class Supervisor:
             start_new_session=True,
             preexec_fn=_die_with_parent,
         )
-        threading.Thread(target=self._read, args=(part, part.proc), daemon=True, name=part.spec.name).start()
+        part.reader = threading.Thread(target=self._read, args=(part, part.proc), daemon=True, name=part.spec.name)
+        part.reader.start()
 
     def _read(self, part: Part, proc: subprocess.Popen[str]) -> None:
         assert proc.stdout is not None
@@ -239,6 +241,9 @@ class Supervisor:
         for part in self.parts:  # a group outlives its leader when a grandchild lingers
             if not part.spec.foreground:
                 self._signal(part, signal.SIGKILL)
+        for part in self.parts:  # their last lines, before the log closes
+            if part.reader is not None:
+                part.reader.join(1.0)
 
     @staticmethod
     def _signal(part: Part, sig: int) -> None:
