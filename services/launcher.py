@@ -323,8 +323,8 @@ def router_security(users: Path | None, acl: Path | None) -> dict[str, Any]:
     return extra
 
 
-def service_credentials(path: Path) -> dict[str, Any]:
-    """The usrpwd entry of a client config file (the launcher's own session uses the services')."""
+def credentials(path: Path) -> dict[str, Any]:
+    """The usrpwd entry (user, password) of a role's client config file."""
     return json.loads(_zenoh_file(path, "client config").get_json("transport/auth/usrpwd"))
 
 
@@ -463,7 +463,7 @@ class Stack:
             port = str(self.workdir / "tty")
         extra = None
         if self.secure:
-            extra = {"transport/auth/usrpwd": service_credentials(self.secure.service)}
+            extra = {"transport/auth/usrpwd": credentials(self.secure.service)}
         try:
             self.session = bus.open_session([self.router], extra=extra)
         except zenoh.ZError as exc:

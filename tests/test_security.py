@@ -40,7 +40,7 @@ TARGET_DEG = (110.0, 75.0, -70.0, 15.0)  # inside every limit, far from home (90
 
 
 def login(endpoint: str, creds: Path) -> zenoh.Session:
-    return bus.open_session([endpoint], extra={"transport/auth/usrpwd": launcher.service_credentials(creds)})
+    return bus.open_session([endpoint], extra={"transport/auth/usrpwd": launcher.credentials(creds)})
 
 
 @pytest.fixture(scope="module")
@@ -197,7 +197,7 @@ def test_a_viewers_goal_and_estop_are_dropped_an_operators_goal_moves(
     try:
         assert wait_until(lambda: state.get() is not None, 5)
         start = np.degrees(state.get()["positions"])
-        home = (90.0, 90.0, -90.0, 0.0)
+        home = HOME_DEG
         queries = (
             (KEYS.trajectory_goal, goal(home)),
             (KEYS.trajectory_cancel, {}),
