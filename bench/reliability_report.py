@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from bench.soak import RSS_GROWTH_LIMIT_KIB
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
 FAULTS = RESULTS / "faults.json"
@@ -91,12 +93,14 @@ def faults_table(results: dict[str, Any]) -> list[str]:
 def soak_verdict(soak: dict[str, Any]) -> str:
     """Whether nothing was lost, reordered or duplicated; if something was, where it went missing."""
     bad = {k: soak[k] for k in ("lost", "reordered", "duplicated") if soak[k]}
+    grown = [n for n, rss in soak["rss_kib"].items() if rss["end"] - rss["start"] > RSS_GROWTH_LIMIT_KIB]
+    memory = f"; RSS grew by more than 5 MiB: {', '.join(grown)}" if grown else "; no process grew by 5 MiB"
     if not bad:
-        return "holds: nothing lost, reordered or duplicated"
+        return "holds: nothing lost, reordered or duplicated" + memory
     not_written = soak["sent"] - soak["written_by_gateway"] - soak["refused_by_gateway"]
     return (
         f"**fails**: {text(bad)}; {not_written} never written by the gateway (taken over by a newer setpoint "
-        f"before it was written), {soak['lost'] - not_written} written and applied but not mapped back"
+        f"before it was written), {soak['lost'] - not_written} written and applied but not mapped back" + memory
     )
 
 

@@ -16,9 +16,10 @@ joints/state (`command_seq`, `firmware_seq`). So, over the run:
 - lost          sent but never acknowledged; reordered: acknowledged after a later one;
                 duplicated: one setpoint acknowledged under two firmware sequence numbers
 - latency       publisher stamp -> the gateway's receipt of the firmware's STATE for it (median, p99)
-- RSS           of every process after warm-up and at the end
+- RSS           of every process after warm-up and at the end (growth above 5 MiB fails the run)
 
-Figures are printed and, with --json, written for `python -m bench.reliability_report`.
+Figures are printed and, with --json, written for `python -m bench.reliability_report`. The exit
+status is 1 when anything was lost, reordered or duplicated, or a process grew.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ HOME_DEG = np.array([90.0, 90.0, -90.0, 0.0])
 RATE_HZ = 100
 WARMUP_S = 5.0
 TAIL_S = 1.0  # setpoints of the last second are not judged: their acknowledgement may be in flight
+RSS_GROWTH_LIMIT_KIB = 5 * 1024  # "no growth beyond a few MB" over the run
 
 
 def free_port() -> int:
@@ -329,7 +331,10 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     clean = figures["lost"] == figures["reordered"] == figures["duplicated"] == 0
-    return 0 if clean else 1
+    grown = [name for name, rss in figures["rss_kib"].items() if rss["end"] - rss["start"] > RSS_GROWTH_LIMIT_KIB]
+    if grown:
+        print(f"soak: RSS grew by more than {RSS_GROWTH_LIMIT_KIB // 1024} MiB: {', '.join(grown)}")
+    return 0 if clean and not grown else 1
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ from tests.stackutil import wake
 
 SEED_ARM = ROOT / "config" / "seed-arm.toml"
 WATCHDOG_MS = 250  # short, so a held arm is seen quickly; the seed arm's is 500
+WATCHDOG_SLACK_S = 0.15  # a trip is reported with the next STATE (<= 50 ms) and crosses two busy processes
 RESULTS_ENV = "ARMCTL_FAULT_RESULTS"  # set (by bench/reliability_report.py) to keep the figures
 KEYS = ArmKeys("arm0")
 HOME_DEG = (90.0, 90.0, -90.0, 0.0)

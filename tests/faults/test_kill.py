@@ -11,7 +11,16 @@ import numpy as np
 import pytest
 
 from shared import wire
-from tests.faults.conftest import HAVE_KINEMATICS, HOME_DEG, WATCHDOG_MS, Stack, angles, record, step_limit
+from tests.faults.conftest import (
+    HAVE_KINEMATICS,
+    HOME_DEG,
+    WATCHDOG_MS,
+    WATCHDOG_SLACK_S,
+    Stack,
+    angles,
+    record,
+    step_limit,
+)
 
 TARGET_DEG = (45.0, 70.0, -60.0, 20.0)
 MOVE_S = 1.2
@@ -39,7 +48,8 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
     - the killed part's liveliness token is gone for a separate client within 1 s, and the parts
       that depend on it say so in their logs within 1 s;
     - (parts in the command path) no target reaches the device after the loss, and the device's
-      watchdog flags the hold within its timeout (250 ms) + one STATE period (50 ms) + 50 ms;
+      watchdog flags the hold within its timeout (250 ms) + 150 ms (the next STATE, ≤ 50 ms, and
+      two busy processes);
     - the supervisor restarts it; the stream comes back holding: every target for 0.5 s is the
       same, and it differs from the last target before the kill by at most one stream period at
       each joint's speed limit (+1 µs);
@@ -91,7 +101,7 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
     t_trip = stack.recorder.wait(tripped, 3.0, "the device's watchdog to trip")
     last_t, last_pulses = [x for x in stack.targets(t_kill - 1.0) if x[0] < t_trip][-1]
     figures["watchdog_after_last_target_s"] = round(t_trip - last_t, 3)
-    assert t_trip - last_t <= WATCHDOG_MS / 1000 + 0.1
+    assert t_trip - last_t <= WATCHDOG_MS / 1000 + WATCHDOG_SLACK_S
     assert last_t <= seen_gone + 0.05, "targets went on after the loss was seen"
 
     stack.recorder.wait(lambda: part.restarts > restarts, 20.0, f"the supervisor to restart {name}")

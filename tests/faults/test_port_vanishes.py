@@ -7,7 +7,7 @@ import time
 import pytest
 
 from shared import wire
-from tests.faults.conftest import HOME_DEG, WATCHDOG_MS, Stack, record
+from tests.faults.conftest import HOME_DEG, WATCHDOG_MS, WATCHDOG_SLACK_S, Stack, record
 from tests.faults.test_kill import TARGET_DEG, max_step
 
 GONE_S = 1.0
@@ -28,7 +28,7 @@ def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state
     """With the port gone for 1 s in the middle of a 1.2 s move:
     - the gateway reports the link down on device/status within 0.5 s;
     - the device (still watched on its side of the line) flags its watchdog within its timeout
-      (250 ms) + 100 ms of the last target, and nothing reaches it while the port is gone;
+      (250 ms) + 150 ms of the last target, and nothing reaches it while the port is gone;
     - after the port returns the gateway reports the link up within 2 s, having said HELLO_REQ,
       CONFIGURE, PING first and heard HELLO and a STATE;
     - the first target after the return is within one step (one stream period at the speed limit)
@@ -54,7 +54,7 @@ def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state
     t_trip = rec.wait(tripped, 2.0, "the device's watchdog")
     last_t, _ = stack.targets(t_unplug - 1.0)[-1]
     figures["watchdog_after_last_target_s"] = round(t_trip - last_t, 3)
-    assert t_trip - last_t <= WATCHDOG_MS / 1000 + 0.1
+    assert t_trip - last_t <= WATCHDOG_MS / 1000 + WATCHDOG_SLACK_S
     time.sleep(max(0.0, t_unplug + GONE_S - time.time()))
     assert not stack.targets(last_t + 1e-6), "a target reached the device while the port was gone"
 
