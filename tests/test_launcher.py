@@ -91,6 +91,14 @@ def test_up_prints_one_ready_line_supervises_and_stops_cleanly(up: tuple[subproc
     assert arm["estop"] is False
     text = armctl("status", "--connect", endpoint)
     assert "arm0: services kinematics, trajectory, gateway" in text.stdout and "e-stop: released" in text.stdout
+    assert armctl("estop", "--connect", endpoint).returncode == 0
+    engaged = armctl("status", "--json", "--connect", endpoint)
+    assert json.loads(engaged.stdout)["arms"][0]["estop"] is True
+    assert "e-stop: ENGAGED" in armctl("status", "--connect", endpoint).stdout
+    assert armctl("reset", "--connect", endpoint).returncode == 0
+    assert wait_until(
+        lambda: json.loads(armctl("status", "--json", "--connect", endpoint).stdout)["arms"][0]["estop"] is False, 5
+    )
 
     # A crash is restarted with exponential back-off, and said so.
     traj = pid_of(proc, "service trajectory")
