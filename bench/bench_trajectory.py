@@ -15,6 +15,7 @@ no lost or reordered setpoint.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import subprocess
 import sys
@@ -48,10 +49,18 @@ def losses(commands: list[JointCommand]) -> tuple[int, int]:
     return int(np.sum(steps[steps > 1] - 1)), int(np.sum(steps <= 0))
 
 
-def stream_figures(received: list[tuple[float, JointCommand]], period: float) -> tuple[np.ndarray, np.ndarray]:
+def stream_figures(
+    received: list[tuple[float, JointCommand]], period: float, skip_goal_starts: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Period deviations at arrival and of the publisher's stamps; optionally without the intervals
+    that end at a goal's first setpoint (the schedule re-anchors there on purpose)."""
     arrive = np.array([t for t, _ in received])
     stamps = np.array([c.stamp for _, c in received])
-    return np.diff(arrive) - period, np.diff(stamps) - period
+    keep = np.ones(len(received) - 1, dtype=bool)
+    if skip_goal_starts:
+        goals = [c.goal for _, c in received]
+        keep = np.array([g is None or g == before for before, g in itertools.pairwise(goals)])
+    return (np.diff(arrive) - period)[keep], (np.diff(stamps) - period)[keep]
 
 
 def realtime() -> None:
@@ -177,11 +186,13 @@ def main() -> int:
                 ok &= a.max() < TARGET_FIRST_SETPOINT_MS
                 if args.minutes > 0:
                     soaked = bench.soak(args.minutes)
-                    dev, stamp_dev = stream_figures(soaked, period)
                     lost, reordered = losses([c for _, c in soaked])
                     print(f"soak {args.minutes:g} min at 50 Hz with a goal every 0.7 s: {len(soaked)} setpoints")
-                    print(f"  period deviation at the subscriber : {ms(dev)}")
-                    print(f"  publisher stamp deviation          : {ms(stamp_dev)}")
+                    for skip, words in ((False, "all intervals"), (True, "without each goal's re-anchor")):
+                        dev, stamp_dev = stream_figures(soaked, period, skip)
+                        print(f"  {words}:")
+                        print(f"    period deviation at the subscriber : {ms(dev)}")
+                        print(f"    publisher stamp deviation          : {ms(stamp_dev)}")
                     print(f"  lost {lost}, reordered {reordered}")
                     ok &= lost == 0 and reordered == 0
             processes.stop(proc)

@@ -84,7 +84,7 @@ class TrajectoryService:
         self.publish_command = publish_command
         self.publish_status = publish_status
         self.lock = threading.RLock()
-        self.kick = threading.Event()  # set when a new goal wants its first setpoint at once
+        self.kick = threading.Event()  # set when a new goal wants its first setpoint at once; a tick clears it
         self.estop = False
         self.gateway_alive = False
         self.measured: JointState | None = None
@@ -227,7 +227,6 @@ class TrajectoryService:
                 self.last = msg.LastOutcome(uuid.uuid4().hex[:12], "rejected", f"{exc.code}: {exc.message}")
                 self._status(time.monotonic(), force=True)
             raise codec.MessageError(exc.code, exc.message) from None
-        self.kick.set()
         return reply
 
     # ---------------------------------------------------------------- goals
@@ -322,6 +321,7 @@ class TrajectoryService:
         self.ramp = None
         self.goal = goal
         self.version += 1
+        self.kick.set()  # its first setpoint at once, unless a tick takes it first
         log(f"goal {goal.id} accepted: {goal.kind}, {goal.duration:.3f} s")
         self._status(now, force=True)
 
@@ -371,6 +371,7 @@ class TrajectoryService:
     def tick(self, now: float) -> None:
         """One stream period: advance, check, publish a setpoint (when streaming) and the status."""
         with self.lock:
+            self.kick.clear()
             dt = min(max(now - self.last_tick, 0.0), MAX_CATCH_UP_PERIODS * self.period)
             self.last_tick = now
             if not self.estop and not self.streaming and self.gateway_alive:
@@ -467,7 +468,6 @@ def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
         due = anchor + k * service.period
         if due > now and service.kick.wait(due - now):
             anchor, k = time.monotonic(), 0
-        service.kick.clear()
         try:
             service.tick(time.monotonic())
         except Exception as exc:  # a bug must not stop the stream thread silently
