@@ -328,10 +328,6 @@ class Plan:
         return q, v, a
 
 
-def end_position(motion: Motion) -> np.ndarray:
-    return motion.sample(motion.duration)[0][0]
-
-
 # ---------------------------------------------------------------- straight lines
 
 

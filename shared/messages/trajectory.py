@@ -17,10 +17,9 @@ from shared import codec
 from shared.config import DHRow
 from shared.messages.joints import JOINTS
 from shared.messages.kinematics import decode_dh_rows
+from shared.trajectory import JOG_AXES, PROFILES
 
 GOAL_KINDS = ("joints", "pose", "line", "jog")
-PROFILES = ("cubic", "quintic")
-JOG_AXES = ("x", "y", "z", "phi")
 STATES = ("idle", "moving", "holding", "estop")
 OUTCOMES = ("succeeded", "preempted", "cancelled", "aborted", "rejected")
 # Error codes of a goal request, beyond "malformed" and "internal".
