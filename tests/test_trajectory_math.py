@@ -207,6 +207,25 @@ def test_line_out_of_the_workspace_is_rejected_with_the_first_bad_point():
         tr.line(MODEL, q0, far, 0.05, LIMITS)
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(fractions, st.lists(st.floats(-0.08, 0.08), min_size=3, max_size=3), st.floats(-0.5, 0.5), profiles)
+def test_an_accepted_line_respects_every_limit_and_ends_on_the_target(f0, offset, dphi, profile):
+    q0 = config_at(f0)
+    target = pose_of(q0) + np.array([*offset, dphi])
+    try:
+        path = tr.line(MODEL, q0, target, 0.05, LIMITS, profile)
+    except tr.PlanError as err:
+        assert err.code in ("path", "unreachable") and err.message
+        return
+    q, v, _ = path.sample(path.times)
+    assert_within_limits(q, v, np.zeros_like(v))
+    steps = np.abs(np.diff(q, axis=0)) / np.diff(path.times)[:, None]
+    assert np.all(steps <= LIMITS.speed * (1 + 1e-6))
+    np.testing.assert_allclose(q[0], q0, atol=1e-9)
+    np.testing.assert_allclose(pose_of(q[-1])[:3], target[:3], atol=1e-9)
+    assert math.remainder(pose_of(q[-1])[3] - target[3], 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+
+
 @pytest.mark.parametrize(
     ("start_deg", "end_deg", "reason"),
     [
