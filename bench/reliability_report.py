@@ -98,10 +98,13 @@ def soak_verdict(soak: dict[str, Any]) -> str:
     if not bad:
         return "holds: nothing lost, reordered or duplicated" + memory
     not_written = soak["sent"] - soak["written_by_gateway"] - soak["refused_by_gateway"]
-    return (
-        f"**fails**: {text(bad)}; {not_written} never written by the gateway (taken over by a newer setpoint "
-        f"before it was written), {soak['lost'] - not_written} written and applied but not mapped back" + memory
-    )
+    not_applied = soak["written_not_applied"]
+    parts = [f"{not_written} never written by the gateway (taken over by a newer setpoint before it was written)"]
+    if not_applied:
+        parts.append(f"{not_applied} written but never applied by the device (see the link errors)")
+    if soak["lost"] - not_written - not_applied:
+        parts.append(f"{soak['lost'] - not_written - not_applied} applied but not mapped back to a setpoint")
+    return f"**fails**: {text(bad)}; " + ", ".join(parts) + memory
 
 
 def soak_table(soak: dict[str, Any]) -> list[str]:
