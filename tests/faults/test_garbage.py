@@ -117,7 +117,6 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
     stack.wait_healthy()
     rng = random.Random(SEED)
     rows = kin.dh_rows_message(stack.config.dh)
-    now = time.time()
     queries: list[tuple[str, dict[str, Any], Check, int]] = [
         (KEYS.trajectory_goal, {"kind": "joints", "positions": HOME, "duration": 0.5, "profile": "cubic"},
          traj.GoalRequest.from_message, 1),
@@ -131,13 +130,6 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
             (KEYS.ik, {"x": 0.2, "y": 0.0, "z": 0.15, "phi": 0.0}, kin.decode_ik_request, 1),
             (KEYS.config_dh, {"dh": rows}, lambda m: kin.decode_dh_request(m, stack.config), 1),
         ]
-    state = JointState(1, now, np.array(HOME), (1472, 1472, 1008, 1472), 1, 1).to_message()
-    command = JointCommand(1, now + 5.0, np.array(HOME), np.zeros(4)).to_message()  # fresh for a while
-    puts: list[tuple[str, dict[str, Any], Check]] = [
-        (KEYS.joints_command, command, command_check(stack)),
-        (KEYS.joints_state, state, JointState.from_message),
-        (KEYS.config_dh, {"dh": rows, "version": 1}, lambda m: stack.config.with_dh(traj.decode_dh_change(m)[0])),
-    ]
     t0 = time.time()
     mark = stack.log.mark()
     held = stack.measured_pulses()
@@ -156,6 +148,13 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
                 assert isinstance(error.get("code"), str) and isinstance(error.get("message"), str), error
         figures[key.split("/", 2)[2]] = len(payloads)
 
+    state = JointState(1, time.time(), np.array(HOME), (1472, 1472, 1008, 1472), 1, 1).to_message()
+    command = JointCommand(1, time.time() + 5.0, np.array(HOME), np.zeros(4)).to_message()  # fresh for a while
+    puts: list[tuple[str, dict[str, Any], Check]] = [
+        (KEYS.joints_command, command, command_check(stack)),
+        (KEYS.joints_state, state, JointState.from_message),
+        (KEYS.config_dh, {"dh": rows, "version": 1}, lambda m: stack.config.with_dh(traj.decode_dh_change(m)[0])),
+    ]
     counts: dict[str, int] = {}
     for key, template, check in puts:
         payloads = catalogue(template, check, rng)
