@@ -118,9 +118,11 @@ def soak_table(soak: dict[str, Any]) -> list[str]:
     lines.append(f"| goals | {text(soak['goals'])} |")
     for name, rss in soak["rss_kib"].items():
         growth = (rss["end"] - rss["start"]) / 1024
-        lines.append(
-            f"| RSS {name} (MiB) start → end | {rss['start'] / 1024:.1f} → {rss['end'] / 1024:.1f} ({growth:+.2f}) |"
-        )
+        start, end = rss["start"] / 1024, rss["end"] / 1024
+        samples = soak.get("rss_samples_kib", {}).get(name, [])
+        half = samples[len(samples) // 2 :]
+        late = f"; {(half[-1] - half[0]) / 1024:+.2f} over the second half" if len(half) > 1 else ""
+        lines.append(f"| RSS {name} (MiB) start → end | {start:.1f} → {end:.1f} ({growth:+.2f}{late}) |")
     return lines
 
 

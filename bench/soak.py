@@ -285,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         wait(lambda: len(watch.commands) > 50, 30, "the setpoint stream")
         time.sleep(WARMUP_S)
         rss0 = {name: rss_kib(p.pid) for name, p in procs.procs.items()}
+        samples = [rss0]  # every 30 s: growth that goes on is a leak, a step at the start is not
         counters0 = dict(watch.status.counters)
         t_start = time.time()
         stop = threading.Event()
@@ -298,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
             dead = [name for name, p in procs.procs.items() if p.poll() is not None]
             if dead:
                 raise SystemExit(f"soak: {', '.join(dead)} exited; logs in {logdir}")
+            samples.append({name: rss_kib(p.pid) for name, p in procs.procs.items()})
             print(f"soak: {int(time.time() - t_start)} s, {len(watch.commands)} setpoints seen", flush=True)
         stop.set()
         thread.join()
@@ -324,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         "rate_hz": RATE_HZ,
         "goals": outcome,
         "rss_kib": {name: {"start": rss0[name], "end": rss1[name]} for name in rss0},
+        "rss_samples_kib": {name: [sample[name] for sample in samples] for name in rss0},
         "date": datetime.date.today().isoformat(),
     }
     print(json.dumps(figures, indent=2))
