@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
+import re
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -16,11 +18,38 @@ from typing import NoReturn
 COMMAND_MODULES = ("services.cli_kinematics", "services.cli_launcher", "services.cli_tui", "services.cli_trajectory")
 
 
+# argparse takes "-90" for a number but "-1e3" or "-.5e1" for an option; angles and mm may be either
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
 class OneLineParser(argparse.ArgumentParser):
-    """argparse, but a bad argument is one line and exit status 2."""
+    """argparse, but a bad argument is one line and exit status 2, and negative numbers are numbers."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBER  # the one knob argparse has for this
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def finite_number(text: str) -> float:
+    """An argument type: a finite float (NaN and infinity are refused by name)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def positive_number(text: str) -> float:
+    """An argument type: a finite float > 0."""
+    value = finite_number(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,50 +10,37 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import sys
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from services.cli import finite_number
 from shared.arm import ArmModel, IkBranch, IkResult
 from shared.config import ConfigError, load_config
 
 MM = 1000.0
-# argparse takes "-90" for a number but "-1e3" or "-.5e1" for an option; angles and mm may be either
-NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
-
-
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
-    return value
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
-    parser._negative_number_matcher = NEGATIVE_NUMBER  # the one knob argparse has for this
     parser.add_argument("--config", metavar="FILE", help="arm file (TOML); the seed arm when omitted")
     parser.add_argument("--json", action="store_true", help="one JSON object on stdout, for scripts")
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     fk = sub.add_parser("fk", help="forward kinematics: the tool pose of joint angles J1 J2 J3 J4 (degrees)")
-    fk.add_argument("joints", nargs=4, type=_finite, metavar="J", help="joint angles, degrees, base first")
+    fk.add_argument("joints", nargs=4, type=finite_number, metavar="J", help="joint angles, degrees, base first")
     _common(fk)
     fk.set_defaults(func=cmd_fk)
 
     ik = sub.add_parser("ik", help="inverse kinematics: joint angles for X Y Z (mm) and pitch PHI (degrees)")
-    ik.add_argument("pose", nargs=4, type=_finite, metavar="V", help="X Y Z in mm, PHI in degrees")
+    ik.add_argument("pose", nargs=4, type=finite_number, metavar="V", help="X Y Z in mm, PHI in degrees")
     ik.add_argument("--all", action="store_true", help="list every branch, valid or not")
     ik.add_argument(
         "--current",
         nargs=4,
-        type=_finite,
+        type=finite_number,
         metavar="J",
         help="the arm's present joint angles, degrees: the nearest valid branch is chosen (default: home)",
     )

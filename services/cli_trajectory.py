@@ -19,6 +19,7 @@ from typing import Any
 import zenoh
 
 from services import bus
+from services.cli import finite_number, positive_number
 from shared import codec
 from shared.config import ConfigError
 from shared.keys import ArmKeys
@@ -27,20 +28,6 @@ from shared.messages import trajectory as msg
 OUTCOME_GRACE_S = 5.0  # beyond the goal's duration, how long to wait for its outcome
 JOG_REFRESH_PERIOD_S = 0.1  # well inside the service's 0.25 s refresh window
 PROGRESS_STEP = 0.1  # print progress every 10 %
-
-
-def _finite(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = _finite(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
 
 
 def _jog_target(text: str) -> int | str:
@@ -53,7 +40,7 @@ def _jog_target(text: str) -> int | str:
 
 def _motion_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--duration", type=_positive, metavar="S", help="seconds (default: as fast as the limits allow)"
+        "--duration", type=positive_number, metavar="S", help="seconds (default: as fast as the limits allow)"
     )
     parser.add_argument("--profile", choices=msg.PROFILES, default="cubic", help="time profile (default cubic)")
     bus.add_common_args(parser)
@@ -61,21 +48,23 @@ def _motion_args(parser: argparse.ArgumentParser) -> None:
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     move = sub.add_parser("move", help="move the joints to J1 J2 J3 J4 (degrees)")
-    move.add_argument("joints", nargs=4, type=_finite, metavar="J", help="joint angles, degrees")
+    move.add_argument("joints", nargs=4, type=finite_number, metavar="J", help="joint angles, degrees")
     _motion_args(move)
     move.set_defaults(func=cmd_move)
 
     moveto = sub.add_parser("moveto", help="move the end effector to X Y Z (mm) with pitch PHI (degrees)")
-    moveto.add_argument("pose", nargs=4, type=_finite, metavar="V", help="X Y Z in mm, PHI in degrees")
+    moveto.add_argument("pose", nargs=4, type=finite_number, metavar="V", help="X Y Z in mm, PHI in degrees")
     moveto.add_argument("--line", action="store_true", help="a straight line of the tool (checked before it moves)")
-    moveto.add_argument("--speed", type=_positive, metavar="MM_S", help="tool speed along a --line (default 50 mm/s)")
+    moveto.add_argument(
+        "--speed", type=positive_number, metavar="MM_S", help="tool speed along a --line (default 50 mm/s)"
+    )
     _motion_args(moveto)
     moveto.set_defaults(func=cmd_moveto)
 
     jog = sub.add_parser("jog", help="jog a joint (deg/s) or the tool along x, y, z (mm/s) or phi (deg/s)")
     jog.add_argument("target", type=_jog_target, metavar="JOINT", help="1-4, or x, y, z, phi")
-    jog.add_argument("velocity", type=_finite, metavar="DEG_PER_S", help="deg/s (mm/s for x, y, z)")
-    jog.add_argument("--for", dest="hold", type=_positive, metavar="S", help="seconds (default: until Ctrl-C)")
+    jog.add_argument("velocity", type=finite_number, metavar="DEG_PER_S", help="deg/s (mm/s for x, y, z)")
+    jog.add_argument("--for", dest="hold", type=positive_number, metavar="S", help="seconds (default: until Ctrl-C)")
     bus.add_common_args(jog)
     jog.set_defaults(func=cmd_jog)
 
