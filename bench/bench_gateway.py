@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import os
 import select
-import socket
 import subprocess
 import sys
 import threading
@@ -35,6 +34,7 @@ import numpy as np
 
 from services import bus
 from services.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
+from services.loopback import free_port, wait_for_port
 from shared import codec, wire
 from shared.keys import ArmKeys
 from shared.messages.joints import JointCommand, JointState
@@ -231,22 +231,6 @@ def device(kind: str) -> Iterator[tuple[str, Clock | None]]:
     finally:
         proc.terminate()
         proc.wait(5)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"the router did not listen on port {port}")
 
 
 def round_trip(pty: str, seconds: float) -> None:
