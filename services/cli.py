@@ -10,6 +10,7 @@ import argparse
 import importlib
 import math
 import re
+import signal
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -61,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `armctl status --json | head` ends quietly, as Unix tools do
     args = build_parser().parse_args(argv)
     return int(args.func(args))
 
