@@ -162,21 +162,6 @@ def wait(predicate, timeout: float, what: str) -> None:
         time.sleep(0.05)
 
 
-def arm_device(session, watch: Watch) -> None:
-    """A fresh device is unarmed and reports no angles: give it a first target, at home."""
-    publisher = session.declare_publisher(KEYS.joints_command)
-    seq = 0
-    deadline = time.monotonic() + 20
-    while not watch.states:
-        seq += 1
-        cmd = JointCommand(seq, time.time(), np.radians(HOME_DEG), np.zeros(4))
-        publisher.put(codec.encode(cmd.to_message()))
-        time.sleep(0.02)
-        if time.monotonic() > deadline:
-            raise SystemExit("soak: the device never reported a state")
-    publisher.undeclare()
-
-
 def goals(session, stop: threading.Event, rng: random.Random, outcome: dict[str, int]) -> None:
     """Random joint goals within ±40° of home at random intervals: some finish, most are preempted."""
     while not stop.is_set():
@@ -280,9 +265,8 @@ def main(argv: list[str] | None = None) -> int:
         procs.start("gateway", "-m", "services.gateway", "--connect", endpoint, "--port", str(mitm.link))
         procs.start("kinematics", "-m", "services.kinematics", "--connect", endpoint)
         wait(lambda: watch.status is not None and watch.status.link == "up", 30, "the link")
-        arm_device(session, watch)
         procs.start("trajectory", "-m", "services.trajectory", "--connect", endpoint, "--rate", str(RATE_HZ))
-        wait(lambda: len(watch.commands) > 50, 30, "the setpoint stream")
+        wait(lambda: len(watch.commands) > 50 and watch.states, 30, "the setpoint stream and the arm's state")
         time.sleep(WARMUP_S)
         rss0 = {name: rss_kib(p.pid) for name, p in procs.procs.items()}
         samples = [rss0]  # every 30 s: growth that goes on is a leak, a step at the start is not

@@ -38,7 +38,6 @@ from shared.keys import SERVICES, ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointCommand, JointState
 from shared.messages.trajectory import GoalRequest, TrajectoryStatus
 from tests.conftest import ROOT, free_port, wait_for_port
-from tests.stackutil import wake
 
 SEED_ARM = ROOT / "config" / "seed-arm.toml"
 WATCHDOG_MS = 250  # short, so a held arm is seen quickly; the seed arm's is 500
@@ -316,7 +315,6 @@ class Stack:
             wait_for_port(self.port)
             self.session = self.open_client()
             self.recorder = Recorder(self.session)
-            wake(self.session, KEYS.arm, 20.0)  # a fresh device is unarmed: nobody knows where it is
             self.wait_healthy(30.0)
         except BaseException:
             self.close()
