@@ -10,9 +10,10 @@ hello and configures again, then waits for setpoints stamped after the re-sync, 
 setpoint is never replayed.
 
 Threads: the link thread owns the port's reading (one FrameDecoder) and the handshake; the control
-thread writes the latest accepted setpoint and publishes device/status; zenoh callbacks only
-validate and hand over. Every port write happens under one write lock, which also guards the
-e-stop latch, so an ESTOP written from the e-stop query goes out before any target queued after it.
+thread writes every accepted setpoint, in order, from a bounded FIFO, and publishes device/status;
+zenoh callbacks only validate and queue (a port write can block, a callback must not). Every port
+write happens under one write lock, which also guards the e-stop latch, so an ESTOP written from the
+e-stop query goes out before any target queued after it (engaging it empties the queue).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import contextlib
 import sys
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -60,6 +61,9 @@ STALE_S = 0.5  # a command stream silent this long is stale; a setpoint older th
 STATUS_PERIOD_S = 1.0
 CONTROL_TICK_S = 0.05
 SEQ_MAP_LEN = 256
+# Accepted setpoints not yet written: 0.64 s of a 100 Hz stream, which the link (~340 frames/s)
+# drains in 0.2 s; a setpoint arriving when it is full is refused and counted, never silently lost.
+QUEUE_LEN = 64
 LOG_REPEAT_S = 1.0
 
 
@@ -116,9 +120,10 @@ def error_name(code: int) -> str:
 
 @dataclass(frozen=True)
 class Target:
-    """An accepted setpoint, converted: what the control thread writes next."""
+    """An accepted setpoint, converted: what the control thread writes, in turn."""
 
     command_seq: int
+    stamp: float  # the publisher's, s since the epoch: a target that waited past STALE_S is refused
     pulses_us: tuple[int, ...]
 
 
@@ -144,7 +149,7 @@ class Gateway:
         self._ready = False
         self._estop_latched = False
         self._wire_seq = 0
-        self._pending: Target | None = None
+        self._queue: deque[Target] = deque()  # accepted, not yet written, oldest first
         self._fresh_after = 0.0  # wall time: setpoints stamped earlier are never written
         self._last_stamp: float | None = None
         self._last_command_at: float | None = None  # monotonic, while the stream is live
@@ -211,8 +216,10 @@ class Gateway:
         pulses = np.clip(angles_to_pulses(self.joints, cmd.positions), self.pulse_lo, self.pulse_hi)
         with self._wake:
             reason = self._refusal(cmd)
+            if reason is None and len(self._queue) >= QUEUE_LEN:
+                reason = f"the write queue is full ({QUEUE_LEN} setpoints not yet written)"
             if reason is None:
-                self._pending = Target(cmd.seq, tuple(int(p) for p in pulses))
+                self._queue.append(Target(cmd.seq, cmd.stamp, tuple(int(p) for p in pulses)))
                 self._last_stamp = cmd.stamp
                 if self._last_command_at is None:
                     self._message = "command stream started"
@@ -249,7 +256,7 @@ class Gateway:
         with self._wake:
             self._trajectory_alive = alive
             if not alive:
-                self._pending = None
+                self._queue.clear()
                 self._last_command_at = None
                 self._fresh_after = time.time()
                 self._message = "command stream stale: the trajectory service is gone; holding"
@@ -262,7 +269,7 @@ class Gateway:
             with self._write_lock:
                 self._estop_latched = True
                 with self._wake:
-                    self._pending = None
+                    self._queue.clear()
                     self._message = "e-stop engaged"
                     self._wake.notify_all()
                 if self._port is not None:
@@ -321,15 +328,19 @@ class Gateway:
         next_status = 0.0
         while not self._stop.is_set():
             with self._wake:
-                if self._pending is None:
+                if not self._queue:
                     self._wake.wait(CONTROL_TICK_S)
-                target, self._pending = self._pending, None
+                target = self._queue.popleft() if self._queue else None
                 now = time.monotonic()
                 if self._last_command_at is not None and now - self._last_command_at > STALE_S:
                     self._last_command_at = None
                     self._message = f"command stream stale: silent for {STALE_S:g} s; holding"
             if target is not None:
-                self._write_target(target)
+                age = time.time() - target.stamp
+                if age > STALE_S:
+                    self._reject(target.command_seq, f"stale: waited in the write queue until {age:.3f} s old")
+                else:
+                    self._write_target(target)
             status = self._status()
             signature = (status.link, status.firmware, status.estop, status.watchdog, status.armed, status.message)
             signature += (status.counters["rejected_commands"],)
@@ -388,7 +399,7 @@ class Gateway:
         with self._wake:
             changed = self._link != "down" or self._message != why
             self._link = "down"
-            self._pending = None
+            self._queue.clear()
             self._last_command_at = None  # the link's reason, not a stale stream, is the news now
             self._flags = None
             self._message = why
@@ -486,7 +497,7 @@ class Gateway:
                 self._write(wire.Estop())
             with self._wake:
                 self._link = "up"
-                self._pending = None
+                self._queue.clear()
                 self._applied.clear()
                 self._fresh_after = time.time()
                 self._last_stamp = None

@@ -24,6 +24,7 @@ from services import gateway as gw
 from services.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
 from services.simdevice import DeviceCore
 from shared import codec, wire
+from shared.calibration import angles_to_pulses
 from shared.config import load_config
 from shared.keys import ArmKeys
 from shared.messages.joints import DeviceStatus, JointCommand, JointState
@@ -449,26 +450,48 @@ class FakeSample:
         return self._bytes
 
 
+def command(seq: int, q: np.ndarray = HOME) -> FakeSample:
+    return FakeSample(codec.encode(JointCommand(seq, time.time(), q, np.zeros(4)).to_message()))
+
+
 def test_estop_goes_out_before_any_queued_target() -> None:
-    """The ordering the e-stop relies on, without processes: engage drops the queued setpoint, and a
+    """The ordering the e-stop relies on, without processes: engage drops the queued setpoints, and a
     setpoint the writer took just before is refused under the same write lock."""
     gate = gw.Gateway(load_config(), KEYS, "unused", lambda _: None)
     port = RecordingPort()
     gate._port, gate._ready, gate._link = port, True, "up"
-    gate._on_command(FakeSample(codec.encode(JointCommand(1, time.time(), HOME, np.zeros(4)).to_message())))
-    assert gate._pending == gw.Target(1, HOME_PULSES)
-    taken = gate._pending
+    gate._on_command(command(1))
+    gate._on_command(command(2))
+    assert [(t.command_seq, t.pulses_us) for t in gate._queue] == [(1, HOME_PULSES), (2, HOME_PULSES)]
+    taken = gate._queue.popleft()
     gate._on_estop({"action": "engage"})
-    assert gate._pending is None
+    assert not gate._queue
     gate._write_target(taken)
-    gate._on_command(FakeSample(codec.encode(JointCommand(2, time.time(), HOME, np.zeros(4)).to_message())))
-    assert gate._pending is None and gate._counters["rejected_commands"] == 1
+    gate._on_command(command(3))
+    assert not gate._queue and gate._counters["rejected_commands"] == 1
     assert [type(f.msg) for f in wire.FrameDecoder().feed(bytes(port.data))] == [wire.Estop]
     gate._on_estop({"action": "reset"})
-    gate._on_command(FakeSample(codec.encode(JointCommand(3, time.time(), HOME, np.zeros(4)).to_message())))
-    gate._write_target(gate._pending)
+    gate._on_command(command(4))
+    gate._write_target(gate._queue.popleft())
     assert [type(f.msg) for f in wire.FrameDecoder().feed(bytes(port.data))] == [
         wire.Estop,
         wire.Reset,
         wire.SetTargets,
     ]
+
+
+def test_every_accepted_setpoint_is_queued_in_order_and_a_full_queue_refuses_and_counts() -> None:
+    """Setpoints arriving faster than the writer takes them are all written, oldest first; past
+    QUEUE_LEN the newest is refused and counted (never one silently replaced by the next)."""
+    gate = gw.Gateway(load_config(), KEYS, "unused", lambda _: None)
+    gate._port, gate._ready, gate._link = RecordingPort(), True, "up"
+    steps = HOME + np.outer(np.radians(0.5 * np.arange(gw.QUEUE_LEN + 2)), [1.0, 0.0, 0.0, 0.0])  # 0.5° apart
+    for seq, q in enumerate(steps, start=1):
+        gate._on_command(command(seq, q))
+    assert [t.command_seq for t in gate._queue] == list(range(1, gw.QUEUE_LEN + 1))
+    assert len({t.pulses_us for t in gate._queue}) == gw.QUEUE_LEN
+    assert gate._counters["rejected_commands"] == 2 and "queue is full" in gate._message
+    while gate._queue:
+        gate._write_target(gate._queue.popleft())
+    written = [f.msg.pulses_us for f in wire.FrameDecoder().feed(bytes(gate._port.data))]
+    assert written == [tuple(int(p) for p in angles_to_pulses(gate.joints, q)) for q in steps[: gw.QUEUE_LEN]]

@@ -96,7 +96,7 @@ COUNTER_NAMES = (
     "frames_sent",  # gateway: frames written to the port
     "rx_crc_errors",  # gateway: frames from the firmware with a bad CRC
     "rx_framing_errors",  # gateway: bad frames from the firmware
-    "rejected_commands",  # gateway: setpoints refused (outside the joint limits, malformed, stale)
+    "rejected_commands",  # gateway: setpoints refused (outside the joint limits, malformed, stale, queue full)
 )
 
 

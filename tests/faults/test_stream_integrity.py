@@ -6,7 +6,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from services.serial_mitm import TO_DEVICE, Mitm
 from shared import codec, wire
@@ -20,11 +19,6 @@ BURSTS = 20
 PER_BURST = 3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="services/gateway.py _on_command keeps one pending target (self._pending is overwritten), so a "
-    "setpoint that arrives before the control thread wrote the previous one replaces it, uncounted",
-)
 def test_back_to_back_setpoints_each_reach_the_device(
     processes: Processes, router: str, client_session, tmp_path: Path
 ) -> None:
