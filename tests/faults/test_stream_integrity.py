@@ -58,6 +58,6 @@ def test_back_to_back_setpoints_each_reach_the_device(
         {"published": len(published), "written": len(written), "refused": refused, "vanished": len(missing)},
         None
         if len(missing) <= refused
-        else f"{len(missing)} setpoints vanished uncounted: services/gateway.py writes only the latest pending one",
+        else f"{len(missing)} setpoints vanished uncounted between the gateway's subscriber and the line",
     )
     assert len(missing) <= refused, f"{len(missing)} of {len(published)} setpoints vanished uncounted"
