@@ -296,11 +296,17 @@ class Gateway:
 
     # ---- writing ------------------------------------------------------------------------------
 
-    def _write(self, msg: wire.Message) -> int:
+    def _write(self, msg: wire.Message, command_seq: int | None = None) -> int:
         """Write one frame (caller holds _write_lock); returns its wire seq. A failed write closes
-        the port so the link thread notices at once."""
+        the port so the link thread notices at once. A target's command seq is mapped to its wire
+        seq before the write: the firmware's STATE reply may be read before the write returns."""
         assert self._port is not None
         self._wire_seq = self._wire_seq % 0xFFFF + 1  # 1..65535: last_seq 0 means "none yet"
+        if command_seq is not None:
+            with self._wake:
+                self._applied[self._wire_seq] = command_seq
+                while len(self._applied) > SEQ_MAP_LEN:
+                    self._applied.popitem(last=False)
         try:
             self._port.write(wire.encode_frame(msg, self._wire_seq))
         except (serial.SerialException, OSError) as exc:
@@ -314,14 +320,8 @@ class Gateway:
         with self._write_lock:
             if not self._ready or self._estop_latched or self._port is None:
                 return
-            try:
-                seq = self._write(wire.SetTargets(target.pulses_us))
-            except LinkError:
-                return
-            with self._wake:
-                self._applied[seq] = target.command_seq
-                while len(self._applied) > SEQ_MAP_LEN:
-                    self._applied.popitem(last=False)
+            with contextlib.suppress(LinkError):  # the link thread reports it and reconnects
+                self._write(wire.SetTargets(target.pulses_us), target.command_seq)
 
     def _control_loop(self) -> None:
         last_sent: tuple[Any, ...] | None = None
