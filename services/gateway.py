@@ -140,13 +140,14 @@ class Gateway:
         self.pulse_lo = np.array(self.configure_frame.min_us)
         self.pulse_hi = np.array(self.configure_frame.max_us)
         self._stop = threading.Event()
-        # _write_lock guards the port, every write, _ready and the e-stop latch; _lock guards the rest.
+        # _write_lock guards the port, every write, _ready, _verified and the e-stop latch; _lock the rest.
         # Lock order: _write_lock before _lock, never the other way round.
         self._write_lock = threading.Lock()
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._port: serial.SerialBase | None = None
         self._ready = False
+        self._verified = False  # the open port's peer answered HELLO with our protocol
         self._estop_latched = False
         self._wire_seq = 0
         self._queue: deque[Target] = deque()  # accepted, not yet written, oldest first
@@ -272,8 +273,8 @@ class Gateway:
                     self._queue.clear()
                     self._message = "e-stop engaged"
                     self._wake.notify_all()
-                if self._port is not None:
-                    # a failed write leaves it latched here; the link thread re-sends it on return
+                if self._verified:
+                    # a failed (or unverified) write leaves it latched here; link up re-sends it
                     with contextlib.suppress(LinkError):
                         self._write(wire.Estop())
             self.log("e-stop engaged")
@@ -384,6 +385,7 @@ class Gateway:
                     with self._write_lock:
                         self._port = None
                         self._ready = False
+                        self._verified = False
                     port.close()
             except (LinkError, serial.SerialException, OSError) as exc:
                 self._link_down(str(exc))
@@ -408,7 +410,14 @@ class Gateway:
             self._log_limited(f"link down: {why}")
 
     def _serve(self, port: serial.SerialBase) -> None:
-        """Handshake, then read reports until the link fails (raises) or the gateway stops."""
+        """Handshake, then read reports until the link fails (raises) or the gateway stops.
+
+        On every (re)open nothing but a delimiter and HELLO_REQ goes out until the peer has answered
+        HELLO with our protocol version and joint count. That matters most for a pty reopened by its
+        /dev/pts/N name: once its device died, Linux may hand that number to an unrelated program,
+        which must never receive a CONFIGURE, SET_TARGETS or ESTOP (an e-stop stays latched here and
+        is sent at link up). The link is up after the PONG of CONFIGURE and a STATE that followed the
+        HELLO, so the flags it reports (armed, e-stop) are the device's current ones."""
         decoder = wire.FrameDecoder()
         port.reset_input_buffer()
         with self._write_lock:
@@ -420,6 +429,9 @@ class Gateway:
         configure: tuple[int, int, float] | None = None  # (configure seq, ping seq, deadline)
         configure_refused: int | None = None
         configured = False
+        verified = False  # HELLO checked
+        handshaken = False  # CONFIGURE answered
+        synced = False  # a STATE since the HELLO
         up = False
         last_report = start
         while not self._stop.is_set():
@@ -430,28 +442,34 @@ class Gateway:
                     self._count_rx_error(item)
                     continue
                 msg = item.msg
-                if isinstance(msg, wire.Hello) and not up and configure is None:
+                if isinstance(msg, wire.Hello) and not verified:
                     self._check_hello(msg)
+                    verified = True
+                    with self._write_lock:
+                        self._verified = True
                     configure = self._send_configure(now)
                 elif isinstance(msg, wire.Error) and configure is not None and msg.seq == configure[0]:
                     configure_refused = msg.code
                 elif isinstance(msg, wire.Pong) and configure is not None and item.seq == configure[1]:
                     configured = self._configured(configure_refused)
                     configure, configure_refused = None, None
-                    if not up:
-                        up = True
-                        self._link_up()
+                    handshaken = True
                 elif isinstance(msg, wire.State):
                     last_report = now
+                    synced = synced or verified
                     self._on_state(msg, publish=up)
                     if up and not configured and configure is None and wire.Flags.ESTOP not in msg.flags:
                         configure = self._send_configure(now)  # the e-stop that refused it was reset
                 elif isinstance(msg, wire.Error):
                     self._log_limited(f"device refused frame seq {msg.seq}: {error_name(msg.code)}")
+            if not up and handshaken and synced:
+                up = True
+                self._link_up()
             if not up and configure is None:
                 if now - start > HELLO_TIMEOUT_S:
-                    raise LinkError(f"no HELLO from the device within {HELLO_TIMEOUT_S:g} s")
-                if now >= next_hello:
+                    said = "HELLO" if not verified else "STATE after its HELLO"
+                    raise LinkError(f"no {said} from the device within {HELLO_TIMEOUT_S:g} s")
+                if not verified and now >= next_hello:
                     with self._write_lock:
                         self._write(wire.HelloRequest())
                     next_hello = now + HELLO_RETRY_S

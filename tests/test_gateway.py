@@ -7,6 +7,7 @@ is checked at the device, independently of what the gateway says about itself.
 from __future__ import annotations
 
 import math
+import os
 import socket
 import subprocess
 import sys
@@ -459,7 +460,7 @@ def test_estop_goes_out_before_any_queued_target() -> None:
     setpoint the writer took just before is refused under the same write lock."""
     gate = gw.Gateway(load_config(), KEYS, "unused", lambda _: None)
     port = RecordingPort()
-    gate._port, gate._ready, gate._link = port, True, "up"
+    gate._port, gate._ready, gate._verified, gate._link = port, True, True, "up"
     gate._on_command(command(1))
     gate._on_command(command(2))
     assert [(t.command_seq, t.pulses_us) for t in gate._queue] == [(1, HOME_PULSES), (2, HOME_PULSES)]
@@ -495,3 +496,41 @@ def test_every_accepted_setpoint_is_queued_in_order_and_a_full_queue_refuses_and
         gate._write_target(gate._queue.popleft())
     written = [f.msg.pulses_us for f in wire.FrameDecoder().feed(bytes(gate._port.data))]
     assert written == [tuple(int(p) for p in angles_to_pulses(gate.joints, q)) for q in steps[: gw.QUEUE_LEN]]
+
+
+@pytest.mark.parametrize("answer", [None, wire.Hello(wire.PROTOCOL_VERSION + 1, 4, "OTHERPRG")])
+def test_nothing_but_hello_goes_to_a_peer_that_did_not_answer_our_hello(
+    monkeypatch: pytest.MonkeyPatch, answer: wire.Hello | None
+) -> None:
+    """A pty reopened by its /dev/pts/N name may belong to another program by now: a peer that is
+    silent, or answers HELLO with another protocol, gets HELLO_REQ only (not an e-stop engaged
+    meanwhile, not CONFIGURE) and the link fails."""
+    monkeypatch.setattr(gw, "HELLO_TIMEOUT_S", 0.6)
+    master, slave = os.openpty()
+    try:
+        port, _ = gw.open_port(os.ttyname(slave), 115200)
+        gate = gw.Gateway(load_config(), KEYS, os.ttyname(slave), lambda _: None)
+        failure: list[Exception] = []
+
+        def serve() -> None:
+            try:
+                gate._serve(port)
+            except gw.LinkError as exc:
+                failure.append(exc)
+
+        thread = threading.Thread(target=serve)
+        thread.start()
+        assert wait_until(lambda: gate._port is not None, 2.0)
+        gate._on_estop({"action": "engage"})
+        if answer is not None:
+            os.write(master, wire.encode_frame(answer, 1))
+        thread.join(5.0)
+        port.close()
+        os.set_blocking(master, False)
+        written = os.read(master, 4096)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert failure and ("no HELLO" in str(failure[0]) if answer is None else "protocol" in str(failure[0]))
+    assert {type(f.msg) for f in wire.FrameDecoder().feed(written)} == {wire.HelloRequest}
+    assert gate._estop_latched, "the e-stop stays latched for a real device"
