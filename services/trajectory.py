@@ -7,7 +7,10 @@ a goal succeeds on the *measured* joint state and aborts on a tracking error or 
 Why the stream starts from the measured state: after this service (re)starts, after an e-stop reset
 or when the gateway comes back, the arm may be anywhere; a stream resumed from an old plan would
 jump it there (the jump ros2_control users complain of). So the stream only runs while a gateway is
-alive and its state is known, and it is (re)seeded from that state.
+alive, its link to the device is up and its state is fresh, and it is (re)seeded from that state: a
+state gone stale or a link gone down aborts the goal and stops the stream (no brake ramp: a plan the
+gateway cannot deliver is a stale plan; the firmware's watchdog holds the arm), and the first fresh
+state afterwards seeds a hold there. Motion resumes only on a new goal.
 
 Threads: zenoh callbacks (queries, joint state, liveliness, DH changes) and the stream thread share
 one lock; the maths lives in shared/trajectory.py, this file only decides and publishes.
@@ -170,6 +173,11 @@ class TrajectoryService:
     def on_device(self, status: DeviceStatus) -> None:
         with self.lock:
             self.device = status
+            if status.link != "up":
+                self.measured = None  # the stream restarts from a state the device sends once back
+                if self.streaming:
+                    self._stop_stream("the gateway's link to the device is down", time.monotonic())
+                    log("stream stopped: the gateway's link to the device is down")
 
     def on_gateway(self, alive: bool, now: float) -> None:
         with self.lock:
@@ -253,7 +261,9 @@ class TrajectoryService:
         if self.estop:
             raise codec.MessageError("estop", "the e-stop is engaged: reset it first (armctl reset)")
         if not self.gateway_alive or self.measured is None:
-            raise codec.MessageError("no_gateway", "no gateway is alive with a joint state: nothing to move")
+            raise codec.MessageError(
+                "no_gateway", "no gateway is alive with a joint state from its device: nothing to move"
+            )
         if not self.fresh(now):
             age, timeout = now - self.measured_at, self.tolerances.state_timeout
             raise codec.MessageError(
@@ -379,11 +389,23 @@ class TrajectoryService:
                     self._seed()
                 elif self._unarmed():
                     self._seed_home()
+            if self.streaming and not self.fresh(now) and (self.goal is not None or not self._unarmed()):
+                self._stop_stale(now)  # (the stream of an unarmed device's home waits for its first state)
             if self.streaming and not self.estop:
                 self._advance(now, dt or self.period)
                 self._check(now)
                 self._publish()
             self._status(now)
+
+    def _stop_stale(self, now: float) -> None:
+        """The measured state went stale: abort and stop, so nothing is streamed from a plan the arm
+        may not have followed; the next fresh state re-seeds the stream there."""
+        if self.measured is None:
+            why = "no joint state from the gateway"
+        else:
+            why = f"the gateway's joint state went stale ({(now - self.measured_at) * 1000:.0f} ms old)"
+        self._stop_stream(why, now)
+        log(f"stream stopped: {why}; it restarts from the next measured state")
 
     def _advance(self, now: float, dt: float) -> None:
         goal = self.goal
@@ -406,11 +428,7 @@ class TrajectoryService:
         goal = self.goal
         if goal is None:
             return
-        if not self.fresh(now):
-            age = now - self.measured_at
-            self._finish("aborted", f"the gateway's joint state went stale ({age * 1000:.0f} ms old)", now)
-            return
-        assert self.measured is not None
+        assert self.measured is not None  # a stale state stopped the stream before this tick's check
         measured = np.asarray(self.measured.positions, dtype=float)
         reference = self.history.get(self.measured.command_seq) if self.measured.command_seq is not None else None
         error = np.abs(measured - (self.q if reference is None else reference))

@@ -361,7 +361,9 @@ def test_an_unarmed_device_gets_its_first_target_at_home_then_goals_work(stack):
     assert stack.watcher.outcome(reply["goal"])[0] == "succeeded"
 
 
-def test_stale_state_aborts_and_holds(stack):
+def test_stale_state_aborts_stops_the_stream_and_resumes_holding_at_the_measured_state(stack):
+    """A stale state aborts the goal and stops the stream (the firmware's watchdog holds the arm):
+    no plan is streamed that the arm may not have followed; the next fresh state seeds a hold there."""
     fake = stack.gateway()
     stack.start_service()
     assert streaming(fake)
@@ -371,9 +373,18 @@ def test_stale_state_aborts_and_holds(stack):
     outcome = stack.watcher.outcome(goal["goal"], timeout=5.0)
     assert outcome[0] == "aborted" and "stale" in outcome[1]
     assert stack.error(stack.keys.trajectory_goal, {"kind": "joints", "positions": HOME.tolist()}) == "stale_state"
+    time.sleep(0.1)
+    count = len(fake.received())
     time.sleep(0.5)
-    tail = np.array([c.positions for c in fake.received()[-5:]])
-    assert np.all(tail == tail[-1]), "it holds"
+    assert len(fake.received()) == count, "no setpoint while the state is stale"
+    assert stack.watcher.latest().state == "idle"
+    elsewhere = HOME + np.radians([20.0, -10.0, 10.0, 0.0])  # where the arm ended up meanwhile
+    fake.move_by_hand(elsewhere)
+    fake.set_publishing(True)
+    assert streaming(fake, 10)
+    resumed = fake.received()
+    np.testing.assert_allclose(resumed[0].positions, elsewhere, atol=1e-12)
+    assert all(np.array_equal(c.positions, resumed[0].positions) and c.goal is None for c in resumed), "it holds"
 
 
 def test_tracking_error_beyond_the_path_tolerance_aborts(stack):

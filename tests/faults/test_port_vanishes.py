@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import time
 
-import pytest
-
 from shared import wire
 from tests.faults.conftest import HOME_DEG, WATCHDOG_MS, WATCHDOG_SLACK_S, Stack, record
 from tests.faults.test_kill import TARGET_DEG, max_step
@@ -18,12 +16,6 @@ class ResumedFromStalePlan(AssertionError):
     """The stream came back from the trajectory's own plan, not from where the arm is."""
 
 
-@pytest.mark.xfail(
-    raises=ResumedFromStalePlan,
-    strict=True,
-    reason="services/trajectory.py keeps streaming its own (braking) plan while the gateway's state is "
-    "stale; when the link returns the first target is that plan, not the measured state",
-)
 def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state(stack: Stack) -> None:
     """With the port gone for 1 s in the middle of a 1.2 s move:
     - the gateway reports the link down on device/status within 0.5 s;
