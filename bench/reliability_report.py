@@ -99,7 +99,9 @@ def soak_verdict(soak: dict[str, Any]) -> str:
         return "holds: nothing lost, reordered or duplicated" + memory
     not_written = soak["sent"] - soak["written_by_gateway"] - soak["refused_by_gateway"]
     not_applied = soak["written_not_applied"]
-    parts = [f"{not_written} never written by the gateway (taken over by a newer setpoint before it was written)"]
+    parts = []
+    if not_written:
+        parts.append(f"{not_written} never written by the gateway (a newer setpoint took over before it was written)")
     if not_applied:
         parts.append(f"{not_applied} written but never applied by the device (see the link errors)")
     if soak["lost"] - not_written - not_applied:
