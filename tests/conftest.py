@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -48,6 +49,23 @@ class Processes:
     def stop_all(self) -> None:
         for proc in reversed(self.procs):
             self.stop(proc)
+
+
+def _avr_toolchain_missing() -> bool:
+    return shutil.which("avr-gcc") is None or not Path("/usr/include/simavr/sim_avr.h").is_file()
+
+
+@pytest.fixture(scope="session")
+def avr_built() -> None:
+    """Build the firmware and the simavr harness once (make is a no-op when they are up to date).
+    Skips, naming the packages, only where the AVR toolchain or libsimavr is missing; CI has them."""
+    from services import avrsim
+
+    if _avr_toolchain_missing():
+        pytest.skip(f"avr-gcc / libsimavr missing: {avrsim.INSTALL_HINT}")
+    for directory in ("firmware", "firmware/sim"):
+        result = subprocess.run(["make", "-C", directory], cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert result.returncode == 0, f"make -C {directory} failed:\n{result.stdout}\n{result.stderr}"
 
 
 @pytest.fixture

@@ -9,10 +9,8 @@ a small AVR program whose pin timing and UART behaviour are known.
 from __future__ import annotations
 
 import itertools
-import shutil
 import statistics
 import struct
-import subprocess
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -32,20 +30,6 @@ PINS = avrsim.SERVO_PINS
 PERIOD_US = 20_000.0
 HOST_SEQ_BASE = 40_000  # far from the device's own unsolicited-STATE counter, which starts at 0
 UART_BYTE_US = 10 / 117_647 * 1e6  # 115200 requested, UBRR 16 with U2X gives 117647 baud
-
-
-def _toolchain_missing() -> bool:
-    return shutil.which("avr-gcc") is None or not Path("/usr/include/simavr/sim_avr.h").is_file()
-
-
-@pytest.fixture(scope="session")
-def built() -> None:
-    """Build the firmware and the harness once (make is a no-op when they are up to date)."""
-    if _toolchain_missing():
-        pytest.skip(f"avr-gcc / libsimavr missing: {avrsim.INSTALL_HINT}")
-    for directory in ("firmware", "firmware/sim"):
-        result = subprocess.run(["make", "-C", directory], cwd=ROOT, capture_output=True, text=True)
-        assert result.returncode == 0, f"make -C {directory} failed:\n{result.stdout}\n{result.stderr}"
 
 
 class Link:
@@ -181,7 +165,7 @@ def assert_pins_hold(sim: AvrSim, expected: dict[int, float], seconds: float, to
 # --- the harness against a program with known behaviour -------------------------------------
 
 
-def test_harness_measures_pins_and_paces_the_uart(built: None) -> None:
+def test_harness_measures_pins_and_paces_the_uart(avr_built: None) -> None:
     with AvrSim(ECHO_ELF, fast=True, trace_uart=True) as sim:
         sim.wait_emulated(0.1)
         assert not sim.snapshot().counts, "echo_pulses must not pulse before its first byte"
@@ -211,7 +195,7 @@ def test_harness_measures_pins_and_paces_the_uart(built: None) -> None:
 # --- the firmware -----------------------------------------------------------------------------
 
 
-def test_power_up_hello_and_no_pulses_until_armed(built: None) -> None:
+def test_power_up_hello_and_no_pulses_until_armed(avr_built: None) -> None:
     with AvrSim(avrsim.FIRMWARE_ELF, fast=True) as sim:
         link = Link(sim)
         try:
@@ -230,7 +214,7 @@ def test_power_up_hello_and_no_pulses_until_armed(built: None) -> None:
 
 
 @pytest.fixture(scope="module")
-def board(built: None) -> Iterator[tuple[AvrSim, Link]]:
+def board(avr_built: None) -> Iterator[tuple[AvrSim, Link]]:
     with AvrSim(avrsim.FIRMWARE_ELF, fast=True) as sim:
         link = Link(sim)
         try:
@@ -376,7 +360,7 @@ def test_missing_builds_say_what_to_build_and_install(tmp_path: Path) -> None:
         avrsim.check_available(tmp_path / "fw.elf", harness)
 
 
-def test_standalone_serves_the_pty_until_sigterm(built: None, processes: Processes, tmp_path: Path) -> None:
+def test_standalone_serves_the_pty_until_sigterm(avr_built: None, processes: Processes, tmp_path: Path) -> None:
     link_path = tmp_path / "ttyARMCTL"
     proc = processes.start("services.avrsim", "--elf", str(avrsim.FIRMWARE_ELF), "--fast", "--link", str(link_path))
     first = proc.stdout.readline().split()

@@ -22,7 +22,7 @@ import pytest
 
 from services import bus
 from services import gateway as gw
-from services.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
+from services.avrsim import FIRMWARE_ELF, AvrSim
 from services.simdevice import DeviceCore
 from shared import codec, wire
 from shared.calibration import angles_to_pulses
@@ -333,15 +333,7 @@ def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, str
     assert device.targets()[0] == HOME_PULSES
 
 
-def avr_unavailable() -> str | None:
-    try:
-        check_available(FIRMWARE_ELF)
-    except AvrSimUnavailable as exc:
-        return str(exc)
-    return None
-
-
-@pytest.mark.skipif(avr_unavailable() is not None, reason=avr_unavailable() or "")
+@pytest.mark.usefixtures("avr_built")
 def test_same_gateway_drives_the_real_firmware_in_simavr(
     processes: Processes, router: str, watch: Watch, stream: Stream
 ) -> None:

@@ -8,7 +8,6 @@ import json
 import os
 import pty
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -269,19 +268,9 @@ def test_up_runs_the_simulated_arm_unless_a_port_is_given() -> None:
     assert choose_device(None, None, "/dev/ttyUSB0") == ("port", "/dev/ttyUSB0")
 
 
+@pytest.mark.usefixtures("avr_built")
 def test_up_with_the_firmware_in_simavr_moves_the_arm() -> None:
     """`armctl up --sim avr`: the real firmware elf behind the same gateway."""
-    from services import avrsim
-
-    try:
-        avrsim.check_available(launcher.FIRMWARE_ELF)
-    except avrsim.AvrSimUnavailable as exc:
-        if shutil.which("avr-gcc") is None:
-            pytest.skip(str(exc))
-        for directory in ("firmware", "firmware/sim"):  # the toolchain is here: build what is missing
-            built = subprocess.run(["make", "-C", directory], cwd=ROOT, capture_output=True, text=True, timeout=300)
-            if built.returncode != 0:  # the firmware tests report a broken build; here it is a missing part
-                pytest.skip(f"{exc} (make -C {directory}: {built.stderr.strip().splitlines()[-1:]})")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = start_up("--sim", "avr", "--listen", endpoint)
     lines = Lines(proc)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.avrsim import FIRMWARE_ELF, SERVO_PINS, AvrSim, AvrSimUnavailable, check_available
+from services.avrsim import FIRMWARE_ELF, SERVO_PINS, AvrSim
 from services.serial_mitm import KINDS, TO_DEVICE, TO_HOST, FaultPlan, Mitm
 from shared import codec, wire
 from shared.calibration import angles_to_pulses
@@ -32,14 +32,6 @@ PERIOD_S = 0.02
 CLEAN_S = 0.6
 FAULTY_S = 5.0
 PIN_JITTER_US = 10.0  # the firmware's ISR jitter bound per pulse (as in test_firmware_sim)
-
-
-def avr_unavailable() -> str | None:
-    try:
-        check_available(FIRMWARE_ELF)
-    except AvrSimUnavailable as exc:
-        return str(exc)
-    return None
 
 
 class Streamer:
@@ -208,7 +200,7 @@ def test_corruption_against_the_simulated_device(
     )
 
 
-@pytest.mark.skipif(avr_unavailable() is not None, reason=avr_unavailable() or "")
+@pytest.mark.usefixtures("avr_built")
 def test_corruption_against_the_firmware_in_simavr(
     processes: Processes, router: str, client_session, arm: Path, tmp_path
 ):
