@@ -4,8 +4,15 @@
 #include <avr/interrupt.h>
 #include <avr/io.h>
 
-#define RX_RING 64u /* powers of two */
-#define TX_RING 64u
+/*
+ * Every SET_TARGETS (15 wire bytes) draws a STATE (34), so while the host writes back to back the
+ * replies fall behind: the transmit ring fills, uart_write() holds the main loop and the receive
+ * ring must take what keeps arriving. Both rings are sized for bursts, not for the average rate:
+ * 256 + 256 entries absorb a burst of 40 setpoints written at once (64 + 64: 10; in simavr).
+ * 256 is also the largest size for which the uint8_t indices below stay single-byte (atomic).
+ */
+#define RX_RING 256u /* powers of two, at most 256 */
+#define TX_RING 256u
 
 static volatile uint16_t rx_ring[RX_RING]; /* low byte: data, high byte: bytes lost before it */
 static volatile uint8_t rx_head;
