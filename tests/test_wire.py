@@ -218,7 +218,8 @@ def test_random_garbage_never_crashes_and_counts_every_frame(garbage: bytes) -> 
     chunks = [chunk for chunk in garbage.split(b"\x00")[:-1] if chunk]
     counted = decoder.frames_good + decoder.crc_errors + decoder.framing_errors
     assert len(results) == counted == len(chunks)
-    assert decoder.overruns == sum(max(0, len(c) - wire.MAX_ENCODED) for c in chunks)
+    # bytes beyond the buffer count as they arrive, so an unterminated tail counts too
+    assert decoder.overruns == sum(max(0, len(c) - wire.MAX_ENCODED) for c in garbage.split(b"\x00"))
     for chunk, result in zip(chunks, results, strict=True):
         assert _outcome(result) == _decode_outcome(chunk)
 
