@@ -143,8 +143,8 @@ def status(h: Hosts, env: dict[str, str]) -> dict:
     return arm
 
 
-def state_deg(h: Hosts, env: dict[str, str]) -> np.ndarray:
-    done = h.run(3, ["state", "--json", "--connect", f"tcp/10.77.1.1:{PORT}", "--timeout", "3"], env)
+def state_deg(h: Hosts, env: dict[str, str], timeout_s: float = 3.0) -> np.ndarray:
+    done = h.run(3, ["state", "--json", "--connect", f"tcp/10.77.1.1:{PORT}", "--timeout", f"{timeout_s:g}"], env)
     assert done.returncode == 0, done.stdout + done.stderr
     return np.array(list(json.loads(done.stdout)["joints_deg"].values()))
 
@@ -166,9 +166,11 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     subprocess.run(["ip", "-n", h.ns[1], "link", "set", h.veth2, "down"], check=True, timeout=10)
     assert wait_until(lambda: "holding" in ((status(h, env) or {}).get("device") or {}).get("message", ""), 10)
     print(f"multihost: the gateway holds {time.monotonic() - t_cut:.2f} s after ns2's link went down")
-    held = state_deg(h, env)
+    # Until the router gives up on the dead link, a new client's first sample can wait on it for
+    # seconds (seen once: over 3 s), so these reads allow longer; the arm must not move meanwhile.
+    held = state_deg(h, env, timeout_s=15)
     time.sleep(0.5)
-    assert np.allclose(state_deg(h, env), held, atol=0.5), "the arm moved with its command stream cut"
+    assert np.allclose(state_deg(h, env, timeout_s=15), held, atol=0.5), "the arm moved with its command stream cut"
     # The router drops ns2's sessions a lease after the cut, or up to ~10 s later when its
     # writes to the dead link are still blocked (seen: 5-14 s with a 3 s lease).
     assert wait_until(lambda: "trajectory" in (status(h, env) or {}).get("missing", []), 30)
