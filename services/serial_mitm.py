@@ -22,7 +22,6 @@ counters are what the far end must report.
 from __future__ import annotations
 
 import contextlib
-import errno
 import os
 import random
 import select
@@ -34,6 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.simdevice import read_pty
 from shared import wire
 
 KINDS = ("flip", "drop", "garbage", "truncate")
@@ -231,12 +231,7 @@ class Mitm:
             fds = [self._device_fd] + ([master] if master is not None else [])
             ready, _, _ = select.select(fds, [], [], 0.01)
             for fd in ready:
-                try:
-                    data = os.read(fd, 4096)
-                except OSError as exc:
-                    if exc.errno not in (errno.EAGAIN, errno.EIO):
-                        raise
-                    data = b""
+                data = read_pty(fd)
                 if not data:
                     if fd == master:
                         time.sleep(0.005)  # the gateway closed its end; the pty stays ours

@@ -46,6 +46,16 @@ LOOP_PERIOD_S = 0.005
 TRACE_LEN = 256
 
 
+def read_pty(fd: int) -> bytes:
+    """What a pty master has to read now; b"" while the other end is closed (EIO) or has nothing."""
+    try:
+        return os.read(fd, 4096)
+    except OSError as exc:
+        if exc.errno not in (errno.EAGAIN, errno.EIO):
+            raise
+        return b""
+
+
 @dataclass(frozen=True)
 class Received:
     """What the device did with one good frame, for tracing: `outcome` is applied, refused or answered."""
@@ -225,13 +235,7 @@ def run(core: DeviceCore, stop: threading.Event, trace: Callable[[str], None] | 
             ready, _, _ = select.select([master], [], [], LOOP_PERIOD_S)
             now = time.monotonic()
             if ready:
-                try:
-                    data = os.read(master, 4096)
-                except OSError as exc:
-                    if exc.errno not in (errno.EAGAIN, errno.EIO):
-                        raise
-                    data = b""
-                send(core.receive(data, now))
+                send(core.receive(read_pty(master), now))
                 while core.trace:
                     item = core.trace.popleft()
                     if trace is not None:
