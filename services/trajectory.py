@@ -230,11 +230,11 @@ class TrajectoryService:
             if reply is None:
                 with self.lock:
                     reply = self._accept(request_goal, time.monotonic())
-        except (codec.MessageError, tr.PlanError) as exc:
+        except codec.MessageError as exc:  # a PlanError too
             with self.lock:
                 self.last = msg.LastOutcome(uuid.uuid4().hex[:12], "rejected", f"{exc.code}: {exc.message}")
                 self._status(time.monotonic(), force=True)
-            raise codec.MessageError(exc.code, exc.message) from None
+            raise
         return reply
 
     # ---------------------------------------------------------------- goals

@@ -28,6 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from shared.arm import ArmModel
+from shared.codec import MessageError
 from shared.config import ArmConfig
 
 PROFILES = ("cubic", "quintic")
@@ -46,14 +47,12 @@ PITCH_ACCEL = 2.0  # rad/s²: the same for φ
 JOG_AXES = ("x", "y", "z", "phi")
 
 
-class PlanError(ValueError):
+class PlanError(MessageError):
     """A motion that cannot be planned: a protocol error `code`, a message and the first bad point
-    (x, y, z mm, φ deg) of a line."""
+    (x, y, z mm, φ deg) of a line. A MessageError, so it is answered like any refused request."""
 
     def __init__(self, code: str, message: str, point_mm: tuple[float, ...] | None = None) -> None:
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
+        super().__init__(code, message)
         self.point_mm = point_mm
 
 
