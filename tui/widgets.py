@@ -35,6 +35,14 @@ def fmt(value: float | None, digits: int = 1) -> str:
     return "—" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _pose_mm_deg(position: Sequence[float] | None, phi: float | None) -> tuple[float, float, float, float] | None:
+    """A pose from the wire (m, rad) in the units the screen shows (mm, degrees); None when unknown."""
+    if position is None or phi is None:
+        return None
+    x, y, z = (1000.0 * v for v in position)
+    return x, y, z, math.degrees(phi)
+
+
 # ------------------------------------------------------------------ status bar and e-stop banner
 
 
@@ -312,12 +320,13 @@ class JointsPanel(Vertical):
             self.query_one(f"#target-{index + 1}", Input).value = f"{math.degrees(float(target[index])):.1f}"
 
     def show_pose(self, position: Sequence[float] | None, phi: float | None) -> None:
+        pose = _pose_mm_deg(position, phi)
         label = self.query_one("#pose-readout", Readout)
-        if position is None or phi is None:
+        if pose is None:
             label.text = "pose —"
             return
-        x, y, z = (1000.0 * v for v in position)
-        label.text = f"pose x {x:.1f}  y {y:.1f}  z {z:.1f} mm\n     φ {math.degrees(phi):.1f}°"
+        x, y, z, phi_deg = pose
+        label.text = f"pose x {x:.1f}  y {y:.1f}  z {z:.1f} mm\n     φ {phi_deg:.1f}°"
 
 
 class MotionBar(Horizontal):
@@ -450,9 +459,10 @@ class DhEditor(Vertical):
         label.tooltip = words
 
     def show_fk(self, position: Sequence[float] | None, phi: float | None) -> None:
+        pose = _pose_mm_deg(position, phi)
         label = self.query_one("#dh-fk", Readout)
-        if position is None or phi is None:
+        if pose is None:
             label.text = "FK —"
             return
-        x, y, z = (1000.0 * v for v in position)
-        label.text = f"FK at the measured angles: x {x:.1f} y {y:.1f} z {z:.1f} mm  φ {math.degrees(phi):.1f}°"
+        x, y, z, phi_deg = pose
+        label.text = f"FK at the measured angles: x {x:.1f} y {y:.1f} z {z:.1f} mm  φ {phi_deg:.1f}°"
