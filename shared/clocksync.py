@@ -1,0 +1,110 @@
+"""Clock sync: a fitted map between a remote clock and this host's, from timestamped arrivals (pure).
+
+Each sample pairs a remote time (when the peer packed a message: a device frame's start, a
+publisher's stamp) with the local time the message arrived. An arrival is never early, only late
+by a delay that varies (a UART, a pty, a busy core, a network), so the true map runs along the
+*lower envelope* of the samples: the fit is the line below every sample of a sliding window that
+lies closest to them (the support line of their lower convex hull at the window's mean), and a
+late arrival, however late, changes nothing. Refitting over a short window follows a remote clock
+whose rate wanders, such as the firmware in simavr (0.76-1.4x real time over seconds), as Klipper's
+clocksync does for an MCU's crystal. Without a rate fit (two hosts' clocks, rates equal within
+ppm) the map is an offset: the smallest (local - remote) of the window.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from itertools import pairwise
+
+# A fitted rate outside these bounds (relative to 1) is a degenerate fit, not a clock: keep the last.
+MIN_RATE = 0.25
+MAX_RATE = 4.0
+
+
+@dataclass(frozen=True)
+class Fit:
+    """local = offset + rate * remote (both in s)."""
+
+    offset: float
+    rate: float
+
+    def local(self, remote: float) -> float:
+        return self.offset + self.rate * remote
+
+    def remote(self, local: float) -> float:
+        return (local - self.offset) / self.rate
+
+
+def lower_hull(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The lower convex hull of points sorted by x (Andrew's monotone chain), left to right."""
+    hull: list[tuple[float, float]] = []
+    for p in points:
+        while len(hull) >= 2:
+            (x1, y1), (x2, y2) = hull[-2], hull[-1]
+            if (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1) <= 0:  # hull[-1] is not below the chord
+                hull.pop()
+            else:
+                break
+        hull.append(p)
+    return hull
+
+
+class ClockSync:
+    """The map remote -> local over the samples of the last `window_s` of remote time.
+
+    `fit_rate` fits the rate too once the window spans `min_span_s`; before that (and without it)
+    the rate is the last fitted one (1 at first) and only the offset follows the samples."""
+
+    def __init__(self, window_s: float, fit_rate: bool = True, min_span_s: float = 0.2) -> None:
+        self.window_s = window_s
+        self.fit_rate = fit_rate
+        self.min_span_s = min_span_s
+        self._samples: deque[tuple[float, float]] = deque()
+        self.fit: Fit | None = None
+        self.count = 0  # samples taken since the last reset
+
+    def reset(self) -> None:
+        """Forget everything: the remote clock restarted (a device reset, a new link)."""
+        self._samples.clear()
+        self.fit = None
+        self.count = 0
+
+    @property
+    def ready(self) -> bool:
+        return self.fit is not None
+
+    def add(self, remote: float, local: float) -> None:
+        """One arrival: `remote` packed it, it arrived at `local`. Remote times must not go back."""
+        if self._samples and remote < self._samples[-1][0]:
+            self.reset()  # the remote clock went back: a restarted peer
+        self._samples.append((remote, local))
+        self.count += 1
+        while self._samples[0][0] < remote - self.window_s:
+            self._samples.popleft()
+        self.fit = self._refit()
+
+    def _refit(self) -> Fit:
+        points = list(self._samples)
+        rate = 1.0 if self.fit is None else self.fit.rate
+        span = points[-1][0] - points[0][0]
+        if self.fit_rate and span >= self.min_span_s:
+            hull = lower_hull(points)
+            mean = sum(x for x, _ in points) / len(points)
+            for (x1, y1), (x2, y2) in pairwise(hull):
+                if x2 >= mean and x2 > x1:
+                    slope = (y2 - y1) / (x2 - x1)
+                    if MIN_RATE <= slope <= MAX_RATE:
+                        return Fit(y1 - slope * x1, slope)
+                    break
+        return Fit(min(y - rate * x for x, y in points), rate)
+
+    def local(self, remote: float) -> float:
+        """The local time of a remote instant (the fit must be ready)."""
+        assert self.fit is not None, "no clock sample yet"
+        return self.fit.local(remote)
+
+    def remote(self, local: float) -> float:
+        """The remote time of a local instant (the fit must be ready)."""
+        assert self.fit is not None, "no clock sample yet"
+        return self.fit.remote(local)
