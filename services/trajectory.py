@@ -12,6 +12,13 @@ state gone stale or a link gone down aborts the goal and stops the stream (no br
 gateway cannot deliver is a stale plan; the firmware's watchdog holds the arm), and the first fresh
 state afterwards seeds a hold there. Motion resumes only on a new goal.
 
+Every setpoint is stamped with the time it is *for*: the arm clock (the gateway host's, learnt
+from the stamps of joints/state and device/status along their lower envelope, so a skew between
+the hosts' clocks never matters) a lead (`[trajectory] lead_ms`) ahead of now. The gateway and the
+firmware play it then, on the device's own clock; so the plan runs `lead` ahead of the arm: a goal
+starts at the first setpoint not yet sent, continuous with what was, and succeeds or aborts on the
+measured state once the arm (not the plan) has had its time.
+
 Threads: zenoh callbacks (queries, joint state, liveliness, DH changes) and the stream thread share
 one lock; the maths lives in shared/trajectory.py, this file only decides and publishes.
 """
@@ -37,6 +44,7 @@ from services import bus
 from shared import codec
 from shared import trajectory as tr
 from shared.arm import ArmModel
+from shared.clocksync import ClockSync
 from shared.config import MAX_RATE_HZ, ArmConfig, ConfigError
 from shared.keys import ArmKeys
 from shared.messages import trajectory as msg
@@ -45,7 +53,8 @@ from shared.messages.joints import DeviceStatus, JointCommand, JointState, decod
 SERVICE = "trajectory"
 SETTLE_TIMEOUT_S = 1.0  # after the plan ends, the measured state has this long to come within tolerance
 COMMAND_HISTORY = 512  # recent setpoints kept to compare the measured state with what it answers
-MAX_CATCH_UP_PERIODS = 2  # a late tick integrates at most this many periods of a jog
+MAX_CATCH_UP_PERIODS = 2  # a late tick integrates at most this many periods of a jog (or the lead)
+ARM_CLOCK_WINDOW_S = 10.0  # the arm clock's offset is the lower envelope of this long of stamps
 REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the process, when the system grants it
 GIL_SWITCH_INTERVAL_S = 0.0005  # the stream thread waits at most this long for another thread's GIL
 
@@ -60,7 +69,7 @@ class Goal:
 
     id: str
     kind: str
-    start: float  # monotonic s
+    start: float  # monotonic s at which the arm starts it (a lead after the goal was accepted)
     duration: float  # s of the plan (a jog: its refresh window)
     motion: tr.Motion | None
     target: np.ndarray | None  # where a planned goal ends, rad
@@ -84,6 +93,9 @@ class TrajectoryService:
         self.keys = keys
         self.period = 1.0 / rate_hz
         self.tolerances = config.trajectory
+        self.lead = config.trajectory.lead
+        self.arm_clock = ClockSync(ARM_CLOCK_WINDOW_S, fit_rate=False)  # gateway wall s -> our monotonic s
+        self.wall_offset = time.time() - time.monotonic()  # the arm clock until a stamp arrived (one host)
         self.publish_command = publish_command
         self.publish_status = publish_status
         self.lock = threading.RLock()
@@ -123,13 +135,14 @@ class TrajectoryService:
         goal = self.goal
         if goal is None:
             return
-        q, v = self._state_at(now)
+        plan = now + self.lead  # the first setpoint not yet sent is for then
+        q, v = self._state_at(plan)
         self.goal = None
         self.version += 1
         self.last = msg.LastOutcome(goal.id, outcome, message)
         log(f"goal {goal.id} {outcome}: {message}")
         if outcome in ("cancelled", "aborted") and self.streaming and np.any(v != 0.0):
-            self.ramp = (tr.brake(q, v, self.limits), now)
+            self.ramp = (tr.brake(q, v, self.limits), plan)
         self._status(now, force=True)
 
     def _stop_stream(self, outcome_message: str, now: float) -> None:
@@ -169,14 +182,16 @@ class TrajectoryService:
         with self.lock:
             self.measured = state
             self.measured_at = now
+            self.arm_clock.add(state.stamp, now)
 
-    def on_device(self, status: DeviceStatus) -> None:
+    def on_device(self, status: DeviceStatus, now: float) -> None:
         with self.lock:
             self.device = status
+            self.arm_clock.add(status.stamp, now)
             if status.link != "up":
                 self.measured = None  # the stream restarts from a state the device sends once back
                 if self.streaming:
-                    self._stop_stream("the gateway's link to the device is down", time.monotonic())
+                    self._stop_stream("the gateway's link to the device is down", now)
                     log("stream stopped: the gateway's link to the device is down")
 
     def on_gateway(self, alive: bool, now: float) -> None:
@@ -252,8 +267,9 @@ class TrajectoryService:
         with self.lock:
             if self.version != version:
                 return None
-            goal = Goal(uuid.uuid4().hex[:12], "line", time.monotonic(), path.duration, path, path.q[-1])
-            self._take_over(goal, goal.start)
+            now = time.monotonic()
+            goal = Goal(uuid.uuid4().hex[:12], "line", now + self.lead, path.duration, path, path.q[-1])
+            self._take_over(goal, now)
             return msg.goal_reply(goal.id, path.duration)
 
     def _ready(self, now: float) -> None:
@@ -274,9 +290,10 @@ class TrajectoryService:
 
     def _accept(self, request: msg.GoalRequest, now: float) -> dict[str, Any]:
         self._ready(now)
-        q0, v0 = self._state_at(now)
+        plan = now + self.lead  # a new goal starts at the first setpoint not yet sent
+        q0, v0 = self._state_at(plan)
         if request.kind == "jog":
-            return self._accept_jog(request.jog, q0, v0, now)
+            return self._accept_jog(request.jog, q0, v0, plan)
         goal_id = uuid.uuid4().hex[:12]
         if request.kind == "line":
             motion, target = self._line(request, q0, v0)
@@ -288,7 +305,7 @@ class TrajectoryService:
                     f"goal {goal_id}: {request.duration:g} s is too short for the limits, stretched to "
                     f"{motion.duration:.3f} s"
                 )
-        self._take_over(Goal(goal_id, request.kind, now, motion.duration, motion, np.asarray(target)), now)
+        self._take_over(Goal(goal_id, request.kind, plan, motion.duration, motion, np.asarray(target)), now)
         return msg.goal_reply(goal_id, motion.duration)
 
     def _solve(self, pose: tuple[float, float, float, float] | None, current: np.ndarray) -> np.ndarray:
@@ -313,15 +330,18 @@ class TrajectoryService:
         motion: tr.Motion = pieces[0] if len(pieces) == 1 else tr.Plan(tuple(pieces))
         return motion, path.q[-1]
 
-    def _accept_jog(self, command: msg.JogCommand | None, q0: np.ndarray, v0: np.ndarray, now: float) -> dict[str, Any]:
+    def _accept_jog(
+        self, command: msg.JogCommand | None, q0: np.ndarray, v0: np.ndarray, plan: float
+    ) -> dict[str, Any]:
+        """A jog runs on plan time (now + lead), its refreshes too."""
         assert command is not None
         goal = self.goal
         if goal is not None and goal.jog is not None and goal.jog.same_target(command.joint, command.axis):
-            goal.jog.refresh(command.velocity, now)
+            goal.jog.refresh(command.velocity, plan)
             return msg.goal_reply(goal.id, tr.JOG_REFRESH_S)
-        jog = tr.Jog(command.joint, command.axis, command.velocity, now)
-        new = Goal(uuid.uuid4().hex[:12], "jog", now, tr.JOG_REFRESH_S, None, None, jog)
-        self._take_over(new, now)
+        jog = tr.Jog(command.joint, command.axis, command.velocity, plan)
+        new = Goal(uuid.uuid4().hex[:12], "jog", plan, tr.JOG_REFRESH_S, None, None, jog)
+        self._take_over(new, plan - self.lead)
         self.q, self.v = q0, v0
         return msg.goal_reply(new.id, tr.JOG_REFRESH_S)
 
@@ -361,12 +381,13 @@ class TrajectoryService:
         self.history.clear()
         log("device unarmed: the stream starts at the arm file's home")
 
-    def _state_at(self, now: float) -> tuple[np.ndarray, np.ndarray]:
-        """What the stream commands at `now`: the running motion's sample, else the last command."""
+    def _state_at(self, plan: float) -> tuple[np.ndarray, np.ndarray]:
+        """What the stream commands for plan time `plan`: the running motion's sample, else the last
+        command."""
         motion, start = self._current_motion()
         if motion is None:
             return self.q.copy(), self.v.copy()
-        q, v, _ = motion.sample(now - start)
+        q, v, _ = motion.sample(plan - start)
         return q[0], v[0]
 
     def _current_motion(self) -> tuple[tr.Motion | None, float]:
@@ -382,7 +403,9 @@ class TrajectoryService:
         """One stream period: advance, check, publish a setpoint (when streaming) and the status."""
         with self.lock:
             self.kick.clear()
-            dt = min(max(now - self.last_tick, 0.0), MAX_CATCH_UP_PERIODS * self.period)
+            # a late tick (a stalled process) integrates a jog over the time it missed, up to the lead:
+            # the setpoints on either side of the gap stay on the curve and the gateway fills it
+            dt = min(max(now - self.last_tick, 0.0), max(MAX_CATCH_UP_PERIODS * self.period, self.lead))
             self.last_tick = now
             if not self.estop and not self.streaming and self.gateway_alive:
                 if self.fresh(now):
@@ -392,9 +415,9 @@ class TrajectoryService:
             if self.streaming and not self.fresh(now) and (self.goal is not None or not self._unarmed()):
                 self._stop_stale(now)  # (the stream of an unarmed device's home waits for its first state)
             if self.streaming and not self.estop:
-                self._advance(now, dt or self.period)
+                self._advance(now + self.lead, dt or self.period)
                 self._check(now)
-                self._publish()
+                self._publish(now + self.lead)
             self._status(now)
 
     def _stop_stale(self, now: float) -> None:
@@ -407,24 +430,26 @@ class TrajectoryService:
         self._stop_stream(why, now)
         log(f"stream stopped: {why}; it restarts from the next measured state")
 
-    def _advance(self, now: float, dt: float) -> None:
+    def _advance(self, plan: float, dt: float) -> None:
+        """The commanded state for plan time `plan` (now + lead)."""
         goal = self.goal
         if goal is not None and goal.jog is not None:
-            self.q, self.v, done = goal.jog.step(self.q, self.v, now, dt, self.limits, self.model)
+            self.q, self.v, done = goal.jog.step(self.q, self.v, plan, dt, self.limits, self.model)
             if done:
-                self._finish("succeeded", goal.jog.blocked or "jog released and at rest", now)
+                self._finish("succeeded", goal.jog.blocked or "jog released and at rest", plan - self.lead)
             return
         motion, start = self._current_motion()
         if motion is None:
             return
-        q, v, _ = motion.sample(now - start)
+        q, v, _ = motion.sample(plan - start)
         self.q, self.v = q[0], v[0]
-        if self.goal is None and now - start >= motion.duration:
+        if self.goal is None and plan - start >= motion.duration:
             self.ramp = None
             self.v = np.zeros(4)
 
     def _check(self, now: float) -> None:
-        """Succeed, or abort, on the measured state."""
+        """Succeed, or abort, on the measured state; the arm runs a lead behind the plan, so a goal's
+        time is up at its start (plan time, when the arm starts it) + duration, in real time."""
         goal = self.goal
         if goal is None:
             return
@@ -455,14 +480,20 @@ class TrajectoryService:
                 now,
             )
 
-    def _publish(self) -> None:
+    def arm_time(self, local: float) -> float:
+        """The arm-clock time (the gateway host's wall clock, s) of an instant on our monotonic clock."""
+        if self.arm_clock.ready:
+            return self.arm_clock.remote(local)
+        return local + self.wall_offset
+
+    def _publish(self, plan: float) -> None:
         self.seq += 1
         positions = self.limits.clip(self.q)  # the last guard: nothing outside the limits leaves
         self.history[self.seq] = positions
         if len(self.history) > COMMAND_HISTORY:
             self.history.popitem(last=False)
         goal = None if self.goal is None else self.goal.id
-        self.publish_command(JointCommand(self.seq, time.time(), positions, self.v.copy(), goal))
+        self.publish_command(JointCommand(self.seq, self.arm_time(plan), positions, self.v.copy(), goal))
 
 
 def realtime() -> None:
@@ -533,7 +564,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
         service.on_joint_state(JointState.from_message(m), time.monotonic())
 
     def on_device(m: dict[str, Any]) -> None:
-        service.on_device(DeviceStatus.from_message(m))
+        service.on_device(DeviceStatus.from_message(m), time.monotonic())
 
     def on_dh(m: dict[str, Any]) -> None:
         service.on_dh(msg.decode_dh_change(m)[0])

@@ -61,6 +61,7 @@ class ClockSync:
         self.fit_rate = fit_rate
         self.min_span_s = min_span_s
         self._samples: deque[tuple[float, float]] = deque()
+        self._newest = 0.0  # the newest remote time in the window
         self.fit: Fit | None = None
         self.count = 0  # samples taken since the last reset
 
@@ -75,17 +76,19 @@ class ClockSync:
         return self.fit is not None
 
     def add(self, remote: float, local: float) -> None:
-        """One arrival: `remote` packed it, it arrived at `local`. Remote times must not go back."""
-        if self._samples and remote < self._samples[-1][0]:
-            self.reset()  # the remote clock went back: a restarted peer
+        """One arrival: `remote` packed it, it arrived at `local`. Samples may come a little out of
+        order (two kinds of message); a remote time a whole window back is a restarted peer."""
+        if self._samples and remote < self._newest - self.window_s:
+            self.reset()
+        self._newest = remote if not self._samples else max(self._newest, remote)
         self._samples.append((remote, local))
         self.count += 1
-        while self._samples[0][0] < remote - self.window_s:
+        while self._samples[0][0] < self._newest - self.window_s:
             self._samples.popleft()
         self.fit = self._refit()
 
     def _refit(self) -> Fit:
-        points = list(self._samples)
+        points = sorted(self._samples)
         rate = 1.0 if self.fit is None else self.fit.rate
         span = points[-1][0] - points[0][0]
         if self.fit_rate and span >= self.min_span_s:

@@ -17,6 +17,9 @@ from typing import Any
 SEED_ARM_FILE = Path(__file__).resolve().parent.parent / "config" / "seed-arm.toml"
 JOINT_COUNT = 4
 MAX_RATE_HZ = 200.0
+# How far ahead the trajectory stamps each setpoint (the time it is for): at least two servo frames
+# plus the link's latency, at most what the firmware's queue holds (32 frames of 20 ms) with room.
+LEAD_MS_RANGE = (40, 500)
 # The structure this project's closed-form IK solves: a yaw base (alpha1 = 90°) carrying a planar
 # shoulder-elbow-wrist chain (alpha = 0, d = 0). Lengths are free.
 STRUCTURE_ALPHA_DEG = (90.0, 0.0, 0.0, 0.0)
@@ -84,6 +87,7 @@ class TrajectoryConfig:
     goal_tolerance: float  # rad
     path_tolerance: float  # rad
     state_timeout: float  # s
+    lead: float  # s: each setpoint is for this long after it is sent
 
 
 @dataclass(frozen=True)
@@ -288,6 +292,7 @@ def parse_config(data: Mapping[str, Any], source: str) -> ArmConfig:
         goal_tolerance=math.radians(t.number("goal_tolerance_deg", 2.0, positive=True)),
         path_tolerance=math.radians(t.number("path_tolerance_deg", 20.0, positive=True)),
         state_timeout=t.number("state_timeout_ms", 500.0, positive=True) / 1000.0,
+        lead=t.integer("lead_ms", 100, lo=LEAD_MS_RANGE[0], hi=LEAD_MS_RANGE[1]) / 1000.0,
     )
     t.done()
     r.done()

@@ -44,6 +44,7 @@ def test_the_seed_arm_is_the_default_and_loads_in_si():
     assert (config.serial.port, config.serial.baud, config.serial.watchdog) == ("auto", 115200, 0.5)
     assert config.zenoh.connect == ("tcp/127.0.0.1:7447",)
     assert config.trajectory.rate_hz == 50 and config.trajectory.state_timeout == 0.5
+    assert config.trajectory.lead == 0.1
 
 
 def test_an_explicit_path_loads_the_same_arm(tmp_path):
@@ -56,6 +57,7 @@ BAD_FILES = [
     (mutated("d_mm = 95.0\n", ""), "joint[1].d_mm", "is missing"),
     (mutated("max_speed_deg_s = 90.0\n", "", 2), "joint[3].max_speed_deg_s", "is missing"),
     (mutated("baud = 115200", 'baud = "fast"'), "serial.baud", "must be a whole number, got 'fast'"),
+    (mutated("lead_ms = 100", "lead_ms = 20"), "trajectory.lead_ms", "must be between 40 and 500, got 20"),
     (mutated("a_mm = 120.0", 'a_mm = "long"'), "joint[2].a_mm", "must be a finite number"),
     (mutated("a_mm = 120.0", "a_mm = nan"), "joint[2].a_mm", "must be a finite number"),
     (mutated("a_mm = 120.0", "a_mm = true"), "joint[2].a_mm", "must be a finite number"),

@@ -247,7 +247,7 @@ def test_every_joint_state_sample_becomes_a_pose(kinematics, client_session, sub
     poses = subscribe(KEYS.pose)
     time.sleep(0.3)
     q = np.radians([30, 70, -60, 15])
-    state = JointState(seq=7, stamp=1234.5, positions=q, pulses_us=(1500,) * 4, command_seq=3, firmware_seq=9)
+    state = JointState(seq=7, stamp=1234.5, positions=q, pulses_us=(1500,) * 4, command_seq=3, firmware_seq=9, frame=11)
     publisher = client_session.declare_publisher(KEYS.joints_state)
     try:
         publisher.put(b"\x00 not msgpack")  # dropped with a log line

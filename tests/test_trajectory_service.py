@@ -83,7 +83,7 @@ class FakeGateway:
                     self.position = followed[-1].positions.copy()
                     command_seq = followed[-1].seq
                 seq += 1
-                state = JointState(seq, time.time(), self.position.copy(), (1500,) * 4, command_seq, seq)
+                state = JointState(seq, time.time(), self.position.copy(), (1500,) * 4, command_seq, seq, seq)
             self.state_pub.put(codec.encode(state.to_message()))
 
     def up(self) -> None:

@@ -70,7 +70,7 @@ class RecordingClient:
 
 def state(seq: int, degrees: list[float]) -> ev.JointsUpdate:
     q = np.radians(degrees)
-    return ev.JointsUpdate(JointState(seq, 1000.0 + 0.1 * seq, q, (1500, 1500, 1500, 1500), seq, seq))
+    return ev.JointsUpdate(JointState(seq, 1000.0 + 0.1 * seq, q, (1500, 1500, 1500, 1500), seq, seq, seq))
 
 
 def services_up(app: ArmApp) -> None:

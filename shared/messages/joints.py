@@ -1,7 +1,8 @@
 """Payloads of the joint stream, the device status and the e-stop (see docs/protocol.md).
 
-joints/command  trajectory -> gateway, one setpoint per stream period, stamped at the publisher.
-joints/state    gateway, from each firmware state report.
+joints/command  trajectory -> gateway, one setpoint per stream period, stamped with the arm-clock
+                time it is for (the gateway host's wall clock, a lead ahead of now).
+joints/state    gateway, one per device servo frame, stamped with that frame's start (same clock).
 device/status   gateway, on every change and at least once a second.
 estop           queryable of trajectory and gateway.
 """
@@ -21,7 +22,7 @@ JOINTS = 4
 @dataclass(frozen=True)
 class JointCommand:
     seq: int  # increases by one per setpoint of one publisher run
-    stamp: float  # s since the epoch, at the publisher
+    stamp: float  # s since the epoch on the arm clock (the gateway host's): when the arm is to be there
     positions: np.ndarray  # (4,) rad
     velocities: np.ndarray  # (4,) rad/s
     goal: str | None = None  # id of the goal this setpoint belongs to; None while holding
@@ -55,18 +56,20 @@ class JointCommand:
 @dataclass(frozen=True)
 class JointState:
     seq: int  # the gateway's own count of state reports
-    stamp: float  # s since the epoch, when the gateway received the report
+    stamp: float  # s since the epoch on the gateway host's clock: when the device frame started
     positions: np.ndarray  # (4,) rad, measured (converted back from the firmware's pulses)
-    pulses_us: tuple[int, ...]  # the firmware's current pulse per joint
-    command_seq: int | None  # seq of the last joints/command written to the firmware
-    firmware_seq: int  # the wire sequence number the firmware last applied
+    pulses_us: tuple[int, ...]  # the firmware's pulse per joint in that frame
+    command_seq: int | None  # seq of the joints/command that completed that frame's pulses
+    firmware_seq: int  # the wire sequence number of the last QUEUE_TARGETS the firmware took
+    frame: int  # the device's servo frame this state describes
 
-    FIELDS = frozenset({"seq", "stamp", "positions", "pulses_us", "command_seq", "firmware_seq"})
+    FIELDS = frozenset({"seq", "stamp", "frame", "positions", "pulses_us", "command_seq", "firmware_seq"})
 
     def to_message(self) -> dict[str, Any]:
         return {
             "seq": self.seq,
             "stamp": self.stamp,
+            "frame": self.frame,
             "positions": self.positions,
             "pulses_us": list(self.pulses_us),
             "command_seq": self.command_seq,
@@ -81,6 +84,7 @@ class JointState:
         return cls(
             seq=codec.integer(m, "seq"),
             stamp=codec.number(m, "stamp"),
+            frame=codec.integer(m, "frame"),
             positions=codec.array(m, "positions", (JOINTS,)),
             pulses_us=tuple(int(p) for p in pulses),
             command_seq=None if command_seq is None else codec.integer(m, "command_seq"),
@@ -93,11 +97,16 @@ COUNTER_NAMES = (
     "crc_errors",  # firmware: frames with a bad CRC
     "framing_errors",  # firmware: COBS errors, short or long frames
     "overruns",  # firmware: bytes lost
+    "late",  # firmware: queue entries refused, their frame already latched
+    "early",  # firmware: queue entries refused, beyond its queue
+    "underruns",  # firmware: frames held while moving, no entry queued for them
     "frames_sent",  # gateway: frames written to the port
     "rx_crc_errors",  # gateway: frames from the firmware with a bad CRC
     "rx_framing_errors",  # gateway: bad frames from the firmware
-    "rejected_commands",  # gateway: setpoints refused (outside the joint limits, malformed, stale, queue full)
+    "rejected_commands",  # gateway: setpoints refused (malformed, outside the joint limits, stale, far ahead, ...)
+    "late_setpoints",  # gateway: setpoints that came too late for a frame they were for (dropped, never late)
 )
+CLOCK_FIELDS = frozenset({"offset_s", "drift_ppm", "samples"})
 
 
 @dataclass(frozen=True)
@@ -111,8 +120,13 @@ class DeviceStatus:
     armed: bool  # the firmware drives the servos (it has had a first target)
     counters: dict[str, int] = field(default_factory=dict)
     message: str = ""  # the latest event in words (e.g. why the link is down)
+    # the clock sync while the link is up: host monotonic s at device time 0 (offset_s), how much
+    # faster the device's clock runs than the host's (drift_ppm), samples taken; nil while down
+    clock: dict[str, float] | None = None
 
-    FIELDS = frozenset({"stamp", "link", "port", "firmware", "estop", "watchdog", "armed", "counters", "message"})
+    FIELDS = frozenset(
+        {"stamp", "link", "port", "firmware", "estop", "watchdog", "armed", "counters", "message", "clock"}
+    )
 
     def to_message(self) -> dict[str, Any]:
         return {
@@ -125,6 +139,7 @@ class DeviceStatus:
             "armed": self.armed,
             "counters": dict(self.counters),
             "message": self.message,
+            "clock": None if self.clock is None else dict(self.clock),
         }
 
     @classmethod
@@ -138,6 +153,13 @@ class DeviceStatus:
             isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) for k, v in counters.items()
         ):
             raise codec.MessageError("malformed", "field 'counters' must map names to integers")
+        clock = m.get("clock")
+        if clock is not None and not (
+            isinstance(clock, dict)
+            and set(clock) == CLOCK_FIELDS
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in clock.values())
+        ):
+            raise codec.MessageError("malformed", f"field 'clock' must be nil or map {sorted(CLOCK_FIELDS)} to numbers")
         flags = {}
         for name in ("estop", "watchdog", "armed"):
             if not isinstance(m.get(name), bool):
@@ -150,6 +172,7 @@ class DeviceStatus:
             firmware=firmware,
             counters=counters,
             message=codec.string(m, "message", ""),
+            clock=clock,
             **flags,
         )
 

@@ -148,7 +148,7 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
                 assert isinstance(error.get("code"), str) and isinstance(error.get("message"), str), error
         figures[key.split("/", 2)[2]] = len(payloads)
 
-    state = JointState(1, time.time(), np.array(HOME), (1472, 1472, 1008, 1472), 1, 1).to_message()
+    state = JointState(1, time.time(), np.array(HOME), (1472, 1472, 1008, 1472), 1, 1, 1).to_message()
     command = JointCommand(1, time.time() + 5.0, np.array(HOME), np.zeros(4)).to_message()  # fresh for a while
     puts: list[tuple[str, dict[str, Any], Check]] = [
         (KEYS.joints_command, command, command_check(stack)),
