@@ -19,16 +19,22 @@ from enum import IntEnum, IntFlag
 
 from cobs import cobs
 
-PROTOCOL_VERSION = 1
-MAX_PAYLOAD = 32
+PROTOCOL_VERSION = 1  # becomes 2 in the commit that switches the gateway to QUEUE_TARGETS
+MAX_PAYLOAD = 48
 JOINT_COUNT = 4
 BUILD_ID_LEN = 8
+
+# Protocol v2's device clock and timed-target queue (docs/serial-protocol.md "Frame clock").
+FRAME_US = 20000  # one servo frame
+QUEUE_LEN = 32  # the firmware's queue capacity in frames; a device reports its own in HELLO
+BATCH_MAX = 5  # entries per QUEUE_TARGETS
+FRAME_MODULUS = 1 << 32  # frame numbers are u32 and wrap
 
 HEADER_LEN = 3  # type + seq
 CRC_LEN = 2
 MIN_FRAME = HEADER_LEN + CRC_LEN
 MAX_FRAME = MIN_FRAME + MAX_PAYLOAD
-# COBS adds one byte per started 254-byte block; a decoded frame is at most 37 bytes, so one.
+# COBS adds one byte per started 254-byte block; a decoded frame is at most 53 bytes, so one.
 MAX_ENCODED = MAX_FRAME + 1
 DELIMITER = b"\x00"
 
@@ -48,9 +54,12 @@ class MsgType(IntEnum):
     ESTOP = 0x04
     RESET = 0x05
     CONFIGURE = 0x06
+    CLOCK_REQ = 0x07
+    QUEUE_TARGETS = 0x08
     PONG = 0x81
     HELLO = 0x82
     STATE = 0x83
+    CLOCK = 0x84
     ERROR = 0x8F
 
 
@@ -60,6 +69,7 @@ class Flags(IntFlag):
     ESTOP = 0x01
     WATCHDOG = 0x02
     UNARMED = 0x04
+    UNDERRUN = 0x08
 
 
 class ErrorCode(IntEnum):
@@ -69,6 +79,11 @@ class ErrorCode(IntEnum):
     BAD_LENGTH = 2
     ESTOP_LATCHED = 3
     BAD_CONFIGURE = 4
+
+
+def frame_diff(a: int, b: int) -> int:
+    """a − b for u32 frame numbers, wrap-safe: the signed distance in −2³¹ .. 2³¹−1."""
+    return (a - b + FRAME_MODULUS // 2) % FRAME_MODULUS - FRAME_MODULUS // 2
 
 
 def _check_uint(name: str, value: int, bits: int) -> None:
@@ -161,6 +176,37 @@ class Configure:
 
 
 @dataclass(frozen=True)
+class ClockRequest:
+    """Ask for the device clock; answered CLOCK with the same seq at once."""
+
+    TYPE = MsgType.CLOCK_REQ
+
+    def payload(self) -> bytes:
+        return b""
+
+
+@dataclass(frozen=True)
+class QueueTargets:
+    """Pulse widths in µs for the consecutive device frames first_frame, first_frame + 1, ...
+
+    ``pulses_us`` holds one tuple of JOINT_COUNT widths per frame, 1..BATCH_MAX of them.
+    """
+
+    first_frame: int
+    pulses_us: tuple[tuple[int, ...], ...]
+    TYPE = MsgType.QUEUE_TARGETS
+
+    def payload(self) -> bytes:
+        _check_uint("first_frame", self.first_frame, 32)
+        if not 1 <= len(self.pulses_us) <= BATCH_MAX:
+            raise ValueError(f"pulses_us needs 1..{BATCH_MAX} frames, got {len(self.pulses_us)}")
+        for k, entry in enumerate(self.pulses_us):
+            _check_joints(f"pulses_us[{k}]", entry)
+        entries = b"".join(struct.pack(_JOINTS_FMT, *entry) for entry in self.pulses_us)
+        return struct.pack("<IB", self.first_frame, len(self.pulses_us)) + entries
+
+
+@dataclass(frozen=True)
 class Pong:
     """Answer to PING."""
 
@@ -172,11 +218,16 @@ class Pong:
 
 @dataclass(frozen=True)
 class Hello:
-    """Device identification: protocol version, joint count and an 8-char ASCII build id."""
+    """Device identification: protocol version, joint count, an 8-char ASCII build id, queue capacity.
+
+    ``queue_len`` is None for a v1 device, whose 10-byte HELLO ends after the build id: it still
+    decodes, so a gateway can read the version and refuse the device with words that help.
+    """
 
     protocol_version: int
     joint_count: int
     build_id: str
+    queue_len: int | None = None
     TYPE = MsgType.HELLO
 
     def payload(self) -> bytes:
@@ -185,12 +236,20 @@ class Hello:
         bid = self.build_id
         if not isinstance(bid, str) or not bid.isascii() or len(bid) > BUILD_ID_LEN or "\x00" in bid:
             raise ValueError(f"build_id must be a str of at most {BUILD_ID_LEN} ASCII chars without NUL, got {bid!r}")
-        return struct.pack("<BB8s", self.protocol_version, self.joint_count, bid.encode("ascii"))
+        v1 = struct.pack("<BB8s", self.protocol_version, self.joint_count, bid.encode("ascii"))
+        if self.queue_len is None:
+            return v1
+        _check_uint("queue_len", self.queue_len, 8)
+        return v1 + bytes([self.queue_len])
 
 
 @dataclass(frozen=True)
 class State:
-    """Device status: current pulses (0 = not pulsed), flags, link counters, last applied seq."""
+    """Device status of one servo frame: its pulses (0 = not pulsed), flags, clock, queue, counters.
+
+    The v2 fields (``frame`` onwards) are all None in a v1 device's 27-byte STATE, which
+    still decodes until every device speaks v2 (then they become required).
+    """
 
     pulses_us: tuple[int, ...]
     flags: Flags
@@ -199,6 +258,13 @@ class State:
     framing_errors: int
     overruns: int
     last_seq: int
+    frame: int | None = None
+    tick_us: int | None = None
+    queued: int | None = None
+    ahead: int | None = None
+    late: int | None = None
+    early: int | None = None
+    underruns: int | None = None
     TYPE = MsgType.STATE
 
     def payload(self) -> bytes:
@@ -207,16 +273,45 @@ class State:
         for name in ("frames_good", "crc_errors", "framing_errors", "overruns"):
             _check_uint(name, getattr(self, name), 32)
         _check_u16("last_seq", self.last_seq)
+        v2 = (self.frame, self.tick_us, self.queued, self.ahead, self.late, self.early, self.underruns)
+        link = (self.frames_good, self.crc_errors, self.framing_errors, self.overruns)
+        if all(v is None for v in v2):
+            return struct.pack(_STATE_V1_FMT, *self.pulses_us, int(self.flags), *link, self.last_seq)
+        for name, bits in _STATE_V2_BITS.items():
+            _check_uint(name, getattr(self, name), bits)
         return struct.pack(
-            f"{_JOINTS_FMT}B4IH",
+            _STATE_FMT,
             *self.pulses_us,
             int(self.flags),
-            self.frames_good,
-            self.crc_errors,
-            self.framing_errors,
-            self.overruns,
+            self.frame,
+            self.tick_us,
+            self.queued,
+            self.ahead,
+            *link,
+            self.late,
+            self.early,
+            self.underruns,
             self.last_seq,
         )
+
+
+_STATE_FMT = f"{_JOINTS_FMT}BIHBB7IH"
+_STATE_V1_FMT = f"{_JOINTS_FMT}B4IH"
+_STATE_V2_BITS = {"frame": 32, "tick_us": 16, "queued": 8, "ahead": 8, "late": 32, "early": 32, "underruns": 32}
+
+
+@dataclass(frozen=True)
+class Clock:
+    """The device clock when a CLOCK_REQ was dispatched: frame number and µs into that frame."""
+
+    frame: int
+    tick_us: int
+    TYPE = MsgType.CLOCK
+
+    def payload(self) -> bytes:
+        _check_uint("frame", self.frame, 32)
+        _check_u16("tick_us", self.tick_us)
+        return struct.pack("<IH", self.frame, self.tick_us)
 
 
 @dataclass(frozen=True)
@@ -233,20 +328,53 @@ class Error:
         return struct.pack("<BH", self.code, self.seq)
 
 
-Message = Ping | HelloRequest | SetTargets | Estop | Reset | Configure | Pong | Hello | State | Error
+Message = (
+    Ping
+    | HelloRequest
+    | SetTargets
+    | Estop
+    | Reset
+    | Configure
+    | ClockRequest
+    | QueueTargets
+    | Pong
+    | Hello
+    | State
+    | Clock
+    | Error
+)
 
-_PAYLOAD_LEN: dict[MsgType, int] = {
-    MsgType.PING: 0,
-    MsgType.HELLO_REQ: 0,
-    MsgType.SET_TARGETS: 2 * JOINT_COUNT,
-    MsgType.ESTOP: 0,
-    MsgType.RESET: 0,
-    MsgType.CONFIGURE: 2 + 4 * JOINT_COUNT,
-    MsgType.PONG: 0,
-    MsgType.HELLO: 2 + BUILD_ID_LEN,
-    MsgType.STATE: 2 * JOINT_COUNT + 1 + 4 * 4 + 2,
-    MsgType.ERROR: 3,
+QUEUE_ENTRY_LEN = 2 * JOINT_COUNT
+QUEUE_HEADER_LEN = 5  # first_frame u32 + count u8
+
+# Every payload length a type may have (HELLO and STATE: v2, then v1's shorter form).
+_PAYLOAD_LENS: dict[MsgType, tuple[int, ...]] = {
+    MsgType.PING: (0,),
+    MsgType.HELLO_REQ: (0,),
+    MsgType.SET_TARGETS: (2 * JOINT_COUNT,),
+    MsgType.ESTOP: (0,),
+    MsgType.RESET: (0,),
+    MsgType.CONFIGURE: (2 + 4 * JOINT_COUNT,),
+    MsgType.CLOCK_REQ: (0,),
+    MsgType.QUEUE_TARGETS: tuple(QUEUE_HEADER_LEN + QUEUE_ENTRY_LEN * n for n in range(1, BATCH_MAX + 1)),
+    MsgType.PONG: (0,),
+    MsgType.HELLO: (3 + BUILD_ID_LEN, 2 + BUILD_ID_LEN),
+    MsgType.STATE: (struct.calcsize(_STATE_FMT), struct.calcsize(_STATE_V1_FMT)),
+    MsgType.CLOCK: (6,),
+    MsgType.ERROR: (3,),
 }
+
+
+def _length_error(msg_type: MsgType, payload: bytes) -> str | None:
+    """Why a CRC-valid frame of a known type must be refused with ERROR 2, or None."""
+    lens = _PAYLOAD_LENS[msg_type]
+    if len(payload) not in lens:
+        return f"{msg_type.name} payload is {len(payload)} bytes, must be {' or '.join(map(str, lens))}"
+    if msg_type is MsgType.QUEUE_TARGETS:
+        count = payload[4]
+        if len(payload) != QUEUE_HEADER_LEN + QUEUE_ENTRY_LEN * count:
+            return f"QUEUE_TARGETS of {len(payload)} bytes says count {count}"
+    return None
 
 
 def _parse_payload(msg_type: MsgType, p: bytes) -> Message:
@@ -263,14 +391,33 @@ def _parse_payload(msg_type: MsgType, p: bytes) -> Message:
     if msg_type is MsgType.CONFIGURE:
         wd, *pairs = struct.unpack(f"<H{2 * JOINT_COUNT}H", p)
         return Configure(wd, tuple(pairs[0::2]), tuple(pairs[1::2]))
+    if msg_type is MsgType.CLOCK_REQ:
+        return ClockRequest()
+    if msg_type is MsgType.QUEUE_TARGETS:
+        (first,) = struct.unpack_from("<I", p)
+        entries = p[QUEUE_HEADER_LEN:]
+        return QueueTargets(
+            first,
+            tuple(struct.unpack_from(_JOINTS_FMT, entries, k) for k in range(0, len(entries), QUEUE_ENTRY_LEN)),
+        )
     if msg_type is MsgType.PONG:
         return Pong()
     if msg_type is MsgType.HELLO:
-        version, joints, raw = struct.unpack("<BB8s", p)
-        return Hello(version, joints, raw.rstrip(b"\x00").decode("ascii", errors="replace"))
+        version, joints, raw = struct.unpack_from("<BB8s", p)
+        queue_len = p[2 + BUILD_ID_LEN] if len(p) > 2 + BUILD_ID_LEN else None
+        return Hello(version, joints, raw.rstrip(b"\x00").decode("ascii", errors="replace"), queue_len)
     if msg_type is MsgType.STATE:
-        *pulses, flags, good, crc, framing, over, last = struct.unpack(f"{_JOINTS_FMT}B4IH", p)
-        return State(tuple(pulses), Flags(flags), good, crc, framing, over, last)
+        if len(p) == struct.calcsize(_STATE_V1_FMT):
+            *pulses, flags, good, crc, framing, over, last = struct.unpack(_STATE_V1_FMT, p)
+            return State(tuple(pulses), Flags(flags), good, crc, framing, over, last)
+        *pulses, flags, frame, tick, queued, ahead, good, crc, framing, over, late, early, under, last = struct.unpack(
+            _STATE_FMT, p
+        )
+        return State(
+            tuple(pulses), Flags(flags), good, crc, framing, over, last, frame, tick, queued, ahead, late, early, under
+        )
+    if msg_type is MsgType.CLOCK:
+        return Clock(*struct.unpack("<IH", p))
     code, seq = struct.unpack("<BH", p)
     return Error(code, seq)
 
@@ -374,13 +521,9 @@ def decode_frame(encoded: bytes) -> Frame:
         msg_type = MsgType(type_byte)
     except ValueError:
         raise FrameError(ErrorKind.TYPE, f"unknown type {type_byte:#04x}", type_byte, seq) from None
-    if len(payload) != _PAYLOAD_LEN[msg_type]:
-        raise FrameError(
-            ErrorKind.LENGTH,
-            f"{msg_type.name} payload is {len(payload)} bytes, must be {_PAYLOAD_LEN[msg_type]}",
-            type_byte,
-            seq,
-        )
+    reason = _length_error(msg_type, payload)
+    if reason is not None:
+        raise FrameError(ErrorKind.LENGTH, reason, type_byte, seq)
     return Frame(seq, _parse_payload(msg_type, payload))
 
 

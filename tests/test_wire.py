@@ -32,6 +32,8 @@ def _field_value(field: dataclasses.Field[Any], text: str) -> Any:
         return text
     if field.name == "flags":
         return wire.Flags(int(text))
+    if "tuple[tuple" in str(field.type):
+        return tuple(tuple(int(v) for v in entry.split(",")) for entry in text.split("/"))
     if "tuple" in str(field.type):
         return tuple(int(v) for v in text.split(","))
     return int(text)
@@ -41,7 +43,8 @@ def _expected_message(type_name: str, kv: list[str]) -> wire.Message:
     cls = MESSAGE_CLASSES[type_name]
     given_fields = dict(item.split("=", 1) for item in kv)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    assert set(given_fields) == set(fields), f"vector fields {given_fields} vs {list(fields)}"
+    required = {name for name, f in fields.items() if f.default is dataclasses.MISSING}
+    assert required <= set(given_fields) <= set(fields), f"vector fields {given_fields} vs {list(fields)}"
     return cls(**{name: _field_value(fields[name], text) for name, text in given_fields.items()})
 
 
@@ -145,7 +148,16 @@ def test_seq_wraps_at_65536() -> None:
         (wire.Hello(1, 4, "toolongid"), 0, "build_id"),
         (wire.Hello(1, 4, "é"), 0, "build_id"),
         (wire.Hello(256, 4, "x"), 0, "protocol_version"),
+        (wire.Hello(2, 4, "x", 256), 0, "queue_len"),
         (wire.State((0,) * 4, wire.Flags(0), 2**32, 0, 0, 0, 0), 0, "frames_good"),
+        (wire.State((0,) * 4, wire.Flags(0), 0, 0, 0, 0, 0, 5), 0, "tick_us"),
+        (wire.State((0,) * 4, wire.Flags(0), 0, 0, 0, 0, 0, 5, 0, 256, 0, 0, 0, 0), 0, "queued"),
+        (wire.QueueTargets(1, ()), 0, "1..5 frames"),
+        (wire.QueueTargets(1, ((1500,) * 4,) * 6), 0, "1..5 frames"),
+        (wire.QueueTargets(2**32, ((1500,) * 4,)), 0, "first_frame"),
+        (wire.QueueTargets(1, ((1500,) * 4, (1500,) * 3)), 0, r"pulses_us\[1\]"),
+        (wire.Clock(0, 65536), 0, "tick_us"),
+        (wire.Clock(-1, 0), 0, "frame"),
         (wire.Error(300, 1), 0, "code"),
         (wire.Ping(), "1", "seq"),
     ],
@@ -153,6 +165,30 @@ def test_seq_wraps_at_65536() -> None:
 def test_malformed_messages_refuse_to_encode(msg: wire.Message, seq: Any, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         wire.encode_frame(msg, seq)
+
+
+def test_a_v1_hello_decodes_far_enough_to_read_its_version() -> None:
+    (row,) = [row for row in OK_FRAMES if row[0] == "hello_v1"]
+    hello = wire.decode_frame(bytes.fromhex(row[1])[:-1]).msg
+    assert isinstance(hello, wire.Hello)
+    assert (hello.protocol_version, hello.queue_len) == (1, None)
+
+
+def test_queue_targets_count_must_match_the_length() -> None:
+    entry = bytes.fromhex("dc05dc05dc05dc05")
+    for count, entries in [(0, 1), (2, 1), (1, 2), (6, 5)]:
+        payload = (7).to_bytes(4, "little") + bytes([count]) + entry * entries
+        with pytest.raises(wire.FrameError) as info:
+            wire.decode_frame(wire.encode_raw(wire.MsgType.QUEUE_TARGETS, 3, payload)[:-1])
+        assert info.value.error_code is wire.ErrorCode.BAD_LENGTH
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "diff"),
+    [(5, 3, 2), (3, 5, -2), (0, 2**32 - 1, 1), (2**32 - 1, 0, -1), (2**31 - 1, 0, 2**31 - 1), (2**31, 0, -(2**31))],
+)
+def test_frame_diff_is_wrap_safe(a: int, b: int, diff: int) -> None:
+    assert wire.frame_diff(a, b) == diff
 
 
 def test_configure_error_matches_device_rules() -> None:
@@ -175,14 +211,35 @@ messages = st.one_of(
     st.builds(wire.Estop),
     st.builds(wire.Reset),
     st.builds(wire.Configure, u16, joints, joints),
+    st.builds(wire.ClockRequest),
+    st.builds(wire.QueueTargets, u32, st.lists(joints, min_size=1, max_size=wire.BATCH_MAX).map(tuple)),
     st.builds(wire.Pong),
+    st.builds(wire.Clock, u32, u16),
     st.builds(
         wire.Hello,
         st.integers(0, 255),
         st.integers(0, 255),
         st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=8),
+        st.none() | st.integers(0, 255),
     ),
-    st.builds(wire.State, joints, st.integers(0, 7).map(wire.Flags), u32, u32, u32, u32, u16),
+    st.builds(wire.State, joints, st.integers(0, 15).map(wire.Flags), u32, u32, u32, u32, u16),
+    st.builds(
+        wire.State,
+        joints,
+        st.integers(0, 15).map(wire.Flags),
+        u32,
+        u32,
+        u32,
+        u32,
+        u16,
+        u32,
+        u16,
+        st.integers(0, 255),
+        st.integers(0, 255),
+        u32,
+        u32,
+        u32,
+    ),
     st.builds(wire.Error, st.integers(0, 255), u16),
 )
 
@@ -224,7 +281,7 @@ def test_random_garbage_never_crashes_and_counts_every_frame(garbage: bytes) -> 
         assert _outcome(result) == _decode_outcome(chunk)
 
 
-@given(messages, u16, st.integers(0, 36 * 8 - 1))
+@given(messages, u16, st.integers(0, (wire.MAX_FRAME - 1) * 8 - 1))
 def test_single_bit_error_in_the_decoded_frame_is_always_caught(msg: wire.Message, seq: int, bit: int) -> None:
     frame = bytearray(cobs.decode(wire.encode_frame(msg, seq)[:-1]))
     bit %= len(frame) * 8

@@ -18,7 +18,7 @@ extern "C" {
 #define ARMCTL_PROTOCOL_VERSION 1
 #define ARMCTL_JOINTS 4
 #define ARMCTL_BUILD_ID_LEN 8
-#define ARMCTL_MAX_PAYLOAD 32
+#define ARMCTL_MAX_PAYLOAD 48
 #define ARMCTL_MIN_FRAME 5                                /* type + seq + crc */
 #define ARMCTL_MAX_FRAME (ARMCTL_MIN_FRAME + ARMCTL_MAX_PAYLOAD)
 #define ARMCTL_MAX_ENCODED (ARMCTL_MAX_FRAME + 1)          /* COBS adds one byte below 254 */
@@ -40,9 +40,12 @@ enum armctl_type {
     ARMCTL_ESTOP = 0x04,
     ARMCTL_RESET = 0x05,
     ARMCTL_CONFIGURE = 0x06,
+    ARMCTL_CLOCK_REQ = 0x07,     /* protocol v2, not handled yet */
+    ARMCTL_QUEUE_TARGETS = 0x08, /* protocol v2, not handled yet */
     ARMCTL_PONG = 0x81,
     ARMCTL_HELLO = 0x82,
     ARMCTL_STATE = 0x83,
+    ARMCTL_CLOCK = 0x84,         /* protocol v2, not sent yet */
     ARMCTL_ERROR = 0x8F
 };
 

@@ -5,7 +5,7 @@
  */
 #include "test_util.h"
 
-#define MAX_TOKENS 16
+#define MAX_TOKENS 24
 #define LINE_MAX_LEN 512
 
 static const struct {
@@ -15,7 +15,8 @@ static const struct {
     {"PING", ARMCTL_PING},   {"HELLO_REQ", ARMCTL_HELLO_REQ}, {"SET_TARGETS", ARMCTL_SET_TARGETS},
     {"ESTOP", ARMCTL_ESTOP}, {"RESET", ARMCTL_RESET},         {"CONFIGURE", ARMCTL_CONFIGURE},
     {"PONG", ARMCTL_PONG},   {"HELLO", ARMCTL_HELLO},         {"STATE", ARMCTL_STATE},
-    {"ERROR", ARMCTL_ERROR},
+    {"ERROR", ARMCTL_ERROR}, {"CLOCK_REQ", ARMCTL_CLOCK_REQ}, {"QUEUE_TARGETS", ARMCTL_QUEUE_TARGETS},
+    {"CLOCK", ARMCTL_CLOCK},
 };
 
 static int type_from_name(const char *name)
@@ -33,7 +34,7 @@ typedef struct {
     int n;
 } fields_t;
 
-static const char *field(const fields_t *f, const char *name)
+static const char *optional_field(const fields_t *f, const char *name)
 {
     size_t len = strlen(name);
     for (int i = 0; i < f->n; i++) {
@@ -41,8 +42,17 @@ static const char *field(const fields_t *f, const char *name)
             return f->tok[i] + len + 1;
         }
     }
-    fprintf(stderr, "vector lacks field %s\n", name);
-    exit(2);
+    return NULL;
+}
+
+static const char *field(const fields_t *f, const char *name)
+{
+    const char *value = optional_field(f, name);
+    if (value == NULL) {
+        fprintf(stderr, "vector lacks field %s\n", name);
+        exit(2);
+    }
+    return value;
 }
 
 static uint8_t *put16(uint8_t *p, unsigned long v)
@@ -57,14 +67,15 @@ static uint8_t *put32(uint8_t *p, unsigned long v)
     return put16(put16(p, v & 0xFFFF), v >> 16);
 }
 
-/* Parse "a,b,c,d" into ARMCTL_JOINTS numbers. */
-static void joints(const char *text, unsigned long out[ARMCTL_JOINTS])
+/* Parse "a,b,c,d" into ARMCTL_JOINTS numbers; returns what follows (a '/' before the next set). */
+static const char *joints(const char *text, unsigned long out[ARMCTL_JOINTS])
 {
-    char *end;
+    char *end = (char *)text;
     for (int j = 0; j < ARMCTL_JOINTS; j++) {
         out[j] = strtoul(text, &end, 10);
         text = end + 1;
     }
+    return end;
 }
 
 /* The payload the vector's fields describe, packed independently of armctl_protocol.c. */
@@ -89,27 +100,60 @@ static uint8_t expected_payload(uint8_t type, const fields_t *f, uint8_t *out)
             p = put16(put16(p, lo[j]), hi[j]);
         }
         break;
+    case ARMCTL_QUEUE_TARGETS: {
+        p = put32(p, strtoul(field(f, "first_frame"), NULL, 10));
+        uint8_t *count = p++;
+        *count = 0;
+        for (const char *text = field(f, "pulses_us"); *text != '\0'; (*count)++) {
+            const char *rest = joints(text, j4);
+            for (int j = 0; j < ARMCTL_JOINTS; j++) {
+                p = put16(p, j4[j]);
+            }
+            text = *rest == '/' ? rest + 1 : rest;
+        }
+        break;
+    }
+    case ARMCTL_CLOCK:
+        p = put16(put32(p, strtoul(field(f, "frame"), NULL, 10)), strtoul(field(f, "tick_us"), NULL, 10));
+        break;
     case ARMCTL_HELLO: {
         const char *id = field(f, "build_id");
+        const char *queue_len = optional_field(f, "queue_len"); /* absent in a v1 HELLO */
         *p++ = (uint8_t)strtoul(field(f, "protocol_version"), NULL, 10);
         *p++ = (uint8_t)strtoul(field(f, "joint_count"), NULL, 10);
         memset(p, 0, ARMCTL_BUILD_ID_LEN);
         memcpy(p, id, strlen(id));
         p += ARMCTL_BUILD_ID_LEN;
+        if (queue_len != NULL) {
+            *p++ = (uint8_t)strtoul(queue_len, NULL, 10);
+        }
         break;
     }
-    case ARMCTL_STATE:
+    case ARMCTL_STATE: {
+        const char *frame = optional_field(f, "frame"); /* absent in a v1 STATE */
         joints(field(f, "pulses_us"), j4);
         for (int j = 0; j < ARMCTL_JOINTS; j++) {
             p = put16(p, j4[j]);
         }
         *p++ = (uint8_t)strtoul(field(f, "flags"), NULL, 10);
+        if (frame != NULL) {
+            p = put32(p, strtoul(frame, NULL, 10));
+            p = put16(p, strtoul(field(f, "tick_us"), NULL, 10));
+            *p++ = (uint8_t)strtoul(field(f, "queued"), NULL, 10);
+            *p++ = (uint8_t)strtoul(field(f, "ahead"), NULL, 10);
+        }
         p = put32(p, strtoul(field(f, "frames_good"), NULL, 10));
         p = put32(p, strtoul(field(f, "crc_errors"), NULL, 10));
         p = put32(p, strtoul(field(f, "framing_errors"), NULL, 10));
         p = put32(p, strtoul(field(f, "overruns"), NULL, 10));
+        if (frame != NULL) {
+            p = put32(p, strtoul(field(f, "late"), NULL, 10));
+            p = put32(p, strtoul(field(f, "early"), NULL, 10));
+            p = put32(p, strtoul(field(f, "underruns"), NULL, 10));
+        }
         p = put16(p, strtoul(field(f, "last_seq"), NULL, 10));
         break;
+    }
     case ARMCTL_ERROR:
         *p++ = (uint8_t)strtoul(field(f, "code"), NULL, 10);
         p = put16(p, strtoul(field(f, "seq"), NULL, 10));
@@ -233,7 +277,8 @@ static void check_ok_vector(const char *name, const uint8_t *wire, int n, const 
     recorder_t rec;
     recorder_start(&rec, &dev, "dev", 0);
     uint8_t packed[ARMCTL_MAX_PAYLOAD];
-    if (type == ARMCTL_STATE) {
+    /* Until the firmware speaks v2 it packs only v1's STATE and HELLO. */
+    if (type == ARMCTL_STATE && len == ARMCTL_STATE_LEN) {
         for (int j = 0; j < ARMCTL_JOINTS; j++) {
             dev.pulses_us[j] = le16(payload + 2 * j);
         }
@@ -245,7 +290,7 @@ static void check_ok_vector(const char *name, const uint8_t *wire, int n, const 
         dev.last_seq = le16(payload + 25);
         CHECK(armctl_pack_state(&dev, packed) == len && memcmp(packed, payload, len) == 0,
               "%s: armctl_pack_state differs", name);
-    } else if (type == ARMCTL_HELLO) {
+    } else if (type == ARMCTL_HELLO && len == ARMCTL_HELLO_LEN) {
         recorder_start(&rec, &dev, field(f, "build_id"), 0);
         CHECK(armctl_pack_hello(&dev, packed) == len && memcmp(packed, payload, len) == 0,
               "%s: armctl_pack_hello differs", name);
@@ -328,6 +373,12 @@ static void check_error_vector(const char *name, const uint8_t *wire, int n, con
     if (protocol) {
         CHECK(rec.reply_count == 1, "%s: %d replies", name, rec.reply_count);
         uint8_t code = strcmp(kind, "type") == 0 ? ARMCTL_ERR_UNKNOWN_TYPE : ARMCTL_ERR_BAD_LENGTH;
+        if (t.last.type & 0x80) {
+            code = ARMCTL_ERR_UNKNOWN_TYPE; /* a device handles no device->host type, whatever its length */
+        }
+        if (t.last.type == ARMCTL_CLOCK_REQ || t.last.type == ARMCTL_QUEUE_TARGETS) {
+            code = ARMCTL_ERR_UNKNOWN_TYPE; /* until the firmware speaks v2 */
+        }
         expect_error(&rec, code, t.last.seq, name);
     } else {
         CHECK(rec.reply_count == 0, "%s: corrupted frame answered", name);
@@ -353,6 +404,9 @@ static int run_vectors(const char *path)
             continue;
         }
         uint8_t wire[256];
+        if (strcmp(f.tok[0], "queue") == 0) {
+            continue; /* the queue rules: the firmware runs them once it speaks v2 */
+        }
         if (strcmp(f.tok[0], "crc") == 0 && f.n == 3) {
             int n = strcmp(f.tok[1], "-") == 0 ? 0 : parse_hex(f.tok[1], wire, sizeof wire);
             unsigned long want = strtoul(f.tok[2], NULL, 16);
