@@ -1,0 +1,63 @@
+"""The gateway's setpoint policy on a fake clock: what is refused, and that a refusal changes nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.config import load_config
+from shared.messages.joints import JointCommand
+from shared.setpoints import MAX_AHEAD_S, STALE_S, SetpointPolicy
+
+HOME = np.radians([90.0, 90.0, -90.0, 0.0])
+NOW = 1_000_000.0  # wall clock s, made up
+LEAD = 0.1
+
+
+def command(seq: int, stamp: float, q: np.ndarray = HOME) -> JointCommand:
+    return JointCommand(seq, stamp, q, np.zeros(4))
+
+
+def policy() -> SetpointPolicy:
+    return SetpointPolicy(load_config().joints)
+
+
+def test_a_stream_stamped_a_lead_ahead_is_taken_in_order() -> None:
+    p = policy()
+    assert all(p.refusal(command(i, NOW + LEAD + 0.02 * i), NOW + 0.02 * i) is None for i in range(10))
+
+
+def test_out_of_limits_stale_far_ahead_and_out_of_order_are_refused_with_the_reason() -> None:
+    p = policy()
+    assert p.refusal(command(1, NOW + LEAD), NOW) is None
+    assert "joint limits" in p.refusal(command(2, NOW + LEAD + 0.02, HOME + np.radians([91, 0, 0, 0])), NOW)
+    assert "stale" in p.refusal(command(3, NOW - STALE_S - 0.01), NOW)
+    assert "ahead" in p.refusal(command(4, NOW + MAX_AHEAD_S + 0.01), NOW)
+    assert "out of order" in p.refusal(command(5, NOW + LEAD), NOW)
+    assert p.refusal(command(6, NOW + LEAD + 0.02), NOW) is None
+
+
+def test_a_setpoint_stamped_an_hour_ahead_wedges_nothing() -> None:
+    """Refused and counted by the caller, it does not become the stamp the next must follow."""
+    p = policy()
+    assert p.refusal(command(1, NOW + LEAD), NOW) is None
+    assert "ahead" in p.refusal(command(2, NOW + 3600.0), NOW)
+    assert p.refusal(command(3, NOW + LEAD + 0.02), NOW + 0.02) is None
+
+
+def test_estop_refuses_until_reset_and_then_only_setpoints_stamped_after_the_reset() -> None:
+    p = policy()
+    p.engage()
+    assert p.refusal(command(1, NOW + LEAD), NOW) == "e-stop engaged"
+    p.reset(NOW + 1.0)
+    assert "before" in p.refusal(command(2, NOW + 0.95), NOW + 1.0)
+    assert p.refusal(command(3, NOW + 1.0 + LEAD), NOW + 1.0) is None
+
+
+def test_a_trajectory_gone_from_liveliness_is_stale_until_it_is_back() -> None:
+    p = policy()
+    p.trajectory(True, NOW)
+    assert p.refusal(command(1, NOW + LEAD), NOW) is None
+    p.trajectory(False, NOW + 0.5)
+    assert "gone" in p.refusal(command(2, NOW + 0.5 + LEAD), NOW + 0.5)
+    p.trajectory(True, NOW + 0.6)
+    assert p.refusal(command(3, NOW + 0.6 + LEAD), NOW + 0.6) is None
