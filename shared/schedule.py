@@ -3,9 +3,10 @@
 A setpoint is stamped with the host time it is *for*, a lead ahead of now. Each device frame gets
 its own pulses, interpolated between the setpoints around the frame's predicted start (the clock
 sync's fit maps device frames to host time), so the servos step once per frame on the planned
-curve whatever the phase, jitter or stalls of the stream. A frame is fixed once the newest setpoint
-reaches past its time; one whose latch point has already passed is never sent (the setpoint that
-came too late for it is counted), so nothing is ever applied late.
+curve whatever the phase, jitter or stalls of the stream. The frames' times advance smoothly (a
+refit is slewed in, SLEW). A frame is fixed once the newest setpoint reaches past its time; one
+whose latch point has already passed is never sent (the setpoint that came too late for it is
+counted), so nothing is ever applied late.
 
 Sending is ack-by-state and resend: the device's STATE says how far its queue reaches (frame +
 ahead); every batch carries the fixed frames beyond that, oldest first, up to the batch size, so a
@@ -31,6 +32,10 @@ MAX_GAP_S = 0.25
 RESEND_S = 0.03
 # Frames kept after they were played, to name the setpoint each reported frame came from.
 HISTORY_FRAMES = 64
+# A frame's time follows the clock sync, but one frame's duration never differs from the fitted
+# frame period by more than this fraction: a refit (a jump of the emulator, a burst of late samples)
+# is slewed in over several frames instead of showing as one short or long step at the servo.
+SLEW = 0.1
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,7 @@ class FrameScheduler:
         self._points: list[_Point] = []
         self._frames: OrderedDict[int, Planned] = OrderedDict()
         self.next_frame: int | None = None  # the first frame no setpoint has reached yet
+        self._next_time = 0.0  # and the host time it is planned for
         self._acked: int | None = None  # the newest frame the device holds (its STATE's frame + ahead)
         self.stream_start = 0  # the first frame of the current stream
         self._sent_upto: int | None = None  # the newest frame sent since the stream (re)started
@@ -100,16 +106,19 @@ class FrameScheduler:
             late = first < earliest
             self._points = []
             self.next_frame = self.stream_start = max(first, earliest)
+            self._next_time = fit.local(self.next_frame * self.frame_s)
             self._sent_upto = self.next_frame - 1
         self._points = [*self._points[-1:], point]
-        n = self.next_frame
-        while (t := fit.local(n * self.frame_s)) <= stamp:
+        n, t = self.next_frame, self._next_time
+        period = fit.rate * self.frame_s
+        while t <= stamp:
             if n >= earliest:
                 self._frames[n] = Planned(self._at(t), seq)
             else:
                 late = True
             n += 1
-        self.next_frame = n
+            t = min(max(fit.local(n * self.frame_s), t + (1 - SLEW) * period), t + (1 + SLEW) * period)
+        self.next_frame, self._next_time = n, t
         if late:
             self.late_setpoints += 1
         return late

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from shared.clocksync import Fit
-from shared.schedule import RESEND_S, Batch, FrameScheduler, earliest_frame
+from shared.schedule import RESEND_S, SLEW, Batch, FrameScheduler, earliest_frame
 
 FRAME_S = 0.02
 BATCH_MAX = 5
@@ -63,6 +63,22 @@ def test_a_stalled_stream_is_bridged_by_interpolation() -> None:
     assert stream(sched, fit, stamps) == 0
     steps = np.diff(planned_run(sched, sched.stream_start, sched.next_frame - 1))
     assert np.all(np.abs(steps - 20) <= 1)
+
+
+def test_a_jump_of_the_clock_fit_is_slewed_in_not_stepped() -> None:
+    """The emulator stalled 50 ms: the refit moves every later frame 50 ms, yet no frame's step
+    differs from the others by more than the slew."""
+    sched = scheduler()
+    fit = Fit(0.0, 1.0)
+    late = 0
+    for seq, stamp in enumerate(10.0 + 0.02 * np.arange(120), start=1):
+        if seq == 40:
+            fit = Fit(0.05, 1.0)
+        late += sched.add(stamp, ramp(stamp), seq, fit, earliest_frame(fit, stamp - LEAD_S, FRAME_S))
+    assert late == 0
+    steps = np.diff(planned_run(sched, sched.stream_start, sched.next_frame - 1))
+    assert np.all(np.abs(steps - 20) <= 20 * SLEW + 1), steps
+    assert np.any(steps > 20 + 1), "the jump was slewed in"
 
 
 def test_batches_carry_what_the_device_has_not_acknowledged_so_a_lost_one_is_sent_again() -> None:
