@@ -21,9 +21,10 @@ from shared import codec
 from shared.arm import ArmModel
 from shared.config import load_config
 from shared.keys import ArmKeys
+from shared.messages.kinematics import ik_reply
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Lines, first_state
-from tests.test_tui_snapshots import RecordingClient
+from tests.test_tui_snapshots import RecordingClient, state
 from tui.app import ArmApp
 from tui.client import ArmClient
 from tui.jog import Jog, JogHold
@@ -305,7 +306,7 @@ async def test_the_app_survives_garbage_on_every_key_it_subscribes_to(stack: Sta
             if token is not None:
                 token.undeclare()
             session.close()
-        log = "\n".join(str(line) for line in app.main.query_one("#log").lines)
+        log = "\n".join(app.main.query_one("#log").texts)
         assert "bad message on " + KEYS.joints_state in log
         seq = app.measured.copy()
         await move_and_wait(pilot, app, [100.0, 90.0, -90.0, 0.0])  # still live and in control
@@ -392,3 +393,138 @@ async def test_f12_stops_from_every_screen_and_letters_in_a_field_do_not_jog() -
         for action in ("E-stop", "Reset e-stop", "Move joints", "Home", "Cancel goal", "Solve pose", "Move to pose"):
             assert action in titles
         assert {"Move in a line", "Apply DH table", "Jog base +", "Jog wrist -"} <= titles
+
+
+# ------------------------------------------------------------------ the keyboard, without services
+
+
+class SolvingClient(RecordingClient):
+    """The recording stand-in, with IK answered like the kinematics service (from `model`)."""
+
+    def __init__(self, model: ArmModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def ik(self, x, y, z, phi, current):
+        self.requests.append(("ik", (x, y, z, phi)))
+        return ik_reply(self.model.ik(x, y, z, phi, current=current))
+
+
+def goals(client: RecordingClient) -> list:
+    return [request for kind, request in client.requests if kind == "goal"]
+
+
+def type_pose(app: ArmApp, model: ArmModel, degrees: list[float]) -> None:
+    x, y, z, phi = model.pose(np.radians(degrees))
+    for name, value in (("x", x * 1000), ("y", y * 1000), ("z", z * 1000), ("phi", math.degrees(phi))):
+        app.main.query_one(f"#pose-{name}").value = f"{value:.4f}"
+
+
+async def test_digits_switch_tabs_while_a_button_has_focus_but_go_into_a_text_field() -> None:
+    app = ArmApp(load_config(), RecordingClient())
+    async with app.run_test(size=(100, 30)) as pilot:
+        buttons = {"tab-arm": ("move-joints", "home", "cancel"), "tab-pose": ("solve", "move-pose", "move-line")}
+        buttons["tab-dh"] = ("dh-apply", "dh-reload")
+        for tab, ids in buttons.items():
+            for button in ids:
+                await pilot.press(str(list(buttons).index(tab) + 1))
+                app.main.query_one(f"#{button}").focus()
+                await pilot.pause()
+                await pilot.press("4")
+                assert app.active_tab == "tab-log", f"4 with {button} focused left the tab at {app.active_tab}"
+                assert app.focused is None or app.focused.id == "log"
+        await pilot.press("1")
+        await pilot.click("#target-2")
+        await pilot.press("3", "4")
+        assert app.active_tab == "tab-arm" and app.main.query_one("#target-2").value == "34"
+        assert goals(app.client) == []
+
+
+async def test_tab_lands_in_the_active_tabs_first_field_and_typing_stays_in_that_tab() -> None:
+    """The hazard of the report: pose numbers typed after Tab went into the Arm tab's joint targets,
+    and Enter moved the arm."""
+    app = ArmApp(load_config(), RecordingClient())
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.press("2", "tab")
+        assert app.focused is app.main.query_one("#pose-x")
+        await pilot.press("1", "5", "0", "tab", "2", "0", "tab", "9", "0", "tab", "0", "enter")
+        assert [app.main.query_one(f"#pose-{n}").value for n in ("x", "y", "z", "phi")] == ["150", "20", "90", "0"]
+        assert [app.main.query_one(f"#target-{j}").value for j in range(1, 5)] == ["", "", "", ""]
+        assert goals(app.client) == [] and app.client.requests[-1][0] == "ik"  # Enter solved, nothing moved
+        # the mouse on another tab takes the keys away from the field left behind
+        await pilot.click("Tab#--content-tab-tab-arm")
+        assert app.active_tab == "tab-arm" and app.focused is None
+        await pilot.press("7", "tab")
+        assert app.active_tab == "tab-pose" or app.focused is app.main.query_one("#target-1")
+        assert app.main.query_one("#pose-x").value == "150"
+        for tab, first in (("1", "#target-1"), ("3", "#dh-1-a"), ("4", "#log")):
+            await pilot.press("escape", tab, "tab")
+            assert app.focused is app.main.query_one(first), (tab, app.focused)
+
+
+async def test_the_pose_tab_moves_and_runs_lines_by_key_and_what_runs_is_the_branch_shown(tmp_path: Path) -> None:
+    """m and l on the Pose tab. Move sends the very joint angles shown (a joints goal), so the
+    trajectory service cannot pick another branch from its own state; a line keeps the arm's own
+    branch, so that is the one shown (on an arm whose elbow bends both ways, a different one from
+    the nearest)."""
+    text = Path(load_config().source).read_text()
+    (tmp_path / "arm.toml").write_text(
+        text.replace("min_deg = -135.0\nmax_deg = 0.0", "min_deg = -135.0\nmax_deg = 135.0")
+    )
+    config = load_config(tmp_path / "arm.toml")
+    model = ArmModel.from_config(config)
+    client = SolvingClient(model)
+    app = ArmApp(config, client)
+    async with app.run_test(size=(100, 30)) as pilot:
+        app.deliver(state(0, [90.0, 60.0, 5.0, 80.0]))  # elbow bent the other way (branch 1)
+        await pilot.press("2")
+        type_pose(app, model, [90.0, 80.0, -10.0, 0.0])
+        table = app.main.query_one("#branches")
+
+        def marked() -> list[float]:
+            rows = [table.get_row_at(i) for i in range(table.row_count)]
+            (row,) = [row for row in rows if str(row[0]).startswith("▶")]
+            return [float(cell) for cell in row[2:]]
+
+        await pilot.press("m")
+        await app.workers.wait_for_complete()
+        await pilot.pause()
+        (move,) = goals(client)
+        assert move.kind == "joints" and move.duration is None and move.profile == "cubic"
+        assert np.allclose(np.degrees(move.positions), [90.0, 80.0, -10.0, 0.0], atol=1e-3)  # the nearest branch
+        assert np.allclose(app.pose_solution, move.positions) and np.allclose(marked(), [90, 80, -10, 0], atol=0.05)
+        await pilot.press("l")
+        await app.workers.wait_for_complete()
+        await pilot.pause()
+        line = goals(client)[-1]
+        assert line.kind == "line" and line.speed == pytest.approx(0.05)
+        assert np.allclose(np.degrees(app.pose_solution), [90.0, 70.0, 10.0, -10.0], atol=1e-3)  # its own branch
+        assert np.allclose(marked(), [90, 70, 10, -10], atol=0.05) and "keeps the arm's branch" in text_of(app)
+        # m and l move nothing from a tab whose fields are out of view
+        for tab in ("3", "4"):
+            await pilot.press(tab, "m", "l")
+        await pilot.press("1", "l")
+        await app.workers.wait_for_complete()
+        assert len(goals(client)) == 2
+
+
+def text_of(app: ArmApp) -> str:
+    return str(app.main.query_one("#ik-reason").content)
+
+
+async def test_log_lines_wrap_at_the_width_and_again_when_it_changes() -> None:
+    app = ArmApp(load_config(), RecordingClient())
+    async with app.run_test(size=(60, 24)) as pilot:
+        await pilot.press("4")
+        words = "a long line that has to wrap " * 6
+        app.log_line(words)
+        await pilot.pause()
+        log = app.main.query_one("#log")
+        width = log.scrollable_content_region.width
+        rendered = [strip.text.rstrip() for strip in log.lines]
+        assert all(len(line) <= width for line in rendered)
+        assert " ".join(" ".join(rendered).split()).endswith(" ".join(words.split()))
+        narrow = len(rendered)
+        await pilot.resize_terminal(100, 24)
+        await pilot.pause()
+        assert len(log.lines) < narrow and log.texts[-1].endswith(words)

@@ -23,7 +23,7 @@ from textual.containers import Horizontal, Vertical
 from textual.css.query import NoMatches
 from textual.message import Message
 from textual.screen import Screen
-from textual.widgets import Button, Footer, Input, Log, Select, TabbedContent, TabPane
+from textual.widgets import Button, Footer, Input, Select, TabbedContent, TabPane, Tabs
 
 from services.bus import RemoteError
 from shared.arm import ArmModel
@@ -43,12 +43,14 @@ from tui.widgets import (
     MotionBar,
     PoseEntry,
     StatusBar,
+    WrappingLog,
 )
 
 HISTORY_S = 10.0
 REDRAW_HZ = 20.0
 PLOT_HZ = 10.0
 ESTOP_KEY = "f12"
+LOG_LINES = 2000
 ERRORS_KEPT = 500  # a flood of bad messages must not grow memory without bound
 _DH_CELL = re.compile(r"joint\[(\d)\]\.(a|alpha|d|theta_offset)\b")
 
@@ -87,10 +89,24 @@ class ClientEvent(Message):
         )
 
 
+class Pane(TabPane):
+    """A tab pane that never pulls the view back to itself once hidden. Textual may hand the focus of
+    a button hidden by a tab switch to a sibling of it, in the hidden pane, which would switch the
+    tabs straight back (so the digits "did nothing" while a button had focus); the focus goes nowhere
+    instead, and the letter keys jog again."""
+
+    def on_tab_pane_focused(self, event: TabPane.Focused) -> None:
+        if not self.display:
+            event.stop()
+            self.screen.set_focus(None)
+
+
 class MainScreen(Screen):
     """Everything on one screen, in tabs; the status bar, progress and footer stay in view.
 
-    Nothing has focus at first, so the jog keys work at once (Escape leaves an input again)."""
+    Nothing has focus at first, so the jog keys work at once (Escape leaves an input again). The tab
+    bar takes no focus (the digits and the mouse switch tabs): Tab from nothing lands in the active
+    tab's first field, never on the bar, whose digit keys would switch tabs under the typing."""
 
     AUTO_FOCUS = None
 
@@ -99,24 +115,25 @@ class MainScreen(Screen):
         self.model = model
 
     def on_mount(self) -> None:
+        self.query_one(Tabs).can_focus = False
         self.app.call_after_refresh(self.app.connect)
 
     def compose(self) -> ComposeResult:
         yield StatusBar(id="status")
         yield EstopBanner(id="estop-banner")
         with TabbedContent(id="tabs", initial="tab-arm"):
-            with TabPane("Arm", id="tab-arm"), Horizontal(classes="split"):
+            with Pane("Arm", id="tab-arm"), Horizontal(classes="split"):
                 yield JointsPanel(self.model, id="joints")
                 with Vertical(classes="views"):
                     yield ArmView(id="arm-view")
                     yield JointPlot(HISTORY_S, id="plot")
-            with TabPane("Pose", id="tab-pose"), Horizontal(classes="split"):
+            with Pane("Pose", id="tab-pose"), Horizontal(classes="split"):
                 yield PoseEntry(id="pose-entry")
                 yield ArmView(id="pose-view")
-            with TabPane("DH", id="tab-dh"):
+            with Pane("DH", id="tab-dh"):
                 yield DhEditor(self.model.names, id="dh")
-            with TabPane("Log", id="tab-log"):
-                yield Log(id="log", max_lines=2000)
+            with Pane("Log", id="tab-log"):
+                yield WrappingLog(LOG_LINES, id="log")
         yield MotionBar(id="motion")
         yield Footer()
 
@@ -129,7 +146,8 @@ class ArmApp(App):
     BINDINGS: ClassVar[list[Binding]] = [
         Binding(ESTOP_KEY, "estop", "E-STOP", priority=True, key_display="F12"),
         Binding("ctrl+r", "reset_estop", "Reset e-stop", priority=True),
-        Binding("m", "move_joints", "Move"),
+        Binding("m", "move", "Move"),
+        Binding("l", "move_line", "Line"),
         Binding("c", "cancel", "Cancel"),
         Binding("h", "home", "Home"),
         Binding("escape", "leave_input", "Jog keys", show=False),
@@ -184,7 +202,7 @@ class ArmApp(App):
 
     def log_line(self, line: str, error: bool = False) -> None:
         stamp = time.strftime("%H:%M:%S")
-        self.main.query_one("#log", Log).write_line(f"{stamp} {'ERROR ' if error else ''}{line}")
+        self.main.query_one("#log", WrappingLog).write_line(f"{stamp} {'ERROR ' if error else ''}{line}")
         if error:
             self.errors.append(line)
 
@@ -440,6 +458,34 @@ class ArmApp(App):
     def action_tab(self, tab: str) -> None:
         self.main.query_one(TabbedContent).active = tab
 
+    @property
+    def active_tab(self) -> str:
+        return self.main.query_one(TabbedContent).active
+
+    @on(TabbedContent.TabActivated)
+    def _tab_shown(self, event: TabbedContent.TabActivated) -> None:
+        """Keys never go to a field out of view: a focus left in the hidden tab goes nowhere (the
+        letter keys jog again, Tab lands in this tab's first field); the footer shows this tab's keys."""
+        focused = self.focused
+        if focused is not None and event.pane not in focused.ancestors:
+            self.set_focus(None)
+        self.refresh_bindings()
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        """m moves what the tab in view shows (the Arm tab's targets, the Pose tab's pose) and l runs
+        the Pose tab's line; neither moves the arm from a tab whose fields are out of view."""
+        if action == "move":
+            return self.active_tab in ("tab-arm", "tab-pose")
+        if action == "move_line":
+            return self.active_tab == "tab-pose"
+        return True
+
+    def action_move(self) -> None:
+        if self.active_tab == "tab-pose":
+            self.action_move_pose()
+        elif self.active_tab == "tab-arm":
+            self.action_move_joints()
+
     # -------------------------------------------------------------- pose entry
 
     def _pose(self) -> tuple[float, float, float, float]:
@@ -449,48 +495,68 @@ class ArmApp(App):
         x, y, z, phi = values
         return x / 1000.0, y / 1000.0, z / 1000.0, math.radians(phi)
 
-    def _solve_then(self, then: Callable[[dict[str, Any]], None] | None) -> None:
+    def _solve_then(self, then: Callable[[np.ndarray], None] | None, line: bool = False) -> None:
+        """Solve the typed pose, list every branch, mark and ghost the one that will run, then `then(q)`.
+
+        A joint-space move runs the branch nearest the measured angles (kinematics' choice); a line
+        cannot change branch on the way, so it runs the branch the arm is on now (or nothing)."""
         try:
             x, y, z, phi = self._pose()
         except ValueError as exc:
             self.main.query_one(PoseEntry).show_reason(str(exc))
             return
+        measured = self.measured
 
         def solved(reply: dict[str, Any]) -> None:
-            self.main.query_one(PoseEntry).show_solution(reply)
+            why = "valid and nearest the measured angles"
+            if line and reply.get("q") is not None and measured is not None:
+                reply, why = self._line_branch(reply, measured)
+            self.main.query_one(PoseEntry).show_solution(reply, why)
             q = reply.get("q")
             self.pose_solution = None if q is None else np.asarray(q, dtype=float)
             self._redraw()
-            if then is not None and q is not None:
-                then(reply)
+            if then is not None and self.pose_solution is not None:
+                then(self.pose_solution)
 
-        self.run_call("pose solve", lambda: self.client.ik(x, y, z, phi, self.measured), solved)
+        self.run_call("pose solve", lambda: self.client.ik(x, y, z, phi, measured), solved)
+
+    def _line_branch(self, reply: dict[str, Any], measured: np.ndarray) -> tuple[dict[str, Any], str]:
+        """The IK reply with the branch of the measured configuration chosen (a line keeps it), or
+        nothing chosen and the reason when the target lies off that branch."""
+        here = self.model.ik(*(float(c) for c in self.model.pose(measured)), current=measured).branches
+        own = min((b for b in here if b.q is not None), key=lambda b: float(np.sum((np.asarray(b.q) - measured) ** 2)))
+        branch = reply["branches"][own.index]
+        if branch.get("valid"):
+            return {**reply, "chosen": own.index, "q": branch["q"]}, f"a line keeps the arm's branch ({own.name})"
+        reason = f"a line cannot change IK branch, and the target is not reachable on the arm's ({own.name}): use Move"
+        return {**reply, "chosen": None, "q": None, "reason": reason}, ""
 
     def action_solve(self) -> None:
         self._solve_then(None)
 
     def action_move_pose(self) -> None:
-        """Solve first (to show the branch and ghost it), then let trajectory move in joint space."""
-        self._move_pose("pose")
-
-    def action_move_line(self) -> None:
-        self._move_pose("line")
-
-    def _move_pose(self, kind: str) -> None:
+        """Solve (to list the branches and ghost the chosen one), then move to exactly that branch: it
+        goes as a joints goal, so the trajectory service cannot choose another from its own state."""
         try:
-            pose = self._pose()
             options = self._motion_options()
-            if kind == "line":
-                speed = self._number("#line-speed", "line speed", 50.0)
-                if speed is None or speed <= 0:
-                    raise ValueError("line speed must be > 0 mm/s")
-                request = GoalRequest(kind, pose=pose, profile=options["profile"], speed=speed / 1000.0)
-            else:
-                request = GoalRequest(kind, pose=pose, **options)
         except ValueError as exc:
             self.main.query_one(PoseEntry).show_reason(str(exc))
             return
-        self._solve_then(lambda reply: self._send_goal(request, np.asarray(reply["q"], dtype=float)))
+        self._solve_then(lambda q: self._send_goal(GoalRequest("joints", positions=q, **options), q))
+
+    def action_move_line(self) -> None:
+        """Solve on the arm's own branch (the one a line keeps) and ghost it, then run the line."""
+        try:
+            pose = self._pose()
+            profile = self._motion_options()["profile"]
+            speed = self._number("#line-speed", "line speed", 50.0)
+            if speed is None or speed <= 0:
+                raise ValueError("line speed must be > 0 mm/s")
+        except ValueError as exc:
+            self.main.query_one(PoseEntry).show_reason(str(exc))
+            return
+        request = GoalRequest("line", pose=pose, profile=profile, speed=speed / 1000.0)
+        self._solve_then(lambda q: self._send_goal(request, q), line=True)
 
     # -------------------------------------------------------------- DH table
 
@@ -570,12 +636,18 @@ class ArmApp(App):
         yield from super().get_system_commands(screen)
         yield SystemCommand("E-stop", f"Stop all motion now ({ESTOP_KEY.upper()} on every screen)", self.action_estop)
         yield SystemCommand("Reset e-stop", "Let the arm move again (asks first; ctrl+r)", self.action_reset_estop)
-        yield SystemCommand("Move joints", "Move to the typed target angles (m)", self.action_move_joints)
+        yield SystemCommand(
+            "Move joints", "Move to the typed target angles (m on the Arm tab)", self.action_move_joints
+        )
         yield SystemCommand("Home", "Move every joint to its home angle (h)", self.action_home)
         yield SystemCommand("Cancel goal", "Stop the running goal with a smooth ramp (c)", self.action_cancel)
         yield SystemCommand("Solve pose", "List every IK branch of the typed pose", self.action_solve)
-        yield SystemCommand("Move to pose", "Move to the typed pose in joint space", self.action_move_pose)
-        yield SystemCommand("Move in a line", "Move to the typed pose along a straight line", self.action_move_line)
+        yield SystemCommand(
+            "Move to pose", "Move to the typed pose in joint space (m on the Pose tab)", self.action_move_pose
+        )
+        yield SystemCommand(
+            "Move in a line", "Move to the typed pose along a straight line (l on the Pose tab)", self.action_move_line
+        )
         yield SystemCommand(
             "Apply DH table", "Send the edited DH table to the kinematics service", self.action_apply_dh
         )

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections import deque
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -14,10 +15,11 @@ import numpy as np
 from rich.text import Text
 from textual.app import ComposeResult
 from textual.containers import Horizontal, Vertical
+from textual.events import Resize
 from textual.reactive import reactive
 from textual.screen import ModalScreen
 from textual.widget import Widget
-from textual.widgets import Button, DataTable, Input, Label, ProgressBar, Select, Static
+from textual.widgets import Button, DataTable, Input, Label, ProgressBar, RichLog, Select, Static
 
 from shared.arm import ArmModel
 from shared.keys import SERVICES
@@ -105,6 +107,29 @@ class Readout(Widget):
 
     def render(self) -> str:
         return self.text
+
+
+class WrappingLog(RichLog):
+    """The Log tab: every line wraps at the widget's width, and is wrapped again when that changes
+    (RichLog wraps once, when written). `texts` keeps the latest lines as written."""
+
+    def __init__(self, max_lines: int, **kwargs) -> None:
+        super().__init__(max_lines=max_lines, wrap=True, markup=False, highlight=False, min_width=1, **kwargs)
+        self.texts: deque[str] = deque(maxlen=max_lines)
+        self._wrapped_width = 0
+
+    def write_line(self, text: str) -> None:
+        self.texts.append(text)
+        self.write(text)
+
+    def on_resize(self, event: Resize) -> None:
+        width = event.size.width
+        if self._wrapped_width and width and width != self._wrapped_width:
+            self.clear()
+            for text in self.texts:
+                self.write(text)
+        super().on_resize(event)
+        self._wrapped_width = width or self._wrapped_width
 
 
 class EstopBanner(Static):
@@ -374,7 +399,7 @@ class PoseEntry(Vertical):
         table = self.query_one("#branches", DataTable)
         table.add_columns("branch", "ok", "θ1°", "θ2°", "θ3°", "θ4°")
 
-    def show_solution(self, reply: dict) -> None:
+    def show_solution(self, reply: dict, why: str = "valid and nearest the measured angles") -> None:
         table = self.query_one("#branches", DataTable)
         table.clear()
         why_not = []
@@ -394,7 +419,7 @@ class PoseEntry(Vertical):
         chosen = reply.get("chosen")
         lines = [reply["reason"]] if reply.get("reason") else []
         if chosen is not None:
-            lines.append("▶ chosen: valid and nearest the measured angles")
+            lines.append(f"▶ chosen: {why}")
         if reply.get("note"):
             lines.append(reply["note"])
         self.show_reason("\n".join(lines + why_not), bad=bool(reply.get("reason")))
