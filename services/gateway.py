@@ -35,7 +35,7 @@ from serial.tools import list_ports
 
 from services import bus
 from shared import codec, wire
-from shared.calibration import angles_to_pulses, limit_violations, pulse_limits, pulses_to_angles
+from shared.calibration import angles_to_pulses, check_config, limit_violations, pulses_to_angles
 from shared.config import ArmConfig, ConfigError
 from shared.keys import ArmKeys
 from shared.messages.joints import (
@@ -97,17 +97,6 @@ def open_port(spec: str, baud: int) -> tuple[serial.SerialBase, str]:
     except (serial.SerialException, OSError, ValueError) as exc:
         raise LinkError(f"cannot open {device}: {exc}") from None
     return port, device
-
-
-def check_config(config: ArmConfig) -> wire.Configure:
-    """The CONFIGURE frame the arm file asks for; ValueError naming the problem when the firmware
-    could not take it."""
-    lo, hi = pulse_limits(config.joints)
-    frame = wire.Configure(round(config.serial.watchdog * 1000), lo, hi)
-    problem = wire.configure_error(frame)
-    if problem is not None:
-        raise ValueError(f"{config.source}: the firmware cannot be configured so: {problem}")
-    return frame
 
 
 def error_name(code: int) -> str:

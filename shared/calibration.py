@@ -14,7 +14,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from shared.config import JointConfig
+from shared import wire
+from shared.config import ArmConfig, JointConfig
 
 SERVO_RANGE_DEG = 180.0
 LIMIT_TOLERANCE_RAD = 1e-9
@@ -67,6 +68,17 @@ def pulse_limits(joints: Sequence[JointConfig]) -> tuple[tuple[int, ...], tuple[
     lo = np.ceil(np.min(ends, axis=0) - 1e-6).astype(int)
     hi = np.floor(np.max(ends, axis=0) + 1e-6).astype(int)
     return tuple(int(v) for v in lo), tuple(int(v) for v in hi)
+
+
+def check_config(config: ArmConfig) -> wire.Configure:
+    """The CONFIGURE frame the arm file asks for; ValueError naming the problem when the firmware
+    could not take it."""
+    lo, hi = pulse_limits(config.joints)
+    frame = wire.Configure(round(config.serial.watchdog * 1000), lo, hi)
+    problem = wire.configure_error(frame)
+    if problem is not None:
+        raise ValueError(f"{config.source}: the firmware cannot be configured so: {problem}")
+    return frame
 
 
 def limit_violations(joints: Sequence[JointConfig], angles: np.ndarray) -> list[str]:
