@@ -18,6 +18,7 @@ from typing import Any
 
 import zenoh
 
+from services import security
 from shared import codec
 from shared.config import ArmConfig, load_config
 from shared.keys import ArmKeys
@@ -40,13 +41,18 @@ def zenoh_config(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     extra: dict[str, Any] | None = None,
+    base: str | os.PathLike[str] | None = None,
 ) -> zenoh.Config:
     """A zenoh config: explicit endpoints switch multicast scouting off (it only adds noise then).
 
-    It starts from the zenoh config file named by $ARMCTL_ZENOH_CONFIG when that is set, so
-    credentials, TLS or lease settings reach every armctl process alike (docs/security.md)."""
-    path = os.environ.get(ZENOH_CONFIG_ENV)
-    config = zenoh.Config.from_file(path) if path else zenoh.Config()
+    It starts from the zenoh config file `base`, else the one named by $ARMCTL_ZENOH_CONFIG, so a
+    role's TLS identity or lease settings reach every armctl process alike (docs/security.md). A
+    config that carries a TLS identity reaches and serves `tcp/` endpoints as `tls/` ones: a role
+    never falls back to plain text."""
+    path = base or os.environ.get(ZENOH_CONFIG_ENV)
+    config = zenoh.Config.from_file(str(path)) if path else zenoh.Config()
+    if security.has_tls_identity(config):
+        connect, listen = security.tls_endpoints(connect), security.tls_endpoints(listen)
     config.insert_json5("mode", json.dumps(mode))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -59,9 +65,13 @@ def zenoh_config(
 
 
 def open_session(
-    connect: Sequence[str] = (), mode: str = "client", listen: Sequence[str] = (), extra: dict[str, Any] | None = None
+    connect: Sequence[str] = (),
+    mode: str = "client",
+    listen: Sequence[str] = (),
+    extra: dict[str, Any] | None = None,
+    base: str | os.PathLike[str] | None = None,
 ) -> zenoh.Session:
-    return zenoh.open(zenoh_config(mode, connect, listen, extra))
+    return zenoh.open(zenoh_config(mode, connect, listen, extra, base))
 
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from services import bus, launcher, router
+from services import bus, launcher, router, security
 from shared import codec
 from shared.arm import ArmModel
 from shared.config import ConfigError, load_config
@@ -49,13 +49,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         action="append",
         metavar="ENDPOINT",
         help="router endpoint (repeatable; default: the arm file's, tcp/127.0.0.1:7447). "
-        "Listening on the network is explicit: --listen tcp/0.0.0.0:7447",
+        "Listening on the network is explicit and needs --secure DIR (or --insecure): --listen tcp/0.0.0.0:7447",
     )
     up.add_argument("--tui", action="store_true", help="run the TUI on top; the services' logs then go to a file")
     up.add_argument(
         "--log", metavar="FILE", type=Path, help=f"log file with --tui (default {launcher.default_log_file()})"
     )
-    up.add_argument("--secure", metavar="DIR", type=Path, help="authentication + access control from DIR")
+    add_security_args(up)
     up.add_argument(
         "--timeout", type=float, metavar="S", default=launcher.READY_TIMEOUT_S, help="seconds to wait for the services"
     )
@@ -63,8 +63,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     rt = sub.add_parser("router", help="run a zenoh router alone (loopback only unless told)")
     rt.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"default {router.DEFAULT_LISTEN}")
-    rt.add_argument("--auth", metavar="FILE", type=Path, help="user:password file; clients must log in")
-    rt.add_argument("--acl", metavar="FILE", type=Path, help="zenoh access_control file (JSON5)")
+    add_security_args(rt)
     rt.set_defaults(func=cmd_router)
 
     svc = sub.add_parser("service", help="run one service alone, joining a router (--connect, or found by scouting)")
@@ -86,9 +85,36 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     sec = sub.add_parser("secure", help="security set-up (docs/security.md)")
     sec_sub = sec.add_subparsers(dest="secure_command", required=True)
-    init = sec_sub.add_parser("init", help="write users, random passwords, the ACL and client configs to DIR")
+    init = sec_sub.add_parser("init", help="write a CA, one key pair and zenoh config per role, and the ACL to DIR")
     init.add_argument("dir", type=Path)
+    init.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a name or address clients reach the router by (repeatable; loopback is always included)",
+    )
     init.set_defaults(func=cmd_secure_init)
+
+
+def add_security_args(parser: argparse.ArgumentParser) -> None:
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument(
+        "--secure", metavar="DIR", type=Path, help="TLS with each role's certificate + access control (secure init)"
+    )
+    mode.add_argument(
+        "--insecure", action="store_true", help="listen beyond loopback with no security anyway (warns on every start)"
+    )
+
+
+def refuse_open(command: str, args: argparse.Namespace, listen: list[str]) -> bool:
+    """Print why and return True when `command` would listen beyond loopback with no security."""
+    if args.secure or args.insecure:
+        return False
+    refusal = security.insecure_refusal(command, listen)
+    if refusal is not None:
+        print(refusal, file=sys.stderr)
+    return refusal is not None
 
 
 def choose_device(sim: str | None, port: str | None, file_port: str) -> tuple[str, str | None]:
@@ -107,36 +133,44 @@ def cmd_up(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"armctl up: error: {exc}", file=sys.stderr)
         return 2
+    listen = list(args.listen or config.zenoh.listen)
+    if refuse_open("armctl up", args, listen):
+        return 2
     device, port = choose_device(args.sim, args.port, config.serial.port)
     opts = launcher.StackOptions(
         arm=args.arm or config.arm_id,
         config=args.config,
         device=device,
         port=port,
-        listen=tuple(args.listen or config.zenoh.listen),
+        listen=tuple(listen),
         tui=args.tui,
         secure=args.secure,
+        insecure=args.insecure,
         log_file=args.log,
         ready_timeout=args.timeout,
     )
     return launcher.run_up(opts)
 
 
-def _is_loopback(endpoint: str) -> bool:
-    host = endpoint.partition("/")[2].rpartition(":")[0]
-    return host.startswith("127.") or host in ("localhost", "[::1]")
-
-
 def cmd_router(args: argparse.Namespace) -> int:
     listen = args.listen or [router.DEFAULT_LISTEN]
-    try:
-        extra = launcher.router_security(args.auth, args.acl)
-    except launcher.LaunchError as exc:
-        print(f"armctl router: error: {exc}", file=sys.stderr)
+    if refuse_open("armctl router", args, listen):
         return 2
-    if not all(_is_loopback(e) for e in listen):
+    extra: dict[str, Any] = {}
+    base = None
+    if args.secure:
+        try:
+            secure = security.SecureDir(args.secure).check()
+            extra["access_control"] = security.load_acl(secure.acl)
+        except security.SecurityError as exc:
+            print(f"armctl router: error: {exc}", file=sys.stderr)
+            return 2
+        base, listen = secure.config(security.ROUTER), security.tls_endpoints(listen)
+    if not all(security.is_loopback(e) for e in listen):
         extra["scouting/multicast/enabled"] = True  # answer `armctl service`'s scouting on the network
-    router.run(listen, extra)
+    if args.insecure:
+        print(f"router: {security.insecure_warning(listen)}", file=sys.stderr, flush=True)
+    router.run(listen, extra, base)
     return 0
 
 
@@ -155,7 +189,7 @@ def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
     scout = zenoh.scout(hello, what="router", config=bus.zenoh_config(mode="client"))
     done.wait(timeout)
     scout.stop()
-    reachable = [e for e in found if not _is_loopback(e)]
+    reachable = [e for e in found if not security.is_loopback(e)]
     return reachable or found
 
 
@@ -279,7 +313,7 @@ def open_client(endpoints: list[str]) -> zenoh.Session:
     try:
         return bus.open_session(endpoints)
     except zenoh.ZError as exc:
-        login = f"; if it asks for a login, set ${bus.ZENOH_CONFIG_ENV} (docs/security.md)"
+        login = f"; a secured router (--secure) needs a role's identity: set ${bus.ZENOH_CONFIG_ENV} (docs/security.md)"
         raise Unreachable(f"no zenoh router reachable at {', '.join(endpoints)} ({exc}){login}") from None
 
 
@@ -371,9 +405,11 @@ def cmd_state(args: argparse.Namespace) -> int:
 
 
 def cmd_secure_init(args: argparse.Namespace) -> int:
+    from services import identities  # the only command that needs the cryptography package
+
     try:
-        written = launcher.secure_init(args.dir)
-    except launcher.LaunchError as exc:
+        written = identities.secure_init(args.dir, args.host)
+    except (security.SecurityError, OSError) as exc:
         print(f"armctl secure init: error: {exc}", file=sys.stderr)
         return 1
     for path in written:

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import json
 import os
-import secrets
 import signal
 import subprocess
 import sys
@@ -31,6 +29,7 @@ from typing import Any, TextIO
 import zenoh
 
 from services import bus
+from services.security import LAUNCHER_ROLE, TUI_ROLE, SecureDir, SecurityError, insecure_warning, tls_endpoints
 from shared.keys import SERVICES, ArmKeys, parse_alive
 
 BACKOFF_START_S = 0.5
@@ -60,12 +59,14 @@ class Interrupted(LaunchError):
 @dataclass(frozen=True)
 class PartSpec:
     """How to run one part: its name (the log prefix), its command line, the stdout line that
-    says it is serving (None: being started is enough) and whether it shares the terminal."""
+    says it is serving (None: being started is enough), whether it shares the terminal and its own
+    environment variables."""
 
     name: str
     argv: tuple[str, ...]
     marker: str | None = None
     foreground: bool = False
+    env: tuple[tuple[str, str], ...] = ()  # on top of the supervisor's: a role's own zenoh config
 
 
 def armctl_argv(*args: str) -> tuple[str, ...]:
@@ -156,12 +157,13 @@ class Supervisor:
         part.marker_seen.clear()
         part.restart_at = None
         part.started = time.monotonic()
+        env = {**self.env, **dict(part.spec.env)}
         if part.spec.foreground:
-            part.proc = subprocess.Popen(part.spec.argv, env=self.env, text=True)
+            part.proc = subprocess.Popen(part.spec.argv, env=env, text=True)
             return
         part.proc = subprocess.Popen(
             part.spec.argv,
-            env=self.env,
+            env=env,
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -268,93 +270,9 @@ class StackOptions:
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     tui: bool = False
     secure: Path | None = None
+    insecure: bool = False  # listening beyond loopback with no --secure was asked for explicitly
     log_file: Path | None = None
     ready_timeout: float = READY_TIMEOUT_S
-
-
-@dataclass(frozen=True)
-class SecureFiles:
-    """The files of a `--secure DIR` set-up (written by `armctl secure init DIR`)."""
-
-    users: Path
-    acl: Path
-    service: Path
-
-    @classmethod
-    def of(cls, directory: Path) -> SecureFiles:
-        files = cls(directory / "users.txt", directory / "acl.json5", directory / "service.json5")
-        for path in (files.users, files.acl, files.service):
-            if not path.is_file():
-                raise LaunchError(f"{path} is missing: create the set-up with `armctl secure init {directory}`")
-        return files
-
-
-ACL_TEMPLATE = Path(__file__).resolve().parent.parent / "config" / "security" / "acl.json5"
-SERVICE_USER = "armctl-service"
-ROLES = (SERVICE_USER, "operator", "viewer")  # the names the ACL's subjects know
-
-
-def _zenoh_file(path: Path, what: str) -> zenoh.Config:
-    try:
-        return zenoh.Config.from_file(str(path))
-    except zenoh.ZError as exc:
-        raise LaunchError(f"{path}: not a usable zenoh {what} file: {exc}") from None
-
-
-def load_acl(path: Path) -> dict[str, Any]:
-    """The `access_control` object of an ACL file (JSON5), checked by zenoh's own config parser."""
-    try:
-        text = path.read_text(encoding="utf-8")
-        config = zenoh.Config.from_json5(f"{{access_control: {text}}}")
-    except (OSError, zenoh.ZError) as exc:
-        raise LaunchError(f"{path}: not a usable zenoh access_control file: {exc}") from None
-    return json.loads(config.get_json("access_control"))
-
-
-def router_security(users: Path | None, acl: Path | None) -> dict[str, Any]:
-    """The router config entries for user/password authentication and access control."""
-    extra: dict[str, Any] = {}
-    if users is not None:
-        if not users.is_file():
-            raise LaunchError(f"{users}: no such user/password file")
-        extra["transport/auth/usrpwd/dictionary_file"] = str(users.resolve())
-    if acl is not None:
-        extra["access_control"] = load_acl(acl)
-    return extra
-
-
-def credentials(path: Path) -> dict[str, Any]:
-    """The usrpwd entry (user, password) of a role's client config file."""
-    return json.loads(_zenoh_file(path, "client config").get_json("transport/auth/usrpwd"))
-
-
-def secure_init(directory: Path) -> list[Path]:
-    """Write a `--secure` set-up: a user/password file with a fresh random password per role, the
-    ACL, and one client config per role. Secrets are readable by their owner only."""
-    directory.mkdir(parents=True, exist_ok=True)
-    passwords = {role: secrets.token_urlsafe(18) for role in ROLES}
-    written = []
-
-    def write(name: str, text: str, private: bool) -> None:
-        path = directory / name
-        if path.exists():
-            raise LaunchError(f"{path} exists; refusing to overwrite a security set-up")
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600 if private else 0o644)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        written.append(path)
-
-    write("users.txt", "".join(f"{role}:{pw}\n" for role, pw in passwords.items()), True)
-    write("acl.json5", ACL_TEMPLATE.read_text(encoding="utf-8"), False)
-    for role, pw in passwords.items():
-        name = "service" if role == SERVICE_USER else role
-        usrpwd = json.dumps({"user": role, "password": pw})
-        write(
-            f"{name}.json5",
-            f"// zenoh client config for armctl's {role!r} role\n{{transport: {{auth: {{usrpwd: {usrpwd}}}}}}}\n",
-            True,
-        )
-    return written
 
 
 def service_argv(name: str, opts: StackOptions, connect: str, port: str | None) -> tuple[str, ...]:
@@ -386,13 +304,20 @@ def device_spec(opts: StackOptions, link: Path) -> PartSpec | None:
     return None
 
 
-def router_argv(listen: Sequence[str], secure: SecureFiles | None) -> tuple[str, ...]:
+def router_argv(listen: Sequence[str], secure: SecureDir | None, insecure: bool) -> tuple[str, ...]:
     args = ["router"]
     for endpoint in listen:
         args += ["--listen", endpoint]
     if secure:
-        args += ["--auth", str(secure.users), "--acl", str(secure.acl)]
+        args += ["--secure", str(secure.directory)]
+    if insecure:
+        args.append("--insecure")
     return armctl_argv(*args)
+
+
+def role_env(secure: SecureDir | None, role: str) -> tuple[tuple[str, str], ...]:
+    """The environment that gives a part its role's identity (nothing without --secure)."""
+    return ((bus.ZENOH_CONFIG_ENV, str(secure.config(role))),) if secure else ()
 
 
 class AliveWatch:
@@ -441,10 +366,14 @@ class Stack:
         self.opts = opts
         self.log = log
         self.stop = stop
-        self.secure = SecureFiles.of(opts.secure) if opts.secure else None
-        self.router = connect_endpoint(opts.listen[0])
+        try:
+            self.secure = SecureDir(opts.secure).check() if opts.secure else None
+        except SecurityError as exc:
+            raise LaunchError(str(exc)) from None
+        listen = tls_endpoints(opts.listen) if self.secure else list(opts.listen)
+        self.router = connect_endpoint(listen[0])
         self.workdir = Path(tempfile.mkdtemp(prefix="armctl-up-"))
-        self.sup = Supervisor(log, {bus.ZENOH_CONFIG_ENV: str(self.secure.service)} if self.secure else {})
+        self.sup = Supervisor(log)
         self.session: zenoh.Session | None = None
         self.watch: AliveWatch | None = None
         self.ready = threading.Event()
@@ -455,22 +384,21 @@ class Stack:
         opts = self.opts
         device = device_spec(opts, self.workdir / "tty")
         self.sup.wait_marker(
-            self.sup.add(PartSpec("router", router_argv(opts.listen, self.secure), ROUTER_MARKER)), self.stop
+            self.sup.add(PartSpec("router", router_argv(opts.listen, self.secure, opts.insecure), ROUTER_MARKER)),
+            self.stop,
         )
         port = opts.port
         if device is not None:
             self.sup.wait_marker(self.sup.add(device), self.stop)
             port = str(self.workdir / "tty")
-        extra = None
-        if self.secure:
-            extra = {"transport/auth/usrpwd": credentials(self.secure.service)}
         try:
-            self.session = bus.open_session([self.router], extra=extra)
+            base = self.secure.config(LAUNCHER_ROLE) if self.secure else None
+            self.session = bus.open_session([self.router], base=base)
         except zenoh.ZError as exc:
             raise LaunchError(f"the launcher cannot join its own router at {self.router}: {exc}") from None
         self.watch = AliveWatch(self.session, ArmKeys(opts.arm), self._on_change)
         for name in SERVICES:
-            self.sup.add(PartSpec(name, service_argv(name, opts, self.router, port)))
+            self.sup.add(PartSpec(name, service_argv(name, opts, self.router, port), env=role_env(self.secure, name)))
         deadline = time.monotonic() + opts.ready_timeout
         while not self.watch.all_up():
             dead = self.sup.first_dead()
@@ -494,7 +422,7 @@ class Stack:
         args = ["tui", "--arm", self.opts.arm, "--connect", self.router]
         if self.opts.config:
             args += ["--config", self.opts.config]
-        return self.sup.add(PartSpec("tui", armctl_argv(*args), foreground=True))
+        return self.sup.add(PartSpec("tui", armctl_argv(*args), foreground=True, env=role_env(self.secure, TUI_ROLE)))
 
     def supervise(self, foreground: Part | None) -> None:
         """Restart crashed parts until a stop signal (or the foreground part's exit)."""
@@ -521,6 +449,8 @@ def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
     if log_path is not None:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         print(f"armctl: the services' logs go to {log_path}", file=out, flush=True)
+        if opts.insecure:  # the router says it in the log file; say it where the operator looks too
+            print(f"armctl: {insecure_warning(opts.listen)}", file=out, flush=True)
     names = ("armctl", "router", "simdevice", "avrsim", *SERVICES, "tui")
     with contextlib.ExitStack() as files:
         stream = files.enter_context(log_path.open("a", encoding="utf-8")) if log_path else out

@@ -124,8 +124,11 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hosts, dic
     h = Hosts()
     try:
         h.build()
-        # 0.0.0.0 inside ns1: its loopback and the two veths made above, nothing else.
-        h.start(1, ["router", "--listen", f"tcp/0.0.0.0:{PORT}"], env).wait("router: listening", 20)
+        # 0.0.0.0 inside ns1: its loopback and the two veths made above, nothing else. Open on
+        # purpose (test_security covers the secure set-up): --insecure, which warns.
+        router = h.start(1, ["router", "--listen", f"tcp/0.0.0.0:{PORT}", "--insecure"], env)
+        router.wait("router: listening", 20)
+        assert "anyone who reaches it can read and move the arm" in router.wait("WARNING: --insecure", 1)
         h.start(1, ["-m", "services.simdevice", "--link", str(tty)], env).wait("PTY ", 20)
         h.start(1, ["service", "gateway", "--connect", f"tcp/127.0.0.1:{PORT}", "--port", str(tty)], env)
         kinematics = h.start(2, ["service", "kinematics"], env)

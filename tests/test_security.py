@@ -1,14 +1,16 @@
-"""The documented secure set-up (docs/security.md): user/password authentication plus access
-control on the router. Only the trusted roles may command the arm; anyone with an account reads.
+"""The secure set-up (docs/security.md), probed as the attacker: each role's own key trying what its
+role must not do, no key or a stranger's CA, a TCP proxy in the path reading and rewriting bytes,
+and listening beyond loopback with no security.
 
-Real processes on loopback: `armctl router --auth --acl`, the simulated device, the gateway and
-(second half) the trajectory service, all logged in as the services' role; the test's own client
-sessions log in as `viewer` (unauthorised to command) and `operator` (authorised).
+Real processes on loopback: `armctl router --secure`, the simulated device and the three services,
+each with its own role's identity; the test's sessions hold one role each.
 """
 
 from __future__ import annotations
 
 import json
+import socket
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,31 +18,35 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from cryptography import x509
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from services import bus, launcher
-from shared.arm import ArmModel
-from shared.keys import ArmKeys
+from services import bus, launcher, security
+from shared import codec
+from shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
 from shared.messages.trajectory import GoalRequest
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
-from tests.stackutil import (
-    HOME_DEG,
-    Latest,
-    Lines,
-    armctl,
-    drain,
-    first_state,
-    reaches,
-    read_until,
-    start_argv,
-    stream_joint_command,
-)
+from tests.stackutil import HOME_DEG, Latest, Lines, armctl, drain, first_state, reaches, read_until, start_argv
 
 KEYS = ArmKeys("arm0")
 TARGET_DEG = (110.0, 75.0, -70.0, 15.0)  # inside every limit, far from home (90, 90, -90, 0)
+# Who alone may publish on each key (docs/security.md, config/security/acl.json5).
+OWNERS = {
+    KEYS.joints_state: security.GATEWAY,
+    KEYS.device_status: security.GATEWAY,
+    KEYS.joints_command: security.TRAJECTORY,
+    KEYS.trajectory_status: security.TRAJECTORY,
+    KEYS.pose: security.KINEMATICS,
+    KEYS.config_dh: security.KINEMATICS,
+}
 
 
-def login(endpoint: str, creds: Path) -> zenoh.Session:
-    return bus.open_session([endpoint], extra={"transport/auth/usrpwd": launcher.credentials(creds)})
+def as_role(secure: Path, role: str) -> dict[str, str]:
+    return {bus.ZENOH_CONFIG_ENV: str(security.SecureDir(secure).config(role))}
+
+
+def login(endpoint: str, secure: Path, role: str) -> zenoh.Session:
+    return bus.open_session([endpoint], base=security.SecureDir(secure).config(role))
 
 
 @pytest.fixture(scope="module")
@@ -49,205 +55,340 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> Path:
     directory = tmp_path_factory.mktemp("secure") / "armctl-secure"
     done = armctl("secure", "init", str(directory))
     assert done.returncode == 0, done.stderr
-    assert {p.name for p in directory.iterdir()} == {
-        "users.txt",
-        "acl.json5",
-        "service.json5",
-        "operator.json5",
-        "viewer.json5",
-    }
-    assert (directory / "users.txt").stat().st_mode & 0o077 == 0
     return directory
 
 
+def test_secure_init_makes_one_private_identity_per_role_signed_by_its_own_ca(secure: Path) -> None:
+    every = {
+        "ca.pem",
+        "acl.json5",
+        *(f"{r}.{ext}" for r in security.ROLES for ext in ("pem", "key", "json5")),
+    }
+    assert {p.name for p in secure.iterdir()} == every
+    assert all(p.stat().st_mode & 0o077 == 0 for p in secure.iterdir()), "a file others can read"
+    ca = x509.load_pem_x509_certificate((secure / "ca.pem").read_bytes())
+    for role in security.ROLES:
+        cert = x509.load_pem_x509_certificate((secure / f"{role}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == role
+        usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        assert list(usage) == [ExtendedKeyUsageOID.SERVER_AUTH if role == "router" else ExtendedKeyUsageOID.CLIENT_AUTH]
+    again = armctl("secure", "init", str(secure))
+    assert again.returncode == 1 and "refusing to overwrite" in again.stderr
+
+
 @pytest.fixture(scope="module")
-def stack(secure: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Processes]]:
-    """A secure router, the simulated device and a gateway (no trajectory service yet)."""
+def stack(secure: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A secure router, the simulated device and the three services, each with its own role."""
     procs = Processes()
     try:
         port = free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
-        auth = ("--auth", str(secure / "users.txt"), "--acl", str(secure / "acl.json5"))
-        drain(start_argv(procs, launcher.armctl_argv("router", "--listen", endpoint, *auth)))
+        router = launcher.armctl_argv("router", "--listen", f"tcp/127.0.0.1:{port}", "--secure", str(secure))
+        assert "tls/127.0.0.1" in read_until(start_argv(procs, router), "router: listening")
         wait_for_port(port)
+        endpoint = f"tls/127.0.0.1:{port}"
         tty = tmp_path_factory.mktemp("dev") / "tty"
         read_until(procs.start("services.simdevice", "--link", str(tty)), "PTY ")
-        service_env = {bus.ZENOH_CONFIG_ENV: str(secure / "service.json5")}
-        gateway = launcher.armctl_argv("service", "gateway", "--connect", endpoint, "--port", str(tty))
-        drain(start_argv(procs, gateway, env=service_env))
-        yield endpoint, procs
+        for name in SERVICES:
+            extra = ("--port", str(tty)) if name == "gateway" else ()
+            argv = launcher.armctl_argv("service", name, "--connect", endpoint, *extra)
+            drain(start_argv(procs, argv, env=as_role(secure, name)))
+        viewer = login(endpoint, secure, "viewer")
+        try:
+            assert wait_until(lambda: bus.alive_services(viewer, KEYS) == set(SERVICES), 20)
+            first_state(viewer, "arm0")
+        finally:
+            viewer.close()
+        yield endpoint
     finally:
         procs.stop_all()
 
 
 @pytest.fixture(scope="module")
-def viewer(stack: tuple[str, Processes], secure: Path) -> Iterator[zenoh.Session]:
-    session = login(stack[0], secure / "viewer.json5")
-    yield session
-    session.close()
+def sessions(stack: str, secure: Path) -> Iterator[dict[str, zenoh.Session]]:
+    """One session per client role, as an attacker holding that role's key would open it."""
+    opened = {role: login(stack, secure, role) for role in security.CLIENT_ROLES}
+    yield opened
+    for session in opened.values():
+        session.close()
 
 
-@pytest.fixture(scope="module")
-def operator(stack: tuple[str, Processes], secure: Path) -> Iterator[zenoh.Session]:
-    session = login(stack[0], secure / "operator.json5")
-    yield session
-    session.close()
-
-
-@pytest.fixture(scope="module")
-def device(viewer: zenoh.Session) -> Iterator[Latest]:
-    """The gateway's device/status, as a viewer reads it (reading is open to every account)."""
-    latest = Latest(viewer, KEYS.device_status)
-    assert wait_until(lambda: latest.get() is not None and latest.get()["link"] == "up", 15), latest.get()
-    yield latest
-    latest.close()
-
-
-def test_router_refuses_clients_without_a_valid_login(stack: tuple[str, Processes], secure: Path) -> None:
-    with pytest.raises(zenoh.ZError):
-        bus.open_session([stack[0]])
-    wrong = secure / "wrong.json5"
-    wrong.write_text('{transport: {auth: {usrpwd: {user: "operator", password: "not-the-password"}}}}')
-    try:
-        with pytest.raises(zenoh.ZError):
-            login(stack[0], wrong)
-    finally:
-        wrong.unlink()
-
-
-def test_a_viewer_reads_state_and_status(stack: tuple[str, Processes], secure: Path, device: Latest) -> None:
-    assert device.get()["port"]
-    done = armctl("status", "--json", "--connect", stack[0], env={bus.ZENOH_CONFIG_ENV: str(secure / "viewer.json5")})
-    assert done.returncode == 0, done.stderr
-    (arm,) = json.loads(done.stdout)["arms"]
-    assert arm["arm"] == "arm0" and "gateway" in arm["services"] and arm["device"]["link"] == "up"
-
-
-def test_a_viewers_joint_commands_never_reach_the_gateway(
-    viewer: zenoh.Session, operator: zenoh.Session, device: Latest
+def test_no_session_without_a_certificate_of_this_set_up(
+    stack: str, secure: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
-    state = Latest(viewer, KEYS.joints_state)
-    try:
-        before = dict(device.get()["counters"])
-        stream_joint_command(viewer, KEYS.joints_command, TARGET_DEG)
-        time.sleep(1.2)  # a device/status period: any refused or written command would show
-        after = device.get()
-        assert not after["armed"], "a viewer's setpoint armed the servos"
-        assert after["counters"]["rejected_commands"] == before["rejected_commands"]
-        assert after["counters"]["frames_sent"] == before["frames_sent"], "the gateway wrote a viewer's target"
-        assert state.count == 0, "the device moved (joints/state is published once armed)"
-
-        stream_joint_command(operator, KEYS.joints_command, TARGET_DEG, n=60)
-        assert wait_until(lambda: device.get()["armed"], 5), device.get()
-        assert wait_until(
-            lambda: state.get() is not None and np.allclose(np.degrees(state.get()["positions"]), TARGET_DEG, atol=1.0),
-            5,
-        ), state.get()
-    finally:
-        state.close()
+    with pytest.raises(zenoh.ZError):
+        bus.open_session([stack.replace("tls/", "tcp/")])  # plain TCP, no certificate
+    stranger = tmp_path_factory.mktemp("stranger") / "set-up"
+    assert armctl("secure", "init", str(stranger)).returncode == 0
+    with pytest.raises(zenoh.ZError):  # a certificate named "operator", but signed by another CA
+        login(stack, stranger, "operator")
+    with pytest.raises(zenoh.ZError):  # the router's own key: good for serving only
+        login(stack, secure, "router")
 
 
-def test_a_viewers_puts_on_command_keys_reach_nobody(stack: tuple[str, Processes], secure: Path) -> None:
-    """Not even a fake DH announcement or a put on the e-stop key gets past the router."""
-    guarded = (KEYS.joints_command, KEYS.trajectory_goal, KEYS.trajectory_cancel, KEYS.config_dh, KEYS.estop)
-    service = login(stack[0], secure / "service.json5")
-    viewer = login(stack[0], secure / "viewer.json5")
-    operator = login(stack[0], secure / "operator.json5")
-    heard: list[tuple[str, bytes]] = []
-    subscribers = [
-        service.declare_subscriber(key, lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())))
-        for key in guarded
-    ]
-    try:
-        time.sleep(0.3)
-        for key in guarded:
-            viewer.put(key, b"from the viewer")
-        operator.put(KEYS.config_dh, b"from the operator")  # undecodable: every reader ignores it
-        assert wait_until(lambda: (KEYS.config_dh, b"from the operator") in heard, 3), heard
-        time.sleep(0.3)
-        assert [h for h in heard if h[1] == b"from the viewer"] == []
-    finally:
-        for subscriber in subscribers:
+class Heard:
+    """Every sample on a set of keys, with its payload, as one role's subscriber receives it."""
+
+    def __init__(self, session: zenoh.Session, keys: list[str]) -> None:
+        self.samples: list[tuple[str, bytes]] = []
+        self._lock = threading.Lock()
+        self.subscribers = [session.declare_subscriber(k, self._on) for k in keys]
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.samples.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def has(self, key: str, payload: bytes) -> bool:
+        with self._lock:
+            return (key, payload) in self.samples
+
+    def close(self) -> None:
+        for subscriber in self.subscribers:
             subscriber.undeclare()
-        for session in (service, viewer, operator):
-            session.close()
 
 
-@pytest.fixture(scope="module")
-def trajectory(stack: tuple[str, Processes], secure: Path, viewer: zenoh.Session) -> None:
-    endpoint, procs = stack
-    service_env = {bus.ZENOH_CONFIG_ENV: str(secure / "service.json5")}
-    drain(start_argv(procs, launcher.armctl_argv("service", "trajectory", "--connect", endpoint), env=service_env))
-    assert wait_until(lambda: "trajectory" in bus.alive_services(viewer, KEYS), 15)
+def test_each_role_publishes_only_on_the_keys_its_role_owns(sessions: dict[str, zenoh.Session]) -> None:
+    """An operator's fake joints/state or device/status, a viewer's joint command, a gateway's
+    DH announcement: the router drops every put on a key its sender's role does not own."""
+    listener = Heard(sessions["viewer"], list(OWNERS))
+    listener2 = Heard(sessions["operator"], list(OWNERS))
+    try:
+        time.sleep(0.3)
+        for role, session in sessions.items():
+            for key in OWNERS:
+                session.put(key, f"fake from {role}".encode())  # undecodable: every service ignores it
+        for key, owner in OWNERS.items():
+            assert wait_until(lambda key=key, owner=owner: listener.has(key, f"fake from {owner}".encode()), 5), key
+        time.sleep(0.3)
+        for heard, own in ((listener, "viewer"), (listener2, "operator")):
+            leaked = {(k, p) for k, p in heard.samples if p.startswith(b"fake") and p != f"fake from {own}".encode()}
+            assert leaked == {(k, f"fake from {o}".encode()) for k, o in OWNERS.items()}
+    finally:
+        listener.close()
+        listener2.close()
+
+
+def test_each_service_role_declares_only_its_own_liveliness_token(sessions: dict[str, zenoh.Session]) -> None:
+    """Nobody but the gateway can make `armctl status` list a gateway (the same for the others):
+    every role tries every service's token, each on an arm named after itself."""
+    tokens = [
+        session.liveliness().declare_token(ArmKeys(f"probe-{role}").alive(service))
+        for role, session in sessions.items()
+        for service in SERVICES
+    ]
+    expected = {(f"probe-{s}", s) for s in SERVICES}
+    watcher = sessions["viewer"]
+
+    def seen() -> set[tuple[str, str]]:
+        found = set()
+        for reply in watcher.liveliness().get(ALL_ARMS_ALIVE, timeout=1.0):
+            if reply.ok is not None and (parsed := parse_alive(str(reply.ok.key_expr))) and "probe-" in parsed[0]:
+                found.add(parsed)
+        return found - {("probe-viewer", s) for s in SERVICES}  # the viewer's own, seen locally
+
+    try:
+        assert wait_until(lambda: seen() >= expected, 5), seen()
+        assert seen() == expected
+    finally:
+        for token in tokens:
+            token.undeclare()
+
+
+def test_a_fake_estop_queryable_is_never_asked_and_fake_replies_never_arrive(
+    sessions: dict[str, zenoh.Session], stack: str, secure: Path
+) -> None:
+    """An operator serving `estop` as if it were the gateway (answering "engaged") is asked by
+    nobody: another operator's e-stop query reaches the gateway and the trajectory service only."""
+    fakes = [
+        session.declare_queryable(
+            KEYS.estop, lambda q: bus.reply_ok(q, {"service": "gateway", "engaged": True}), complete=True
+        )
+        for role, session in sessions.items()
+        if role in ("operator", "viewer", "kinematics")
+    ]
+    other_operator = login(stack, secure, "operator")
+    try:
+        time.sleep(0.3)
+        replies = bus.call_all(other_operator, KEYS.estop, {"action": "reset"})
+        assert sorted(r["service"] for r in replies) == ["gateway", "trajectory"], replies
+        assert not any(r["engaged"] for r in replies), replies
+    finally:
+        other_operator.close()
+        for fake in fakes:
+            fake.undeclare()
 
 
 def goal(deg: tuple[float, ...]) -> dict:
     return GoalRequest("joints", positions=np.radians(deg), duration=0.5).to_message()
 
 
-def test_a_viewers_goal_and_estop_are_dropped_an_operators_goal_moves(
-    trajectory: None,
-    stack: tuple[str, Processes],
-    secure: Path,
-    viewer: zenoh.Session,
-    operator: zenoh.Session,
-    device: Latest,
-) -> None:
+def test_only_an_operator_commands_goals_estop_and_the_dh_table(sessions: dict[str, zenoh.Session]) -> None:
+    viewer, operator = sessions["viewer"], sessions["operator"]
     state = Latest(viewer, KEYS.joints_state)
     try:
         assert wait_until(lambda: state.get() is not None, 5)
         start = np.degrees(state.get()["positions"])
-        home = HOME_DEG
-        queries = (
-            (KEYS.trajectory_goal, goal(home)),
+        requests = (
+            (KEYS.trajectory_goal, goal(TARGET_DEG)),
             (KEYS.trajectory_cancel, {}),
             (KEYS.estop, {}),
             (KEYS.config_dh, None),
         )
-        for key, request in queries:
-            with pytest.raises(bus.RemoteError) as refused:
-                bus.call(viewer, key, request, timeout=1.0)
-            assert refused.value.code == "no_reply", f"{key} answered a viewer"
-        time.sleep(1.0)
-        assert np.allclose(np.degrees(state.get()["positions"]), start, atol=0.5), "a viewer's goal moved the arm"
-        assert not device.get()["estop"]
+        for role in ("viewer", "gateway", "kinematics", "trajectory"):
+            for key, request in requests:
+                with pytest.raises(bus.RemoteError) as refused:
+                    bus.call(sessions[role], key, request, timeout=0.5)
+                assert refused.value.code == "no_reply", f"{key} answered a {role}"
+        assert bus.call(viewer, KEYS.fk, {"q": [0.0, 1.0, -1.0, 0.0]})["position"], "reads are open to every role"
+        time.sleep(0.5)
+        assert np.allclose(np.degrees(state.get()["positions"]), start, atol=0.5), "a refused goal moved the arm"
 
-        as_viewer = {bus.ZENOH_CONFIG_ENV: str(secure / "viewer.json5")}
-        seen = json.loads(armctl("state", "--json", "--connect", stack[0], env=as_viewer).stdout)
-        assert np.allclose(list(seen["joints_deg"].values()), start, atol=0.5)
-        assert seen["pose_from"] == "arm file"  # no kinematics service in this stack
-        x, y, z, _ = ArmModel.seed().pose(np.radians(list(seen["joints_deg"].values())))
-        assert np.allclose([seen["pose"][k] for k in ("x_mm", "y_mm", "z_mm")], np.array([x, y, z]) * 1e3)
-
-        reply = bus.call(operator, KEYS.trajectory_goal, goal(home))
-        assert reply.get("goal"), reply
-        assert wait_until(lambda: np.allclose(np.degrees(state.get()["positions"]), home, atol=1.0), 10), state.get()
+        assert bus.call(operator, KEYS.config_dh)["dh"], "the operator reads the DH table"
+        assert bus.call(operator, KEYS.trajectory_goal, goal(TARGET_DEG)).get("goal")
+        assert reaches(operator, "arm0", TARGET_DEG)
+        assert bus.call(operator, KEYS.trajectory_goal, goal(HOME_DEG)).get("goal")
+        assert reaches(operator, "arm0", HOME_DEG)
     finally:
         state.close()
 
 
-def test_up_secure_runs_the_stack_logged_in_and_only_operators_move_it(secure: Path) -> None:
-    """`armctl up --secure DIR`: the launcher and its services log in as the services' role;
-    the CLI moves the arm with the operator's config and is dropped with the viewer's."""
-    procs = Processes()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    as_viewer = {bus.ZENOH_CONFIG_ENV: str(secure / "viewer.json5")}
-    as_operator = {bus.ZENOH_CONFIG_ENV: str(secure / "operator.json5")}
+class TcpProxy:
+    """A man in the middle on loopback: relays a client's TCP connection to the router, records
+    both directions, and, once `tamper` is set, flips a byte of each client chunk it relays."""
+
+    def __init__(self, upstream_port: int) -> None:
+        self.upstream_port = upstream_port
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.recorded = bytearray()
+        self.tamper = threading.Event()
+        self.tampered = 0
+        self._lock = threading.Lock()
+        self._sockets: list[socket.socket] = [self.listener]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.listener.accept()
+            except OSError:
+                return
+            upstream = socket.create_connection(("127.0.0.1", self.upstream_port))
+            self._sockets += [client, upstream]
+            threading.Thread(target=self._relay, args=(client, upstream, True), daemon=True).start()
+            threading.Thread(target=self._relay, args=(upstream, client, False), daemon=True).start()
+
+    def _relay(self, src: socket.socket, dst: socket.socket, from_client: bool) -> None:
+        while True:
+            try:
+                chunk = bytearray(src.recv(65536))
+                if not chunk:
+                    break
+                with self._lock:
+                    self.recorded += chunk
+                    if from_client and self.tamper.is_set():
+                        chunk[len(chunk) // 2] ^= 0x5A
+                        self.tampered += 1
+                dst.sendall(chunk)
+            except OSError:
+                break
+        for s in (src, dst):
+            s.close()
+
+    def seen(self, needle: bytes) -> bool:
+        with self._lock:
+            return needle in self.recorded
+
+    def close(self) -> None:
+        for s in self._sockets:
+            s.close()
+
+
+@pytest.fixture
+def proxy(stack: str) -> Iterator[TcpProxy]:
+    p = TcpProxy(int(stack.rsplit(":", 1)[1]))
+    yield p
+    p.close()
+
+
+def test_a_proxy_in_the_path_reads_nothing_of_a_goal(proxy: TcpProxy, secure: Path) -> None:
+    operator = login(f"tls/127.0.0.1:{proxy.port}", secure, "operator")
     try:
-        up = Lines(start_argv(procs, launcher.armctl_argv("up", "--secure", str(secure), "--listen", endpoint)))
-        up.wait("ready —", 60)
-        anonymous = armctl("status", "--connect", endpoint)
+        assert bus.call(operator, KEYS.trajectory_goal, goal(HOME_DEG)).get("goal")
+    finally:
+        operator.close()
+    assert len(proxy.recorded) > 1000, "the session went through the proxy"
+    for plain in (KEYS.trajectory_goal.encode(), b"trajectory/goal", b"positions", codec.encode(goal(HOME_DEG))[:12]):
+        assert not proxy.seen(plain), f"{plain!r} crossed the wire in clear"
+
+
+def test_the_same_proxy_reads_a_plain_session(processes: Processes) -> None:
+    """What the proxy would see without TLS: the key expressions, in clear (so the test above can fail)."""
+    port = free_port()
+    processes.start("services.router", "--listen", f"tcp/127.0.0.1:{port}")
+    wait_for_port(port)
+    plain = TcpProxy(port)
+    session = bus.open_session([f"tcp/127.0.0.1:{plain.port}"])
+    try:
+        session.put(KEYS.trajectory_goal, codec.encode(goal(HOME_DEG)))
+        assert wait_until(lambda: plain.seen(b"trajectory/goal"), 5)
+    finally:
+        session.close()
+        plain.close()
+
+
+def test_a_proxy_that_rewrites_bytes_breaks_the_session_and_moves_nothing(
+    proxy: TcpProxy, secure: Path, stack: str
+) -> None:
+    viewer = login(stack, secure, "viewer")
+    operator = login(f"tls/127.0.0.1:{proxy.port}", secure, "operator")
+    try:
+        assert bus.call(operator, KEYS.fk, {"q": [0.0, 1.0, -1.0, 0.0]})["position"], "the session works untouched"
+        proxy.tamper.set()
+        with pytest.raises(bus.RemoteError):
+            bus.call(operator, KEYS.trajectory_goal, goal(TARGET_DEG), timeout=1.5)
+        assert proxy.tampered > 0
+        assert not reaches(viewer, "arm0", TARGET_DEG, timeout=1.5), "an altered goal moved the arm"
+    finally:
+        operator.close()
+        viewer.close()
+
+
+def test_up_secure_gives_each_part_its_role_and_only_the_operator_moves_the_arm(secure: Path) -> None:
+    """`armctl up --secure DIR` on its default tcp/ endpoint serves tls/; anonymous clients are
+    refused, a viewer's `armctl move` is dropped and an operator's carries out."""
+    procs = Processes()
+    port = free_port()
+    try:
+        up = Lines(
+            start_argv(procs, launcher.armctl_argv("up", "--secure", str(secure), "--listen", f"tcp/127.0.0.1:{port}"))
+        )
+        assert f"router tls/127.0.0.1:{port}" in up.wait("ready —", 60)
+        anonymous = armctl("status", "--connect", f"tcp/127.0.0.1:{port}")
         assert anonymous.returncode == 1 and bus.ZENOH_CONFIG_ENV in anonymous.stderr
-        operator = login(endpoint, secure / "operator.json5")
+        operator = login(f"tls/127.0.0.1:{port}", secure, "operator")
         try:
-            first_state(operator, "arm0")
-            refused = armctl("move", *map(str, TARGET_DEG), "--connect", endpoint, env=as_viewer)
-            assert refused.returncode != 0
+            refused = armctl(
+                "move", *map(str, TARGET_DEG), "--connect", f"tcp/127.0.0.1:{port}", env=as_role(secure, "viewer")
+            )
+            assert refused.returncode != 0 and "no_reply" in refused.stderr
             assert reaches(operator, "arm0", HOME_DEG, 1.0), "a viewer's move moved the arm"
-            moved = armctl("move", *map(str, TARGET_DEG), "--connect", endpoint, env=as_operator)
+            moved = armctl(
+                "move", *map(str, TARGET_DEG), "--connect", f"tcp/127.0.0.1:{port}", env=as_role(secure, "operator")
+            )
             assert moved.returncode == 0, moved.stdout + moved.stderr
             assert reaches(operator, "arm0", TARGET_DEG)
+            status = armctl("status", "--json", "--connect", f"tcp/127.0.0.1:{port}", env=as_role(secure, "viewer"))
+            (arm,) = json.loads(status.stdout)["arms"]
+            assert arm["missing"] == [] and arm["device"]["link"] == "up"
         finally:
             operator.close()
     finally:
         procs.stop_all()
+
+
+@pytest.mark.parametrize("command", ["up", "router"])
+def test_listening_beyond_loopback_without_security_is_refused_with_the_way_out(command: str) -> None:
+    done = armctl(command, "--listen", f"tcp/0.0.0.0:{free_port()}", timeout=10)
+    assert done.returncode == 2
+    assert "armctl secure init" in done.stderr and "--secure" in done.stderr and "--insecure" in done.stderr
