@@ -20,7 +20,8 @@ import zenoh
 
 from services import security
 from shared import codec
-from shared.config import ArmConfig, load_config
+from shared.calibration import load_checked_config
+from shared.config import ArmConfig
 from shared.keys import ArmKeys
 
 DEFAULT_QUERY_TIMEOUT_S = 2.0
@@ -87,8 +88,9 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
 
 
 def resolve(args: argparse.Namespace) -> tuple[ArmConfig, ArmKeys, list[str]]:
-    """The arm config, its keys and the endpoints to connect to, from the common arguments."""
-    config = load_config(args.config)
+    """The arm config (checked as `armctl up` checks it), its keys and the endpoints to connect to,
+    from the common arguments."""
+    config = load_checked_config(args.config)
     arm = args.arm or config.arm_id
     connect = list(args.connect) if args.connect else list(config.zenoh.connect)
     return config, ArmKeys(arm), connect

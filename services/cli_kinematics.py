@@ -1,8 +1,9 @@
-"""`armctl fk J1 J2 J3 J4` and `armctl ik X Y Z PHI`: the arm model offline, from the arm file.
+"""`armctl fk J1 J2 J3 J4`, `armctl ik X Y Z PHI` and `armctl check-config FILE`: the arm model
+offline, from the arm file.
 
 Degrees and millimetres here (the human edge). A readable table by default, `--json` for scripts
 (the same units, named in the keys). Exit status 0 when solved, 1 when ik finds no valid branch,
-2 for a bad argument or a bad arm file.
+2 for a bad argument or a bad arm file (check-config: 1 for a bad arm file, its verdict).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 from services.cli import finite_number
 from shared.arm import ArmModel, IkBranch, IkResult
+from shared.calibration import check_config, load_checked_config
 from shared.config import ConfigError, load_config
 
 MM = 1000.0
@@ -47,10 +49,16 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _common(ik)
     ik.set_defaults(func=cmd_ik)
 
+    check = sub.add_parser(
+        "check-config", help="validate an arm file exactly as `armctl up` would (servo ranges and firmware included)"
+    )
+    check.add_argument("file", metavar="FILE", help="arm file (TOML)")
+    check.set_defaults(func=cmd_check_config)
+
 
 def _model(args: argparse.Namespace) -> ArmModel | None:
     try:
-        return ArmModel.from_config(load_config(args.config))
+        return ArmModel.from_config(load_checked_config(args.config))
     except ConfigError as exc:
         print(f"armctl {args.command}: error: {exc}", file=sys.stderr)
         return None
@@ -168,3 +176,19 @@ def cmd_ik(args: argparse.Namespace) -> int:
     else:
         print("\n".join(_ik_table(result, args.all)))
     return 0 if result.chosen is not None else 1
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    """The file's verdict, and on success what the gateway would configure: per joint its limits
+    and the servo pulses they map to (the firmware clamps to those)."""
+    try:
+        config = load_config(args.file)
+        frame = check_config(config)
+    except ConfigError as exc:
+        print(f"armctl check-config: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"{config.source}: ok — arm {config.arm_id}, watchdog {frame.watchdog_ms} ms")
+    for joint, lo, hi in zip(config.joints, frame.min_us, frame.max_us, strict=True):
+        limits = f"{math.degrees(joint.min):.1f}°..{math.degrees(joint.max):.1f}°"
+        print(f"  {joint.name:<10}{limits:>18}  pin {joint.servo.pin:<3} pulses {lo}..{hi} µs")
+    return 0

@@ -19,7 +19,8 @@ import zenoh
 from services import bus, launcher, router, security
 from shared import codec
 from shared.arm import ArmModel
-from shared.config import ConfigError, load_config
+from shared.calibration import load_checked_config
+from shared.config import ConfigError
 from shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointState
 from shared.messages.kinematics import Pose
@@ -129,7 +130,7 @@ def choose_device(sim: str | None, port: str | None, file_port: str) -> tuple[st
 
 def cmd_up(args: argparse.Namespace) -> int:
     try:
-        config = load_config(args.config)
+        config = load_checked_config(args.config)
     except ConfigError as exc:
         print(f"armctl up: error: {exc}", file=sys.stderr)
         return 2
@@ -319,7 +320,7 @@ def open_client(endpoints: list[str]) -> zenoh.Session:
 
 def cmd_status(args: argparse.Namespace) -> int:
     try:
-        session = open_client(args.connect or list(load_config(args.config).zenoh.connect))
+        session = open_client(args.connect or list(load_checked_config(args.config).zenoh.connect))
     except ConfigError as exc:
         print(f"armctl status: error: {exc}", file=sys.stderr)
         return 2

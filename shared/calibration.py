@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
 from shared import wire
-from shared.config import ArmConfig, JointConfig
+from shared.config import ArmConfig, ConfigError, JointConfig, load_config
 
 SERVO_RANGE_DEG = 180.0
 LIMIT_TOLERANCE_RAD = 1e-9
@@ -71,14 +72,26 @@ def pulse_limits(joints: Sequence[JointConfig]) -> tuple[tuple[int, ...], tuple[
 
 
 def check_config(config: ArmConfig) -> wire.Configure:
-    """The CONFIGURE frame the arm file asks for; ValueError naming the problem when the firmware
-    could not take it."""
-    lo, hi = pulse_limits(config.joints)
+    """The CONFIGURE frame the arm file asks for; ConfigError naming the file and the problem when
+    a joint limit lies beyond its servo's travel or the firmware could not take the frame."""
+    try:
+        lo, hi = pulse_limits(config.joints)
+    except ValueError as exc:
+        raise ConfigError(config.source, "servo", str(exc)) from None
     frame = wire.Configure(round(config.serial.watchdog * 1000), lo, hi)
     problem = wire.configure_error(frame)
     if problem is not None:
-        raise ValueError(f"{config.source}: the firmware cannot be configured so: {problem}")
+        raise ConfigError(config.source, "(firmware)", f"the firmware cannot be configured so: {problem}")
     return frame
+
+
+def load_checked_config(path: str | Path | None = None) -> ArmConfig:
+    """An arm file exactly as `armctl up` takes it: parsed and validated (load_config), then checked
+    against the servos and the firmware (check_config, which the gateway would otherwise make only
+    at its start), so every command refuses a bad file alike, with the same words."""
+    config = load_config(path)
+    check_config(config)
+    return config
 
 
 def limit_violations(joints: Sequence[JointConfig], angles: np.ndarray) -> list[str]:

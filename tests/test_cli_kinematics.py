@@ -140,3 +140,35 @@ def test_the_arm_file_is_used(tmp_path):
     done = armctl("fk", "90", "90", "-90", "0", "--config", str(arm))
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[1].split()[2] == "158.0"
+
+
+def test_check_config_passes_the_seed_and_shows_what_the_gateway_would_configure():
+    done = armctl("check-config", "config/seed-arm.toml")
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert lines[0] == "config/seed-arm.toml: ok — arm arm0, watchdog 500 ms"
+    assert lines[3].split() == ["elbow", "-135.0°..0.0°", "pin", "6", "pulses", "544..1936", "µs"]
+
+
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        (  # a servo horn mounted 7° off, the joint limit not shrunk to match
+            ("offset_deg = 0.0, min_pulse_us = 544", "offset_deg = -7.0, min_pulse_us = 544"),
+            "servo: joint 1 (base): its min limit 0° puts the servo at -7°, outside its 0..180° travel",
+        ),
+        (("watchdog_ms = 500", "watchdog_ms = 20000"), "the firmware cannot be configured so: watchdog_ms 20000"),
+    ],
+)
+def test_a_file_up_would_refuse_is_refused_by_check_config_and_every_command_alike(tmp_path, change, words):
+    text = (ROOT / "config" / "seed-arm.toml").read_text()
+    assert change[0] in text
+    bad = tmp_path / "arm.toml"
+    bad.write_text(text.replace(change[0], change[1], 1))
+    check = armctl("check-config", str(bad))
+    assert check.returncode == 1 and check.stdout == ""
+    assert check.stderr.startswith(f"armctl check-config: error: {bad}: ") and words in check.stderr
+    reason = check.stderr.removeprefix("armctl check-config: error: ")
+    for command in (["up"], ["fk", "0", "90", "-90", "0"], ["ik", "150", "0", "200", "0"], ["state"]):
+        done = armctl(*command, "--config", str(bad))
+        assert done.returncode == 2 and done.stderr == f"armctl {command[0]}: error: {reason}", command
