@@ -19,6 +19,7 @@ import pytest
 from services import bus
 from shared import codec
 from shared.arm import ArmModel
+from shared.calibration import load_checked_config
 from shared.config import load_config
 from shared.keys import ArmKeys
 from shared.messages.kinematics import ik_reply
@@ -469,9 +470,11 @@ async def test_the_pose_tab_moves_and_runs_lines_by_key_and_what_runs_is_the_bra
     the nearest)."""
     text = Path(load_config().source).read_text()
     (tmp_path / "arm.toml").write_text(
-        text.replace("min_deg = -135.0\nmax_deg = 0.0", "min_deg = -135.0\nmax_deg = 135.0")
+        text.replace("min_deg = -135.0\nmax_deg = 0.0", "min_deg = -90.0\nmax_deg = 90.0").replace(
+            "offset_deg = 135.0", "offset_deg = 90.0"
+        )
     )
-    config = load_config(tmp_path / "arm.toml")
+    config = load_checked_config(tmp_path / "arm.toml")
     model = ArmModel.from_config(config)
     client = SolvingClient(model)
     app = ArmApp(config, client)
