@@ -42,7 +42,7 @@ import zenoh
 from services import bus
 from services.seriallink import LinkError, SerialLink, error_name, open_port
 from shared import codec, wire
-from shared.calibration import angles_to_pulses, pulse_limits, pulses_to_angles
+from shared.calibration import angles_to_pulses, check_config, pulses_to_angles
 from shared.clocksync import ClockSync
 from shared.config import ArmConfig, ConfigError
 from shared.keys import ArmKeys
@@ -65,17 +65,6 @@ BACKOFF_MAX_S = 1.0
 STATUS_PERIOD_S = 1.0
 SENDER_TICK_S = 0.01  # the sender looks for a due resend at least this often
 LOG_REPEAT_S = 1.0
-
-
-def check_config(config: ArmConfig) -> wire.Configure:
-    """The CONFIGURE frame the arm file asks for; ValueError naming the problem when the firmware
-    could not take it."""
-    lo, hi = pulse_limits(config.joints)
-    frame = wire.Configure(round(config.serial.watchdog * 1000), lo, hi)
-    problem = wire.configure_error(frame)
-    if problem is not None:
-        raise ValueError(f"{config.source}: the firmware cannot be configured so: {problem}")
-    return frame
 
 
 def wire_seconds(msg: wire.Message, baud: int) -> float:
@@ -476,7 +465,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         config, keys, connect = bus.resolve(args)
-        check_config(config)
     except (ConfigError, ValueError) as exc:
         print(f"gateway: {exc}", file=sys.stderr)
         return 2
