@@ -197,6 +197,7 @@ class SerialLink:
         with self._write_lock:
             self._send(wire.DELIMITER)  # end whatever half frame the device holds
         hello = self._hello()
+        self.state_seen.clear()  # flags from a STATE sent after the HELLO are the device's current ones
         check_hello(hello, joint_count)
         refused = self.configure(configure)
         for _ in range(CLOCK_SAMPLES):
@@ -204,7 +205,6 @@ class SerialLink:
             if got is None or not isinstance(got.frame.msg, wire.Clock):
                 raise LinkError("the device did not answer CLOCK_REQ")
             on_clock(got.frame.msg, got.at)
-        self.state_seen.clear()
         if not self.state_seen.wait(REPLY_TIMEOUT_S):
             raise LinkError(f"no STATE from the device within {REPLY_TIMEOUT_S:g} s of its HELLO")
         return hello, refused

@@ -19,7 +19,7 @@ from enum import IntEnum, IntFlag
 
 from cobs import cobs
 
-PROTOCOL_VERSION = 1  # becomes 2 in the commit that switches the gateway to QUEUE_TARGETS
+PROTOCOL_VERSION = 2
 MAX_PAYLOAD = 48
 JOINT_COUNT = 4
 BUILD_ID_LEN = 8
