@@ -82,9 +82,9 @@ $(HEX): $(ELF)
 size: $(ELF)
 	avr-size -C --mcu=$(MCU) $<
 
-$(BUILD)/host/%: tests/%.c $(SKETCH)/armctl_protocol.c $(SKETCH)/armctl_protocol.h tests/test_util.h
+$(BUILD)/host/%: tests/%.c $(SKETCH)/armctl_protocol.c $(SKETCH)/armctl_queue.c $(SKETCH_H) tests/test_util.h
 	@mkdir -p $(@D)
-	$(HOST_CC) $(HOST_CFLAGS) -o $@ $< $(SKETCH)/armctl_protocol.c
+	$(HOST_CC) $(HOST_CFLAGS) -o $@ $< $(SKETCH)/armctl_protocol.c $(SKETCH)/armctl_queue.c
 
 test: $(BUILD)/host/test_protocol $(BUILD)/host/fuzz_protocol
 	$(BUILD)/host/test_protocol protocol/vectors.txt

@@ -19,7 +19,7 @@ from enum import IntEnum, IntFlag
 
 from cobs import cobs
 
-PROTOCOL_VERSION = 1  # becomes 2 in the commit that switches the gateway to QUEUE_TARGETS
+PROTOCOL_VERSION = 2
 MAX_PAYLOAD = 48
 JOINT_COUNT = 4
 BUILD_ID_LEN = 8
@@ -50,7 +50,6 @@ class MsgType(IntEnum):
 
     PING = 0x01
     HELLO_REQ = 0x02
-    SET_TARGETS = 0x03
     ESTOP = 0x04
     RESET = 0x05
     CONFIGURE = 0x06
@@ -127,20 +126,8 @@ class HelloRequest:
 
 
 @dataclass(frozen=True)
-class SetTargets:
-    """Servo pulse widths in µs, one per joint; arms the device."""
-
-    pulses_us: tuple[int, ...]
-    TYPE = MsgType.SET_TARGETS
-
-    def payload(self) -> bytes:
-        _check_joints("pulses_us", self.pulses_us)
-        return struct.pack(_JOINTS_FMT, *self.pulses_us)
-
-
-@dataclass(frozen=True)
 class Estop:
-    """Latch the emergency stop: servos hold, targets are refused until RESET."""
+    """Latch the emergency stop and clear the queue: servos hold, targets are refused until RESET."""
 
     TYPE = MsgType.ESTOP
 
@@ -150,7 +137,7 @@ class Estop:
 
 @dataclass(frozen=True)
 class Reset:
-    """Clear the e-stop and watchdog flags (servos keep holding until a new target)."""
+    """Clear the e-stop and watchdog flags (servos keep holding until a queued entry is played)."""
 
     TYPE = MsgType.RESET
 
@@ -245,11 +232,7 @@ class Hello:
 
 @dataclass(frozen=True)
 class State:
-    """Device status of one servo frame: its pulses (0 = not pulsed), flags, clock, queue, counters.
-
-    The v2 fields (``frame`` onwards) are all None in a v1 device's 27-byte STATE, which
-    still decodes until every device speaks v2 (then they become required).
-    """
+    """Device status of one servo frame: its pulses (0 = not pulsed), flags, clock, queue, counters."""
 
     pulses_us: tuple[int, ...]
     flags: Flags
@@ -258,13 +241,13 @@ class State:
     framing_errors: int
     overruns: int
     last_seq: int
-    frame: int | None = None
-    tick_us: int | None = None
-    queued: int | None = None
-    ahead: int | None = None
-    late: int | None = None
-    early: int | None = None
-    underruns: int | None = None
+    frame: int
+    tick_us: int
+    queued: int
+    ahead: int
+    late: int
+    early: int
+    underruns: int
     TYPE = MsgType.STATE
 
     def payload(self) -> bytes:
@@ -273,10 +256,6 @@ class State:
         for name in ("frames_good", "crc_errors", "framing_errors", "overruns"):
             _check_uint(name, getattr(self, name), 32)
         _check_u16("last_seq", self.last_seq)
-        v2 = (self.frame, self.tick_us, self.queued, self.ahead, self.late, self.early, self.underruns)
-        link = (self.frames_good, self.crc_errors, self.framing_errors, self.overruns)
-        if all(v is None for v in v2):
-            return struct.pack(_STATE_V1_FMT, *self.pulses_us, int(self.flags), *link, self.last_seq)
         for name, bits in _STATE_V2_BITS.items():
             _check_uint(name, getattr(self, name), bits)
         return struct.pack(
@@ -287,7 +266,10 @@ class State:
             self.tick_us,
             self.queued,
             self.ahead,
-            *link,
+            self.frames_good,
+            self.crc_errors,
+            self.framing_errors,
+            self.overruns,
             self.late,
             self.early,
             self.underruns,
@@ -296,7 +278,6 @@ class State:
 
 
 _STATE_FMT = f"{_JOINTS_FMT}BIHBB7IH"
-_STATE_V1_FMT = f"{_JOINTS_FMT}B4IH"
 _STATE_V2_BITS = {"frame": 32, "tick_us": 16, "queued": 8, "ahead": 8, "late": 32, "early": 32, "underruns": 32}
 
 
@@ -329,29 +310,16 @@ class Error:
 
 
 Message = (
-    Ping
-    | HelloRequest
-    | SetTargets
-    | Estop
-    | Reset
-    | Configure
-    | ClockRequest
-    | QueueTargets
-    | Pong
-    | Hello
-    | State
-    | Clock
-    | Error
+    Ping | HelloRequest | Estop | Reset | Configure | ClockRequest | QueueTargets | Pong | Hello | State | Clock | Error
 )
 
 QUEUE_ENTRY_LEN = 2 * JOINT_COUNT
 QUEUE_HEADER_LEN = 5  # first_frame u32 + count u8
 
-# Every payload length a type may have (HELLO and STATE: v2, then v1's shorter form).
+# Every payload length a type may have (HELLO: v2, then v1's, so a v1 device can be told apart).
 _PAYLOAD_LENS: dict[MsgType, tuple[int, ...]] = {
     MsgType.PING: (0,),
     MsgType.HELLO_REQ: (0,),
-    MsgType.SET_TARGETS: (2 * JOINT_COUNT,),
     MsgType.ESTOP: (0,),
     MsgType.RESET: (0,),
     MsgType.CONFIGURE: (2 + 4 * JOINT_COUNT,),
@@ -359,7 +327,7 @@ _PAYLOAD_LENS: dict[MsgType, tuple[int, ...]] = {
     MsgType.QUEUE_TARGETS: tuple(QUEUE_HEADER_LEN + QUEUE_ENTRY_LEN * n for n in range(1, BATCH_MAX + 1)),
     MsgType.PONG: (0,),
     MsgType.HELLO: (3 + BUILD_ID_LEN, 2 + BUILD_ID_LEN),
-    MsgType.STATE: (struct.calcsize(_STATE_FMT), struct.calcsize(_STATE_V1_FMT)),
+    MsgType.STATE: (struct.calcsize(_STATE_FMT),),
     MsgType.CLOCK: (6,),
     MsgType.ERROR: (3,),
 }
@@ -382,8 +350,6 @@ def _parse_payload(msg_type: MsgType, p: bytes) -> Message:
         return Ping()
     if msg_type is MsgType.HELLO_REQ:
         return HelloRequest()
-    if msg_type is MsgType.SET_TARGETS:
-        return SetTargets(struct.unpack(_JOINTS_FMT, p))
     if msg_type is MsgType.ESTOP:
         return Estop()
     if msg_type is MsgType.RESET:
@@ -407,9 +373,6 @@ def _parse_payload(msg_type: MsgType, p: bytes) -> Message:
         queue_len = p[2 + BUILD_ID_LEN] if len(p) > 2 + BUILD_ID_LEN else None
         return Hello(version, joints, raw.rstrip(b"\x00").decode("ascii", errors="replace"), queue_len)
     if msg_type is MsgType.STATE:
-        if len(p) == struct.calcsize(_STATE_V1_FMT):
-            *pulses, flags, good, crc, framing, over, last = struct.unpack(_STATE_V1_FMT, p)
-            return State(tuple(pulses), Flags(flags), good, crc, framing, over, last)
         *pulses, flags, frame, tick, queued, ahead, good, crc, framing, over, late, early, under, last = struct.unpack(
             _STATE_FMT, p
         )

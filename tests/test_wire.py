@@ -111,8 +111,11 @@ def test_protocol_errors_carry_what_the_device_answers_with() -> None:
         wire.decode_frame(by_name["unknown_type_7e"][:-1])
     assert (info.value.error_code, info.value.msg_type, info.value.seq) == (1, 0x7E, 5)
     with pytest.raises(wire.FrameError) as info:
-        wire.decode_frame(by_name["set_targets_short"][:-1])
-    assert (info.value.error_code, info.value.msg_type, info.value.seq) == (2, 0x03, 8)
+        wire.decode_frame(by_name["queue_targets_count_too_big"][:-1])
+    assert (info.value.error_code, info.value.msg_type, info.value.seq) == (2, 0x08, 21)
+    with pytest.raises(wire.FrameError) as info:
+        wire.decode_frame(by_name["set_targets_centre"][:-1])
+    assert (info.value.error_code, info.value.msg_type, info.value.seq) == (1, 0x03, 1)
     with pytest.raises(wire.FrameError) as info:
         wire.decode_frame(by_name["bad_crc_low_bit"][:-1])
     assert info.value.error_code is None
@@ -141,17 +144,18 @@ def test_seq_wraps_at_65536() -> None:
 @pytest.mark.parametrize(
     ("msg", "seq", "match"),
     [
-        (wire.SetTargets((1500, 1500, 1500)), 0, "exactly 4"),
-        (wire.SetTargets((1500, 1500, 1500, 65536)), 0, r"pulses_us\[3\]"),
-        (wire.SetTargets((1500, -1, 1500, 1500)), 0, r"pulses_us\[1\]"),
+        (wire.QueueTargets(1, ((1500, 1500, 1500),)), 0, "exactly 4"),
+        (wire.QueueTargets(1, ((1500, 1500, 1500, 65536),)), 0, r"pulses_us\[0\]\[3\]"),
+        (wire.QueueTargets(1, ((1500,) * 4, (1500, -1, 1500, 1500))), 0, r"pulses_us\[1\]\[1\]"),
         (wire.Configure(70000, (1000,) * 4, (2000,) * 4), 0, "watchdog_ms"),
         (wire.Hello(1, 4, "toolongid"), 0, "build_id"),
         (wire.Hello(1, 4, "é"), 0, "build_id"),
         (wire.Hello(256, 4, "x"), 0, "protocol_version"),
         (wire.Hello(2, 4, "x", 256), 0, "queue_len"),
-        (wire.State((0,) * 4, wire.Flags(0), 2**32, 0, 0, 0, 0), 0, "frames_good"),
-        (wire.State((0,) * 4, wire.Flags(0), 0, 0, 0, 0, 0, 5), 0, "tick_us"),
+        (wire.State((0,) * 4, wire.Flags(0), 2**32, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), 0, "frames_good"),
+        (wire.State((0,) * 4, wire.Flags(0), 0, 0, 0, 0, 0, 5, 65536, 0, 0, 0, 0, 0), 0, "tick_us"),
         (wire.State((0,) * 4, wire.Flags(0), 0, 0, 0, 0, 0, 5, 0, 256, 0, 0, 0, 0), 0, "queued"),
+        (wire.State((0,) * 4, wire.Flags(0), 0, 0, 0, 0, 0, 5, 0, 0, 0, 0, 0, 2**32), 0, "underruns"),
         (wire.QueueTargets(1, ()), 0, "1..5 frames"),
         (wire.QueueTargets(1, ((1500,) * 4,) * 6), 0, "1..5 frames"),
         (wire.QueueTargets(2**32, ((1500,) * 4,)), 0, "first_frame"),
@@ -207,7 +211,6 @@ joints = st.tuples(u16, u16, u16, u16)
 messages = st.one_of(
     st.builds(wire.Ping),
     st.builds(wire.HelloRequest),
-    st.builds(wire.SetTargets, joints),
     st.builds(wire.Estop),
     st.builds(wire.Reset),
     st.builds(wire.Configure, u16, joints, joints),
@@ -222,7 +225,6 @@ messages = st.one_of(
         st.text(st.characters(min_codepoint=1, max_codepoint=127), max_size=8),
         st.none() | st.integers(0, 255),
     ),
-    st.builds(wire.State, joints, st.integers(0, 15).map(wire.Flags), u32, u32, u32, u32, u16),
     st.builds(
         wire.State,
         joints,
@@ -291,8 +293,8 @@ def test_single_bit_error_in_the_decoded_frame_is_always_caught(msg: wire.Messag
     assert info.value.kind is wire.ErrorKind.CRC
 
 
-def test_every_single_byte_substitution_of_set_targets_is_rejected() -> None:
-    good = wire.encode_frame(wire.SetTargets((1100, 1200, 1300, 1400)), 42)
+def test_every_single_byte_substitution_of_queue_targets_is_rejected() -> None:
+    good = wire.encode_frame(wire.QueueTargets(1234, ((1100, 1200, 1300, 1400),)), 42)
     decoder = wire.FrameDecoder()
     mutations = 0
     for pos in range(len(good) - 1):

@@ -1,11 +1,12 @@
 /*
  * armctl firmware for the Arduino Uno (ATmega328P, 16 MHz): drives the 4 joint servos of the
- * arm from SET_TARGETS frames received over the USB serial port at 115200 8N1.
+ * arm from the timed targets (QUEUE_TARGETS, protocol v2) received over the USB serial port at
+ * 115200 8N1: each servo frame plays the queued entry stamped with its frame number.
  *
  * Servo pins: joint 1 -> D3, joint 2 -> D5, joint 3 -> D6, joint 4 -> D9.
  *
- * Protocol (COBS frames, CRC-16/XMODEM, e-stop, watchdog, STATE reports): armctl_protocol.c,
- * byte by byte in docs/serial-protocol.md. Servo pulses come from our own Timer1 driver
+ * Protocol (COBS frames, CRC-16/XMODEM, frame clock, e-stop, watchdog, a STATE every frame):
+ * armctl_protocol.c, the queue armctl_queue.c, byte by byte in docs/serial-protocol.md. Servo pulses come from our own Timer1 driver
  * (armctl_servo.c); serial I/O from our own USART driver (armctl_uart.c), so do not use Serial,
  * delay() or millis() in this sketch: Timer0's interrupt is switched off to keep servo edges
  * clean, and the USART interrupts belong to armctl_uart.c.
@@ -35,18 +36,24 @@ static void send_bytes(void *ctx, const uint8_t *data, uint8_t len)
     uart_write(data, len);
 }
 
-static void apply_pulses(void *ctx, const uint16_t pulses_us[ARMCTL_JOINTS])
+static void read_clock(void *ctx, uint32_t *frame, uint16_t *tick_us)
 {
     (void)ctx;
-    servo_set(pulses_us);
+    servo_clock(frame, tick_us);
+}
+
+/* Runs in the servo interrupt. */
+static const uint16_t *latch_next_frame(void *ctx)
+{
+    return armctl_device_latch((armctl_device_t *)ctx);
 }
 
 void setup()
 {
     TIMSK0 = 0; /* no millis() interrupt: it would jitter the servo edges */
-    servo_init(SERVO_PINS);
+    armctl_device_init(&device, ARMCTL_BUILD_ID, 0, send_bytes, read_clock, NULL);
+    servo_init(SERVO_PINS, latch_next_frame, &device);
     uart_init(BAUD);
-    armctl_device_init(&device, ARMCTL_BUILD_ID, servo_millis(), send_bytes, apply_pulses, NULL);
 }
 
 void loop()

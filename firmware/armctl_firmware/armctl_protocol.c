@@ -77,6 +77,11 @@ static uint16_t get_u16(const uint8_t *p)
     return (uint16_t)(p[0] | ((uint16_t)p[1] << 8));
 }
 
+static uint32_t get_u32(const uint8_t *p)
+{
+    return (uint32_t)get_u16(p) | ((uint32_t)get_u16(p + 2) << 16);
+}
+
 uint8_t armctl_encode_frame(uint8_t type, uint16_t seq, const uint8_t *payload, uint8_t len,
                             uint8_t *out)
 {
@@ -149,16 +154,37 @@ void armctl_rx_lost(armctl_rx_t *rx, uint16_t count)
 
 uint8_t armctl_pack_state(const armctl_device_t *dev, uint8_t *out)
 {
+    const armctl_queue_t *q = &dev->queue;
+    uint32_t frame;
+    uint16_t tick_us;
     uint8_t *p = out;
+    dev->clock(dev->ctx, &frame, &tick_us);
     for (uint8_t j = 0; j < ARMCTL_JOINTS; j++, p += 2) {
-        put_u16(p, dev->pulses_us[j]);
+        put_u16(p, q->widths_us[frame & 1u][j]); /* fixed during frame - 1: stable now */
     }
-    *p++ = dev->flags;
+    uint8_t flags = dev->flags;
+    uint32_t underruns;
+    uint8_t queued;
+    ARMCTL_ATOMIC
+    {
+        flags |= q->underrun ? ARMCTL_FLAG_UNDERRUN : 0;
+        underruns = q->underruns;
+        queued = q->count;
+    }
+    *p++ = flags;
+    put_u32(p, frame);
+    put_u16(p + 4, tick_us);
+    p[6] = queued;
+    p[7] = armctl_queue_ahead(q, frame);
+    p += 8;
     put_u32(p, dev->rx.frames_good);
     put_u32(p + 4, dev->rx.crc_errors);
     put_u32(p + 8, dev->rx.framing_errors);
     put_u32(p + 12, dev->rx.overruns);
-    put_u16(p + 16, dev->last_seq);
+    put_u32(p + 16, q->late);
+    put_u32(p + 20, q->early);
+    put_u32(p + 24, underruns);
+    put_u16(p + 28, dev->last_seq);
     return ARMCTL_STATE_LEN;
 }
 
@@ -167,6 +193,7 @@ uint8_t armctl_pack_hello(const armctl_device_t *dev, uint8_t *out)
     out[0] = ARMCTL_PROTOCOL_VERSION;
     out[1] = ARMCTL_JOINTS;
     memcpy(out + 2, dev->build_id, ARMCTL_BUILD_ID_LEN);
+    out[2 + ARMCTL_BUILD_ID_LEN] = dev->queue.capacity;
     return ARMCTL_HELLO_LEN;
 }
 
@@ -178,23 +205,20 @@ uint8_t armctl_pack_error(uint8_t code, uint16_t seq, uint8_t *out)
 }
 
 void armctl_device_init(armctl_device_t *dev, const char *build_id, uint32_t now_ms,
-                        armctl_send_fn send, armctl_pulses_fn set_pulses, void *ctx)
+                        armctl_send_fn send, armctl_clock_fn clock, void *ctx)
 {
     memset(dev, 0, sizeof *dev);
     armctl_rx_init(&dev->rx);
-    for (uint8_t j = 0; j < ARMCTL_JOINTS; j++) {
-        dev->min_us[j] = ARMCTL_DEFAULT_MIN_US;
-        dev->max_us[j] = ARMCTL_DEFAULT_MAX_US;
-    }
+    armctl_queue_init(&dev->queue, ARMCTL_QUEUE_LEN, 0, ARMCTL_DEFAULT_MIN_US,
+                      ARMCTL_DEFAULT_MAX_US);
     dev->watchdog_ms = ARMCTL_DEFAULT_WATCHDOG_MS;
     dev->flags = ARMCTL_FLAG_UNARMED;
     for (uint8_t i = 0; i < ARMCTL_BUILD_ID_LEN && build_id[i] != '\0'; i++) {
         dev->build_id[i] = build_id[i];
     }
     dev->last_rx_ms = now_ms;
-    dev->last_state_ms = now_ms;
     dev->send = send;
-    dev->set_pulses = set_pulses;
+    dev->clock = clock;
     dev->ctx = ctx;
 }
 
@@ -205,11 +229,10 @@ static void send_frame(armctl_device_t *dev, uint8_t type, uint16_t seq, const u
     dev->send(dev->ctx, wire, armctl_encode_frame(type, seq, payload, len, wire));
 }
 
-static void send_state(armctl_device_t *dev, uint16_t seq, uint32_t now_ms)
+static void send_state(armctl_device_t *dev, uint16_t seq)
 {
     uint8_t payload[ARMCTL_STATE_LEN];
     send_frame(dev, ARMCTL_STATE, seq, payload, armctl_pack_state(dev, payload));
-    dev->last_state_ms = now_ms;
 }
 
 static void send_error(armctl_device_t *dev, uint8_t code, uint16_t seq)
@@ -218,37 +241,54 @@ static void send_error(armctl_device_t *dev, uint8_t code, uint16_t seq)
     send_frame(dev, ARMCTL_ERROR, seq, payload, armctl_pack_error(code, seq, payload));
 }
 
-static uint16_t clamp(uint16_t v, uint16_t lo, uint16_t hi)
+static void send_clock(armctl_device_t *dev, uint16_t seq)
 {
-    return v < lo ? lo : (v > hi ? hi : v);
+    uint8_t payload[ARMCTL_CLOCK_LEN];
+    uint32_t frame;
+    uint16_t tick_us;
+    dev->clock(dev->ctx, &frame, &tick_us);
+    put_u32(payload, frame);
+    put_u16(payload + 4, tick_us);
+    send_frame(dev, ARMCTL_CLOCK, seq, payload, sizeof payload);
 }
 
-static int8_t expected_length(uint8_t type)
+/* 1 when a known host->device type has a payload of the right length, 0 when not, -1 unknown. */
+static int8_t length_ok(const armctl_frame_t *f)
 {
-    switch (type) {
+    switch (f->type) {
     case ARMCTL_PING:
     case ARMCTL_HELLO_REQ:
     case ARMCTL_ESTOP:
     case ARMCTL_RESET:
-        return 0;
-    case ARMCTL_SET_TARGETS:
-        return ARMCTL_SET_TARGETS_LEN;
+    case ARMCTL_CLOCK_REQ:
+        return f->len == 0;
     case ARMCTL_CONFIGURE:
-        return ARMCTL_CONFIGURE_LEN;
+        return f->len == ARMCTL_CONFIGURE_LEN;
+    case ARMCTL_QUEUE_TARGETS: {
+        uint8_t count = f->len >= ARMCTL_QUEUE_HEADER_LEN ? f->payload[4] : 0;
+        return count >= 1 && count <= ARMCTL_BATCH_MAX &&
+               f->len == ARMCTL_QUEUE_HEADER_LEN + ARMCTL_ENTRY_LEN * count;
+    }
     default:
         return -1;
     }
 }
 
-static void apply_targets(armctl_device_t *dev, const armctl_frame_t *f, uint32_t now_ms)
+static void queue_targets(armctl_device_t *dev, const armctl_frame_t *f)
 {
-    for (uint8_t j = 0; j < ARMCTL_JOINTS; j++) {
-        dev->pulses_us[j] = clamp(get_u16(f->payload + 2 * j), dev->min_us[j], dev->max_us[j]);
+    uint32_t first = get_u32(f->payload);
+    uint8_t accepted = 0;
+    for (uint8_t k = 0; k < f->payload[4]; k++) {
+        const uint8_t *e = f->payload + ARMCTL_QUEUE_HEADER_LEN + ARMCTL_ENTRY_LEN * k;
+        uint16_t pulses[ARMCTL_JOINTS];
+        for (uint8_t j = 0; j < ARMCTL_JOINTS; j++) {
+            pulses[j] = get_u16(e + 2 * j);
+        }
+        accepted |= armctl_queue_insert(&dev->queue, first + k, pulses) == ARMCTL_QUEUED;
     }
-    dev->flags &= (uint8_t)~(ARMCTL_FLAG_UNARMED | ARMCTL_FLAG_WATCHDOG);
-    dev->last_seq = f->seq;
-    dev->set_pulses(dev->ctx, dev->pulses_us);
-    send_state(dev, f->seq, now_ms);
+    if (accepted) {
+        dev->last_seq = f->seq;
+    }
 }
 
 static int configure_ok(const armctl_frame_t *f)
@@ -267,37 +307,32 @@ static int configure_ok(const armctl_frame_t *f)
     return 1;
 }
 
-static void apply_configure(armctl_device_t *dev, const armctl_frame_t *f, uint32_t now_ms)
+static void apply_configure(armctl_device_t *dev, const armctl_frame_t *f)
 {
+    uint16_t lo[ARMCTL_JOINTS];
+    uint16_t hi[ARMCTL_JOINTS];
     dev->watchdog_ms = get_u16(f->payload);
-    uint8_t moved = 0;
     for (uint8_t j = 0; j < ARMCTL_JOINTS; j++) {
-        dev->min_us[j] = get_u16(f->payload + 2 + 4 * j);
-        dev->max_us[j] = get_u16(f->payload + 4 + 4 * j);
-        if (dev->pulses_us[j] != 0) {
-            uint16_t held = clamp(dev->pulses_us[j], dev->min_us[j], dev->max_us[j]);
-            moved |= (uint8_t)(held != dev->pulses_us[j]);
-            dev->pulses_us[j] = held;
-        }
+        lo[j] = get_u16(f->payload + 2 + 4 * j);
+        hi[j] = get_u16(f->payload + 4 + 4 * j);
     }
-    if (moved) {
-        dev->set_pulses(dev->ctx, dev->pulses_us);
-    }
-    send_state(dev, f->seq, now_ms);
+    armctl_queue_set_range(&dev->queue, lo, hi);
+    send_state(dev, f->seq);
 }
 
-static void dispatch(armctl_device_t *dev, const armctl_frame_t *f, uint32_t now_ms)
+static void dispatch(armctl_device_t *dev, const armctl_frame_t *f)
 {
-    int8_t want = expected_length(f->type);
-    if (want < 0) {
+    int8_t ok = length_ok(f);
+    if (ok < 0) {
         send_error(dev, ARMCTL_ERR_UNKNOWN_TYPE, f->seq);
         return;
     }
-    if (f->len != (uint8_t)want) {
+    if (!ok) {
         send_error(dev, ARMCTL_ERR_BAD_LENGTH, f->seq);
         return;
     }
     uint8_t payload[ARMCTL_HELLO_LEN];
+    uint8_t estop = dev->flags & ARMCTL_FLAG_ESTOP;
     switch (f->type) {
     case ARMCTL_PING:
         send_frame(dev, ARMCTL_PONG, f->seq, NULL, 0);
@@ -305,28 +340,32 @@ static void dispatch(armctl_device_t *dev, const armctl_frame_t *f, uint32_t now
     case ARMCTL_HELLO_REQ:
         send_frame(dev, ARMCTL_HELLO, f->seq, payload, armctl_pack_hello(dev, payload));
         break;
-    case ARMCTL_SET_TARGETS:
-        if (dev->flags & ARMCTL_FLAG_ESTOP) {
+    case ARMCTL_CLOCK_REQ:
+        send_clock(dev, f->seq);
+        break;
+    case ARMCTL_QUEUE_TARGETS:
+        if (estop) {
             send_error(dev, ARMCTL_ERR_ESTOP, f->seq);
         } else {
-            apply_targets(dev, f, now_ms);
+            queue_targets(dev, f);
         }
         break;
     case ARMCTL_ESTOP:
+        armctl_queue_clear(&dev->queue);
         dev->flags |= ARMCTL_FLAG_ESTOP;
-        send_state(dev, f->seq, now_ms);
+        send_state(dev, f->seq);
         break;
     case ARMCTL_RESET:
         dev->flags &= (uint8_t)~(ARMCTL_FLAG_ESTOP | ARMCTL_FLAG_WATCHDOG);
-        send_state(dev, f->seq, now_ms);
+        send_state(dev, f->seq);
         break;
-    default: /* ARMCTL_CONFIGURE: expected_length() admits no other type */
-        if (dev->flags & ARMCTL_FLAG_ESTOP) {
+    default: /* ARMCTL_CONFIGURE: length_ok() admits no other type */
+        if (estop) {
             send_error(dev, ARMCTL_ERR_ESTOP, f->seq);
         } else if (!configure_ok(f)) {
             send_error(dev, ARMCTL_ERR_BAD_CONFIGURE, f->seq);
         } else {
-            apply_configure(dev, f, now_ms);
+            apply_configure(dev, f);
         }
         break;
     }
@@ -337,7 +376,7 @@ void armctl_device_rx_byte(armctl_device_t *dev, uint8_t byte, uint32_t now_ms)
     armctl_frame_t frame;
     if (armctl_rx_byte(&dev->rx, byte, &frame) == ARMCTL_RX_FRAME) {
         dev->last_rx_ms = now_ms;
-        dispatch(dev, &frame, now_ms);
+        dispatch(dev, &frame);
     }
 }
 
@@ -348,14 +387,23 @@ void armctl_device_rx_lost(armctl_device_t *dev, uint16_t count)
 
 void armctl_device_poll(armctl_device_t *dev, uint32_t now_ms)
 {
+    if (dev->queue.played) { /* an entry was played: armed, and any watchdog trip is over */
+        dev->queue.played = 0;
+        dev->flags &= (uint8_t)~(ARMCTL_FLAG_UNARMED | ARMCTL_FLAG_WATCHDOG);
+    }
     uint8_t armed = !(dev->flags & ARMCTL_FLAG_UNARMED);
     if (armed && !(dev->flags & ARMCTL_FLAG_WATCHDOG) &&
         (uint32_t)(now_ms - dev->last_rx_ms) > dev->watchdog_ms) {
+        armctl_queue_clear(&dev->queue);
         dev->flags |= ARMCTL_FLAG_WATCHDOG;
-        send_state(dev, dev->unsolicited_seq++, now_ms);
+        send_state(dev, dev->unsolicited_seq++);
         return;
     }
-    if ((uint32_t)(now_ms - dev->last_state_ms) >= ARMCTL_STATE_PERIOD_MS) {
-        send_state(dev, dev->unsolicited_seq++, now_ms);
+    uint32_t frame;
+    uint16_t tick_us;
+    dev->clock(dev->ctx, &frame, &tick_us);
+    if (frame != dev->state_frame) {
+        dev->state_frame = frame;
+        send_state(dev, dev->unsolicited_seq++);
     }
 }

@@ -1,6 +1,7 @@
 /*
- * armctl serial protocol, device side: COBS framing, CRC-16/XMODEM, the byte-at-a-time receiver
- * and the command dispatcher (e-stop, watchdog, clamping, STATE reporting).
+ * armctl serial protocol v2, device side: COBS framing, CRC-16/XMODEM, the byte-at-a-time
+ * receiver and the command dispatcher (frame clock, timed-target queue, e-stop, watchdog,
+ * clamping, a STATE every frame).
  *
  * Plain C99 without hardware access so the same file builds for the Uno (avr-gcc) and for the
  * host unit and fuzz tests (gcc). Byte layout: docs/serial-protocol.md.
@@ -11,12 +12,13 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "armctl_queue.h"
+
 #ifdef __cplusplus
 extern "C" {
 #endif
 
-#define ARMCTL_PROTOCOL_VERSION 1
-#define ARMCTL_JOINTS 4
+#define ARMCTL_PROTOCOL_VERSION 2
 #define ARMCTL_BUILD_ID_LEN 8
 #define ARMCTL_MAX_PAYLOAD 48
 #define ARMCTL_MIN_FRAME 5                                /* type + seq + crc */
@@ -24,7 +26,7 @@ extern "C" {
 #define ARMCTL_MAX_ENCODED (ARMCTL_MAX_FRAME + 1)          /* COBS adds one byte below 254 */
 #define ARMCTL_MAX_WIRE (ARMCTL_MAX_ENCODED + 1)           /* plus the 0x00 delimiter */
 
-#define ARMCTL_STATE_PERIOD_MS 50
+#define ARMCTL_BATCH_MAX 5 /* entries per QUEUE_TARGETS */
 #define ARMCTL_DEFAULT_WATCHDOG_MS 500
 #define ARMCTL_DEFAULT_MIN_US 1000
 #define ARMCTL_DEFAULT_MAX_US 2000
@@ -36,23 +38,23 @@ extern "C" {
 enum armctl_type {
     ARMCTL_PING = 0x01,
     ARMCTL_HELLO_REQ = 0x02,
-    ARMCTL_SET_TARGETS = 0x03,
     ARMCTL_ESTOP = 0x04,
     ARMCTL_RESET = 0x05,
     ARMCTL_CONFIGURE = 0x06,
-    ARMCTL_CLOCK_REQ = 0x07,     /* protocol v2, not handled yet */
-    ARMCTL_QUEUE_TARGETS = 0x08, /* protocol v2, not handled yet */
+    ARMCTL_CLOCK_REQ = 0x07,
+    ARMCTL_QUEUE_TARGETS = 0x08,
     ARMCTL_PONG = 0x81,
     ARMCTL_HELLO = 0x82,
     ARMCTL_STATE = 0x83,
-    ARMCTL_CLOCK = 0x84,         /* protocol v2, not sent yet */
+    ARMCTL_CLOCK = 0x84,
     ARMCTL_ERROR = 0x8F
 };
 
 enum armctl_flag {
     ARMCTL_FLAG_ESTOP = 0x01,
     ARMCTL_FLAG_WATCHDOG = 0x02,
-    ARMCTL_FLAG_UNARMED = 0x04
+    ARMCTL_FLAG_UNARMED = 0x04,
+    ARMCTL_FLAG_UNDERRUN = 0x08
 };
 
 enum armctl_error_code {
@@ -62,10 +64,12 @@ enum armctl_error_code {
     ARMCTL_ERR_BAD_CONFIGURE = 4
 };
 
-#define ARMCTL_SET_TARGETS_LEN (2 * ARMCTL_JOINTS)
+#define ARMCTL_ENTRY_LEN (2 * ARMCTL_JOINTS)
+#define ARMCTL_QUEUE_HEADER_LEN 5 /* first_frame u32 + count u8 */
 #define ARMCTL_CONFIGURE_LEN (2 + 4 * ARMCTL_JOINTS)
-#define ARMCTL_HELLO_LEN (2 + ARMCTL_BUILD_ID_LEN)
-#define ARMCTL_STATE_LEN (2 * ARMCTL_JOINTS + 1 + 4 * 4 + 2)
+#define ARMCTL_HELLO_LEN (3 + ARMCTL_BUILD_ID_LEN)
+#define ARMCTL_STATE_LEN (2 * ARMCTL_JOINTS + 1 + 4 + 2 + 1 + 1 + 7 * 4 + 2)
+#define ARMCTL_CLOCK_LEN 6
 #define ARMCTL_ERROR_LEN 3
 
 /* CRC-16/XMODEM: poly 0x1021, init 0, no reflection, xorout 0 (0x31C3 for "123456789"). */
@@ -116,30 +120,36 @@ armctl_rx_result_t armctl_rx_byte(armctl_rx_t *rx, uint8_t byte, armctl_frame_t 
 /* Report count bytes lost before the next byte (UART data overrun or full receive ring). */
 void armctl_rx_lost(armctl_rx_t *rx, uint16_t count);
 
-/* Output hooks: send whole wire frames; apply new servo pulses (0 = channel not pulsed). */
+/* Hooks: send whole wire frames; read the frame clock (frame number, us into the frame). */
 typedef void (*armctl_send_fn)(void *ctx, const uint8_t *data, uint8_t len);
-typedef void (*armctl_pulses_fn)(void *ctx, const uint16_t pulses_us[ARMCTL_JOINTS]);
+typedef void (*armctl_clock_fn)(void *ctx, uint32_t *frame, uint16_t *tick_us);
 
 typedef struct {
     armctl_rx_t rx;
-    uint16_t pulses_us[ARMCTL_JOINTS]; /* what the servos are given; 0 until armed */
-    uint16_t min_us[ARMCTL_JOINTS];
-    uint16_t max_us[ARMCTL_JOINTS];
+    armctl_queue_t queue; /* also holds the clamp range and the widths of each frame */
     uint16_t watchdog_ms;
     uint8_t flags;
     uint16_t last_seq;
     uint16_t unsolicited_seq;
     uint32_t last_rx_ms;
-    uint32_t last_state_ms;
+    uint32_t state_frame; /* the frame the last unsolicited STATE described */
     char build_id[ARMCTL_BUILD_ID_LEN];
     armctl_send_fn send;
-    armctl_pulses_fn set_pulses;
+    armctl_clock_fn clock;
     void *ctx;
 } armctl_device_t;
 
-/* build_id: up to 8 ASCII chars (longer is cut). Starts unarmed with the power-up defaults. */
+/* build_id: up to 8 ASCII chars (longer is cut). Starts unarmed with the power-up defaults, at
+ * frame 0 (whose widths are fixed: no pulses). */
 void armctl_device_init(armctl_device_t *dev, const char *build_id, uint32_t now_ms,
-                        armctl_send_fn send, armctl_pulses_fn set_pulses, void *ctx);
+                        armctl_send_fn send, armctl_clock_fn clock, void *ctx);
+
+/* Servo interrupt, once per frame after the last channel's pulse: the widths of the next frame
+ * in us (0 = channel not pulsed), played from the queue or held. */
+static inline const uint16_t *armctl_device_latch(armctl_device_t *dev)
+{
+    return armctl_queue_latch(&dev->queue);
+}
 
 /* Feed one received byte; a completed frame is dispatched and answered at once. */
 void armctl_device_rx_byte(armctl_device_t *dev, uint8_t byte, uint32_t now_ms);
@@ -147,7 +157,7 @@ void armctl_device_rx_byte(armctl_device_t *dev, uint8_t byte, uint32_t now_ms);
 /* Bytes were lost on the way in (see armctl_rx_lost). */
 void armctl_device_rx_lost(armctl_device_t *dev, uint16_t count);
 
-/* Call often: trips the watchdog and sends the periodic STATE. */
+/* Call often: notes a played entry, trips the watchdog, sends the STATE of each new frame. */
 void armctl_device_poll(armctl_device_t *dev, uint32_t now_ms);
 
 /* Payload packers used for the replies (exposed for the host tests). */

@@ -17,8 +17,9 @@
 
 static volatile uint8_t *port[SERVO_CHANNELS];
 static uint8_t mask[SERVO_CHANNELS];
-static volatile uint16_t pending_ticks[SERVO_CHANNELS]; /* from servo_set, latched per frame */
-static uint16_t frame_ticks[SERVO_CHANNELS];            /* widths used in the current frame */
+static uint16_t frame_ticks[SERVO_CHANNELS]; /* widths of the next channels' pulses */
+static servo_latch_fn latch_hook;
+static void *latch_ctx;
 
 /*
  * A frame has SERVO_CHANNELS + 1 compare events: event k lowers channel k-1 and raises channel k
@@ -37,25 +38,26 @@ static uint16_t slot;                 /* ticks from event k to event k+1 (k < SE
 static volatile uint16_t frame_start; /* Timer1 count of the current frame's event 0 */
 static volatile uint32_t frames;      /* frames started since servo_init */
 
-void servo_init(const uint8_t pins[SERVO_CHANNELS])
+void servo_init(const uint8_t pins[SERVO_CHANNELS], servo_latch_fn latch, void *ctx)
 {
     for (uint8_t c = 0; c < SERVO_CHANNELS; c++) {
         pinMode(pins[c], OUTPUT);
         digitalWrite(pins[c], LOW);
         port[c] = portOutputRegister(digitalPinToPort(pins[c]));
         mask[c] = digitalPinToBitMask(pins[c]);
-        pending_ticks[c] = 0;
         frame_ticks[c] = 0;
     }
+    latch_hook = latch;
+    latch_ctx = ctx;
     uint8_t sreg = SREG;
     cli();
     TCCR1A = 0; /* normal mode, output compare pins disconnected */
     TCCR1B = _BV(CS11);
     TCNT1 = 0;
-    frame_start = 0; /* a frame without pulses "started" at 0; the first real one at 20 ms */
+    frame_start = 0; /* frame 0, without pulses, "started" at 0; frame 1 starts at 20 ms */
     frames = 0;
-    event_index = 0;
-    event_time = FRAME_TICKS;
+    event_index = SERVO_CHANNELS; /* frame 0's last event: it latches frame 1 */
+    event_time = IDLE_SLOT_TICKS;
     slot = IDLE_SLOT_TICKS;
     OCR1A = event_time;
     TIFR1 = _BV(OCF1A);
@@ -63,18 +65,22 @@ void servo_init(const uint8_t pins[SERVO_CHANNELS])
     SREG = sreg;
 }
 
-void servo_set(const uint16_t pulses_us[SERVO_CHANNELS])
+void servo_clock(uint32_t *frame, uint16_t *tick_us)
 {
-    uint16_t ticks[SERVO_CHANNELS];
-    for (uint8_t c = 0; c < SERVO_CHANNELS; c++) {
-        ticks[c] = (uint16_t)(pulses_us[c] * TICKS_PER_US);
-    }
-    uint8_t sreg = SREG;
-    cli();
-    for (uint8_t c = 0; c < SERVO_CHANNELS; c++) {
-        pending_ticks[c] = ticks[c];
-    }
-    SREG = sreg;
+    /* As servo_millis: only the TCNT1 read runs with interrupts off. */
+    uint32_t f;
+    uint16_t start;
+    uint16_t now;
+    do {
+        f = frames;
+        start = frame_start;
+        uint8_t sreg = SREG;
+        cli();
+        now = TCNT1;
+        SREG = sreg;
+    } while (f != frames);
+    *frame = f;
+    *tick_us = (uint16_t)(now - start) / TICKS_PER_US;
 }
 
 uint32_t servo_millis(void)
@@ -114,8 +120,9 @@ ISR(TIMER1_COMPA_vect)
     } else {
         next_time = (uint16_t)(frame_start + FRAME_TICKS);
         k = 0;
+        const uint16_t *next_us = latch_hook(latch_ctx); /* the next frame's widths */
         for (uint8_t c = 0; c < SERVO_CHANNELS; c++) {
-            frame_ticks[c] = pending_ticks[c]; /* a frame never mixes old and new widths */
+            frame_ticks[c] = (uint16_t)(next_us[c] * TICKS_PER_US); /* a frame never mixes widths */
         }
     }
     fall_port = rise_port;

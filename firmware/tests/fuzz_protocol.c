@@ -3,9 +3,10 @@
  *
  * Phase 1 feeds random bytes (half uniform, half rich in 0x00 so that short frames and COBS
  * edge cases are common) and checks that nothing is ever applied, every reply is well formed and
- * the link counters match an independent count of the stream. Phase 2 sends mutated SET_TARGETS
- * frames, each followed by a valid one: no mutated frame may move a servo, and the valid frame
- * after it must always be applied exactly (clamped). Usage: fuzz_protocol <random byte count>
+ * the link counters match an independent count of the stream (the frame clock runs and every frame
+ * is latched meanwhile). Phase 2 sends mutated QUEUE_TARGETS frames for the next frame, each
+ * followed by a valid one for the frame after: no mutated frame may be played, and the valid one
+ * must always be played exactly (clamped) in its frame. Usage: fuzz_protocol <random byte count>
  */
 #include "test_util.h"
 
@@ -67,9 +68,10 @@ static void check_counters(const char *phase)
 
 static void check_pulses_in_range(void)
 {
+    const armctl_queue_t *q = &dev.queue;
     for (int j = 0; j < ARMCTL_JOINTS; j++) {
-        CHECK(rec.pulses[j] >= dev.min_us[j] && rec.pulses[j] <= dev.max_us[j],
-              "joint %d pulse %u outside %u..%u", j, rec.pulses[j], dev.min_us[j], dev.max_us[j]);
+        CHECK(rec.pulses[j] >= q->min_us[j] && rec.pulses[j] <= q->max_us[j],
+              "joint %d pulse %u outside %u..%u", j, rec.pulses[j], q->min_us[j], q->max_us[j]);
     }
 }
 
@@ -83,6 +85,9 @@ static void random_phase(unsigned long count)
         feed(b);
         if (i % 12 == 0) {
             now_ms++;
+            if (now_ms % 20 == 0) {
+                next_frame(&rec, &dev);
+            }
             armctl_device_poll(&dev, now_ms);
         }
     }
@@ -91,22 +96,28 @@ static void random_phase(unsigned long count)
     check_counters("random");
 }
 
-/* Decoded SET_TARGETS frame (type|seq|payload|crc) with random pulses. */
-static size_t make_targets(uint8_t *raw, uint16_t pulses[ARMCTL_JOINTS])
+#define TARGETS_LEN (ARMCTL_QUEUE_HEADER_LEN + ARMCTL_ENTRY_LEN)
+
+/* Decoded QUEUE_TARGETS frame (type|seq|payload|crc): one entry of random pulses for `frame`. */
+static size_t make_targets(uint8_t *raw, uint32_t frame, uint16_t pulses[ARMCTL_JOINTS])
 {
-    raw[0] = ARMCTL_SET_TARGETS;
+    raw[0] = ARMCTL_QUEUE_TARGETS;
     uint16_t seq = (uint16_t)rnd();
     raw[1] = (uint8_t)seq;
     raw[2] = (uint8_t)(seq >> 8);
+    for (int b = 0; b < 4; b++) {
+        raw[3 + b] = (uint8_t)(frame >> (8 * b));
+    }
+    raw[7] = 1;
     for (int j = 0; j < ARMCTL_JOINTS; j++) {
         pulses[j] = (uint16_t)(800 + below(1400));
-        raw[3 + 2 * j] = (uint8_t)pulses[j];
-        raw[4 + 2 * j] = (uint8_t)(pulses[j] >> 8);
+        raw[8 + 2 * j] = (uint8_t)pulses[j];
+        raw[9 + 2 * j] = (uint8_t)(pulses[j] >> 8);
     }
-    uint16_t crc = armctl_crc16(raw, 3 + ARMCTL_SET_TARGETS_LEN);
-    raw[3 + ARMCTL_SET_TARGETS_LEN] = (uint8_t)crc;
-    raw[4 + ARMCTL_SET_TARGETS_LEN] = (uint8_t)(crc >> 8);
-    return ARMCTL_MIN_FRAME + ARMCTL_SET_TARGETS_LEN;
+    uint16_t crc = armctl_crc16(raw, 3 + TARGETS_LEN);
+    raw[3 + TARGETS_LEN] = (uint8_t)crc;
+    raw[4 + TARGETS_LEN] = (uint8_t)(crc >> 8);
+    return ARMCTL_MIN_FRAME + TARGETS_LEN;
 }
 
 static void send_raw(const uint8_t *raw, size_t len)
@@ -118,7 +129,7 @@ static void send_raw(const uint8_t *raw, size_t len)
     feed(0);
 }
 
-/* Mutations the CRC is guaranteed to catch (or that break the fixed SET_TARGETS length). */
+/* Mutations the CRC is guaranteed to catch (or that break the QUEUE_TARGETS length). */
 static size_t mutate_decoded(uint8_t *raw, size_t len, int kind)
 {
     switch (kind) {
@@ -153,7 +164,7 @@ static size_t mutate_decoded(uint8_t *raw, size_t len, int kind)
     case 2: /* truncated */
         return len - 1 - below((uint32_t)len - 1);
     default: { /* extended with random bytes */
-        size_t extra = 1 + below(ARMCTL_MAX_PAYLOAD - ARMCTL_SET_TARGETS_LEN + 4);
+        size_t extra = 1 + below(ARMCTL_MAX_PAYLOAD - TARGETS_LEN + 4);
         for (size_t i = 0; i < extra; i++) {
             raw[len + i] = (uint8_t)rnd();
         }
@@ -186,15 +197,26 @@ static size_t mutate_encoded(uint8_t *enc, size_t n)
     }
 }
 
-static void expect_applied(const uint16_t pulses[ARMCTL_JOINTS], int calls_before, const char *what)
+static void expect_played(const uint16_t pulses[ARMCTL_JOINTS], int played, const char *what)
 {
-    CHECK(rec.pulse_calls == calls_before + 1, "%s: valid frame not applied", what);
+    const armctl_queue_t *q = &dev.queue;
+    CHECK(played, "%s: valid frame not played", what);
     for (int j = 0; j < ARMCTL_JOINTS; j++) {
-        uint16_t want = pulses[j] < dev.min_us[j]   ? dev.min_us[j]
-                        : pulses[j] > dev.max_us[j] ? dev.max_us[j]
-                                                    : pulses[j];
+        uint16_t want = pulses[j] < q->min_us[j]   ? q->min_us[j]
+                        : pulses[j] > q->max_us[j] ? q->max_us[j]
+                                                   : pulses[j];
         CHECK(rec.pulses[j] == want, "%s: joint %d got %u want %u", what, j, rec.pulses[j], want);
     }
+}
+
+/* The frame clock moves on to the start of frame latched + 1, whose widths are now fixed. */
+static int play_next_frame(void)
+{
+    int played = latch(&rec, &dev);
+    next_frame(&rec, &dev);
+    now_ms += 20;
+    armctl_device_poll(&dev, now_ms);
+    return played;
 }
 
 static void mutation_phase(unsigned long rounds)
@@ -206,8 +228,10 @@ static void mutation_phase(unsigned long rounds)
     uint16_t pulses[ARMCTL_JOINTS];
     unsigned long before_chunks = chunks;
     for (unsigned long r = 0; r < rounds; r++) {
-        size_t len = make_targets(raw, pulses);
-        int calls = rec.pulse_calls;
+        while (dev.queue.latched != rec.frame) { /* the random phase may have latched ahead */
+            next_frame(&rec, &dev);
+        }
+        size_t len = make_targets(raw, dev.queue.latched + 1, pulses);
         if (r % 2 == 0) {
             send_raw(raw, mutate_decoded(raw, len, (int)(r / 2 % 4)));
         } else {
@@ -217,15 +241,13 @@ static void mutation_phase(unsigned long rounds)
             feed_all(enc, n);
             feed(0);
         }
-        CHECK(rec.pulse_calls == calls, "round %lu: mutated SET_TARGETS moved a servo", r);
         /* RESET (in case a mutation happened to form a valid ESTOP), then a valid target. */
         feed_all(reset_frame, reset_len);
-        len = make_targets(raw, pulses);
+        len = make_targets(raw, dev.queue.latched + 2, pulses);
         send_raw(raw, len);
-        expect_applied(pulses, calls, "after mutation");
+        CHECK(!play_next_frame(), "round %lu: mutated QUEUE_TARGETS played", r);
+        expect_played(pulses, play_next_frame(), "after mutation");
         check_pulses_in_range();
-        now_ms += 1;
-        armctl_device_poll(&dev, now_ms);
         if (failures > 20) {
             break;
         }

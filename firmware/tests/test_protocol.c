@@ -1,7 +1,8 @@
 /*
- * Host unit tests of armctl_protocol.c: the shared vectors (protocol/vectors.txt, also read by
- * tests/test_wire.py) and the device behaviour (arming, clamping, e-stop, watchdog, CONFIGURE,
- * periodic STATE, lost bytes). Usage: test_protocol path/to/vectors.txt
+ * Host unit tests of armctl_protocol.c and armctl_queue.c: the shared vectors (protocol/vectors.txt,
+ * also read by tests/test_wire.py and tests/test_frame_queue.py: frames and queue rules) and the
+ * device behaviour (frame clock, queue, arming, clamping, e-stop, watchdog, CONFIGURE, a STATE per
+ * frame, lost bytes). Usage: test_protocol path/to/vectors.txt
  */
 #include "test_util.h"
 
@@ -12,7 +13,7 @@ static const struct {
     const char *name;
     uint8_t type;
 } TYPES[] = {
-    {"PING", ARMCTL_PING},   {"HELLO_REQ", ARMCTL_HELLO_REQ}, {"SET_TARGETS", ARMCTL_SET_TARGETS},
+    {"PING", ARMCTL_PING},   {"HELLO_REQ", ARMCTL_HELLO_REQ},
     {"ESTOP", ARMCTL_ESTOP}, {"RESET", ARMCTL_RESET},         {"CONFIGURE", ARMCTL_CONFIGURE},
     {"PONG", ARMCTL_PONG},   {"HELLO", ARMCTL_HELLO},         {"STATE", ARMCTL_STATE},
     {"ERROR", ARMCTL_ERROR}, {"CLOCK_REQ", ARMCTL_CLOCK_REQ}, {"QUEUE_TARGETS", ARMCTL_QUEUE_TARGETS},
@@ -86,12 +87,6 @@ static uint8_t expected_payload(uint8_t type, const fields_t *f, uint8_t *out)
     unsigned long lo[ARMCTL_JOINTS];
     unsigned long hi[ARMCTL_JOINTS];
     switch (type) {
-    case ARMCTL_SET_TARGETS:
-        joints(field(f, "pulses_us"), j4);
-        for (int j = 0; j < ARMCTL_JOINTS; j++) {
-            p = put16(p, j4[j]);
-        }
-        break;
     case ARMCTL_CONFIGURE:
         p = put16(p, strtoul(field(f, "watchdog_ms"), NULL, 10));
         joints(field(f, "min_us"), lo);
@@ -209,12 +204,19 @@ static void send_to(armctl_device_t *dev, uint8_t type, uint16_t seq, const uint
     feed_device(dev, wire, armctl_encode_frame(type, seq, payload, len, wire), now_ms);
 }
 
-static void send_targets(armctl_device_t *dev, uint16_t seq, uint16_t a, uint16_t b, uint16_t c,
-                         uint16_t d, uint32_t now_ms)
+/* QUEUE_TARGETS of `count` entries for frames first.., every joint of entry k at pulse + k. */
+static void send_queue(armctl_device_t *dev, uint16_t seq, uint32_t first, uint8_t count,
+                       uint16_t pulse, uint32_t now_ms)
 {
-    uint8_t p[ARMCTL_SET_TARGETS_LEN];
-    put16(put16(put16(put16(p, a), b), c), d);
-    send_to(dev, ARMCTL_SET_TARGETS, seq, p, sizeof p, now_ms);
+    uint8_t p[ARMCTL_QUEUE_HEADER_LEN + ARMCTL_ENTRY_LEN * ARMCTL_BATCH_MAX];
+    uint8_t *q = put32(p, first);
+    *q++ = count;
+    for (uint8_t k = 0; k < count; k++) {
+        for (int j = 0; j < ARMCTL_JOINTS; j++) {
+            q = put16(q, (unsigned long)(pulse + k));
+        }
+    }
+    send_to(dev, ARMCTL_QUEUE_TARGETS, seq, p, (uint8_t)(q - p), now_ms);
 }
 
 static void send_configure(armctl_device_t *dev, uint16_t seq, uint16_t wd, uint16_t lo,
@@ -277,23 +279,38 @@ static void check_ok_vector(const char *name, const uint8_t *wire, int n, const 
     recorder_t rec;
     recorder_start(&rec, &dev, "dev", 0);
     uint8_t packed[ARMCTL_MAX_PAYLOAD];
-    /* Until the firmware speaks v2 it packs only v1's STATE and HELLO. */
     if (type == ARMCTL_STATE && len == ARMCTL_STATE_LEN) {
+        armctl_queue_t *q = &dev.queue;
+        rec.frame = le32(payload + 9);
+        rec.tick_us = le16(payload + 13);
         for (int j = 0; j < ARMCTL_JOINTS; j++) {
-            dev.pulses_us[j] = le16(payload + 2 * j);
+            q->widths_us[rec.frame & 1u][j] = le16(payload + 2 * j);
         }
-        dev.flags = payload[8];
-        dev.rx.frames_good = le32(payload + 9);
-        dev.rx.crc_errors = le32(payload + 13);
-        dev.rx.framing_errors = le32(payload + 17);
-        dev.rx.overruns = le32(payload + 21);
-        dev.last_seq = le16(payload + 25);
+        dev.flags = payload[8] & (uint8_t)~ARMCTL_FLAG_UNDERRUN;
+        q->underrun = (payload[8] & ARMCTL_FLAG_UNDERRUN) != 0;
+        q->count = payload[15];
+        if (q->count != 0) {
+            q->entry[(q->head + q->count - 1u) % ARMCTL_QUEUE_LEN].frame = rec.frame + payload[16];
+        }
+        dev.rx.frames_good = le32(payload + 17);
+        dev.rx.crc_errors = le32(payload + 21);
+        dev.rx.framing_errors = le32(payload + 25);
+        dev.rx.overruns = le32(payload + 29);
+        q->late = le32(payload + 33);
+        q->early = le32(payload + 37);
+        q->underruns = le32(payload + 41);
+        dev.last_seq = le16(payload + 45);
         CHECK(armctl_pack_state(&dev, packed) == len && memcmp(packed, payload, len) == 0,
               "%s: armctl_pack_state differs", name);
     } else if (type == ARMCTL_HELLO && len == ARMCTL_HELLO_LEN) {
         recorder_start(&rec, &dev, field(f, "build_id"), 0);
+        dev.queue.capacity = payload[ARMCTL_HELLO_LEN - 1];
         CHECK(armctl_pack_hello(&dev, packed) == len && memcmp(packed, payload, len) == 0,
               "%s: armctl_pack_hello differs", name);
+    } else if (type == ARMCTL_CLOCK) {
+        rec.frame = le32(payload);
+        rec.tick_us = le16(payload + 4);
+        /* (the CLOCK payload is checked through a CLOCK_REQ in test_clock_request) */
     } else if (type == ARMCTL_ERROR) {
         CHECK(armctl_pack_error(payload[0], le16(payload + 1), packed) == len &&
                   memcmp(packed, payload, len) == 0,
@@ -303,30 +320,44 @@ static void check_ok_vector(const char *name, const uint8_t *wire, int n, const 
     /* What the device does with it. */
     recorder_start(&rec, &dev, "dev", 0);
     feed_device(&dev, wire, (size_t)n, 1);
-    CHECK(rec.bad_replies == 0 && rec.reply_count == 1, "%s: %d replies", name, rec.reply_count);
+    int want_replies = type == ARMCTL_QUEUE_TARGETS ? 0 : 1;
+    CHECK(rec.bad_replies == 0 && rec.reply_count == want_replies, "%s: %d replies", name,
+          rec.reply_count);
     const armctl_frame_t *r = last_reply(&rec);
     switch (type) {
     case ARMCTL_PING:
         CHECK(r->type == ARMCTL_PONG && r->seq == seq && r->len == 0, "%s: no PONG", name);
         break;
     case ARMCTL_HELLO_REQ:
-        CHECK(r->type == ARMCTL_HELLO && r->seq == seq && r->payload[0] == 1 &&
-                  r->payload[1] == ARMCTL_JOINTS && memcmp(r->payload + 2, "dev\0\0\0\0\0", 8) == 0,
+        CHECK(r->type == ARMCTL_HELLO && r->seq == seq && r->len == ARMCTL_HELLO_LEN &&
+                  r->payload[0] == 2 && r->payload[1] == ARMCTL_JOINTS &&
+                  memcmp(r->payload + 2, "dev\0\0\0\0\0", 8) == 0 &&
+                  r->payload[10] == ARMCTL_QUEUE_LEN,
               "%s: bad HELLO", name);
         break;
-    case ARMCTL_SET_TARGETS:
-        expect_state(&rec, seq, 0, name);
-        CHECK(rec.pulse_calls == 1, "%s: %d pulse updates", name, rec.pulse_calls);
-        for (int j = 0; j < ARMCTL_JOINTS; j++) {
-            uint16_t want = le16(payload + 2 * j);
-            want = want < ARMCTL_DEFAULT_MIN_US ? ARMCTL_DEFAULT_MIN_US
-                   : want > ARMCTL_DEFAULT_MAX_US ? ARMCTL_DEFAULT_MAX_US
-                                                  : want;
-            CHECK(rec.pulses[j] == want && le16(r->payload + 2 * j) == want,
-                  "%s: joint %d pulse %u, want %u", name, j, rec.pulses[j], want);
-        }
-        CHECK(le16(r->payload + 25) == seq, "%s: last_seq", name);
+    case ARMCTL_CLOCK_REQ:
+        CHECK(r->type == ARMCTL_CLOCK && r->seq == seq && r->len == ARMCTL_CLOCK_LEN, "%s: no CLOCK",
+              name);
         break;
+    case ARMCTL_QUEUE_TARGETS: {
+        /* Frame 0 is latched at power-up: entries for frames 1..32 are taken, earlier ones (also
+         * across the wrap) are late, later ones early. */
+        uint32_t first = le32(payload);
+        uint8_t count = payload[4];
+        uint32_t taken = 0;
+        uint32_t late = 0;
+        for (uint8_t k = 0; k < count; k++) {
+            int32_t offset = armctl_frame_diff(first + k, 0);
+            taken += offset >= 1 && offset <= ARMCTL_QUEUE_LEN;
+            late += offset <= 0;
+        }
+        CHECK(dev.queue.count == taken && dev.queue.late == late &&
+                  dev.queue.early + late + taken == count,
+              "%s: %u queued, %lu late, %lu early", name, dev.queue.count,
+              (unsigned long)dev.queue.late, (unsigned long)dev.queue.early);
+        CHECK(dev.last_seq == (taken ? seq : 0), "%s: last_seq %u", name, dev.last_seq);
+        break;
+    }
     case ARMCTL_ESTOP:
         expect_state(&rec, seq, ARMCTL_FLAG_ESTOP | ARMCTL_FLAG_UNARMED, name);
         break;
@@ -335,17 +366,15 @@ static void check_ok_vector(const char *name, const uint8_t *wire, int n, const 
         break;
     case ARMCTL_CONFIGURE:
         expect_state(&rec, seq, ARMCTL_FLAG_UNARMED, name);
-        CHECK(dev.watchdog_ms == le16(payload) && dev.min_us[3] == le16(payload + 14) &&
-                  dev.max_us[3] == le16(payload + 16),
+        CHECK(dev.watchdog_ms == le16(payload) && dev.queue.min_us[3] == le16(payload + 14) &&
+                  dev.queue.max_us[3] == le16(payload + 16),
               "%s: configuration not applied", name);
         break;
     default: /* device->host types are not for the device */
         expect_error(&rec, ARMCTL_ERR_UNKNOWN_TYPE, seq, name);
         break;
     }
-    if (type != ARMCTL_SET_TARGETS) {
-        CHECK(rec.pulse_calls == 0, "%s: pulses changed", name);
-    }
+    CHECK(rec.pulse_calls == 0, "%s: pulses changed", name);
 }
 
 static void check_error_vector(const char *name, const uint8_t *wire, int n, const char *kind,
@@ -376,12 +405,87 @@ static void check_error_vector(const char *name, const uint8_t *wire, int n, con
         if (t.last.type & 0x80) {
             code = ARMCTL_ERR_UNKNOWN_TYPE; /* a device handles no device->host type, whatever its length */
         }
-        if (t.last.type == ARMCTL_CLOCK_REQ || t.last.type == ARMCTL_QUEUE_TARGETS) {
-            code = ARMCTL_ERR_UNKNOWN_TYPE; /* until the firmware speaks v2 */
-        }
         expect_error(&rec, code, t.last.seq, name);
     } else {
         CHECK(rec.reply_count == 0, "%s: corrupted frame answered", name);
+    }
+}
+
+/* --- queue rules ---------------------------------------------------------------------------- */
+
+static struct {
+    char name[64];
+    armctl_queue_t q;
+} scenario;
+
+static unsigned long expect_kv(const fields_t *f, int from, const char *key)
+{
+    fields_t kv = {.n = f->n - from};
+    memcpy(kv.tok, f->tok + from, sizeof(char *) * (size_t)kv.n);
+    return strtoul(field(&kv, key), NULL, 10);
+}
+
+/* One line "queue <scenario> <action> ..." (format: docs/serial-protocol.md "Test vectors"). */
+static void run_queue_step(const fields_t *f)
+{
+    armctl_queue_t *q = &scenario.q;
+    const char *name = f->tok[1];
+    const char *action = f->tok[2];
+    if (strcmp(action, "start") == 0) {
+        snprintf(scenario.name, sizeof scenario.name, "%s", name);
+        armctl_queue_init(q, (uint8_t)strtoul(f->tok[3], NULL, 10), strtoul(f->tok[4], NULL, 10),
+                          1000, 2000);
+        return;
+    }
+    CHECK(strcmp(scenario.name, name) == 0, "queue %s: %s before start", name, action);
+    if (strcmp(action, "range") == 0) {
+        uint16_t lo[ARMCTL_JOINTS];
+        uint16_t hi[ARMCTL_JOINTS];
+        for (int j = 0; j < ARMCTL_JOINTS; j++) {
+            lo[j] = (uint16_t)strtoul(f->tok[3], NULL, 10);
+            hi[j] = (uint16_t)strtoul(f->tok[4], NULL, 10);
+        }
+        armctl_queue_set_range(q, lo, hi);
+    } else if (strcmp(action, "insert") == 0) {
+        uint32_t frame = strtoul(f->tok[3], NULL, 10);
+        unsigned long accepted = 0;
+        unsigned long j4[ARMCTL_JOINTS];
+        for (const char *text = f->tok[4]; *text != '\0'; frame++) {
+            const char *rest = joints(text, j4);
+            uint16_t pulses[ARMCTL_JOINTS];
+            for (int j = 0; j < ARMCTL_JOINTS; j++) {
+                pulses[j] = (uint16_t)j4[j];
+            }
+            accepted += armctl_queue_insert(q, frame, pulses) == ARMCTL_QUEUED;
+            text = *rest == '/' ? rest + 1 : rest;
+        }
+        CHECK(accepted == expect_kv(f, 5, "accepted") && q->late == expect_kv(f, 5, "late") &&
+                  q->early == expect_kv(f, 5, "early") && q->count == expect_kv(f, 5, "queued"),
+              "queue %s insert %s: accepted %lu late %lu early %lu queued %u", name, f->tok[3],
+              accepted, (unsigned long)q->late, (unsigned long)q->early, q->count);
+    } else if (strcmp(action, "latch") == 0) {
+        q->played = 0;
+        const uint16_t *w = armctl_queue_latch(q);
+        CHECK(q->latched == strtoul(f->tok[3], NULL, 10), "queue %s latched %lu, want %s", name,
+              (unsigned long)q->latched, f->tok[3]);
+        if (strcmp(f->tok[4], "hold") == 0) {
+            CHECK(!q->played, "queue %s latch %s: played, want hold", name, f->tok[3]);
+        } else {
+            unsigned long j4[ARMCTL_JOINTS];
+            joints(f->tok[4], j4);
+            CHECK(q->played && w[0] == j4[0] && w[1] == j4[1] && w[2] == j4[2] && w[3] == j4[3],
+                  "queue %s latch %s: played %d %u,%u,%u,%u", name, f->tok[3], q->played, w[0],
+                  w[1], w[2], w[3]);
+        }
+        CHECK(q->underrun == expect_kv(f, 5, "underrun") &&
+                  q->underruns == expect_kv(f, 5, "underruns") &&
+                  q->count == expect_kv(f, 5, "queued"),
+              "queue %s latch %s: underrun %u underruns %lu queued %u", name, f->tok[3],
+              q->underrun, (unsigned long)q->underruns, q->count);
+    } else {
+        CHECK(strcmp(action, "clear") == 0, "queue %s: unknown action %s", name, action);
+        armctl_queue_clear(q);
+        CHECK(q->count == expect_kv(f, 3, "queued"), "queue %s clear: %u queued", name, q->count);
     }
 }
 
@@ -405,7 +509,9 @@ static int run_vectors(const char *path)
         }
         uint8_t wire[256];
         if (strcmp(f.tok[0], "queue") == 0) {
-            continue; /* the queue rules: the firmware runs them once it speaks v2 */
+            run_queue_step(&f);
+            count++;
+            continue;
         }
         if (strcmp(f.tok[0], "crc") == 0 && f.n == 3) {
             int n = strcmp(f.tok[1], "-") == 0 ? 0 : parse_hex(f.tok[1], wire, sizeof wire);
@@ -448,101 +554,156 @@ static int run_vectors(const char *path)
 
 /* --- behaviour ----------------------------------------------------------------------------- */
 
-static void test_power_up_is_unarmed_and_reports_periodically(void)
+/* The frame clock moves on one frame (latching it first), the main loop polls at now_ms. */
+static void step_frame(recorder_t *r, armctl_device_t *dev, uint32_t now_ms)
+{
+    next_frame(r, dev);
+    armctl_device_poll(dev, now_ms);
+}
+
+static uint32_t state_frame(const armctl_frame_t *s)
+{
+    return le32(s->payload + 9);
+}
+
+static void test_power_up_is_unarmed_and_reports_every_frame(void)
 {
     armctl_device_t dev;
     recorder_t rec;
-    recorder_start(&rec, &dev, "dev", 1000);
-    for (uint32_t t = 1000; t < 1050; t++) {
-        armctl_device_poll(&dev, t);
+    recorder_start(&rec, &dev, "dev", 0);
+    armctl_device_poll(&dev, 1);
+    CHECK(rec.reply_count == 0, "STATE during frame 0");
+    for (uint32_t f = 1; f <= 40; f++) {
+        step_frame(&rec, &dev, f * 20);
+        armctl_device_poll(&dev, f * 20 + 5);
+        CHECK(rec.reply_count == (int)f, "frame %lu: %d STATEs", (unsigned long)f, rec.reply_count);
+        expect_state(&rec, (uint16_t)(f - 1), ARMCTL_FLAG_UNARMED, "unsolicited STATE");
+        CHECK(state_frame(last_reply(&rec)) == f, "STATE describes frame %lu",
+              (unsigned long)state_frame(last_reply(&rec)));
     }
-    CHECK(rec.reply_count == 0, "STATE before 50 ms");
-    armctl_device_poll(&dev, 1050);
-    expect_state(&rec, 0, ARMCTL_FLAG_UNARMED, "first unsolicited STATE");
     for (int j = 0; j < ARMCTL_JOINTS; j++) {
         CHECK(le16(last_reply(&rec)->payload + 2 * j) == 0, "joint %d pulsed before arming", j);
     }
-    armctl_device_poll(&dev, 1099);
-    CHECK(rec.reply_count == 1, "STATE too early");
-    armctl_device_poll(&dev, 1100);
-    expect_state(&rec, 1, ARMCTL_FLAG_UNARMED, "second unsolicited STATE");
-    for (uint32_t t = 1100; t < 20000; t += 10) {
+    for (uint32_t t = 800; t < 20000; t += 10) {
         armctl_device_poll(&dev, t);
     }
     CHECK(!(dev.flags & ARMCTL_FLAG_WATCHDOG), "watchdog tripped while unarmed");
-    CHECK(rec.pulse_calls == 0, "pulses before the first SET_TARGETS");
+    CHECK(rec.pulse_calls == 0, "pulses before the first entry");
+    CHECK(le32(last_reply(&rec)->payload + 41) == 0, "underruns while unarmed");
 }
 
-static void test_set_targets_arms_and_clamps(void)
+static void test_queue_plays_each_frame_its_entry_clamped(void)
 {
     armctl_device_t dev;
     recorder_t rec;
     recorder_start(&rec, &dev, "dev", 0);
-    send_targets(&dev, 7, 500, 1500, 2500, 1999, 10);
-    expect_state(&rec, 7, 0, "arming STATE");
-    CHECK(rec.pulses[0] == 1000 && rec.pulses[1] == 1500 && rec.pulses[2] == 2000 &&
-              rec.pulses[3] == 1999,
-          "clamped pulses %u %u %u %u", rec.pulses[0], rec.pulses[1], rec.pulses[2],
-          rec.pulses[3]);
-    CHECK(le16(last_reply(&rec)->payload + 25) == 7, "last_seq");
-    send_targets(&dev, 0xFFFF, 1200, 1200, 1200, 1200, 20);
-    CHECK(le16(last_reply(&rec)->payload + 25) == 0xFFFF && dev.last_seq == 0xFFFF, "seq 65535");
-    send_targets(&dev, 0, 1300, 1300, 1300, 1300, 30);
-    CHECK(dev.last_seq == 0 && rec.pulses[0] == 1300, "seq wrapped to 0");
+    send_queue(&dev, 7, 2, 5, 1998, 1); /* frames 2..6: 1998, 1999, 2000, 2001, 2002 */
+    CHECK(rec.reply_count == 0 && dev.queue.count == 5 && dev.last_seq == 7, "not queued");
+    step_frame(&rec, &dev, 20); /* frame 1: latched empty at power-up */
+    expect_state(&rec, 0, ARMCTL_FLAG_UNARMED, "frame 1");
+    CHECK(last_reply(&rec)->payload[15] == 5 && last_reply(&rec)->payload[16] == 5,
+          "queued %u ahead %u", last_reply(&rec)->payload[15], last_reply(&rec)->payload[16]);
+    uint16_t want[] = {1998, 1999, 2000, 2000, 2000};
+    for (int k = 0; k < 5; k++) {
+        step_frame(&rec, &dev, 40 + 20 * (uint32_t)k);
+        const armctl_frame_t *st = last_reply(&rec);
+        CHECK(state_frame(st) == (uint32_t)(2 + k) && st->payload[8] == 0 &&
+                  le16(st->payload) == want[k] && le16(st->payload + 6) == want[k],
+              "frame %d: flags %u pulse %u, want %u", 2 + k, st->payload[8], le16(st->payload),
+              want[k]);
+    }
+    step_frame(&rec, &dev, 140); /* frame 7: the stream ended */
+    const armctl_frame_t *st = last_reply(&rec);
+    CHECK(st->payload[8] == ARMCTL_FLAG_UNDERRUN && le32(st->payload + 41) == 1 &&
+              le16(st->payload) == 2000,
+          "frame 7: flags %u underruns %lu", st->payload[8], (unsigned long)le32(st->payload + 41));
 }
 
-static void test_watchdog_holds_and_clears(void)
+static void test_late_early_and_last_seq(void)
 {
     armctl_device_t dev;
     recorder_t rec;
     recorder_start(&rec, &dev, "dev", 0);
-    send_targets(&dev, 1, 1100, 1200, 1300, 1400, 100);
-    for (uint32_t t = 100; t <= 600; t += 5) {
+    step_frame(&rec, &dev, 20);
+    latch(&rec, &dev); /* frame 2 is latched during frame 1 */
+    send_queue(&dev, 3, 1, 2, 1500, 21);
+    CHECK(dev.queue.late == 2 && dev.queue.count == 0 && dev.last_seq == 0,
+          "late entries taken (late %lu)", (unsigned long)dev.queue.late);
+    send_queue(&dev, 4, 3 + ARMCTL_QUEUE_LEN, 1, 1500, 22);
+    CHECK(dev.queue.early == 1 && dev.last_seq == 0, "early entry taken");
+    send_queue(&dev, 5, 2 + ARMCTL_QUEUE_LEN, 2, 1500, 23);
+    CHECK(dev.queue.count == 1 && dev.queue.early == 2 && dev.last_seq == 5, "edge of the reach");
+    CHECK(rec.reply_count == 1, "QUEUE_TARGETS answered");
+}
+
+static void test_estop_clears_the_queue_and_latches_until_reset(void)
+{
+    armctl_device_t dev;
+    recorder_t rec;
+    recorder_start(&rec, &dev, "dev", 0);
+    send_queue(&dev, 1, 1, 5, 1100, 0);
+    step_frame(&rec, &dev, 20); /* frame 1 plays 1100 */
+    step_frame(&rec, &dev, 40); /* frame 2 plays 1101 */
+    send_to(&dev, ARMCTL_ESTOP, 2, NULL, 0, 41);
+    expect_state(&rec, 2, ARMCTL_FLAG_ESTOP, "ESTOP");
+    CHECK(dev.queue.count == 0, "ESTOP left %u entries", dev.queue.count);
+    send_queue(&dev, 3, 4, 1, 1900, 42);
+    expect_error(&rec, ARMCTL_ERR_ESTOP, 3, "QUEUE_TARGETS in e-stop");
+    send_configure(&dev, 4, 500, 1000, 2000, 43);
+    expect_error(&rec, ARMCTL_ERR_ESTOP, 4, "CONFIGURE in e-stop");
+    for (uint32_t f = 3; f < 10; f++) {
+        step_frame(&rec, &dev, 20 * f);
+    }
+    CHECK(rec.pulses[0] == 1101 && dev.queue.underruns == 0, "e-stop: pulse %u, %lu underruns",
+          rec.pulses[0], (unsigned long)dev.queue.underruns);
+    send_to(&dev, ARMCTL_RESET, 5, NULL, 0, 200);
+    expect_state(&rec, 5, 0, "RESET");
+    step_frame(&rec, &dev, 220);
+    CHECK(rec.pulses[0] == 1101 && dev.queue.count == 0, "RESET moved a servo");
+    send_queue(&dev, 6, rec.frame + 2, 1, 1900, 221);
+    step_frame(&rec, &dev, 240);
+    step_frame(&rec, &dev, 260);
+    CHECK(rec.pulses[0] == 1900 && dev.last_seq == 6, "not played after RESET");
+}
+
+static void test_watchdog_clears_the_queue_and_holds(void)
+{
+    armctl_device_t dev;
+    recorder_t rec;
+    recorder_start(&rec, &dev, "dev", 0);
+    send_queue(&dev, 1, 1, 5, 1100, 0);
+    step_frame(&rec, &dev, 20);
+    for (uint32_t t = 21; t <= 500; t++) {
         armctl_device_poll(&dev, t);
     }
     CHECK(!(dev.flags & ARMCTL_FLAG_WATCHDOG), "tripped at exactly the timeout");
     int before = rec.reply_count;
-    armctl_device_poll(&dev, 601);
+    armctl_device_poll(&dev, 501);
     CHECK(rec.reply_count == before + 1, "no STATE on trip");
     CHECK(last_reply(&rec)->payload[8] == ARMCTL_FLAG_WATCHDOG, "watchdog flag not reported");
-    CHECK(rec.pulse_calls == 1 && dev.pulses_us[2] == 1300, "servos not held");
+    CHECK(dev.queue.count == 0, "trip left %u entries", dev.queue.count);
+    for (int k = 0; k < 5; k++) {
+        step_frame(&rec, &dev, 520 + 20 * (uint32_t)k);
+    }
+    CHECK(rec.pulses[0] == 1100 && dev.queue.underruns == 0, "not held: %u, %lu underruns",
+          rec.pulses[0], (unsigned long)dev.queue.underruns);
     send_to(&dev, ARMCTL_PING, 2, NULL, 0, 700);
     CHECK(dev.flags & ARMCTL_FLAG_WATCHDOG, "PING cleared the watchdog");
-    send_targets(&dev, 3, 1500, 1500, 1500, 1500, 800);
-    expect_state(&rec, 3, 0, "SET_TARGETS after trip");
+    send_queue(&dev, 3, rec.frame + 2, 1, 1500, 701);
+    step_frame(&rec, &dev, 720);
+    step_frame(&rec, &dev, 740);
+    expect_state(&rec, last_reply(&rec)->seq, 0, "a played entry clears the watchdog");
+    CHECK(rec.pulses[0] == 1500, "entry after the trip not played");
     /* Any good frame restarts the timer: PINGs every 400 ms keep it quiet. */
     for (uint32_t t = 800; t < 3000; t += 400) {
         send_to(&dev, ARMCTL_PING, 4, NULL, 0, t);
         armctl_device_poll(&dev, t + 399);
     }
     CHECK(!(dev.flags & ARMCTL_FLAG_WATCHDOG), "tripped despite traffic");
-    armctl_device_poll(&dev, 3000);
     armctl_device_poll(&dev, 5000);
     CHECK(dev.flags & ARMCTL_FLAG_WATCHDOG, "no trip after silence");
     send_to(&dev, ARMCTL_RESET, 5, NULL, 0, 5001);
     expect_state(&rec, 5, 0, "RESET clears the watchdog");
-}
-
-static void test_estop_latches_until_reset(void)
-{
-    armctl_device_t dev;
-    recorder_t rec;
-    recorder_start(&rec, &dev, "dev", 0);
-    send_targets(&dev, 1, 1100, 1200, 1300, 1400, 0);
-    send_to(&dev, ARMCTL_ESTOP, 2, NULL, 0, 1);
-    expect_state(&rec, 2, ARMCTL_FLAG_ESTOP, "ESTOP");
-    send_targets(&dev, 3, 1900, 1900, 1900, 1900, 2);
-    expect_error(&rec, ARMCTL_ERR_ESTOP, 3, "SET_TARGETS in e-stop");
-    send_configure(&dev, 4, 500, 1000, 2000, 3);
-    expect_error(&rec, ARMCTL_ERR_ESTOP, 4, "CONFIGURE in e-stop");
-    CHECK(rec.pulse_calls == 1 && dev.pulses_us[0] == 1100, "pulses moved in e-stop");
-    send_to(&dev, ARMCTL_RESET, 5, NULL, 0, 4);
-    expect_state(&rec, 5, 0, "RESET");
-    CHECK(rec.pulse_calls == 1 && dev.pulses_us[3] == 1400, "RESET moved a servo");
-    send_targets(&dev, 6, 1900, 1900, 1900, 1900, 5);
-    expect_state(&rec, 6, 0, "SET_TARGETS after RESET");
-    CHECK(rec.pulse_calls == 2 && rec.pulses[0] == 1900, "not applied after RESET");
-    CHECK(dev.last_seq == 6, "last_seq after RESET");
 }
 
 static void test_configure(void)
@@ -557,40 +718,71 @@ static void test_configure(void)
     for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
         send_configure(&dev, (uint16_t)(10 + i), bad[i][0], bad[i][1], bad[i][2], 1);
         expect_error(&rec, ARMCTL_ERR_BAD_CONFIGURE, (uint16_t)(10 + i), "bad CONFIGURE");
-        CHECK(dev.watchdog_ms == 500 && dev.min_us[0] == 1000 && dev.max_us[0] == 2000,
+        CHECK(dev.watchdog_ms == 500 && dev.queue.min_us[0] == 1000 && dev.queue.max_us[0] == 2000,
               "bad CONFIGURE %zu changed the configuration", i);
     }
+    send_queue(&dev, 19, 1, 3, 450, 1);
     send_configure(&dev, 20, 50, 400, 2600, 2);
     expect_state(&rec, 20, ARMCTL_FLAG_UNARMED, "extreme CONFIGURE accepted");
-    CHECK(rec.pulse_calls == 0, "CONFIGURE pulsed an unarmed servo");
-    send_targets(&dev, 21, 450, 2550, 1500, 1500, 3);
-    CHECK(rec.pulses[0] == 450 && rec.pulses[1] == 2550, "wide range not used");
+    step_frame(&rec, &dev, 3); /* queued before the CONFIGURE, clamped by the range when played */
+    CHECK(rec.pulses[0] == 450, "wide range not used: %u", rec.pulses[0]);
     send_configure(&dev, 22, 1000, 1000, 2000, 4);
     expect_state(&rec, 22, 0, "narrowing CONFIGURE");
-    CHECK(rec.pulse_calls == 2 && rec.pulses[0] == 1000 && rec.pulses[1] == 2000 &&
-              rec.pulses[2] == 1500,
-          "held pulses not moved into the new range");
+    step_frame(&rec, &dev, 5);
+    CHECK(rec.pulses[0] == 1000, "queued entry not clamped to the new range: %u", rec.pulses[0]);
+    step_frame(&rec, &dev, 6);
+    step_frame(&rec, &dev, 7); /* the stream ended: the held widths stay inside the range */
+    CHECK(rec.pulses[0] == 1000, "held pulse %u", rec.pulses[0]);
     armctl_device_poll(&dev, 1004);
     CHECK(!(dev.flags & ARMCTL_FLAG_WATCHDOG), "new 1000 ms timeout not used");
     armctl_device_poll(&dev, 1005);
     CHECK(dev.flags & ARMCTL_FLAG_WATCHDOG, "new 1000 ms timeout not used");
 }
 
-static void test_replies_postpone_the_periodic_state(void)
+static void test_configure_moves_a_held_pulse_into_range(void)
 {
     armctl_device_t dev;
     recorder_t rec;
     recorder_start(&rec, &dev, "dev", 0);
-    send_targets(&dev, 1, 1500, 1500, 1500, 1500, 30);
+    send_configure(&dev, 1, 500, 400, 2600, 0);
+    send_queue(&dev, 2, 1, 1, 2500, 0);
+    step_frame(&rec, &dev, 20);
+    CHECK(rec.pulses[0] == 2500, "wide pulse not played");
+    send_configure(&dev, 3, 500, 1000, 2000, 21);
+    step_frame(&rec, &dev, 40);
+    CHECK(rec.pulses[0] == 2000 && rec.pulses[3] == 2000, "held pulse %u outside the new range",
+          rec.pulses[0]);
+}
+
+static void test_clock_request(void)
+{
+    armctl_device_t dev;
+    recorder_t rec;
+    recorder_start(&rec, &dev, "dev", 0);
+    rec.frame = 0xFFFFFFFEu;
+    rec.tick_us = 12345;
+    send_to(&dev, ARMCTL_CLOCK_REQ, 77, NULL, 0, 0);
+    const armctl_frame_t *c = last_reply(&rec);
+    CHECK(c->type == ARMCTL_CLOCK && c->seq == 77 && le32(c->payload) == 0xFFFFFFFEu &&
+              le16(c->payload + 4) == 12345,
+          "CLOCK %lu/%u", (unsigned long)le32(c->payload), le16(c->payload + 4));
+}
+
+static void test_replies_do_not_postpone_the_frame_state(void)
+{
+    armctl_device_t dev;
+    recorder_t rec;
+    recorder_start(&rec, &dev, "dev", 0);
+    step_frame(&rec, &dev, 20);
+    send_to(&dev, ARMCTL_RESET, 9, NULL, 0, 21);
+    expect_state(&rec, 9, ARMCTL_FLAG_UNARMED, "RESET");
     int before = rec.reply_count;
-    armctl_device_poll(&dev, 79);
-    CHECK(rec.reply_count == before, "unsolicited STATE 49 ms after a reply");
-    armctl_device_poll(&dev, 80);
-    expect_state(&rec, 0, 0, "unsolicited STATE 50 ms after a reply");
-    send_to(&dev, ARMCTL_PING, 2, NULL, 0, 100);
-    armctl_device_poll(&dev, 130);
-    CHECK(last_reply(&rec)->type == ARMCTL_STATE && last_reply(&rec)->seq == 1,
-          "PONG must not postpone STATE");
+    step_frame(&rec, &dev, 40);
+    CHECK(rec.reply_count == before + 1 && last_reply(&rec)->seq == 1 &&
+              state_frame(last_reply(&rec)) == 2,
+          "the next frame's STATE");
+    armctl_device_poll(&dev, 50);
+    CHECK(rec.reply_count == before + 1, "two STATEs in one frame");
 }
 
 static void test_lost_bytes_spoil_the_frame(void)
@@ -598,16 +790,17 @@ static void test_lost_bytes_spoil_the_frame(void)
     armctl_device_t dev;
     recorder_t rec;
     recorder_start(&rec, &dev, "dev", 0);
-    uint8_t p[ARMCTL_SET_TARGETS_LEN] = {0xdc, 0x05, 0xdc, 0x05, 0xdc, 0x05, 0xdc, 0x05};
+    uint8_t p[ARMCTL_QUEUE_HEADER_LEN + ARMCTL_ENTRY_LEN] = {1, 0, 0, 0, 1, 0xdc, 0x05, 0xdc,
+                                                              0x05, 0xdc, 0x05, 0xdc, 0x05};
     uint8_t wire[ARMCTL_MAX_WIRE];
-    uint8_t n = armctl_encode_frame(ARMCTL_SET_TARGETS, 1, p, sizeof p, wire);
+    uint8_t n = armctl_encode_frame(ARMCTL_QUEUE_TARGETS, 1, p, sizeof p, wire);
     feed_device(&dev, wire, 5, 0);
     armctl_device_rx_lost(&dev, 3);
     feed_device(&dev, wire + 5, (size_t)(n - 5), 0);
-    CHECK(rec.pulse_calls == 0 && rec.reply_count == 0, "spoiled frame applied");
+    CHECK(dev.queue.count == 0 && rec.reply_count == 0, "spoiled frame queued");
     CHECK(dev.rx.overruns == 3 && dev.rx.framing_errors == 1, "lost bytes not counted");
     feed_device(&dev, wire, n, 0);
-    CHECK(rec.pulse_calls == 1 && dev.rx.frames_good == 1, "next frame not applied");
+    CHECK(dev.queue.count == 1 && dev.rx.frames_good == 1, "next frame not queued");
 }
 
 static void test_long_garbage_never_overflows(void)
@@ -658,12 +851,15 @@ int main(int argc, char **argv)
     }
     int vectors = run_vectors(argv[1]);
     CHECK(vectors >= 40, "only %d vectors", vectors);
-    test_power_up_is_unarmed_and_reports_periodically();
-    test_set_targets_arms_and_clamps();
-    test_watchdog_holds_and_clears();
-    test_estop_latches_until_reset();
+    test_power_up_is_unarmed_and_reports_every_frame();
+    test_queue_plays_each_frame_its_entry_clamped();
+    test_late_early_and_last_seq();
+    test_estop_clears_the_queue_and_latches_until_reset();
+    test_watchdog_clears_the_queue_and_holds();
     test_configure();
-    test_replies_postpone_the_periodic_state();
+    test_configure_moves_a_held_pulse_into_range();
+    test_clock_request();
+    test_replies_do_not_postpone_the_frame_state();
     test_lost_bytes_spoil_the_frame();
     test_long_garbage_never_overflows();
     test_cobs_round_trip();
@@ -671,6 +867,6 @@ int main(int argc, char **argv)
         fprintf(stderr, "test_protocol: %d failures\n", failures);
         return 1;
     }
-    printf("test_protocol: %d vectors and 9 behaviour tests passed\n", vectors);
+    printf("test_protocol: %d vectors and 12 behaviour tests passed\n", vectors);
     return 0;
 }

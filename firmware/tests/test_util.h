@@ -39,14 +39,17 @@ static inline int parse_hex(const char *hex, uint8_t *out, size_t cap)
 
 #define MAX_REPLIES 64
 
-/* Everything a device under test did: reply frames (decoded again) and pulse updates. */
+/* Everything a device under test did: reply frames (decoded again) and the widths of each frame
+ * latched; plus the fake frame clock the device reads. */
 typedef struct {
     armctl_rx_t reply_rx;
     armctl_frame_t replies[MAX_REPLIES];
     int reply_count;
     int bad_replies;
-    uint16_t pulses[ARMCTL_JOINTS];
-    int pulse_calls;
+    uint16_t pulses[ARMCTL_JOINTS]; /* the widths of the latest frame latched */
+    int pulse_calls;                /* latches that changed the widths */
+    uint32_t frame;
+    uint16_t tick_us;
 } recorder_t;
 
 static inline void record_send(void *ctx, const uint8_t *data, uint8_t len)
@@ -67,19 +70,45 @@ static inline void record_send(void *ctx, const uint8_t *data, uint8_t len)
     }
 }
 
-static inline void record_pulses(void *ctx, const uint16_t pulses_us[ARMCTL_JOINTS])
+static inline void record_clock(void *ctx, uint32_t *frame, uint16_t *tick_us)
 {
-    recorder_t *r = (recorder_t *)ctx;
-    memcpy(r->pulses, pulses_us, sizeof r->pulses);
-    r->pulse_calls++;
+    const recorder_t *r = (const recorder_t *)ctx;
+    *frame = r->frame;
+    *tick_us = r->tick_us;
 }
 
 static inline void recorder_start(recorder_t *r, armctl_device_t *dev, const char *build_id,
-                           uint32_t now_ms)
+                                  uint32_t now_ms)
 {
     memset(r, 0, sizeof *r);
     armctl_rx_init(&r->reply_rx);
-    armctl_device_init(dev, build_id, now_ms, record_send, record_pulses, r);
+    armctl_device_init(dev, build_id, now_ms, record_send, record_clock, r);
+}
+
+/* What the servo interrupt does at the latch point: fix the next frame's widths. Returns 1 when
+ * they were played from the queue. */
+static inline int latch(recorder_t *r, armctl_device_t *dev)
+{
+    int played_before = dev->queue.played;
+    dev->queue.played = 0;
+    const uint16_t *w = armctl_device_latch(dev);
+    int played = dev->queue.played;
+    dev->queue.played = (uint8_t)(played_before | played);
+    if (memcmp(w, r->pulses, sizeof r->pulses) != 0) {
+        memcpy(r->pulses, w, sizeof r->pulses);
+        r->pulse_calls++;
+    }
+    return played;
+}
+
+/* The frame clock moves on to the start of the next frame (latching it first if nobody did). */
+static inline void next_frame(recorder_t *r, armctl_device_t *dev)
+{
+    if (dev->queue.latched == r->frame) {
+        latch(r, dev);
+    }
+    r->frame++;
+    r->tick_us = 0;
 }
 
 static inline uint16_t le16(const uint8_t *p)

@@ -1,0 +1,85 @@
+/*
+ * The timed-target queue of protocol v2 (docs/serial-protocol.md "Timed-target queue"): pulse
+ * widths stamped with the servo frame they are for, played by the servo interrupt one frame at a
+ * time. The same rules as shared/frame_queue.py, pinned by the "queue" vectors.
+ *
+ * The main loop inserts and clears; the servo interrupt calls armctl_queue_latch() once per frame
+ * at its latch point. Every main-loop change of what the interrupt reads is a few instructions with
+ * interrupts off (ARMCTL_ATOMIC), so a servo edge is never held up for long; the latch itself is
+ * O(1). Plain C without hardware access, built for the Uno and for the host tests.
+ */
+#ifndef ARMCTL_QUEUE_H
+#define ARMCTL_QUEUE_H
+
+#include <stdint.h>
+
+#ifdef __AVR__
+#include <util/atomic.h>
+#define ARMCTL_ATOMIC ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
+#else
+#define ARMCTL_ATOMIC /* the host tests run single-threaded */
+#endif
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define ARMCTL_JOINTS 4
+#define ARMCTL_QUEUE_LEN 32 /* entries (640 ms of frames); a power of two */
+
+typedef struct {
+    uint32_t frame;
+    uint16_t pulses_us[ARMCTL_JOINTS];
+} armctl_entry_t;
+
+typedef enum { ARMCTL_QUEUED = 0, ARMCTL_LATE, ARMCTL_EARLY } armctl_insert_t;
+
+typedef struct {
+    armctl_entry_t entry[ARMCTL_QUEUE_LEN]; /* a ring sorted by frame: head first */
+    volatile uint8_t head;
+    volatile uint8_t count;
+    uint8_t capacity;            /* <= ARMCTL_QUEUE_LEN */
+    volatile uint32_t latched;   /* the newest frame whose widths are fixed */
+    uint16_t widths_us[2][ARMCTL_JOINTS]; /* of frame f in [f & 1]; 0 = not pulsed */
+    uint16_t min_us[ARMCTL_JOINTS];       /* clamp range, applied when an entry is played */
+    uint16_t max_us[ARMCTL_JOINTS];
+    uint32_t late;
+    uint32_t early;
+    volatile uint32_t underruns;
+    volatile uint8_t underrun;  /* frame `latched` was an underrun */
+    volatile uint8_t streaming; /* frame `latched` was played from the queue or was an underrun */
+    volatile uint8_t played;    /* an entry was played since the main loop last looked */
+} armctl_queue_t;
+
+/* Empty, every joint clamped to [min_us, max_us], frame `latched` fixed with no pulses. */
+void armctl_queue_init(armctl_queue_t *q, uint8_t capacity, uint32_t latched, uint16_t min_us,
+                       uint16_t max_us);
+
+/* Main loop: take the entry for `frame` (late/early ones are refused and counted). */
+armctl_insert_t armctl_queue_insert(armctl_queue_t *q, uint32_t frame,
+                                    const uint16_t pulses_us[ARMCTL_JOINTS]);
+
+/* Main loop: e-stop or watchdog trip: drop every entry; the holds that follow are no underruns. */
+void armctl_queue_clear(armctl_queue_t *q);
+
+/* Main loop: a new clamp range for the entries played from now on and for the held widths. */
+void armctl_queue_set_range(armctl_queue_t *q, const uint16_t min_us[ARMCTL_JOINTS],
+                            const uint16_t max_us[ARMCTL_JOINTS]);
+
+/* Main loop: (last queued frame) - frame, 0 when empty. */
+uint8_t armctl_queue_ahead(const armctl_queue_t *q, uint32_t frame);
+
+/* Servo interrupt (or the host tests): fix the widths of frame latched + 1 and return them. */
+const uint16_t *armctl_queue_latch(armctl_queue_t *q);
+
+/* a - b for u32 frame numbers, wrap-safe. */
+static inline int32_t armctl_frame_diff(uint32_t a, uint32_t b)
+{
+    return (int32_t)(a - b);
+}
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif
