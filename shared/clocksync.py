@@ -3,23 +3,25 @@
 Each sample pairs a remote time (when the peer packed a message: a device frame's start, a
 publisher's stamp) with the local time the message arrived. An arrival is never early, only late
 by a delay that varies (a UART, a pty, a busy core, a network), so the true map runs along the
-*lower envelope* of the samples: the fit is the line below every sample of a sliding window that
-lies closest to them (the support line of their lower convex hull at the window's mean), and a
-late arrival, however late, changes nothing. Refitting over a short window follows a remote clock
-whose rate wanders, such as the firmware in simavr (0.76-1.4x real time over seconds), as Klipper's
-clocksync does for an MCU's crystal. Without a rate fit (two hosts' clocks, rates equal within
-ppm) the map is an offset: the smallest (local - remote) of the window.
+*lower envelope* of the samples. The fit: a least-squares line through the window's samples, refit
+on the half that arrived earliest relative to it (a late arrival, however late, changes nothing),
+then lowered onto the earliest of them. Refitting over a short sliding window follows a remote
+clock whose rate wanders, such as the firmware in simavr, as Klipper's clocksync does for an MCU's
+crystal. Without a rate fit (two hosts' clocks, rates equal within ppm) the map is an offset: the
+smallest (local - remote) of the window.
 """
 
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from itertools import pairwise
+
+import numpy as np
 
 # A fitted rate outside these bounds (relative to 1) is a degenerate fit, not a clock: keep the last.
 MIN_RATE = 0.25
 MAX_RATE = 4.0
+MIN_FIT_SAMPLES = 6
 
 
 @dataclass(frozen=True)
@@ -34,20 +36,6 @@ class Fit:
 
     def remote(self, local: float) -> float:
         return (local - self.offset) / self.rate
-
-
-def lower_hull(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
-    """The lower convex hull of points sorted by x (Andrew's monotone chain), left to right."""
-    hull: list[tuple[float, float]] = []
-    for p in points:
-        while len(hull) >= 2:
-            (x1, y1), (x2, y2) = hull[-2], hull[-1]
-            if (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1) <= 0:  # hull[-1] is not below the chord
-                hull.pop()
-            else:
-                break
-        hull.append(p)
-    return hull
 
 
 class ClockSync:
@@ -88,19 +76,18 @@ class ClockSync:
         self.fit = self._refit()
 
     def _refit(self) -> Fit:
-        points = sorted(self._samples)
         rate = 1.0 if self.fit is None else self.fit.rate
-        span = points[-1][0] - points[0][0]
-        if self.fit_rate and span >= self.min_span_s:
-            hull = lower_hull(points)
-            mean = sum(x for x, _ in points) / len(points)
-            for (x1, y1), (x2, y2) in pairwise(hull):
-                if x2 >= mean and x2 > x1:
-                    slope = (y2 - y1) / (x2 - x1)
-                    if MIN_RATE <= slope <= MAX_RATE:
-                        return Fit(y1 - slope * x1, slope)
-                    break
-        return Fit(min(y - rate * x for x, y in points), rate)
+        x = np.array([r for r, _ in self._samples])
+        y = np.array([loc for _, loc in self._samples])
+        if self.fit_rate and x.size >= MIN_FIT_SAMPLES and np.ptp(x) >= self.min_span_s:
+            keep = np.ones(x.size, dtype=bool)
+            for _ in range(2):  # fit, keep the earlier half of the arrivals, fit again
+                slope, intercept = np.polyfit(x[keep] - self._newest, y[keep], 1)
+                residual = y - (intercept + slope * (x - self._newest))
+                keep = residual <= np.median(residual[keep])
+            if MIN_RATE <= slope <= MAX_RATE:
+                rate = float(slope)
+        return Fit(float(np.min(y - rate * x)), rate)
 
     def local(self, remote: float) -> float:
         """The local time of a remote instant (the fit must be ready)."""

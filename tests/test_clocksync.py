@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.clocksync import ClockSync, lower_hull
+from shared.clocksync import ClockSync
 
 FRAME_S = 0.02
 
@@ -18,11 +18,6 @@ def arrivals(rng: np.random.Generator, n: int, rate: float, offset: float, start
     late = rng.random(n) < 0.1
     delay[late] += rng.uniform(0.005, 0.05, late.sum())
     return device, offset + rate * device + delay
-
-
-def test_lower_hull_keeps_only_the_points_below_every_chord() -> None:
-    points = [(0.0, 1.0), (1.0, 0.0), (2.0, 3.0), (3.0, 0.5), (4.0, 2.0)]
-    assert lower_hull(points) == [(0.0, 1.0), (1.0, 0.0), (3.0, 0.5), (4.0, 2.0)]
 
 
 def test_fit_follows_the_fastest_deliveries_and_ignores_late_ones() -> None:

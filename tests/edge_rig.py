@@ -1,0 +1,235 @@
+"""The stack on the firmware in simavr with every pulse recorded, and the judgement of its pins.
+
+Used by the proof of motion timed at the edge (tests/test_edge_timing.py) and its bench
+(bench/bench_edge_timing.py). Only pins and device frames are judged, never a host's stamps:
+simavr's speed wanders (0.76-1.4x real time over seconds), so a frame's step is compared with the
+median step of the frames around it, not with an absolute figure.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services import bus
+from services.avrsim import FIRMWARE_ELF, AvrSim, Pulse
+from services.delay_proxy import DelayProxy
+from shared import codec, wire
+from shared.keys import ArmKeys
+from shared.messages import trajectory as msg
+from shared.messages.joints import DeviceStatus, JointState
+from tests.conftest import ROOT, Processes, wait_until
+
+KEYS = ArmKeys("arm0")
+PIN = 3  # joint 1, the base
+FRAME_US = wire.FRAME_US
+HELD_BELOW = 0.5  # a frame whose step is under half the local median step was held
+DOUBLED_ABOVE = 1.5  # and one over 1.5x it carried two frames' worth
+MOVING = 0.6  # the frames judged: where the local median step is at least this share of the largest
+LOCAL = 5  # the local median spans this many frames each side
+JOG_REFRESH_S = 0.1
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """What the pins of one motion show."""
+
+    frames: int  # frames judged (the moving part)
+    held: int  # of them, steps < HELD_BELOW x the local median
+    doubled: int  # steps > DOUBLED_ABOVE x the local median
+    largest: float  # the largest step / local median
+    smallest: float  # the smallest step / local median
+    gaps: int  # periods between pulses longer than 1.5 frames (a frame without its pulse)
+
+    @property
+    def smooth(self) -> bool:
+        return self.frames > 0 and self.held == 0 and self.doubled == 0 and self.gaps == 0
+
+
+def judge(pulses: list[Pulse]) -> Judgement:
+    """Held and doubled frames of a motion on one pin, from its pulses in order."""
+    widths = np.array([p.width_us for p in pulses])
+    if widths.size < 2 * LOCAL + 3:
+        return Judgement(0, 0, 0, 0.0, 0.0, 0)
+    steps = np.abs(np.diff(widths))
+    local = np.array([np.median(steps[max(0, k - LOCAL) : k + LOCAL + 1]) for k in range(steps.size)])
+    moving = local >= MOVING * local.max()
+    ratios = steps[moving] / local[moving]
+    idx = np.flatnonzero(moving)
+    periods = [p.period_us for p in pulses[idx[0] + 1 : idx[-1] + 2] if p.period_us is not None]
+    return Judgement(
+        frames=int(moving.sum()),
+        held=int(np.sum(ratios < HELD_BELOW)),
+        doubled=int(np.sum(ratios > DOUBLED_ABOVE)),
+        largest=float(ratios.max()),
+        smallest=float(ratios.min()),
+        gaps=int(np.sum(np.array(periods) > 1.5 * FRAME_US)),
+    )
+
+
+class PinLog:
+    """Every pulse of a pin, collected from the harness's history before it forgets any."""
+
+    def __init__(self, sim: AvrSim, pin: int = PIN) -> None:
+        self.sim, self.pin = sim, pin
+        self.pulses: list[Pulse] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def collect(self) -> None:
+        with self._lock:
+            since = self.pulses[-1].t_us if self.pulses else 0.0
+            self.pulses += [p for p in self.sim.pulses(self.pin, since) if p.t_us > since]
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.3):
+            self.collect()
+
+    def between(self, start_us: float, end_us: float) -> list[Pulse]:
+        self.collect()
+        with self._lock:
+            return [p for p in self.pulses if start_us <= p.t_us <= end_us]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+@dataclass
+class Watch:
+    """The latest device status and joint state the gateway published."""
+
+    statuses: list[DeviceStatus] = field(default_factory=list)
+    states: list[JointState] = field(default_factory=list)
+
+    def on_status(self, sample: Any) -> None:
+        self.statuses.append(DeviceStatus.from_message(codec.decode(sample.payload.to_bytes())))
+
+    def on_state(self, sample: Any) -> None:
+        self.states.append(JointState.from_message(codec.decode(sample.payload.to_bytes())))
+
+    def status(self) -> DeviceStatus | None:
+        return self.statuses[-1] if self.statuses else None
+
+
+class Rig:
+    """Router (given), the firmware in simavr, the gateway and the trajectory service; optionally
+    the trajectory's zenoh link through a delay proxy and a busy process beside the stack."""
+
+    def __init__(
+        self,
+        processes: Processes,
+        router: str,
+        session: Any,
+        delay: tuple[float, float] | None = None,
+        busy: bool = False,
+        trace_uart: bool = False,
+    ) -> None:
+        self.processes, self.router, self.session = processes, router, session
+        self.delay, self.busy, self.trace_uart = delay, busy, trace_uart
+        self.sim = AvrSim(FIRMWARE_ELF, trace_uart=trace_uart)
+        self.proxy: DelayProxy | None = None
+        self.watch = Watch()
+        self.declared: list[Any] = []
+        self.trajectory: subprocess.Popen | None = None
+        self.pins: PinLog | None = None
+
+    def __enter__(self) -> Rig:
+        self.sim.start()
+        self.pins = PinLog(self.sim)
+        self.declared = [
+            self.session.declare_subscriber(KEYS.device_status, self.watch.on_status),
+            self.session.declare_subscriber(KEYS.joints_state, self.watch.on_state),
+        ]
+        self.processes.start("services.gateway", "--connect", self.router, "--port", str(self.sim.pty))
+        connect = self.router
+        if self.delay is not None:
+            self.proxy = DelayProxy(int(self.router.rsplit(":", 1)[1]), *self.delay)
+            connect = self.proxy.endpoint
+        self.trajectory = self.processes.start("services.trajectory", "--connect", connect)
+        if self.busy:
+            busy = subprocess.Popen([sys.executable, "-c", "while True: pass"], cwd=ROOT)
+            self.processes.procs.append(busy)
+        # the trajectory arms the device with home; the state that follows lets goals in
+        assert wait_until(lambda: self.watch.states, 30.0), self.watch.status()
+        assert wait_until(self._accepts_goals, 20.0), self.watch.status()
+        return self
+
+    def _accepts_goals(self) -> bool:
+        try:
+            self.call({"kind": "joints", "positions": list(self.here()), "duration": 0.2})
+        except bus.RemoteError:
+            return False
+        return True
+
+    def __exit__(self, *exc: object) -> None:
+        for entity in self.declared:
+            entity.undeclare()
+        if self.pins is not None:
+            self.pins.close()
+        self.processes.stop_all()
+        if self.proxy is not None:
+            self.proxy.close()
+        self.sim.stop()
+
+    def call(self, goal: dict[str, Any]) -> dict[str, Any]:
+        return bus.call(self.session, KEYS.trajectory_goal, msg.GoalRequest.from_message(goal).to_message())
+
+    def here(self) -> np.ndarray:
+        """The measured joints, rad."""
+        return np.asarray(self.watch.states[-1].positions)
+
+    def now_us(self) -> float:
+        return self.sim.now_us
+
+    def jog(self, joint: int, velocity: float, seconds: float, stall_at: float | None = None) -> tuple[float, float]:
+        """Jog at `velocity` rad/s for `seconds` (refreshing), then release; SIGSTOP the trajectory
+        service for 60 ms `stall_at` s into it. Returns the emulated span of the jog's frames."""
+        start = self.now_us()
+        t0 = time.monotonic()
+        stalled = stall_at is None
+        while time.monotonic() - t0 < seconds:
+            self.call({"kind": "jog", "jog": {"joint": joint, "velocity": velocity}})
+            if not stalled and time.monotonic() - t0 >= stall_at:
+                self.stall(0.06)
+                stalled = True
+            time.sleep(JOG_REFRESH_S)
+        self.call({"kind": "jog", "jog": {"joint": joint, "velocity": 0.0}})
+        end = self.now_us()
+        self.sim.wait_emulated(0.6)  # the lead and the ramp down
+        return start, end + 0.6e6
+
+    def move(self, positions: np.ndarray, duration: float, stall_at: float | None = None) -> tuple[float, float]:
+        """A cubic joint move; returns the emulated span of its frames."""
+        start = self.now_us()
+        t0 = time.monotonic()
+        reply = self.call({"kind": "joints", "positions": list(positions), "duration": duration, "profile": "cubic"})
+        if stall_at is not None:
+            time.sleep(max(0.0, stall_at - (time.monotonic() - t0)))
+            self.stall(0.06)
+        self.sim.wait_emulated(float(reply["duration"]) + 0.5)
+        return start, self.now_us()
+
+    def stall(self, seconds: float) -> None:
+        """Stop the trajectory service (SIGSTOP) for `seconds`, as a GC pause or a busy host would."""
+        assert self.trajectory is not None
+        os.kill(self.trajectory.pid, signal.SIGSTOP)
+        time.sleep(seconds)
+        os.kill(self.trajectory.pid, signal.SIGCONT)
+
+    def estop(self, action: str = "engage") -> None:
+        bus.call_all(self.session, KEYS.estop, {"action": action})
+
+    def judge(self, span: tuple[float, float]) -> Judgement:
+        assert self.pins is not None
+        return judge(self.pins.between(*span))
