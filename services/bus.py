@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterable, Sequence
 from contextlib import ExitStack
@@ -25,6 +26,8 @@ from shared.config import ArmConfig
 from shared.keys import ArmKeys
 
 DEFAULT_QUERY_TIMEOUT_S = 2.0
+REALTIME_PRIORITY = 10  # SCHED_FIFO priority of a timing-critical process, when the system grants it
+GIL_SWITCH_INTERVAL_S = 0.0005  # a thread waits at most this long for another thread's GIL
 ZENOH_CONFIG_ENV = "ARMCTL_ZENOH_CONFIG"
 
 
@@ -171,6 +174,19 @@ def alive_services(session: zenoh.Session, keys: ArmKeys, timeout: float = 1.0) 
         if reply.ok is not None:
             found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
     return found
+
+
+def realtime(log: Callable[[str], None]) -> None:
+    """Ask for real-time (FIFO) scheduling of this process before any thread starts (zenoh's and
+    ours inherit it), and a short GIL switch interval: on a busy machine it keeps the trajectory's
+    stream and the gateway's frames within a millisecond or two of their time, far inside the lead.
+    Without the privilege the service still runs."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+        log(f"real-time priority {REALTIME_PRIORITY}")
+    except (AttributeError, OSError) as exc:
+        log(f"normal priority (no real-time scheduling: {exc})")
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
 def wait_for_signal(extra_stop: threading.Event | None = None) -> None:

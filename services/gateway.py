@@ -427,6 +427,7 @@ def _log(text: str) -> None:
 
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str) -> None:
     """The zenoh shell: declare, wire the callbacks to a Gateway, serve until a signal."""
+    bus.realtime(_log)
     session = bus.open_session(connect)
     states = session.declare_publisher(keys.joints_state)
     statuses = session.declare_publisher(keys.device_status)

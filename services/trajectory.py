@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import threading
 import time
@@ -55,8 +54,6 @@ SETTLE_TIMEOUT_S = 1.0  # after the plan ends, the measured state has this long 
 COMMAND_HISTORY = 512  # recent setpoints kept to compare the measured state with what it answers
 MAX_CATCH_UP_PERIODS = 2  # a late tick integrates at most this many periods of a jog (or the lead)
 ARM_CLOCK_WINDOW_S = 10.0  # the arm clock's offset is the lower envelope of this long of stamps
-REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the process, when the system grants it
-GIL_SWITCH_INTERVAL_S = 0.0005  # the stream thread waits at most this long for another thread's GIL
 
 
 def log(text: str) -> None:
@@ -496,17 +493,6 @@ class TrajectoryService:
         self.publish_command(JointCommand(self.seq, self.arm_time(plan), positions, self.v.copy(), goal))
 
 
-def realtime() -> None:
-    """Ask for real-time (FIFO) scheduling of this process before any thread starts (zenoh's and
-    the stream's inherit it): on a busy machine it keeps the stream's period jitter and a goal's
-    first setpoint well under a millisecond or two. Without the privilege the service still runs."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
-        log(f"real-time priority {REALTIME_PRIORITY}")
-    except (AttributeError, OSError) as exc:
-        log(f"normal priority (no real-time scheduling: {exc})")
-
-
 def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
     """The fixed-rate loop: tick k at anchor + k·period on the monotonic clock (no drift); a new
     goal re-anchors it so that its first setpoint leaves at once."""
@@ -542,8 +528,7 @@ def _subscriber_callback(name: str, handle: Callable[[dict[str, Any]], None]) ->
 
 
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float) -> None:
-    realtime()
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    bus.realtime(log)
     session = bus.open_session(connect)
     commands = session.declare_publisher(
         keys.joints_command,

@@ -23,9 +23,11 @@ import numpy as np
 
 from shared.clocksync import Fit
 
-# A batch goes out this long after it was decided at most (the port's transmit time and a pty's or
-# the emulator's latency): frames latched before then are not sent.
-SEND_AHEAD_S = 0.015
+# A batch reaches the device this long after it was decided at most (the port's transmit time, a
+# pty's or the emulator's latency); frame n's widths are latched this far into frame n - 1 at the
+# latest (after the last channel's pulse, docs/serial-protocol.md): later frames are not sent.
+SEND_AHEAD_S = 0.012
+LATCH_S = 0.011
 # A setpoint this long after the previous one starts a new stream: no interpolation across the gap.
 MAX_GAP_S = 0.25
 # With nothing new to send, frames the device has not acknowledged are sent again after this long.
@@ -66,9 +68,9 @@ class _Point:
 
 
 def earliest_frame(fit: Fit, now: float, frame_s: float) -> int:
-    """The first frame a batch decided at `now` still reaches before its latch point: frame n's
-    widths are latched during frame n - 1, so one whole frame after the one current on arrival."""
-    return math.floor(fit.remote(now + SEND_AHEAD_S) / frame_s) + 2
+    """The first frame a batch decided at `now` still reaches before its latch point (frame n's
+    widths are latched LATCH_S into frame n - 1)."""
+    return math.floor((fit.remote(now + SEND_AHEAD_S) - LATCH_S) / frame_s) + 2
 
 
 class FrameScheduler:
