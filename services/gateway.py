@@ -58,7 +58,8 @@ from shared.setpoints import STALE_S, SetpointPolicy
 
 SERVICE = "gateway"
 FRAME_S = wire.FRAME_US / 1e6
-CLOCK_WINDOW_S = 1.0  # the clock sync refits over this much device time (simavr's speed wanders)
+CLOCK_WINDOW_S = 1.0  # the clock sync fits the device's rate over this much device time
+CLOCK_OFFSET_WINDOW_S = 0.2  # and its offset over this much: simavr's speed wanders within a second
 REPORT_TIMEOUT_S = 1.0  # the device sends STATE every frame; silence this long = gone
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 1.0
@@ -96,7 +97,7 @@ class Gateway:
         self.pulse_lo = np.array(self.configure_frame.min_us)
         self.pulse_hi = np.array(self.configure_frame.max_us)
         self.policy = SetpointPolicy(config.joints)
-        self.clock = ClockSync(CLOCK_WINDOW_S)
+        self.clock = ClockSync(CLOCK_WINDOW_S, offset_window_s=CLOCK_OFFSET_WINDOW_S)
         self.scheduler = FrameScheduler(FRAME_S, wire.BATCH_MAX, wire.QUEUE_LEN)
         self._stop = threading.Event()
         self._lock = threading.Condition()  # guards everything below; the link has its own write lock
@@ -165,6 +166,7 @@ class Gateway:
                 )
                 if late:
                     self._message = f"setpoint seq {cmd.seq} came too late for its frame: dropped"
+                    self._log_limited(self._message, key="late")
                 elif self._last_command_at is None:
                     self._message = "command stream started"
                 self._last_command_at = mono
@@ -177,7 +179,7 @@ class Gateway:
         with self._lock:
             self._counters["rejected_commands"] += 1
             self._message = text
-        self._log_limited(text)
+        self._log_limited(text, key=reason)
 
     def on_trajectory(self, alive: bool) -> None:
         with self._lock:
@@ -413,11 +415,13 @@ class Gateway:
         if changed:
             self._log_limited(f"link down: {why}")
 
-    def _log_limited(self, text: str) -> None:
-        """Log, but a line repeated within a second only once (a bad stream runs at 50 Hz)."""
+    def _log_limited(self, text: str, key: str | None = None) -> None:
+        """Log, but a line of the same `key` (default: the text) within a second only once (a bad
+        stream runs at 50 Hz)."""
         now = time.monotonic()
-        if text != self._logged[0] or now - self._logged[1] > LOG_REPEAT_S:
-            self._logged = (text, now)
+        key = text if key is None else key
+        if key != self._logged[0] or now - self._logged[1] > LOG_REPEAT_S:
+            self._logged = (key, now)
             self.log(text)
 
 

@@ -3,11 +3,12 @@
 Each sample pairs a remote time (when the peer packed a message: a device frame's start, a
 publisher's stamp) with the local time the message arrived. An arrival is never early, only late
 by a delay that varies (a UART, a pty, a busy core, a network), so the true map runs along the
-*lower envelope* of the samples. The fit: a least-squares line through the window's samples, refit
-on the half that arrived earliest relative to it (a late arrival, however late, changes nothing),
-then lowered onto the earliest of them. Refitting over a short sliding window follows a remote
-clock whose rate wanders, such as the firmware in simavr, as Klipper's clocksync does for an MCU's
-crystal. Without a rate fit (two hosts' clocks, rates equal within ppm) the map is an offset: the
+*lower envelope* of the samples. The fit: the rate is a least-squares line through the window's
+samples, refit on the half that arrived earliest relative to it (a late arrival, however late,
+changes nothing); the offset lowers that line onto the earliest arrival of the last
+`offset_window_s` only, so it follows a remote clock whose rate wanders (the firmware in simavr
+lags and catches up by tens of ms within a second) as soon as a few samples say so. A crystal
+would be fitted over a longer window, as Klipper's clocksync does for an MCU. Without a rate fit (two hosts' clocks, rates equal within ppm) the map is an offset: the
 smallest (local - remote) of the window.
 """
 
@@ -44,8 +45,11 @@ class ClockSync:
     `fit_rate` fits the rate too once the window spans `min_span_s`; before that (and without it)
     the rate is the last fitted one (1 at first) and only the offset follows the samples."""
 
-    def __init__(self, window_s: float, fit_rate: bool = True, min_span_s: float = 0.2) -> None:
+    def __init__(
+        self, window_s: float, fit_rate: bool = True, min_span_s: float = 0.2, offset_window_s: float | None = None
+    ) -> None:
         self.window_s = window_s
+        self.offset_window_s = window_s if offset_window_s is None else offset_window_s
         self.fit_rate = fit_rate
         self.min_span_s = min_span_s
         self._samples: deque[tuple[float, float]] = deque()
@@ -87,7 +91,8 @@ class ClockSync:
                 keep = residual <= np.median(residual[keep])
             if MIN_RATE <= slope <= MAX_RATE:
                 rate = float(slope)
-        return Fit(float(np.min(y - rate * x)), rate)
+        recent = x >= self._newest - self.offset_window_s
+        return Fit(float(np.min(y[recent] - rate * x[recent])), rate)
 
     def local(self, remote: float) -> float:
         """The local time of a remote instant (the fit must be ready)."""

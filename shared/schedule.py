@@ -37,7 +37,7 @@ HISTORY_FRAMES = 64
 # A frame's time follows the clock sync, but one frame's duration never differs from the fitted
 # frame period by more than this fraction: a refit (a jump of the emulator, a burst of late samples)
 # is slewed in over several frames instead of showing as one short or long step at the servo.
-SLEW = 0.1
+SLEW = 0.2
 
 
 @dataclass(frozen=True)

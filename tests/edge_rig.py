@@ -151,12 +151,15 @@ class Rig:
             self.session.declare_subscriber(KEYS.device_status, self.watch.on_status),
             self.session.declare_subscriber(KEYS.joints_state, self.watch.on_state),
         ]
-        self.processes.start("services.gateway", "--connect", self.router, "--port", str(self.sim.pty))
+        self.logs: dict[str, list[str]] = {}
+        gateway = self.processes.start("services.gateway", "--connect", self.router, "--port", str(self.sim.pty))
+        self._drain("gateway", gateway)
         connect = self.router
         if self.delay is not None:
             self.proxy = DelayProxy(int(self.router.rsplit(":", 1)[1]), *self.delay)
             connect = self.proxy.endpoint
         self.trajectory = self.processes.start("services.trajectory", "--connect", connect)
+        self._drain("trajectory", self.trajectory)
         if self.busy:
             busy = subprocess.Popen([sys.executable, "-c", "while True: pass"], cwd=ROOT)
             self.processes.procs.append(busy)
@@ -164,6 +167,11 @@ class Rig:
         assert wait_until(lambda: self.watch.states, 30.0), self.watch.status()
         assert wait_until(self._accepts_goals, 20.0), self.watch.status()
         return self
+
+    def _drain(self, name: str, proc: subprocess.Popen) -> None:
+        """Keep a process's output (and its pipe from filling up, which would block it)."""
+        lines = self.logs.setdefault(name, [])
+        threading.Thread(target=lambda: lines.extend(line.rstrip() for line in proc.stdout), daemon=True).start()
 
     def _accepts_goals(self) -> bool:
         try:
