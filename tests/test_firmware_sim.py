@@ -96,16 +96,26 @@ class Link:
         since = self.mark()
         seq = self.send(msg)
         return self.wait_frame(
-            lambda f: f.seq == seq and isinstance(f.msg, wire.State | wire.Hello | wire.Error | wire.Pong),
+            lambda f: f.seq == seq and isinstance(f.msg, wire.State | wire.Hello | wire.Error | wire.Pong | wire.Clock),
             since,
             timeout_s,
         )
 
     def state(self, timeout_s: float = 0.5) -> wire.State:
-        """The next STATE the device sends (unsolicited ones come at least every 50 ms)."""
+        """The next STATE the device sends (one comes every frame)."""
         msg = self.wait_frame(lambda f: isinstance(f.msg, wire.State), self.mark(), timeout_s).msg
         assert isinstance(msg, wire.State)
         return msg
+
+    def frame_states(self, since: int = 0) -> list[wire.State]:
+        """The unsolicited per-frame STATEs received after index `since`, oldest first."""
+        return [f.msg for f in self.received(since) if isinstance(f.msg, wire.State) and f.seq < HOST_SEQ_BASE]
+
+    def wait_state(self, match: Callable[[wire.State], bool], timeout_s: float = 1.0) -> wire.State:
+        """The first STATE from now on that `match`es."""
+        frame = self.wait_frame(lambda f: isinstance(f.msg, wire.State) and match(f.msg), self.mark(), timeout_s)
+        assert isinstance(frame.msg, wire.State)
+        return frame.msg
 
 
 def _answer(frame: wire.Frame, kind: type) -> wire.Message:
@@ -117,15 +127,32 @@ def configure(link: Link, lo: int, hi: int, watchdog_ms: int = 500) -> wire.Stat
     return _answer(link.request(wire.Configure(watchdog_ms, (lo,) * 4, (hi,) * 4)), wire.State)
 
 
-def set_targets(link: Link, pulses: tuple[int, int, int, int]) -> wire.State:
-    return _answer(link.request(wire.SetTargets(pulses)), wire.State)
+# How far ahead of the device's current frame the tests queue: 300 ms emulated, plenty for the
+# host to react even when simavr runs faster than real time (fast=True).
+LEAD_FRAMES = 15
+TEST_WATCHDOG_MS = 2000  # outlasts the lead
 
 
-# Pulses are edges set by an interrupt, so another interrupt running at a compare match delays an
-# edge by a few µs. The target is checked on the median of several pulses, each single pulse
-# against a looser jitter bound; a wrong width (an unclamped target, a refused frame applied) is
-# hundreds of µs off either way.
+def queue(link: Link, entries: list[tuple[int, ...]], lead: int = LEAD_FRAMES) -> int:
+    """Queue `entries` for consecutive frames from `lead` frames after the device's current one,
+    in messages of up to BATCH_MAX; returns the first entry's frame."""
+    first = link.state().frame + lead
+    for k in range(0, len(entries), wire.BATCH_MAX):
+        link.send(wire.QueueTargets(first + k, tuple(entries[k : k + wire.BATCH_MAX])))
+    return first
+
+
+def play(link: Link, pulses: tuple[int, ...]) -> wire.State:
+    """Queue one entry and return the STATE of the frame that plays it (the pins then hold it)."""
+    first = queue(link, [pulses])
+    return link.wait_state(lambda s: wire.frame_diff(s.frame, first) >= 0)
+
+
+# Holding pulses are checked on the median of several pulses, each single pulse against a loose
+# bound; a wrong width (an unclamped target, a refused frame applied) is hundreds of µs off either
+# way. The ramp test holds each frame's pulse to the edge accuracy itself.
 JITTER_US = 10.0
+EDGE_US = 1.0  # how far a pulse queued frame by frame may be from its entry (measured: -0.56..+0.19)
 
 
 def _widths_ok(pulses: list[Pulse], width: float, tol_us: float) -> bool:
@@ -162,6 +189,20 @@ def assert_pins_hold(sim: AvrSim, expected: dict[int, float], seconds: float, to
         assert _widths_ok(pulses, width, tol_us), f"pin {pin} changed from {width} us: {pulses[:3]}"
 
 
+def ramp(base: int, step: int, frames: int) -> list[tuple[int, ...]]:
+    """Entries whose joint j moves `step` µs per frame from base + 100·j."""
+    return [tuple(base + 100 * j + step * k for j in range(4)) for k in range(frames)]
+
+
+def frame_widths(sim: AvrSim, pin: int, since_us: float) -> list[float]:
+    """The widths of `pin`'s pulses since `since_us`, one per frame: a frame without a pulse fails.
+    (A channel's pulse starts when the previous channels' end, so its period moves with their widths.)"""
+    pulses = sim.pulses(pin, since_us=since_us)
+    periods = [p.period_us for p in pulses[1:]]
+    assert all(t is not None and abs(t - PERIOD_US) < PERIOD_US / 4 for t in periods), "a frame was skipped"
+    return [p.width_us for p in pulses]
+
+
 # --- the harness against a program with known behaviour -------------------------------------
 
 
@@ -195,19 +236,34 @@ def test_harness_measures_pins_and_paces_the_uart(avr_built: None) -> None:
 # --- the firmware -----------------------------------------------------------------------------
 
 
-def test_power_up_hello_and_no_pulses_until_armed(avr_built: None) -> None:
+def test_power_up_hello_clock_and_no_pulses_until_the_first_entry(avr_built: None) -> None:
     with AvrSim(avrsim.FIRMWARE_ELF, fast=True) as sim:
         link = Link(sim)
         try:
             hello = _answer(link.request(wire.HelloRequest()), wire.Hello)
-            assert hello.protocol_version == wire.PROTOCOL_VERSION
-            assert hello.joint_count == 4
+            assert (hello.protocol_version, hello.joint_count, hello.queue_len) == (wire.PROTOCOL_VERSION, 4, 32)
+            mark = link.mark()
             state = link.state()
             assert state.flags & wire.Flags.UNARMED
             assert state.pulses_us == (0, 0, 0, 0)
+            assert 0 <= state.tick_us < 20_000
+            clock = _answer(link.request(wire.ClockRequest()), wire.Clock)
+            before = [f.msg for f in link.received(mark) if isinstance(f.msg, wire.State | wire.Clock)]
+            previous = before[before.index(clock) - 1]  # the STATE sent at the start of its frame
+            assert isinstance(previous, wire.State) and 0 <= wire.frame_diff(clock.frame, previous.frame) <= 1
+            assert 0 <= clock.tick_us < 20_100
+            mark, start_us = link.mark(), sim.now_us
             sim.wait_emulated(0.3)
-            assert sim.snapshot().counts == {}, "a servo pin pulsed before the first SET_TARGETS"
-            set_targets(link, (1500, 1500, 1500, 1500))
+            later = link.state()
+            # one STATE per frame, frames numbered consecutively, sent soon after each frame starts
+            frames = [s.frame for s in link.frame_states(mark)]
+            assert frames == list(range(frames[0], frames[0] + len(frames))), frames
+            assert abs(len(frames) - (sim.now_us - start_us) / PERIOD_US) <= 2
+            assert all(s.tick_us < 2_000 for s in link.frame_states(mark)), "STATE late in its frame"
+            assert sim.snapshot().counts == {}, "a servo pin pulsed before the first entry was played"
+            assert (later.underruns, later.late, later.early) == (0, 0, 0)
+            played = play(link, (1500, 1500, 1500, 1500))
+            assert not played.flags & wire.Flags.UNARMED and played.pulses_us == (1500,) * 4, played
             pins_show(sim, dict.fromkeys(PINS, 1500.0))
         finally:
             link.close()
@@ -225,87 +281,139 @@ def board(avr_built: None) -> Iterator[tuple[AvrSim, Link]]:
 
 @pytest.fixture
 def armed(board: tuple[AvrSim, Link]) -> tuple[AvrSim, Link]:
-    """The module's board after RESET, with the full range and the default watchdog."""
+    """The module's board with an empty queue (ESTOP, RESET), the full range, a long watchdog."""
     sim, link = board
+    _answer(link.request(wire.Estop()), wire.State)
     state = _answer(link.request(wire.Reset()), wire.State)
-    assert not state.flags & (wire.Flags.ESTOP | wire.Flags.WATCHDOG)
-    configure(link, 544, 2400)
+    assert not state.flags & (wire.Flags.ESTOP | wire.Flags.WATCHDOG) and state.queued == 0
+    configure(link, 544, 2400, TEST_WATCHDOG_MS)
     return sim, link
 
 
 def test_each_joint_drives_its_own_pin(armed: tuple[AvrSim, Link]) -> None:
     sim, link = armed
-    set_targets(link, (1472, 1000, 1000, 1000))
+    play(link, (1472, 1000, 1000, 1000))
     pins_show(sim, {3: 1472.0, 5: 1000.0, 6: 1000.0, 9: 1000.0})
     targets = (1100, 1300, 1700, 1900)
-    state = set_targets(link, targets)
-    assert state.pulses_us == targets
+    assert play(link, targets).pulses_us == targets
     pins_show(sim, dict(zip(PINS, map(float, targets), strict=True)))
 
 
 def test_target_above_max_is_clamped_on_the_pin(armed: tuple[AvrSim, Link]) -> None:
     sim, link = armed
-    configure(link, 1000, 2000)
-    state = set_targets(link, (2500, 2001, 999, 1500))
-    assert state.pulses_us == (2000, 2000, 1000, 1500)
+    configure(link, 1000, 2000, TEST_WATCHDOG_MS)
+    assert play(link, (2500, 2001, 999, 1500)).pulses_us == (2000, 2000, 1000, 1500)
     pins_show(sim, {3: 2000.0, 5: 2000.0, 6: 1000.0, 9: 1500.0})
 
 
 def test_configure_narrows_the_range_and_is_obeyed(armed: tuple[AvrSim, Link]) -> None:
     sim, link = armed
-    set_targets(link, (1800, 1800, 1100, 1500))
+    play(link, (1800, 1800, 1100, 1500))
     pins_show(sim, {3: 1800.0, 5: 1800.0, 6: 1100.0, 9: 1500.0})
-    configure(link, 1200, 1600)
-    # held pulses outside the new range move to its nearest bound at once
+    configure(link, 1200, 1600, TEST_WATCHDOG_MS)
+    # held pulses outside the new range move to its nearest bound
     pins_show(sim, {3: 1600.0, 5: 1600.0, 6: 1200.0, 9: 1500.0})
-    set_targets(link, (2400, 1000, 1400, 1599))
+    play(link, (2400, 1000, 1400, 1599))
     pins_show(sim, {3: 1600.0, 5: 1200.0, 6: 1400.0, 9: 1599.0})
 
 
-def test_watchdog_trips_and_pins_hold(armed: tuple[AvrSim, Link]) -> None:
+def test_a_queued_ramp_plays_frame_by_frame_then_underruns(armed: tuple[AvrSim, Link]) -> None:
     sim, link = armed
+    play(link, (1000, 1000, 1000, 1000))  # below every ramp value, so the ramp's start is plain
+    pins_show(sim, dict.fromkeys(PINS, 1000.0))
+    entries = ramp(1200, 4, 32 - LEAD_FRAMES)  # all within the queue's reach of 32 frames
+    since_us = sim.now_us
+    first = queue(link, entries)
+    ended = link.wait_state(lambda s: wire.frame_diff(s.frame, first + len(entries)) >= 0)
+    # the frame after the last entry holds it: an underrun, flagged and counted
+    assert ended.flags & wire.Flags.UNDERRUN and ended.underruns >= 1, ended
+    assert ended.pulses_us == entries[-1] and ended.late == 0 and ended.early == 0
+    later = link.wait_state(lambda s: wire.frame_diff(s.frame, first + len(entries) + 5) >= 0)
+    assert later.underruns - ended.underruns == wire.frame_diff(later.frame, ended.frame), "one underrun per frame"
+    for j, pin in enumerate(PINS):
+        widths = frame_widths(sim, pin, since_us)
+        start = next(i for i, w in enumerate(widths) if abs(w - entries[0][j]) < 2)
+        played = widths[start : start + len(entries)]
+        # every frame carries its own entry: one 4 µs step per frame, none held, none doubled (the
+        # edges are exact to the 0.5 µs timer tick, docs/serial-protocol.md "Servo output")
+        assert played == pytest.approx([e[j] for e in entries], abs=EDGE_US), pin
+        steps = [b - a for a, b in itertools.pairwise(played)]
+        assert all(4 - 2 * EDGE_US <= step <= 4 + 2 * EDGE_US for step in steps), (pin, steps)
+        assert all(abs(w - entries[-1][j]) < JITTER_US for w in widths[start + len(entries) :]), "not held"
+
+
+def test_late_and_early_entries_are_refused_and_counted(armed: tuple[AvrSim, Link]) -> None:
+    sim, link = armed
+    held = (1300, 1400, 1500, 1600)
+    expected = dict(zip(PINS, map(float, held), strict=True))
+    play(link, held)
+    pins_show(sim, expected)
+    before = link.state()
+    link.send(wire.QueueTargets(before.frame - 1, ((2000,) * 4, (2000,) * 4)))  # both already latched
+    link.send(wire.QueueTargets(before.frame + 40, ((2000,) * 4,)))  # beyond the queue's 32 frames
+    after = link.wait_state(lambda s: s.late - before.late == 2 and s.early - before.early == 1)
+    assert after.queued == 0 and after.last_seq == before.last_seq
+    assert_pins_hold(sim, expected, 0.2)
+
+
+def test_watchdog_trips_clears_the_queue_and_pins_hold(armed: tuple[AvrSim, Link]) -> None:
+    sim, link = armed
+    configure(link, 544, 2400, 500)
     targets = (1250, 1350, 1450, 1550)
     expected = dict(zip(PINS, map(float, targets), strict=True))
     since = link.mark()
-    state = set_targets(link, targets)
-    assert not state.flags & wire.Flags.WATCHDOG
-    tripped = link.wait_frame(
-        lambda f: isinstance(f.msg, wire.State) and bool(f.msg.flags & wire.Flags.WATCHDOG), since, 1.5
-    )
-    # Timed on the device's own clock, immune to host scheduling: after the reply it sends an
-    # unsolicited STATE every 50 ms, so 9 or 10 of them before the trip mean 450..550 ms.
-    frames = link.received(since)
-    reply = next(i for i, f in enumerate(frames) if f.seq == link.seq)
-    between = frames[reply + 1 : frames.index(tripped)]
-    unsolicited = [f for f in between if isinstance(f.msg, wire.State) and f.seq < HOST_SEQ_BASE]
-    assert 9 <= len(unsolicited) <= 10, len(unsolicited)
-    assert tripped.msg.pulses_us == targets
+    play(link, targets)
+    # the last good frame is a PING; the first STATE that counts it dates it in device frames
+    before = link.state()
+    link.send(wire.Ping())
+    counted = link.wait_state(lambda s: s.frames_good > before.frames_good)
+    tripped = link.wait_state(lambda s: bool(s.flags & wire.Flags.WATCHDOG), 1.5)
+    # timed on the device's own clock: 500 ms are 25 frames (± where in a frame each one fell)
+    assert 23 <= wire.frame_diff(tripped.frame, counted.frame) <= 26, (tripped.frame, counted.frame)
+    assert tripped.pulses_us == targets and tripped.queued == 0
+    assert not link.frame_states(since)[-1].flags & wire.Flags.UNARMED
     assert_pins_hold(sim, expected, 0.3)
-    # an applied SET_TARGETS clears the flag again
-    assert not set_targets(link, targets).flags & wire.Flags.WATCHDOG
+    assert link.state().underruns == tripped.underruns, "underruns counted after the trip"
+    # the next played entry clears the flag again
+    assert not play(link, targets).flags & wire.Flags.WATCHDOG
 
 
-def test_estop_latches_until_reset(armed: tuple[AvrSim, Link]) -> None:
+def test_estop_clears_the_queue_and_holds_within_one_frame(armed: tuple[AvrSim, Link]) -> None:
     sim, link = armed
-    held = (1400, 1500, 1600, 1700)
-    expected = dict(zip(PINS, map(float, held), strict=True))
-    set_targets(link, held)
-    pins_show(sim, expected)
-    assert _answer(link.request(wire.Estop()), wire.State).flags & wire.Flags.ESTOP
-    refused = _answer(link.request(wire.SetTargets((1000, 1000, 1000, 1000))), wire.Error)
+    entries = ramp(1100, 10, 32 - LEAD_FRAMES)
+    since_us = sim.now_us
+    first = queue(link, entries)
+    link.wait_state(lambda s: wire.frame_diff(s.frame, first + 5) >= 0)
+    stopped = _answer(link.request(wire.Estop()), wire.State)
+    assert stopped.flags & wire.Flags.ESTOP and stopped.queued == 0
+    refused = _answer(link.request(wire.QueueTargets(stopped.frame + 5, ((1000,) * 4,))), wire.Error)
     assert refused.code == wire.ErrorCode.ESTOP_LATCHED
     assert _answer(link.request(wire.Configure(500, (544,) * 4, (600,) * 4)), wire.Error).code == 3
-    assert_pins_hold(sim, expected, 0.2)
+    sim.wait_emulated(0.3)
+    # the frame being played when the e-stop arrived, or the next one if its widths were already
+    # latched (after the last channel's pulse), then a hold
+    k = wire.frame_diff(stopped.frame, first)
+    latch_us = sum(entries[k])
+    if abs(stopped.tick_us - latch_us) < 100:
+        candidates = [entries[k], entries[k + 1]]
+    else:
+        candidates = [entries[k + 1] if stopped.tick_us > latch_us else entries[k]]
+    widths = frame_widths(sim, 3, since_us)
+    start = next(i for i, w in enumerate(widths) if abs(w - entries[0][0]) < 2)
+    after = widths[start + k + 2 :]
+    assert len(after) >= 10
+    assert any(all(abs(w - h[0]) < JITTER_US for w in after) for h in candidates), (candidates, after[:5])
+    held = next(h for h in candidates if abs(after[0] - h[0]) < JITTER_US)
+    assert link.state().underruns == stopped.underruns, "an e-stopped device counted underruns"
     state = _answer(link.request(wire.Reset()), wire.State)
-    assert not state.flags & wire.Flags.ESTOP
-    assert state.pulses_us == held
-    assert_pins_hold(sim, expected, 0.1)
-    set_targets(link, (1000, 1100, 1200, 1300))
+    assert not state.flags & wire.Flags.ESTOP and state.queued == 0
+    assert_pins_hold(sim, {3: float(held[0])}, 0.1)
+    play(link, (1000, 1100, 1200, 1300))
     pins_show(sim, {3: 1000.0, 5: 1100.0, 6: 1200.0, 9: 1300.0})
 
 
-def _bad_crc_frame(seq: int, pulses: tuple[int, int, int, int]) -> bytes:
-    body = bytes([wire.MsgType.SET_TARGETS]) + struct.pack("<H4H", seq, *pulses)
+def _bad_crc_frame(seq: int, frame: int, pulses: tuple[int, int, int, int]) -> bytes:
+    body = bytes([wire.MsgType.QUEUE_TARGETS]) + struct.pack("<HIB4H", seq, frame, 1, *pulses)
     return cobs.encode(body + struct.pack("<H", wire.crc16(body) ^ 0x0101)) + wire.DELIMITER
 
 
@@ -313,25 +421,34 @@ def test_corrupted_and_truncated_frames_are_rejected(armed: tuple[AvrSim, Link])
     sim, link = armed
     held = (1300, 1400, 1500, 1600)
     expected = dict(zip(PINS, map(float, held), strict=True))
-    set_targets(link, held)
+    play(link, held)
     pins_show(sim, expected)
     before = link.state()
     bad = (2000, 2000, 2000, 2000)
-    good = wire.encode_frame(wire.SetTargets(bad), HOST_SEQ_BASE - 10)
-    injected = b"".join(_bad_crc_frame(HOST_SEQ_BASE - 1 - i, bad) for i in range(3))
+    target = before.frame + 10
+    good = wire.encode_frame(wire.QueueTargets(target, (bad,)), HOST_SEQ_BASE - 10)
+    injected = b"".join(_bad_crc_frame(HOST_SEQ_BASE - 1 - i, target, bad) for i in range(3))
     injected += b"".join(good[:cut] + wire.DELIMITER for cut in (4, 9))  # tails cut off
     reference = wire.FrameDecoder()
     assert reference.feed(injected) == []
     assert (reference.crc_errors, reference.framing_errors) == (3, 2), "the test's own frames are off"
     link.send_raw(injected)
-    assert_pins_hold(sim, expected, 0.2)
+    assert_pins_hold(sim, expected, 0.3)
     after = link.state()
     assert after.crc_errors - before.crc_errors == 3
     assert after.framing_errors - before.framing_errors == 2
     assert after.overruns == before.overruns
     assert after.frames_good == before.frames_good
-    assert after.pulses_us == held
+    assert after.pulses_us == held and after.queued == 0
     assert after.last_seq == before.last_seq
+
+
+def test_set_targets_of_v1_is_an_unknown_type(armed: tuple[AvrSim, Link]) -> None:
+    _sim, link = armed
+    since = link.mark()
+    link.send_raw(wire.encode_raw(0x03, 4321, struct.pack("<4H", 1500, 1500, 1500, 1500)))
+    error = link.wait_frame(lambda f: isinstance(f.msg, wire.Error), since).msg
+    assert error == wire.Error(wire.ErrorCode.UNKNOWN_TYPE, 4321)
 
 
 # --- the wrapper itself -----------------------------------------------------------------------

@@ -14,6 +14,14 @@
 /* The rising edge is written 8 cycles after the falling one of the same event, which shortens
  * every pulse by half a microsecond; one extra tick per slot gives it back. */
 #define RISE_LAG_TICKS 1u
+/*
+ * The compare interrupt is requested this long before each edge and waits for the edge's Timer1
+ * count itself. Another interrupt running at the compare match (USART receive or transmit, about
+ * 4 us each) or a short interrupts-off section of the main loop would otherwise delay the edge:
+ * by up to ~4 us, measured in simavr (bench/bench_avrsim.py). Waiting inside the interrupt costs at
+ * most this lead per edge, 5 edges a frame: 0.4 % of the CPU.
+ */
+#define EDGE_LEAD_TICKS (16u * TICKS_PER_US)
 
 static volatile uint8_t *port[SERVO_CHANNELS];
 static uint8_t mask[SERVO_CHANNELS];
@@ -59,7 +67,7 @@ void servo_init(const uint8_t pins[SERVO_CHANNELS], servo_latch_fn latch, void *
     event_index = SERVO_CHANNELS; /* frame 0's last event: it latches frame 1 */
     event_time = IDLE_SLOT_TICKS;
     slot = IDLE_SLOT_TICKS;
-    OCR1A = event_time;
+    OCR1A = (uint16_t)(event_time - EDGE_LEAD_TICKS);
     TIFR1 = _BV(OCF1A);
     TIMSK1 = _BV(OCIE1A);
     SREG = sreg;
@@ -105,6 +113,9 @@ uint32_t servo_millis(void)
 
 ISR(TIMER1_COMPA_vect)
 {
+    uint16_t due = event_time;
+    while ((int16_t)(TCNT1 - due) < 0) {
+    }
     *fall_port &= (uint8_t)~fall_mask;
     *rise_port |= rise_mask;
 
@@ -139,5 +150,5 @@ ISR(TIMER1_COMPA_vect)
     }
     event_index = k;
     event_time = next_time;
-    OCR1A = next_time;
+    OCR1A = (uint16_t)(next_time - EDGE_LEAD_TICKS);
 }
