@@ -8,8 +8,9 @@ samples, refit on the half that arrived earliest relative to it (a late arrival,
 changes nothing); the offset lowers that line onto the earliest arrival of the last
 `offset_window_s` only, so it follows a remote clock whose rate wanders (the firmware in simavr
 lags and catches up by tens of ms within a second) as soon as a few samples say so. A crystal
-would be fitted over a longer window, as Klipper's clocksync does for an MCU. Without a rate fit (two hosts' clocks, rates equal within ppm) the map is an offset: the
-smallest (local - remote) of the window.
+would be fitted over a longer window, as Klipper's clocksync does for an MCU. Without a rate fit
+(two hosts' clocks, rates equal within ppm) the map is an offset: the smallest (local - remote) of
+the window.
 """
 
 from __future__ import annotations

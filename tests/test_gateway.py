@@ -1,13 +1,13 @@
 """The gateway as a real process between a zenoh router and a device on a pty.
 
 The simulated device prints one line per frame it receives (`--trace`), so what reaches the device
-is checked at the device, independently of what the gateway says about itself.
+is checked at the device, independently of what the gateway says about itself. Setpoints are
+stamped as the trajectory stamps them: with the time they are for, LEAD_S ahead.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import socket
 import subprocess
 import sys
@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -22,10 +23,10 @@ import pytest
 
 from services import bus
 from services import gateway as gw
+from services import seriallink as sl
 from services.avrsim import FIRMWARE_ELF, AvrSim
 from services.simdevice import DeviceCore
 from shared import codec, wire
-from shared.calibration import angles_to_pulses
 from shared.config import load_config
 from shared.keys import ArmKeys
 from shared.messages.joints import DeviceStatus, JointCommand, JointState
@@ -34,6 +35,7 @@ from tests.conftest import Processes, free_port, wait_until
 KEYS = ArmKeys("arm0")
 HOME = np.radians([90.0, 90.0, -90.0, 0.0])
 HOME_PULSES = (1472, 1472, 1008, 1472)
+LEAD_S = 0.1
 
 
 def drain(proc: subprocess.Popen, lines: list[str]) -> threading.Thread:
@@ -70,12 +72,13 @@ class Device:
         self.proc.kill()
         self.proc.wait()
 
-    def targets(self) -> list[tuple[int, ...]]:
-        """Pulses of every SET_TARGETS the device applied or refused, in order."""
+    def targets(self, outcome: str = "queued") -> list[tuple[int, ...]]:
+        """Pulses of every frame of the QUEUE_TARGETS the device queued (or: refused), in order."""
         return [
-            tuple(int(v) for v in line.rsplit("pulses=", 1)[1].split(","))
+            tuple(int(v) for v in entry.split(","))
             for line in list(self.lines)
-            if line.startswith("RX SET_TARGETS")
+            if line.startswith("RX QUEUE_TARGETS") and f" {outcome} " in line
+            for entry in line.rsplit("pulses=", 1)[1].split("/")
         ]
 
     def received(self) -> list[str]:
@@ -136,7 +139,7 @@ class Stream:
 
     def publish(self, positions: np.ndarray, stamp: float | None = None) -> int:
         self.seq += 1
-        cmd = JointCommand(self.seq, time.time() if stamp is None else stamp, positions, np.zeros(4))
+        cmd = JointCommand(self.seq, time.time() + LEAD_S if stamp is None else stamp, positions, np.zeros(4))
         self.publisher.put(codec.encode(cmd.to_message()))
         return self.seq
 
@@ -203,15 +206,23 @@ def settle(stream: Stream, watch: Watch, positions: np.ndarray, timeout: float =
 
 def test_follows_commands_and_reports_status(gateway, device: Device, watch: Watch, stream: Stream) -> None:
     status = link_up(watch)
-    assert status.firmware == {"protocol": 1, "build": "simdev01", "joints": 4}
+    assert status.firmware == {"protocol": 2, "build": "simdev01", "joints": 4, "queue": wire.QUEUE_LEN}
     assert status.port == str(device.link)
-    assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
+    received = device.received()
+    assert received[:3] == ["HELLO_REQ", "CONFIGURE", "PING"] and received[3] == "CLOCK_REQ"
+    assert status.clock is not None and status.clock["samples"] >= sl.CLOCK_SAMPLES
     assert watch.state() is None  # unarmed: no angle to report yet
 
     state = settle(stream, watch, HOME)
     assert state.pulses_us == HOME_PULSES
     assert device.targets()[-1] == HOME_PULSES
     assert state.command_seq is not None and state.command_seq <= stream.seq
+    with watch.lock:
+        recent = watch.states[-10:]
+    frames = [s.frame for s in recent]
+    assert frames == sorted(frames) and frames[-1] - frames[0] >= 5  # one state per device frame, in order
+    spacing = np.diff([s.stamp for s in recent]) / np.maximum(np.diff(frames), 1)
+    assert np.all(np.abs(spacing - gw.FRAME_S) < 0.01)  # stamped with the frames' times, not the arrivals'
 
     step = HOME + np.radians([-60.0, 0.0, 0.0, 0.0])
     stream.positions = step
@@ -220,22 +231,24 @@ def test_follows_commands_and_reports_status(gateway, device: Device, watch: Wat
         path = [s.positions[0] for s in watch.states if s.seq <= moved.seq]
     between = [q for q in path if math.radians(31) < q < math.radians(89)]
     assert between, "the servo jumped: measured state should lag the command"
-    written = len(device.targets()) + 3  # + HELLO_REQ, CONFIGURE, PING
-    status = watch.wait_status(lambda s: s.counters["frames_sent"] >= written)
+    status = watch.wait_status(lambda s: s.counters["frames_sent"] >= len(device.received()))
     assert status.armed and not status.watchdog and not status.estop
-    assert status.counters["rejected_commands"] == 0
-    assert status.counters["frames_good"] > 0 and status.counters["crc_errors"] == 0
+    c = status.counters
+    assert c["rejected_commands"] == 0 and c["late_setpoints"] == 0 and c["late"] == 0 and c["early"] == 0
+    assert c["frames_good"] > 0 and c["crc_errors"] == 0
 
 
-def test_refuses_out_of_limit_and_malformed(gateway, device: Device, watch: Watch, stream: Stream) -> None:
+def test_refuses_out_of_limit_malformed_and_far_stamps_and_goes_on(
+    gateway, device: Device, watch: Watch, stream: Stream
+) -> None:
     link_up(watch)
     settle(stream, watch, HOME)
     stream.running.clear()
-    time.sleep(0.1)
+    assert wait_until(lambda: watch.status().watchdog, 3.0)  # the stream ended: nothing more is queued
     sent = len(device.targets())
     pub = stream.publisher  # declared long ago: its route to the gateway is established
     now = time.time()
-    good = JointCommand(1000, now, HOME, np.zeros(4)).to_message()
+    good = JointCommand(1000, now + LEAD_S, HOME, np.zeros(4)).to_message()
     bad_payloads = [
         codec.encode({**good, "positions": list(HOME + np.radians([91.0, 0, 0, 0]))}),  # joint 1 at 181°
         codec.encode({**good, "positions": list(HOME + np.radians([0, 0, 91.0, 0]))}),  # elbow at +1°
@@ -243,6 +256,8 @@ def test_refuses_out_of_limit_and_malformed(gateway, device: Device, watch: Watc
         codec.encode({**good, "positions": [1.0, 1.0, -1.0]}),  # 3 joints
         codec.encode({**good, "speed": 1.0}),  # unknown field
         b"\xc1 not msgpack",
+        codec.encode({**good, "stamp": now + 3600.0}),  # for an hour from now: a clock is wrong
+        codec.encode({**good, "stamp": now - 2.0}),  # for two seconds ago
     ]
     for payload in bad_payloads:
         pub.put(payload)
@@ -251,6 +266,7 @@ def test_refuses_out_of_limit_and_malformed(gateway, device: Device, watch: Watc
     time.sleep(0.2)
     assert len(device.targets()) == sent
     assert watch.state().pulses_us == HOME_PULSES
+    settle(stream, watch, HOME + np.radians([-10.0, 0, 0, 0]))  # the hour-ahead stamp wedged nothing
 
 
 def test_estop_latches_refuses_and_resets(
@@ -265,8 +281,9 @@ def test_estop_latches_refuses_and_resets(
     stream.positions = HOME + np.radians([-30.0, 0, 0, 0])
     rejected = watch.status().counters["rejected_commands"]
     watch.wait_status(lambda s: s.counters["rejected_commands"] > rejected + 5)
-    after = device.received()
-    assert "SET_TARGETS" not in after[after.index("ESTOP") :]
+    after = [line for line in device.lines if line.startswith("RX ")]
+    after = after[next(i for i, line in enumerate(after) if line.startswith("RX ESTOP")) :]
+    assert not [line for line in after if line.startswith("RX QUEUE_TARGETS") and " queued " in line]
     assert watch.state().pulses_us == HOME_PULSES
 
     replies = bus.call_all(client_session, KEYS.estop, {"action": "reset"})
@@ -276,12 +293,13 @@ def test_estop_latches_refuses_and_resets(
     assert device.received().index("RESET") < len(device.received()) - 1
 
 
-def test_stale_stream_stops_writing_and_watchdog_holds(gateway, device: Device, watch: Watch, stream: Stream):
+def test_stale_stream_stops_sending_and_the_device_holds(gateway, device: Device, watch: Watch, stream: Stream):
     link_up(watch)
     settle(stream, watch, HOME)
     stream.running.clear()
     status = watch.wait_status(lambda s: s.watchdog, timeout=3.0)
     assert "stale" in status.message
+    assert status.counters["underruns"] > 0  # the queue ran dry while armed, then the watchdog tripped
     sent = status.counters["frames_sent"]
     count = len(device.targets())
     time.sleep(0.3)
@@ -290,7 +308,7 @@ def test_stale_stream_stops_writing_and_watchdog_holds(gateway, device: Device, 
     watch.wait_status(lambda s: not s.watchdog)
 
 
-def test_trajectory_leaving_liveliness_stops_writing(
+def test_trajectory_leaving_liveliness_stops_sending(
     gateway, device: Device, watch: Watch, stream: Stream, client_session
 ) -> None:
     token = client_session.liveliness().declare_token(KEYS.alive("trajectory"))
@@ -324,7 +342,7 @@ def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, str
     print(f"gateway: link up {back:.2f} s after the device returned")
     assert "waiting for a fresh command stream" in status.message
     assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
-    stale = JointCommand(old_seq, time.time() - 0.2, HOME, np.zeros(4))  # stamped before the re-sync
+    stale = JointCommand(old_seq, time.time() - 0.2, HOME, np.zeros(4))  # for a time before the re-sync
     stream.publisher.put(codec.encode(stale.to_message()))
     time.sleep(0.4)
     assert device.targets() == []  # nothing replayed: the device is still unarmed
@@ -341,7 +359,7 @@ def test_same_gateway_drives_the_real_firmware_in_simavr(
         log: list[str] = []
         drain(processes.start("services.gateway", "--connect", router, "--port", sim.pty), log)
         status = link_up(watch, timeout=15.0)
-        assert status.firmware["protocol"] == 1 and status.firmware["joints"] == 4
+        assert status.firmware["protocol"] == 2 and status.firmware["joints"] == 4
         stream.positions = HOME
         stream.running.set()
         snap = sim.wait_for(lambda s: (p := s.pulse(3)) is not None and abs(p.width_us - 1472) <= 5, 5.0)
@@ -355,6 +373,7 @@ def test_same_gateway_drives_the_real_firmware_in_simavr(
         assert elbow is not None and abs(elbow.width_us - 1008) <= 5
         state = settle(stream, watch, HOME)
         assert state.pulses_us[0] == pytest.approx(1472, abs=5)
+        assert watch.status().counters["underruns"] == 0, "\n".join(log[-10:])
 
 
 class FakePort:
@@ -364,22 +383,20 @@ class FakePort:
 
 def test_auto_finds_an_uno_or_a_ch340_by_usb_id(monkeypatch: pytest.MonkeyPatch) -> None:
     ports = [FakePort("/dev/ttyS0", None, None), FakePort("/dev/ttyUSB3", 0x1A86, 0x7523)]
-    monkeypatch.setattr(gw.list_ports, "comports", lambda: ports)
-    assert gw.find_board() == "/dev/ttyUSB3"
+    monkeypatch.setattr(sl.list_ports, "comports", lambda: ports)
+    assert sl.find_board() == "/dev/ttyUSB3"
     ports.append(FakePort("/dev/ttyACM0", 0x2341, 0x0043))
-    assert gw.find_board() == "/dev/ttyACM0"
+    assert sl.find_board() == "/dev/ttyACM0"
     ports[1:] = []
-    with pytest.raises(gw.LinkError, match=r"no Arduino Uno or CH340 adapter found .*2341:0043"):
-        gw.open_port("auto", 115200)
-    with pytest.raises(gw.LinkError, match="armctl up --sim"):
-        gw.open_port("sim", 115200)
+    with pytest.raises(sl.LinkError, match=r"no Arduino Uno or CH340 adapter found .*2341:0043"):
+        sl.open_port("auto", 115200)
+    with pytest.raises(sl.LinkError, match="armctl up --sim"):
+        sl.open_port("sim", 115200)
 
 
 def test_an_arm_file_the_firmware_cannot_take_is_refused_at_start(tmp_path: Path) -> None:
     text = Path(load_config().source).read_text().replace("watchdog_ms = 500", "watchdog_ms = 20000")
     (tmp_path / "arm.toml").write_text(text)
-    with pytest.raises(ValueError, match=r"watchdog_ms 20000 outside 50\.\.10000"):
-        gw.check_config(load_config(tmp_path / "arm.toml"))
     done = subprocess.run(
         [sys.executable, "-m", "services.gateway", "--config", str(tmp_path / "arm.toml"), "--port", "/nonexistent"],
         capture_output=True,
@@ -393,7 +410,7 @@ def serve_socket(server: socket.socket, stop: threading.Event) -> None:
     """The sim device's core behind a TCP socket, as a serial-to-network bridge would expose a board."""
     conn, _ = server.accept()
     core = DeviceCore.for_joints(load_config().joints, time.monotonic())
-    conn.settimeout(0.005)
+    conn.settimeout(0.002)
     with conn:
         while not stop.is_set():
             try:
@@ -423,106 +440,45 @@ def test_socket_url_port(processes: Processes, router: str, watch: Watch, stream
             thread.join(5)
 
 
-class RecordingPort:
-    """Stands in for the serial port: keeps every byte written."""
+class RecordingLink:
+    """Stands in for the serial link: keeps every message written."""
 
     def __init__(self) -> None:
-        self.data = bytearray()
+        self.written: list[wire.Message] = []
+        self.frames_sent = 0
 
-    def write(self, data: bytes) -> int:
-        self.data += data
-        return len(data)
-
-
-class FakeSample:
-    def __init__(self, payload: bytes) -> None:
-        self.payload = self
-        self._bytes = payload
-
-    def to_bytes(self) -> bytes:
-        return self._bytes
+    def write(self, msg: wire.Message) -> int:
+        self.written.append(msg)
+        self.frames_sent += 1
+        return self.frames_sent
 
 
-def command(seq: int, q: np.ndarray = HOME) -> FakeSample:
-    return FakeSample(codec.encode(JointCommand(seq, time.time(), q, np.zeros(4)).to_message()))
+def command(seq: int, q: np.ndarray = HOME) -> bytes:
+    return codec.encode(JointCommand(seq, time.time() + LEAD_S, q, np.zeros(4)).to_message())
 
 
-def test_estop_goes_out_before_any_queued_target() -> None:
-    """The ordering the e-stop relies on, without processes: engage drops the queued setpoints, and a
-    setpoint the writer took just before is refused under the same write lock."""
-    gate = gw.Gateway(load_config(), KEYS, "unused", lambda _: None)
-    port = RecordingPort()
-    gate._port, gate._ready, gate._verified, gate._link = port, True, True, "up"
-    gate._on_command(command(1))
-    gate._on_command(command(2))
-    assert [(t.command_seq, t.pulses_us) for t in gate._queue] == [(1, HOME_PULSES), (2, HOME_PULSES)]
-    taken = gate._queue.popleft()
-    gate._on_estop({"action": "engage"})
-    assert not gate._queue
-    gate._write_target(taken)
-    gate._on_command(command(3))
-    assert not gate._queue and gate._counters["rejected_commands"] == 1
-    assert [type(f.msg) for f in wire.FrameDecoder().feed(bytes(port.data))] == [wire.Estop]
-    gate._on_estop({"action": "reset"})
-    gate._on_command(command(4))
-    gate._write_target(gate._queue.popleft())
-    assert [type(f.msg) for f in wire.FrameDecoder().feed(bytes(port.data))] == [
-        wire.Estop,
-        wire.Reset,
-        wire.SetTargets,
-    ]
-
-
-def test_every_accepted_setpoint_is_queued_in_order_and_a_full_queue_refuses_and_counts() -> None:
-    """Setpoints arriving faster than the writer takes them are all written, oldest first; past
-    QUEUE_LEN the newest is refused and counted (never one silently replaced by the next)."""
-    gate = gw.Gateway(load_config(), KEYS, "unused", lambda _: None)
-    gate._port, gate._ready, gate._link = RecordingPort(), True, "up"
-    steps = HOME + np.outer(np.radians(0.5 * np.arange(gw.QUEUE_LEN + 2)), [1.0, 0.0, 0.0, 0.0])  # 0.5° apart
-    for seq, q in enumerate(steps, start=1):
-        gate._on_command(command(seq, q))
-    assert [t.command_seq for t in gate._queue] == list(range(1, gw.QUEUE_LEN + 1))
-    assert len({t.pulses_us for t in gate._queue}) == gw.QUEUE_LEN
-    assert gate._counters["rejected_commands"] == 2 and "queue is full" in gate._message
-    while gate._queue:
-        gate._write_target(gate._queue.popleft())
-    written = [f.msg.pulses_us for f in wire.FrameDecoder().feed(bytes(gate._port.data))]
-    assert written == [tuple(int(p) for p in angles_to_pulses(gate.joints, q)) for q in steps[: gw.QUEUE_LEN]]
-
-
-@pytest.mark.parametrize("answer", [None, wire.Hello(wire.PROTOCOL_VERSION + 1, 4, "OTHERPRG")])
-def test_nothing_but_hello_goes_to_a_peer_that_did_not_answer_our_hello(
-    monkeypatch: pytest.MonkeyPatch, answer: wire.Hello | None
-) -> None:
-    """A pty reopened by its /dev/pts/N name may belong to another program by now: a peer that is
-    silent, or answers HELLO with another protocol, gets HELLO_REQ only (not an e-stop engaged
-    meanwhile, not CONFIGURE) and the link fails."""
-    monkeypatch.setattr(gw, "HELLO_TIMEOUT_S", 0.6)
-    master, slave = os.openpty()
-    try:
-        port, _ = gw.open_port(os.ttyname(slave), 115200)
-        gate = gw.Gateway(load_config(), KEYS, os.ttyname(slave), lambda _: None)
-        failure: list[Exception] = []
-
-        def serve() -> None:
-            try:
-                gate._serve(port)
-            except gw.LinkError as exc:
-                failure.append(exc)
-
-        thread = threading.Thread(target=serve)
-        thread.start()
-        assert wait_until(lambda: gate._port is not None, 2.0)
-        gate._on_estop({"action": "engage"})
-        if answer is not None:
-            os.write(master, wire.encode_frame(answer, 1))
-        thread.join(5.0)
-        port.close()
-        os.set_blocking(master, False)
-        written = os.read(master, 4096)
-    finally:
-        os.close(master)
-        os.close(slave)
-    assert failure and ("no HELLO" in str(failure[0]) if answer is None else "protocol" in str(failure[0]))
-    assert {type(f.msg) for f in wire.FrameDecoder().feed(written)} == {wire.HelloRequest}
-    assert gate._estop_latched, "the e-stop stays latched for a real device"
+def test_estop_goes_out_at_once_and_drops_every_frame_not_yet_sent() -> None:
+    """Without processes: engage writes ESTOP from the query and forgets the planned frames, later
+    setpoints are refused; reset writes RESET and the next stream is taken up afresh."""
+    published: list[Any] = []
+    gate = gw.Gateway(load_config(), "unused", lambda _: None, published.append, published.append)
+    link = RecordingLink()
+    now = time.monotonic()
+    for i in range(10):  # a device in frame 1000 at `now`, one STATE a frame
+        gate.clock.add((1000 + i - 10) * gw.FRAME_S, now - (10 - i) * gw.FRAME_S)
+    gate._link, gate._up = link, True  # as after the handshake
+    for seq in range(1, 5):
+        gate.on_command(command(seq, HOME + np.radians([seq, 0, 0, 0])))
+        time.sleep(0.02)
+    assert gate.scheduler.next_frame is not None and gate.scheduler.planned(gate.scheduler.next_frame - 1)
+    gate.on_estop({"action": "engage"})
+    assert [type(m) for m in link.written] == [wire.Estop]
+    assert gate.scheduler.planned(gate.scheduler.next_frame or 0) is None and gate.scheduler.next_frame is None
+    gate.on_command(command(5))
+    assert gate._counters["rejected_commands"] == 1 and "e-stop" in gate._message
+    gate._configured = True
+    gate.on_estop({"action": "reset"})
+    assert [type(m) for m in link.written] == [wire.Estop, wire.Reset]
+    gate.on_command(command(6))
+    gate.on_command(command(7))
+    assert gate.scheduler.next_frame is not None and gate._counters["rejected_commands"] == 1
