@@ -5,11 +5,11 @@
 #include <avr/io.h>
 
 /*
- * Every SET_TARGETS (15 wire bytes) draws a STATE (34), so while the host writes back to back the
- * replies fall behind: the transmit ring fills, uart_write() holds the main loop and the receive
- * ring must take what keeps arriving. Both rings are sized for bursts, not for the average rate:
- * 256 + 256 entries absorb a burst of 40 setpoints written at once (64 + 64: 10; in simavr).
- * 256 is also the largest size for which the uint8_t indices below stay single-byte (atomic).
+ * Protocol v2 keeps both directions light: QUEUE_TARGETS draws no reply, and the device sends one
+ * 54-byte STATE per 20 ms frame, so uart_write() never waits for the transmit ring in service. The
+ * rings are sized for bursts (a host that stalls, then writes what it queued meanwhile at once,
+ * or a burst of replies): 256 entries each. 256 is also the largest size for which the uint8_t
+ * indices below stay single-byte (atomic).
  */
 #define RX_RING 256u /* powers of two, at most 256 */
 #define TX_RING 256u
