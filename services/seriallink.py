@@ -141,7 +141,7 @@ class SerialLink:
             self._send(wire.encode_frame(msg, seq))
             return seq
 
-    def _send(self, data: bytes) -> None:
+    def _send(self, data: bytes, frame: bool = True) -> None:
         if self.closed.is_set():
             raise LinkError(self.failure or "the link is closed")
         try:
@@ -149,7 +149,7 @@ class SerialLink:
         except (serial.SerialException, OSError) as exc:
             self._fail(f"write failed: {exc}")
             raise LinkError(f"write failed: {exc}") from None
-        self.frames_sent += 1
+        self.frames_sent += frame
 
     def request(self, msg: wire.Message, *expect: type, timeout: float = REPLY_TIMEOUT_S) -> Arrival | None:
         """Write `msg` and wait for the reply with its seq and one of the `expect` types (or an
@@ -195,7 +195,7 @@ class SerialLink:
         """Hello, configure, first clock samples, a STATE; returns (HELLO, CONFIGURE refusal code or
         None). Raises LinkError when the peer is not a device we can drive."""
         with self._write_lock:
-            self._send(wire.DELIMITER)  # end whatever half frame the device holds
+            self._send(wire.DELIMITER, frame=False)  # end whatever half frame the device holds
         hello = self._hello()
         self.state_seen.clear()  # flags from a STATE sent after the HELLO are the device's current ones
         check_hello(hello, joint_count)

@@ -216,7 +216,9 @@ def test_follows_commands_and_reports_status(gateway, device: Device, watch: Wat
     state = settle(stream, watch, HOME)
     assert state.pulses_us == HOME_PULSES
     assert device.targets()[-1] == HOME_PULSES
-    assert state.command_seq is not None and state.command_seq <= stream.seq
+    assert wait_until(lambda: watch.state().command_seq is not None, 2.0)  # the frames' setpoints are named
+    assert watch.state().command_seq <= stream.seq
+    assert wait_until(lambda: len(watch.states) >= 12, 2.0)
     with watch.lock:
         recent = watch.states[-10:]
     frames = [s.frame for s in recent]
@@ -231,7 +233,7 @@ def test_follows_commands_and_reports_status(gateway, device: Device, watch: Wat
         path = [s.positions[0] for s in watch.states if s.seq <= moved.seq]
     between = [q for q in path if math.radians(31) < q < math.radians(89)]
     assert between, "the servo jumped: measured state should lag the command"
-    status = watch.wait_status(lambda s: s.counters["frames_sent"] >= len(device.received()))
+    status = watch.wait_status(lambda s: s.counters["frames_sent"] >= len(device.targets()) // wire.BATCH_MAX)
     assert status.armed and not status.watchdog and not status.estop
     c = status.counters
     assert c["rejected_commands"] == 0 and c["late_setpoints"] == 0 and c["late"] == 0 and c["early"] == 0
