@@ -1,0 +1,171 @@
+"""Motion timed at the edge, measured at the pins of the firmware in simavr (the whole stack in front).
+
+    .venv/bin/python bench/bench_edge_timing.py [--runs N] [--clock-seconds S]
+
+Prints, per condition (idle, one busy process beside the stack, the trajectory SIGSTOPped for 60 ms
+mid-move, its zenoh link through a 20 ± 15 ms delay proxy), over N jogs at 60 °/s and N cubic moves:
+the frames judged, held (step < 0.5x the local median), doubled (> 1.5x) and the largest and smallest
+one-frame step as a multiple of the local median; then jog press -> first moving frame, e-stop
+arrival -> first held frame, and the clock sync's drift and offset over a run of S seconds. Only pins
+and device frames (emulated time) are judged; the press is timed by the emulator's clock when the
+goal was accepted. Needs `make -C firmware` and `make -C firmware/sim`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+import time
+
+from services import bus
+from services.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
+from services.loopback import free_port, wait_for_port
+from tests.conftest import Processes
+from tests.edge_rig import FRAME_US, Judgement, Rig
+from tests.test_edge_timing import CUBIC_S, HOME, JOG_RAD_S, JOG_S, estop_arrival_us
+
+CONDITIONS = {
+    "idle": {},
+    "one busy process": {"busy": True},
+    "trajectory stopped 60 ms": {"stall": True},
+    "link delayed 20 ± 15 ms": {"delay": (0.02, 0.015)},
+}
+
+
+def stack(processes: Processes, **kw):
+    port = free_port()
+    processes.start("services.router", "--listen", f"tcp/127.0.0.1:{port}")
+    wait_for_port(port)
+    router = f"tcp/127.0.0.1:{port}"
+    session = bus.open_session([router])
+    return session, Rig(processes, router, session, **kw)
+
+
+def condition(name: str, runs: int, stall: bool = False, **kw) -> list[Judgement]:
+    processes = Processes()
+    session, rig = stack(processes, **kw)
+    seen = []
+    try:
+        with rig:
+            for k in range(runs):
+                direction = 1 if k % 2 == 0 else -1
+                stall_at = 0.5 if stall else None
+                seen.append(rig.judge(rig.jog(1, direction * JOG_RAD_S, JOG_S, stall_at=stall_at)))
+                target = HOME.copy()
+                target[0] += direction * math.radians(50.0)
+                seen.append(rig.judge(rig.move(target, CUBIC_S, stall_at=stall_at)))
+            c = rig.watch.status().counters
+            late = f"late setpoints {c['late_setpoints']}, device late {c['late']}"
+            print(f"  {name}: underruns {c['underruns']}, {late}", flush=True)
+    finally:
+        session.close()
+        processes.stop_all()
+    return seen
+
+
+def press_and_estop(runs: int) -> tuple[list[float], list[int]]:
+    """Jog press -> first frame whose pulse moves (emulated ms), and e-stop arrival -> first held frame."""
+    processes = Processes()
+    session, rig = stack(processes, trace_uart=True)
+    presses, holds = [], []
+    try:
+        with rig:
+            for k in range(runs):
+                direction = 1 if k % 2 == 0 else -1
+                rig.sim.wait_emulated(0.3)
+                before = rig.pins.between(0, rig.now_us())[-1].width_us
+                pressed = rig.now_us()
+                rig.call({"kind": "jog", "jog": {"joint": 1, "velocity": direction * JOG_RAD_S}})
+                for _ in range(4):
+                    rig.sim.wait_emulated(0.1)
+                    rig.call({"kind": "jog", "jog": {"joint": 1, "velocity": direction * JOG_RAD_S}})
+                rig.estop()
+                rig.sim.wait_emulated(0.3)
+                pulses = rig.pins.between(pressed, rig.now_us())
+                first = next(p for p in pulses if abs(p.width_us - before) > 1.0)
+                presses.append((first.t_us - first.width_us - pressed) / 1000)
+                arrival = estop_arrival_us(rig, pressed)
+                held = pulses[-1].width_us
+                moving = [p for p in pulses if p.t_us - p.width_us >= arrival and abs(p.width_us - held) > 1.0]
+                holds.append(len(moving) + 1)
+                rig.estop("reset")
+    finally:
+        session.close()
+        processes.stop_all()
+    return presses, holds
+
+
+def clock_run(seconds: float) -> dict[str, float]:
+    processes = Processes()
+    session, rig = stack(processes)
+    drifts, offsets = [], []
+    try:
+        with rig:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                time.sleep(1.0)
+                clock = rig.watch.status().clock
+                if clock is not None:
+                    drifts.append(clock["drift_ppm"])
+                    offsets.append(clock["offset_s"])
+            c = rig.watch.status().counters
+    finally:
+        session.close()
+        processes.stop_all()
+    return {
+        "drift_min": min(drifts),
+        "drift_median": statistics.median(drifts),
+        "drift_max": max(drifts),
+        "offset_span_ms": (max(offsets) - min(offsets)) * 1000,
+        "underruns": c["underruns"],
+    }
+
+
+def row(name: str, seen: list[Judgement]) -> str:
+    frames = sum(j.frames for j in seen)
+    held = sum(j.held for j in seen)
+    doubled = sum(j.doubled for j in seen)
+    gaps = sum(j.gaps for j in seen)
+    largest = max(j.largest for j in seen)
+    smallest = min(j.smallest for j in seen)
+    return (
+        f"| {name} | {frames} | {held} ({100 * held / max(frames, 1):.1f} %) | {doubled} | {gaps} "
+        f"| {largest:.2f} × | {smallest:.2f} × |"
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", type=int, default=4, help="jogs and cubic moves per condition (default 4)")
+    parser.add_argument("--clock-seconds", type=float, default=120.0, help="length of the clock-sync run")
+    args = parser.parse_args()
+    try:
+        check_available(FIRMWARE_ELF)
+    except AvrSimUnavailable as exc:
+        print(f"bench_edge_timing: {exc}", file=sys.stderr)
+        return 2
+    rows = []
+    for name, kw in CONDITIONS.items():
+        rows.append(row(name, condition(name, args.runs, **kw)))
+    print("\n| condition | frames judged | held | doubled | missing | largest step | smallest step |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("\n".join(rows))
+    presses, holds = press_and_estop(args.runs)
+    print(
+        f"\njog press -> first moving frame: median {statistics.median(presses):.0f} ms, max {max(presses):.0f} ms "
+        f"(emulated; lead 100 ms + 2 frames = {100 + 2 * FRAME_US / 1000:.0f} ms)"
+    )
+    print(f"e-stop arrival -> first held frame: {sorted(holds)} frames")
+    clock = clock_run(args.clock_seconds)
+    print(
+        f"clock sync over {args.clock_seconds:.0f} s: drift {clock['drift_min']:+.0f} / {clock['drift_median']:+.0f} / "
+        f"{clock['drift_max']:+.0f} ppm (min / median / max of 1 s fits: simavr's own speed), offset moved "
+        f"{clock['offset_span_ms']:.0f} ms, underruns {clock['underruns']}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
