@@ -9,12 +9,14 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any, TypeVar
 
 import pytest
 
 from services.loopback import free_port, wait_for_port
 
 ROOT = Path(__file__).resolve().parent.parent
+T = TypeVar("T")
 
 
 class Processes:
@@ -94,10 +96,24 @@ def client_session(router: str) -> Iterator:
     session.close()
 
 
-def wait_until(predicate: Callable[[], bool], timeout: float = 10.0, interval: float = 0.05) -> bool:
+def wait_until(
+    what: str,
+    probe: Callable[[], T],
+    timeout: float = 10.0,
+    *,
+    until: Callable[[T], Any] = bool,
+    interval: float = 0.02,
+) -> T:
+    """Poll `probe()` until `until(value)` holds and return that value: how a test waits for
+    another process, with a deadline, instead of sleeping and reading once. On timeout the
+    assertion names `what` it waited for and shows the last value seen."""
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
+    while True:
+        value = probe()
+        if until(value):
+            return value
+        if time.monotonic() >= deadline:
+            shown = repr(value)
+            shown = shown if len(shown) <= 2000 else shown[:2000] + " …"
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}; last seen: {shown}")
         time.sleep(interval)
-    return predicate()

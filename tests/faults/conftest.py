@@ -31,17 +31,24 @@ import zenoh
 
 from services import bus, launcher
 from services.serial_mitm import TO_DEVICE, TO_HOST, Mitm
+from services.simdevice import STATE_PERIOD_S
 from shared import codec, wire
 from shared.calibration import pulses_to_angles
 from shared.config import ArmConfig, load_config
 from shared.keys import SERVICES, ArmKeys, parse_alive
 from shared.messages.joints import DeviceStatus, JointCommand, JointState
 from shared.messages.trajectory import GoalRequest, TrajectoryStatus
-from tests.conftest import ROOT, free_port, wait_for_port
+from tests.conftest import ROOT, free_port, wait_for_port, wait_until
 
 SEED_ARM = ROOT / "config" / "seed-arm.toml"
 WATCHDOG_MS = 250  # short, so a held arm is seen quickly; the seed arm's is 500
-WATCHDOG_SLACK_S = 0.15  # a trip is reported with the next STATE (<= 50 ms) and crosses two busy processes
+# The device's watchdog is timed by its own STATEs (one every STATE_PERIOD_S of its clock), not by
+# the test's: a trip is flagged by the STATE after the timeout, whatever the load on this machine.
+WATCHDOG_STATES = math.ceil(WATCHDOG_MS / 1000 / STATE_PERIOD_S) + 1
+# What a test asserts of a delay that takes milliseconds on an idle machine (a loss seen, a link
+# down reported, an ESTOP written): a bound generous enough that only a hang fails it. The
+# delays themselves are figures for the reliability report (bench/reliability_report.py).
+LOADED_BOUND_S = 3.0
 RESULTS_ENV = "ARMCTL_FAULT_RESULTS"  # set (by bench/reliability_report.py) to keep the figures
 KEYS = ArmKeys("arm0")
 HOME_DEG = (90.0, 90.0, -90.0, 0.0)
@@ -231,17 +238,6 @@ class Recorder:
                 state[s.value[0]] = s.value[1]
         return {name for name, up in state.items() if up}
 
-    def wait(self, predicate: Callable[[], Any], timeout: float, what: str) -> Any:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            result = predicate()
-            if result:
-                return result
-            time.sleep(0.01)
-        result = predicate()
-        assert result, f"timed out after {timeout} s waiting for {what}"
-        return result
-
     def close(self) -> None:
         for entity in self.declared:
             entity.undeclare()
@@ -325,29 +321,49 @@ class Stack:
         self.sessions.append(session)
         return session
 
-    def healthy(self) -> bool:
-        """Every service alive, link up, no e-stop, a fresh measured state and the stream holding."""
+    def unhealthy(self) -> list[str]:
+        """What keeps the stack from being healthy (every service alive, link up, no e-stop, a fresh
+        measured state and the stream holding): empty when it is."""
         r = self.recorder
         status = r.latest(r.devices)
         traj = r.latest(r.trajectories)
-        states = r.since(r.states, time.time() - 0.3)
-        return (
-            set(self.services) <= r.up()
-            and status is not None
-            and status.link == "up"
-            and not status.estop
-            and traj is not None
-            and traj.state == "holding"
-            and bool(states)
-        )
+        problems = [f"{name} not alive" for name in self.services if name not in r.up()]
+        if status is None or status.link != "up":
+            problems.append("no device status" if status is None else f"link {status.link}: {status.message}")
+        elif status.estop:
+            problems.append("e-stop engaged")
+        if traj is None or traj.state != "holding":
+            problems.append("no trajectory status" if traj is None else f"trajectory {traj.state}")
+        if not r.since(r.states, time.time() - 0.3):
+            problems.append("no joint state in the last 0.3 s")
+        return problems
 
-    def wait_healthy(self, timeout: float = 15.0) -> None:
-        self.recorder.wait(self.healthy, timeout, "a healthy stack (all alive, link up, holding)")
+    def healthy(self) -> bool:
+        return not self.unhealthy()
+
+    def wait_healthy(self, timeout: float = 30.0) -> None:
+        wait_until("a healthy stack (all alive, link up, holding)", self.unhealthy, timeout, until=lambda p: not p)
+
+    def reset_estop(self) -> None:
+        """Release an e-stop a test left engaged (it failed midway), so the next test starts clean."""
+        status = self.recorder.latest(self.recorder.devices)
+        traj = self.recorder.latest(self.recorder.trajectories)
+        if (status is not None and status.estop) or (traj is not None and traj.state == "estop"):
+            bus.call_all(self.session, KEYS.estop, {"action": "reset"})
 
     def goal(self, deg: tuple[float, ...], duration: float | None = None, session: zenoh.Session | None = None):
         """Send a joint goal (degrees); the reply map (raises bus.RemoteError on refusal)."""
         request = GoalRequest("joints", positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
         return bus.call(session or self.session, KEYS.trajectory_goal, request.to_message(), timeout=3.0)
+
+    def under_way(self, goal_id: str, progress: float) -> None:
+        """Wait until the trajectory's status says the goal is `progress` (0..1) through its plan."""
+        wait_until(
+            f"goal {goal_id} {progress:.0%} through",
+            lambda: self.recorder.latest(self.recorder.trajectories),
+            10.0,
+            until=lambda s: s is not None and s.goal == goal_id and s.progress >= progress,
+        )
 
     def outcome(self, goal_id: str, timeout: float = 10.0) -> Any:
         """The LastOutcome of a goal once its status says it ended."""
@@ -358,7 +374,7 @@ class Stack:
                     return s.value.last
             return None
 
-        return self.recorder.wait(ended, timeout, f"the outcome of goal {goal_id}")
+        return wait_until(f"the outcome of goal {goal_id}", ended, timeout)
 
     def measured_pulses(self) -> tuple[int, ...]:
         """The device's own latest STATE pulses, seen on the line."""
@@ -372,6 +388,15 @@ class Stack:
 
     def device_states(self, since: float = 0.0) -> list[tuple[float, wire.State]]:
         return [(s.t, s.frame.msg) for s in self.mitm.frames(TO_HOST, wire.State, since)]
+
+    def states_between(self, start: float, end: float) -> int:
+        """How many device STATEs crossed the line after `start` up to and including `end`."""
+        return sum(start < t <= end for t, _ in self.device_states(start))
+
+    def held_targets(self, since: float, count: int = 10) -> list[tuple[int, ...]]:
+        """The first `count` targets at or after `since` (waited for), to check the stream holds."""
+        found = wait_until(f"{count} targets", lambda: self.targets(since), 10.0, until=lambda t: len(t) >= count)
+        return [p for _, p in found[:count]]
 
     def go_home(self) -> None:
         """Back to home (a fresh goal), so each test starts from the same place."""

@@ -21,7 +21,7 @@ from shared import codec, wire
 from shared.calibration import angles_to_pulses
 from shared.config import load_config
 from shared.messages.joints import JointCommand
-from tests.conftest import Processes
+from tests.conftest import Processes, wait_until
 from tests.faults.conftest import KEYS, Device, Recorder, record, write_arm_file
 
 RATE = 0.08
@@ -100,7 +100,7 @@ def run_corruption(processes: Processes, router: str, session, arm: Path, device
     with Mitm(device_pty, link) as mitm:
         gateway = processes.start("services.gateway", "--config", str(arm), "--connect", router, "--port", str(link))
         threading.Thread(target=lambda: log.extend(line.rstrip() for line in gateway.stdout), daemon=True).start()
-        recorder.wait(lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0, "link up")
+        wait_until("link up", lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0)
         stream = Streamer(session)
         try:
             time.sleep(CLEAN_S)
@@ -111,11 +111,11 @@ def run_corruption(processes: Processes, router: str, session, arm: Path, device
         finally:
             stream.close()
         t_quiet = time.time() + 0.3
-        recorder.wait(lambda: [s for s in mitm.frames(TO_HOST, wire.State) if s.t > t_quiet], 5.0, "a quiet STATE")
-        status = recorder.wait(
+        wait_until("a quiet STATE", lambda: [s for s in mitm.frames(TO_HOST, wire.State) if s.t > t_quiet], 5.0)
+        status = wait_until(
+            "a device status after the faults",
             lambda: [s.value for s in recorder.since(recorder.devices, t_quiet)],
             3.0,
-            "a device status after the faults",
         )[-1]
         fw = mitm.last_state().frame.msg
         commanded = {tuple(int(p) for p in angles_to_pulses(config.joints, np.array(q))) for q in stream.sent}

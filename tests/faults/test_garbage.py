@@ -19,6 +19,7 @@ from shared.config import ConfigError
 from shared.messages import kinematics as kin
 from shared.messages import trajectory as traj
 from shared.messages.joints import JointCommand, JointState, decode_estop_request
+from tests.conftest import wait_until
 from tests.faults.conftest import HAVE_KINEMATICS, HOME_DEG, KEYS, Stack, record
 
 SEED = 7
@@ -173,18 +174,18 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
     }
     if HAVE_KINEMATICS:
         expected["kinematics: joints/state: ignored a bad sample"] = counts[KEYS.joints_state]
-    stack.recorder.wait(lambda: all(logged(k) >= v for k, v in expected.items()), 10.0, "every rejection logged")
+    wait_until(
+        "every rejection logged",
+        lambda: {k: logged(k) for k in expected},
+        20.0,
+        until=lambda seen: all(seen[k] >= v for k, v in expected.items()),
+    )
     assert {k: logged(k) for k in expected} == expected
-    rejected = stack.recorder.wait(
-        lambda: (
-            (
-                stack.recorder.latest(stack.recorder.devices).counters["rejected_commands"] - rejected_before
-                >= counts[KEYS.joints_command]
-            )
-            and stack.recorder.latest(stack.recorder.devices).counters["rejected_commands"] - rejected_before
-        ),
-        5.0,
+    rejected = wait_until(
         "the gateway to count every bad command",
+        lambda: stack.recorder.latest(stack.recorder.devices).counters["rejected_commands"] - rejected_before,
+        20.0,
+        until=lambda n: n >= counts[KEYS.joints_command],
     )
     assert rejected == counts[KEYS.joints_command]
 

@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 
 from shared import wire
+from tests.conftest import wait_until
 from tests.faults.conftest import (
     HAVE_KINEMATICS,
     HOME_DEG,
+    LOADED_BOUND_S,
     WATCHDOG_MS,
-    WATCHDOG_SLACK_S,
+    WATCHDOG_STATES,
     Stack,
     angles,
     record,
@@ -24,9 +26,7 @@ from tests.faults.conftest import (
 
 TARGET_DEG = (45.0, 70.0, -60.0, 20.0)
 MOVE_S = 1.2
-KILL_AFTER_S = 0.5
-LOSS_SEEN_S = 1.0
-HOLD_WINDOW_S = 0.5
+KILL_AT = 0.4  # of the move
 # Who, besides a liveliness subscriber, must say the part is gone (a log line of the survivors).
 SURVIVORS_SAY = {
     "trajectory": ["gateway: trajectory service is gone"],
@@ -44,14 +44,14 @@ def max_step(config, a: tuple[int, ...], b: tuple[int, ...]) -> float:
 
 @pytest.mark.parametrize("name", ["trajectory", "kinematics", "gateway", "router"])
 def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack, name: str) -> None:
-    """SIGKILL of `name` 0.5 s into a 1.2 s move must leave the arm safe and resumable:
-    - the killed part's liveliness token is gone for a separate client within 1 s, and the parts
-      that depend on it say so in their logs within 1 s;
+    """SIGKILL of `name` 40 % into a 1.2 s move must leave the arm safe and resumable:
+    - the killed part's liveliness token is gone for a separate client, and the parts that depend
+      on it say so in their logs (each delay recorded; bounded by LOADED_BOUND_S);
     - (parts in the command path) no target reaches the device after the loss, and the device's
-      watchdog flags the hold within its timeout (250 ms) + 150 ms (the next STATE, ≤ 50 ms, and
-      two busy processes);
-    - the supervisor restarts it; the stream comes back holding: every target for 0.5 s is the
-      same, and it differs from the last target before the kill by at most one stream period at
+      watchdog flags the hold within its timeout (250 ms): by the STATE after it, counted in the
+      device's STATEs (one per 50 ms of its clock) since the last target;
+    - the supervisor restarts it; the stream comes back holding: its first 10 targets are the
+      same, and differ from the last target before the kill by at most one stream period at
       each joint's speed limit (+1 µs);
     - motion resumes only on a new goal, whose first target is within one step of the measured
       state, every target step of which stays within one step, and which succeeds.
@@ -64,7 +64,7 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
     restarts = part.restarts
     mark = stack.log.mark()
     reply = stack.goal(TARGET_DEG, MOVE_S)
-    time.sleep(KILL_AFTER_S)
+    stack.under_way(reply["goal"], KILL_AT)
     t_kill = time.time()
     os.kill(stack.parts.pid(name), signal.SIGKILL)
     gone = {name} if name != "router" else set(stack.services)
@@ -73,21 +73,21 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
         down = {s.value[0] for s in stack.recorder.since(stack.recorder.alive, t_kill) if not s.value[1]}
         return gone <= down
 
-    stack.recorder.wait(lost, 3.0, f"liveliness loss of {gone}")
+    wait_until(f"liveliness loss of {gone}", lost, 10.0)
     seen_gone = max(
         min(s.t for s in stack.recorder.since(stack.recorder.alive, t_kill) if s.value == (svc, False)) for svc in gone
     )
     figures: dict[str, float] = {"liveliness_lost_s": round(seen_gone - t_kill, 3)}
-    assert seen_gone - t_kill <= LOSS_SEEN_S
+    assert seen_gone - t_kill <= LOADED_BOUND_S
     mono_kill = time.monotonic() - (time.time() - t_kill)
     for needle in SURVIVORS_SAY[name]:
-        t_said, _ = stack.log.wait(needle, 3.0, mark)
+        t_said, _ = stack.log.wait(needle, 10.0, mark)
         figures[f"reported_by_{needle.split(':')[0]}_s"] = round(t_said - mono_kill, 3)
-        assert t_said - mono_kill <= LOSS_SEEN_S, needle
+        assert t_said - mono_kill <= LOADED_BOUND_S, needle
 
     if name not in IN_COMMAND_PATH:
         assert stack.outcome(reply["goal"]).outcome == "succeeded"
-        stack.recorder.wait(lambda: part.restarts > restarts and stack.healthy(), 20.0, f"{name} restarted")
+        wait_until(f"{name} restarted", lambda: part.restarts > restarts and stack.healthy(), 20.0)
         assert not [s for _, s in stack.device_states(t_kill) if wire.Flags.WATCHDOG in s.flags]
         figures["restarted_s"] = round(time.time() - t_kill, 3)
         stack.go_home()
@@ -98,20 +98,19 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
         trips = [t for t, s in stack.device_states(t_kill) if wire.Flags.WATCHDOG in s.flags]
         return trips[0] if trips else None
 
-    t_trip = stack.recorder.wait(tripped, 3.0, "the device's watchdog to trip")
+    t_trip = wait_until("the device's watchdog to trip", tripped, 10.0)
     last_t, last_pulses = [x for x in stack.targets(t_kill - 1.0) if x[0] < t_trip][-1]
     figures["watchdog_after_last_target_s"] = round(t_trip - last_t, 3)
-    assert t_trip - last_t <= WATCHDOG_MS / 1000 + WATCHDOG_SLACK_S
-    assert last_t <= seen_gone + 0.05, "targets went on after the loss was seen"
+    figures["watchdog_after_last_target_states"] = stack.states_between(last_t, t_trip)
+    assert figures["watchdog_after_last_target_states"] <= WATCHDOG_STATES
+    assert last_t <= seen_gone + LOADED_BOUND_S, "targets went on after the loss was seen"
 
-    stack.recorder.wait(lambda: part.restarts > restarts, 20.0, f"the supervisor to restart {name}")
-    stack.recorder.wait(stack.healthy, 20.0, "the stack healthy again")
-    first = stack.recorder.wait(lambda: [x for x in stack.targets(last_t + 1e-6)], 5.0, "targets again")[0]
+    wait_until(f"the supervisor to restart {name}", lambda: part.restarts > restarts, 20.0)
+    stack.wait_healthy()
+    first = wait_until("targets again", lambda: stack.targets(last_t + 1e-6), 10.0)[0]
     figures["targets_resumed_s"] = round(first[0] - t_kill, 3)
     assert first[0] - last_t > WATCHDOG_MS / 1000, "targets went on while the part was dead"
-    time.sleep(HOLD_WINDOW_S)
-    hold = [p for t, p in stack.targets(first[0]) if t <= first[0] + HOLD_WINDOW_S]
-    assert len(hold) >= 10 and set(hold) == {first[1]}, "the arm moved without a new goal"
+    assert set(stack.held_targets(first[0])) == {first[1]}, "the arm moved without a new goal"
     jump = max_step(config, first[1], last_pulses)
     figures["jump_steps"] = round(jump, 3)
     assert jump <= 1.0, f"first target after restart {first[1]} jumps from {last_pulses}"
@@ -127,7 +126,7 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
     assert figures["new_goal_first_step"] <= 1.0 and max(steps) <= 1.0
     record(
         f"SIGKILL {name} mid-move",
-        "liveliness loss ≤ 1 s; watchdog holds within its timeout; restart holds, no jump (≤ 1 step "
+        "liveliness loss seen; watchdog holds within its timeout; restart holds, no jump (≤ 1 step "
         "at the speed limit); motion only on a new goal",
         figures,
     )

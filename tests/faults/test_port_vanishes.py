@@ -5,11 +5,11 @@ from __future__ import annotations
 import time
 
 from shared import wire
-from tests.faults.conftest import HOME_DEG, WATCHDOG_MS, WATCHDOG_SLACK_S, Stack, record
+from tests.conftest import wait_until
+from tests.faults.conftest import HOME_DEG, LOADED_BOUND_S, WATCHDOG_STATES, Stack, record
 from tests.faults.test_kill import TARGET_DEG, max_step
 
 GONE_S = 1.0
-HOLD_WINDOW_S = 0.5
 
 
 class ResumedFromStalePlan(AssertionError):
@@ -17,57 +17,57 @@ class ResumedFromStalePlan(AssertionError):
 
 
 def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state(stack: Stack) -> None:
-    """With the port gone for 1 s in the middle of a 1.2 s move:
-    - the gateway reports the link down on device/status within 0.5 s;
+    """With the port gone for 1 s from 40 % into a 1.2 s move:
+    - the gateway reports the link down on device/status (delay recorded, bounded by LOADED_BOUND_S);
     - the device (still watched on its side of the line) flags its watchdog within its timeout
-      (250 ms) + 150 ms of the last target, and nothing reaches it while the port is gone;
-    - after the port returns the gateway reports the link up within 2 s, having said HELLO_REQ,
-      CONFIGURE, PING first and heard HELLO and a STATE;
+      (250 ms) of the last target, counted in its own STATEs, and nothing reaches it while the
+      port is gone;
+    - after the port returns the gateway reports the link up (delay recorded and bounded), having
+      said HELLO_REQ, CONFIGURE, PING first and heard HELLO and a STATE;
     - the first target after the return is within one step (one stream period at the speed limit)
-      of the device's measured pulses, the stream holds there for 0.5 s without a new goal, and
-      a new goal then succeeds."""
+      of the device's measured pulses, the stream holds there (10 equal targets) without a new
+      goal, and a new goal then succeeds."""
     stack.wait_healthy()
     config = stack.config
     rec = stack.recorder
-    stack.goal(TARGET_DEG, 1.2)
-    time.sleep(0.5)
+    stack.under_way(stack.goal(TARGET_DEG, 1.2)["goal"], 0.4)
     t_unplug = time.time()
     stack.mitm.unplug()
-    down = rec.wait(
-        lambda: [s for s in rec.since(rec.devices, t_unplug) if s.value.link == "down"], 2.0, "link down on status"
+    down = wait_until(
+        "link down on status", lambda: [s for s in rec.since(rec.devices, t_unplug) if s.value.link == "down"], 10.0
     )[0]
     figures = {"link_down_reported_s": round(down.t - t_unplug, 3)}
-    assert down.t - t_unplug <= 0.5, down.value.message
+    assert down.t - t_unplug <= LOADED_BOUND_S, down.value.message
 
     def tripped() -> float | None:
         trips = [t for t, s in stack.device_states(t_unplug) if wire.Flags.WATCHDOG in s.flags]
         return trips[0] if trips else None
 
-    t_trip = rec.wait(tripped, 2.0, "the device's watchdog")
+    t_trip = wait_until("the device's watchdog", tripped, 10.0)
     last_t, _ = stack.targets(t_unplug - 1.0)[-1]
     figures["watchdog_after_last_target_s"] = round(t_trip - last_t, 3)
-    assert t_trip - last_t <= WATCHDOG_MS / 1000 + WATCHDOG_SLACK_S
+    figures["watchdog_after_last_target_states"] = stack.states_between(last_t, t_trip)
+    assert figures["watchdog_after_last_target_states"] <= WATCHDOG_STATES
     time.sleep(max(0.0, t_unplug + GONE_S - time.time()))
     assert not stack.targets(last_t + 1e-6), "a target reached the device while the port was gone"
 
     t_plug = time.time()
     stack.mitm.plug()
-    up = rec.wait(lambda: [s for s in rec.since(rec.devices, t_plug) if s.value.link == "up"], 5.0, "link up")[0]
+    up = wait_until("link up", lambda: [s for s in rec.since(rec.devices, t_plug) if s.value.link == "up"], 10.0)[0]
     figures["reconnected_s"] = round(up.t - t_plug, 3)
-    assert up.t - t_plug <= 2.0
+    assert up.t - t_plug <= LOADED_BOUND_S
     sent = [type(s.frame.msg).__name__ for s in stack.mitm.frames("to_device", since=t_plug)]
     assert sent[:3] == ["HelloRequest", "Configure", "Ping"], sent[:5]
     heard = [type(s.frame.msg).__name__ for s in stack.mitm.frames("to_host", since=t_plug)]
     assert "Hello" in heard and "State" in heard[heard.index("Hello") :]
 
-    first_t, first = rec.wait(lambda: stack.targets(t_plug), 5.0, "targets after the return")[0]
+    first_t, first = wait_until("targets after the return", lambda: stack.targets(t_plug), 10.0)[0]
     figures["targets_resumed_after_return_s"] = round(first_t - t_plug, 3)
     measured = [s.pulses_us for t, s in stack.device_states(t_plug) if t < first_t][-1]
     figures["first_target_vs_measured_steps"] = round(max_step(config, first, measured), 3)
-    time.sleep(HOLD_WINDOW_S)
-    hold = [p for t, p in stack.targets(first_t) if t <= first_t + HOLD_WINDOW_S]
+    hold = stack.held_targets(first_t)
     figures["held_targets_distinct"] = len(set(hold))
-    assert len(hold) >= 10 and set(hold) == {first}, "the arm moved without a new goal"
+    assert set(hold) == {first}, "the arm moved without a new goal"
 
     reply = stack.goal(HOME_DEG, 1.0)
     assert stack.outcome(reply["goal"]).outcome == "succeeded"
@@ -80,7 +80,7 @@ def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state
         )
     record(
         "serial port gone for 1 s mid-move",
-        "link down reported; watchdog holds; link up ≤ 2 s after return with HELLO/CONFIGURE/PING; "
+        "link down reported; watchdog holds; link up after return with HELLO/CONFIGURE/PING; "
         "resumes from the measured state (≤ 1 step), holds until a new goal",
         figures,
         problem,

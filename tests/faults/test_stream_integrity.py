@@ -12,7 +12,7 @@ from shared import codec, wire
 from shared.calibration import angles_to_pulses
 from shared.config import load_config
 from shared.messages.joints import JointCommand
-from tests.conftest import Processes
+from tests.conftest import Processes, wait_until
 from tests.faults.conftest import HOME_DEG, KEYS, Device, Recorder, record, write_arm_file
 
 BURSTS = 20
@@ -34,7 +34,7 @@ def test_back_to_back_setpoints_each_reach_the_device(
         with Mitm(device.pty, tmp_path / "port") as mitm:
             args = ("--config", str(arm), "--connect", router, "--port", str(mitm.link))
             processes.start("services.gateway", *args)
-            recorder.wait(lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0, "link up")
+            wait_until("link up", lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0)
             published = []
             seq = 0
             for burst in range(BURSTS):
