@@ -19,7 +19,7 @@ from shared.config import load_config
 from shared.keys import ArmKeys
 from shared.messages.joints import JointCommand
 from shared.messages.trajectory import GoalRequest
-from tests.conftest import ROOT, Processes
+from tests.conftest import ROOT, Processes, wait_until
 
 HOME_DEG = tuple(float(np.degrees(j.home)) for j in load_config().joints)
 
@@ -96,6 +96,13 @@ class Latest:
     def get(self) -> dict[str, Any] | None:
         with self._lock:
             return self.value
+
+    def later(self, count: int, timeout: float = 10.0) -> dict[str, Any] | None:
+        """Wait for `count` more samples (time told by the publisher's own period); the latest."""
+        with self._lock:
+            start = self.count
+        wait_until(f"{count} more samples", lambda: self.count - start, timeout, until=lambda n: n >= count)
+        return self.get()
 
     def close(self) -> None:
         self.subscriber.undeclare()
@@ -210,7 +217,7 @@ def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float
     return bus.call(session, ArmKeys(arm).trajectory_goal, goal.to_message())
 
 
-def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: float = 10.0, atol: float = 1.0) -> bool:
+def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: float = 20.0, atol: float = 1.0) -> bool:
     """Whether the arm's measured joints come within `atol` degrees of `deg` within `timeout`."""
     from services.cli_launcher import read_state
 

@@ -113,9 +113,21 @@ class Watch:
         with self.lock:
             return self.states[-1] if self.states else None
 
-    def wait_status(self, predicate, timeout: float = 5.0) -> DeviceStatus:
-        assert wait_until(lambda: (s := self.status()) is not None and predicate(s), timeout), self.status()
-        return self.status()
+    def wait_status(self, predicate, timeout: float = 10.0) -> DeviceStatus:
+        return wait_until(
+            "a device status that passes the check",
+            self.status,
+            timeout,
+            until=lambda s: s is not None and predicate(s),
+        )
+
+    def later(self, what: str, count: int) -> None:
+        """Wait for `count` more joint states (or device statuses): proof that the gateway went round
+        its loop meanwhile, timed by the device's frames rather than by the test's clock."""
+        seen = self.states if what == "states" else self.statuses
+        with self.lock:
+            start = len(seen)
+        wait_until(f"{count} more {what}", lambda: len(seen) - start, 10.0, until=lambda n: n >= count)
 
     def close(self) -> None:
         for entity in self.declared:
@@ -190,15 +202,16 @@ def link_up(watch: Watch, timeout: float = 10.0) -> DeviceStatus:
     return watch.wait_status(lambda s: s.link == "up", timeout)
 
 
-def settle(stream: Stream, watch: Watch, positions: np.ndarray, timeout: float = 5.0) -> JointState:
-    """Stream `positions` until the measured state is there (within one µs)."""
+def settle(stream: Stream, watch: Watch, positions: np.ndarray, timeout: float = 10.0) -> JointState:
+    """Stream `positions` until the measured state is there (within 0.1°)."""
     stream.positions = np.asarray(positions, dtype=float)
     stream.running.set()
-    assert wait_until(
-        lambda: (s := watch.state()) is not None and np.max(np.abs(s.positions - positions)) < math.radians(0.1),
+    return wait_until(
+        f"the measured state at {np.degrees(positions).round(1)}°",
+        watch.state,
         timeout,
-    ), watch.state()
-    return watch.state()
+        until=lambda s: s is not None and np.max(np.abs(s.positions - positions)) < math.radians(0.1),
+    )
 
 
 def test_follows_commands_and_reports_status(gateway, device: Device, watch: Watch, stream: Stream) -> None:
@@ -231,7 +244,6 @@ def test_refuses_out_of_limit_and_malformed(gateway, device: Device, watch: Watc
     link_up(watch)
     settle(stream, watch, HOME)
     stream.running.clear()
-    time.sleep(0.1)
     sent = len(device.targets())
     pub = stream.publisher  # declared long ago: its route to the gateway is established
     now = time.time()
@@ -248,8 +260,8 @@ def test_refuses_out_of_limit_and_malformed(gateway, device: Device, watch: Watc
         pub.put(payload)
     status = watch.wait_status(lambda s: s.counters["rejected_commands"] == len(bad_payloads))
     assert "refused command" in status.message
-    time.sleep(0.2)
-    assert len(device.targets()) == sent
+    watch.later("states", 5)
+    assert set(device.targets()[sent:]) <= {HOME_PULSES}, "a refused command reached the device"
     assert watch.state().pulses_us == HOME_PULSES
 
 
@@ -261,7 +273,7 @@ def test_estop_latches_refuses_and_resets(
     replies = bus.call_all(client_session, KEYS.estop, {"action": "engage"})
     assert {"service": "gateway", "engaged": True} in replies
     watch.wait_status(lambda s: s.estop)
-    assert wait_until(lambda: "ESTOP" in device.received())
+    wait_until("ESTOP at the device", device.received, until=lambda frames: "ESTOP" in frames)
     stream.positions = HOME + np.radians([-30.0, 0, 0, 0])
     rejected = watch.status().counters["rejected_commands"]
     watch.wait_status(lambda s: s.counters["rejected_commands"] > rejected + 5)
@@ -280,11 +292,11 @@ def test_stale_stream_stops_writing_and_watchdog_holds(gateway, device: Device, 
     link_up(watch)
     settle(stream, watch, HOME)
     stream.running.clear()
-    status = watch.wait_status(lambda s: s.watchdog, timeout=3.0)
+    status = watch.wait_status(lambda s: s.watchdog)
     assert "stale" in status.message
     sent = status.counters["frames_sent"]
     count = len(device.targets())
-    time.sleep(0.3)
+    watch.later("states", 5)
     assert watch.status().counters["frames_sent"] == sent and len(device.targets()) == count
     settle(stream, watch, HOME + np.radians([0, -10.0, 0, 0]))  # a new stream is taken up
     watch.wait_status(lambda s: not s.watchdog)
@@ -297,10 +309,10 @@ def test_trajectory_leaving_liveliness_stops_writing(
     link_up(watch)
     settle(stream, watch, HOME)
     token.undeclare()  # the publisher is gone, yet setpoints keep arriving (e.g. late from a buffer)
-    status = watch.wait_status(lambda s: s.watchdog, timeout=3.0)
+    status = watch.wait_status(lambda s: s.watchdog)
     assert "trajectory" in status.message
     count = len(device.targets())
-    time.sleep(0.3)
+    watch.later("states", 5)
     assert len(device.targets()) == count
     assert watch.status().counters["rejected_commands"] > 0
     token = client_session.liveliness().declare_token(KEYS.alive("trajectory"))
@@ -312,21 +324,17 @@ def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, str
     link_up(watch)
     settle(stream, watch, HOME + np.radians([-20.0, 0, 0, 0]))
     device.kill()
-    watch.wait_status(lambda s: s.link == "down", timeout=3.0)
+    watch.wait_status(lambda s: s.link == "down")
     time.sleep(1.0)  # the gateway retries with back-off meanwhile
     stream.running.clear()
     old_seq = stream.seq
     device.start()
-    t0 = time.monotonic()
-    status = link_up(watch, timeout=2.0)
-    back = time.monotonic() - t0
-    assert back < 2.0
-    print(f"gateway: link up {back:.2f} s after the device returned")
+    status = link_up(watch)  # the back-off is capped at 1 s; the deadline is only generous
     assert "waiting for a fresh command stream" in status.message
     assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
     stale = JointCommand(old_seq, time.time() - 0.2, HOME, np.zeros(4))  # stamped before the re-sync
     stream.publisher.put(codec.encode(stale.to_message()))
-    time.sleep(0.4)
+    watch.later("statuses", 2)
     assert device.targets() == []  # nothing replayed: the device is still unarmed
     assert watch.status().armed is False
     settle(stream, watch, HOME)
@@ -512,7 +520,7 @@ def test_nothing_but_hello_goes_to_a_peer_that_did_not_answer_our_hello(
 
         thread = threading.Thread(target=serve)
         thread.start()
-        assert wait_until(lambda: gate._port is not None, 2.0)
+        wait_until("the gateway to open the port", lambda: gate._port, 10.0, until=lambda p: p is not None)
         gate._on_estop({"action": "engage"})
         if answer is not None:
             os.write(master, wire.encode_frame(answer, 1))

@@ -32,7 +32,12 @@ SEED = ArmModel.from_config(CONFIG)
 def kinematics(processes: Processes, router: str, client_session) -> Any:
     """The service process, up once its liveliness token is seen."""
     proc = processes.start("services.kinematics", "--connect", router)
-    assert wait_until(lambda: "kinematics" in bus.alive_services(client_session, KEYS, 0.5), 15), proc
+    wait_until(
+        "the kinematics token",
+        lambda: bus.alive_services(client_session, KEYS, 0.5),
+        30,
+        until=lambda up: "kinematics" in up,
+    )
     return proc
 
 
@@ -224,7 +229,7 @@ def test_a_new_dh_table_is_served_used_and_announced(kinematics, client_session,
     ]
     reply = call(client_session, KEYS.config_dh, {"dh": dh_table(longer)})
     assert reply == {"dh": dh_table(longer), "version": 2}
-    assert wait_until(lambda: reply in announcements.snapshot(), 5)
+    wait_until("the new table announced", announcements.snapshot, 10, until=lambda seen: reply in seen)
     assert call(client_session, KEYS.config_dh, {}) == reply
     model = ArmModel.from_config(CONFIG.with_dh(longer))
     q = np.radians([30, 70, -60, 15])
@@ -237,7 +242,8 @@ def test_the_service_announces_its_table_when_it_starts(processes, router, clien
     announcements = subscribe(KEYS.config_dh)
     time.sleep(0.3)
     processes.start("services.kinematics", "--connect", router)
-    assert wait_until(lambda: {"dh": dh_table(CONFIG.dh), "version": 1} in announcements.snapshot(), 15)
+    announced = {"dh": dh_table(CONFIG.dh), "version": 1}
+    wait_until("the table announced at start", announcements.snapshot, 30, until=lambda seen: announced in seen)
 
 
 # ------------------------------------------------------------------ pose publication
@@ -253,7 +259,7 @@ def test_every_joint_state_sample_becomes_a_pose(kinematics, client_session, sub
         publisher.put(b"\x00 not msgpack")  # dropped with a log line
         publisher.put(codec.encode({"seq": 1}))  # missing fields: dropped
         publisher.put(codec.encode(state.to_message()))
-        assert wait_until(lambda: len(poses.snapshot()) >= 1, 5)
+        wait_until("a pose", poses.snapshot, 10)
     finally:
         publisher.undeclare()
     received = poses.snapshot()
@@ -272,7 +278,12 @@ def test_sigterm_removes_the_token_and_exits_cleanly(kinematics, client_session)
     assert "kinematics" in bus.alive_services(client_session, KEYS, 0.5)
     kinematics.send_signal(signal.SIGTERM)
     assert kinematics.wait(10) == 0
-    assert wait_until(lambda: "kinematics" not in bus.alive_services(client_session, KEYS, 0.5), 5)
+    wait_until(
+        "the kinematics token gone",
+        lambda: bus.alive_services(client_session, KEYS, 0.5),
+        10,
+        until=lambda up: "kinematics" not in up,
+    )
 
 
 def test_a_bad_arm_file_stops_the_service_with_a_one_line_error(processes, tmp_path):

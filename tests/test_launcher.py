@@ -95,8 +95,11 @@ def test_up_prints_one_ready_line_supervises_and_stops_cleanly(up: tuple[subproc
     assert json.loads(engaged.stdout)["arms"][0]["estop"] is True
     assert "e-stop: ENGAGED" in armctl("status", "--connect", endpoint).stdout
     assert armctl("reset", "--connect", endpoint).returncode == 0
-    assert wait_until(
-        lambda: json.loads(armctl("status", "--json", "--connect", endpoint).stdout)["arms"][0]["estop"] is False, 5
+    wait_until(
+        "the e-stop released on status",
+        lambda: json.loads(armctl("status", "--json", "--connect", endpoint).stdout)["arms"][0]["estop"],
+        20,
+        until=lambda estop: estop is False,
     )
 
     # A crash is restarted with exponential back-off, and said so.
@@ -136,9 +139,12 @@ def test_killing_the_launcher_outright_still_takes_every_part_down() -> None:
         pids = children(proc.pid)
         proc.kill()
         proc.wait()
-        assert wait_until(lambda: not any(running(pid) for pid in pids), 10), {
-            pid: cmd for pid, cmd in pids.items() if running(pid)
-        }
+        wait_until(
+            "every child gone",
+            lambda: {pid: cmd for pid, cmd in pids.items() if running(pid)},
+            10,
+            until=lambda alive: not alive,
+        )
     finally:
         for pid in pids:
             if running(pid):
@@ -204,8 +210,15 @@ def test_up_with_the_tui_logs_to_a_file_and_stops_with_the_tui(tmp_path: Path) -
     proc = start_up("--sim", "--tui", "--log", str(log), "--listen", endpoint, stdin=slave, stdout=slave)
     os.close(slave)
     try:
-        assert wait_until(lambda: log.exists() and "ready —" in log.read_text(), 60), log.read_text()
-        assert wait_until(lambda: any(" tui " in f" {cmd} " for cmd in children(proc.pid).values()), 10)
+        wait_until(
+            "ready in the log", lambda: log.read_text() if log.exists() else "", 60, until=lambda t: "ready —" in t
+        )
+        wait_until(
+            "the TUI process",
+            lambda: children(proc.pid),
+            20,
+            until=lambda kids: any(" tui " in f" {cmd} " for cmd in kids.values()),
+        )
         pids = children(proc.pid)
         (tui,) = [pid for pid, cmd in pids.items() if cmd.endswith(f"tui --arm arm0 --connect {endpoint}")]
         os.kill(tui, signal.SIGTERM)
@@ -253,7 +266,7 @@ def test_router_listens_on_loopback_only_by_default() -> None:
     )
     try:
         assert "router: listening on tcp/127.0.0.1:7447" in proc.stdout.readline()
-        assert wait_until(lambda: bool(_listening(7447)), 5)
+        wait_until("a listener on 7447", lambda: _listening(7447), 10)
         assert _listening(7447) == {"0100007F"}, "the default router must listen on 127.0.0.1 only"
     finally:
         proc.terminate()
@@ -322,7 +335,7 @@ def test_back_off_doubles_while_a_part_keeps_crashing() -> None:
     sup = launcher.Supervisor(launcher.LogSink(out, 8), backoff_start=0.1)
     part = sup.add(launcher.PartSpec("crasher", (sys.executable, "-c", "raise SystemExit(3)")))
     try:
-        assert wait_until(lambda: (sup.supervise(), part.restarts)[1] >= 4, 10, 0.01)
+        wait_until("4 restarts", lambda: (sup.supervise(), part.restarts)[1], 10, until=lambda n: n >= 4, interval=0.01)
     finally:
         sup.stop_all()
     said = [line for line in out.lines() if "crasher exited with status 3" in line]

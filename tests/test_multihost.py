@@ -156,9 +156,14 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     hosts: tuple[Hosts, dict[str, str]],
 ) -> None:
     h, env = hosts
-    assert wait_until(lambda: (status(h, env) or {}).get("missing") == [], 30), status(h, env)
+    wait_until("every service on status", lambda: status(h, env) or {}, 30, until=lambda s: s.get("missing") == [])
 
-    assert wait_until(lambda: h.run(3, ["state", "--connect", f"tcp/10.77.1.1:{PORT}"], env).returncode == 0, 20)
+    wait_until(
+        "armctl state from host 3",
+        lambda: h.run(3, ["state", "--connect", f"tcp/10.77.1.1:{PORT}"], env),
+        20,
+        until=lambda done: done.returncode == 0,
+    )
     t0 = time.monotonic()
     moved = h.run(3, ["move", *map(str, TARGET_DEG), "--connect", f"tcp/10.77.1.1:{PORT}"], env)
     assert moved.returncode == 0, moved.stdout + moved.stderr
@@ -167,7 +172,12 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
 
     t_cut = time.monotonic()
     subprocess.run(["ip", "-n", h.ns[1], "link", "set", h.veth2, "down"], check=True, timeout=10)
-    assert wait_until(lambda: "holding" in ((status(h, env) or {}).get("device") or {}).get("message", ""), 10)
+    wait_until(
+        "the device holding",
+        lambda: ((status(h, env) or {}).get("device") or {}).get("message", ""),
+        20,
+        until=lambda message: "holding" in message,
+    )
     print(f"multihost: the gateway holds {time.monotonic() - t_cut:.2f} s after ns2's link went down")
     # Until the router gives up on the dead link, a new client's first sample can wait on it for
     # seconds (seen once: over 3 s), so these reads allow longer; the arm must not move meanwhile.
@@ -176,7 +186,12 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     assert np.allclose(state_deg(h, env, timeout_s=15), held, atol=0.5), "the arm moved with its command stream cut"
     # The router drops ns2's sessions a lease after the cut, or up to ~10 s later when its
     # writes to the dead link are still blocked (seen: 5-14 s with a 3 s lease).
-    assert wait_until(lambda: "trajectory" in (status(h, env) or {}).get("missing", []), 30)
+    wait_until(
+        "the trajectory missing on status",
+        lambda: status(h, env) or {},
+        30,
+        until=lambda s: "trajectory" in s.get("missing", []),
+    )
     text = h.run(3, ["status", "--connect", f"tcp/10.77.1.1:{PORT}"], env).stdout
     assert "missing: kinematics, trajectory" in text and "holding" in text, text
     print(f"multihost: status lists ns2's services missing {time.monotonic() - t_cut:.2f} s after the cut")

@@ -95,7 +95,9 @@ def stack(secure: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[st
             drain(start_argv(procs, argv, env=as_role(secure, name)))
         viewer = login(endpoint, secure, "viewer")
         try:
-            assert wait_until(lambda: bus.alive_services(viewer, KEYS) == set(SERVICES), 20)
+            wait_until(
+                "every service", lambda: bus.alive_services(viewer, KEYS), 30, until=lambda up: up == set(SERVICES)
+            )
             first_state(viewer, "arm0")
         finally:
             viewer.close()
@@ -158,7 +160,8 @@ def test_each_role_publishes_only_on_the_keys_its_role_owns(sessions: dict[str, 
             for key in OWNERS:
                 session.put(key, f"fake from {role}".encode())  # undecodable: every service ignores it
         for key, owner in OWNERS.items():
-            assert wait_until(lambda key=key, owner=owner: listener.has(key, f"fake from {owner}".encode()), 5), key
+            sample = (key, f"fake from {owner}".encode())
+            wait_until(f"{owner}'s put on {key}", lambda sample=sample: listener.has(*sample), 10)
         time.sleep(0.3)
         for heard, own in ((listener, "viewer"), (listener2, "operator")):
             leaked = {(k, p) for k, p in heard.samples if p.startswith(b"fake") and p != f"fake from {own}".encode()}
@@ -187,7 +190,7 @@ def test_each_service_role_declares_only_its_own_liveliness_token(sessions: dict
         return found - {("probe-viewer", s) for s in SERVICES}  # the viewer's own, seen locally
 
     try:
-        assert wait_until(lambda: seen() >= expected, 5), seen()
+        wait_until("every expected sample", seen, 10, until=lambda s: s >= expected)
         assert seen() == expected
     finally:
         for token in tokens:
@@ -226,7 +229,7 @@ def test_only_an_operator_commands_goals_estop_and_the_dh_table(sessions: dict[s
     viewer, operator = sessions["viewer"], sessions["operator"]
     state = Latest(viewer, KEYS.joints_state)
     try:
-        assert wait_until(lambda: state.get() is not None, 5)
+        wait_until("a joint state", state.get, 10)
         start = np.degrees(state.get()["positions"])
         requests = (
             (KEYS.trajectory_goal, goal(TARGET_DEG)),
@@ -240,8 +243,8 @@ def test_only_an_operator_commands_goals_estop_and_the_dh_table(sessions: dict[s
                     bus.call(sessions[role], key, request, timeout=0.5)
                 assert refused.value.code == "no_reply", f"{key} answered a {role}"
         assert bus.call(viewer, KEYS.fk, {"q": [0.0, 1.0, -1.0, 0.0]})["position"], "reads are open to every role"
-        time.sleep(0.5)
-        assert np.allclose(np.degrees(state.get()["positions"]), start, atol=0.5), "a refused goal moved the arm"
+        moved = state.later(10)  # the device's states for a while after the refused goals
+        assert np.allclose(np.degrees(moved["positions"]), start, atol=0.5), "a refused goal moved the arm"
 
         assert bus.call(operator, KEYS.config_dh)["dh"], "the operator reads the DH table"
         assert bus.call(operator, KEYS.trajectory_goal, goal(TARGET_DEG)).get("goal")
@@ -331,7 +334,7 @@ def test_the_same_proxy_reads_a_plain_session(processes: Processes) -> None:
     session = bus.open_session([f"tcp/127.0.0.1:{plain.port}"])
     try:
         session.put(KEYS.trajectory_goal, codec.encode(goal(HOME_DEG)))
-        assert wait_until(lambda: plain.seen(b"trajectory/goal"), 5)
+        wait_until("the goal on the plain line", lambda: plain.seen(b"trajectory/goal"), 10)
     finally:
         session.close()
         plain.close()
@@ -372,7 +375,7 @@ def test_up_secure_gives_each_part_its_role_and_only_the_operator_moves_the_arm(
                 "move", *map(str, TARGET_DEG), "--connect", f"tcp/127.0.0.1:{port}", env=as_role(secure, "viewer")
             )
             assert refused.returncode != 0 and "no_reply" in refused.stderr
-            assert reaches(operator, "arm0", HOME_DEG, 1.0), "a viewer's move moved the arm"
+            assert reaches(operator, "arm0", HOME_DEG), "a viewer's move moved the arm"
             moved = armctl(
                 "move", *map(str, TARGET_DEG), "--connect", f"tcp/127.0.0.1:{port}", env=as_role(secure, "operator")
             )

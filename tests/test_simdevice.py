@@ -132,7 +132,8 @@ def test_process_on_a_pty_with_link(processes: Processes, tmp_path) -> None:
     proc = processes.start("services.simdevice", "--link", str(link), "--trace")
     first = proc.stdout.readline().split()
     assert first[0] == "PTY" and first[1].startswith("/dev/pts/")
-    assert wait_until(lambda: link.is_symlink(), 5.0) and os.readlink(link) == first[1]
+    wait_until("the link back", link.is_symlink, 10.0)
+    assert os.readlink(link) == first[1]
     fd = os.open(link, os.O_RDWR | os.O_NOCTTY)
     try:
         os.write(fd, b"\x00" + wire.encode_frame(wire.HelloRequest(), 4))

@@ -136,8 +136,7 @@ class Watcher:
                         return s.last.outcome, s.last.message
             return None
 
-        wait_until(lambda: find() is not None, timeout)
-        return find()
+        return wait_until(f"the outcome of goal {goal}", find, timeout)
 
     def latest(self) -> TrajectoryStatus | None:
         with self.lock:
@@ -158,12 +157,14 @@ class Stack:
         self.service = self.processes.start(
             "services.trajectory", "--connect", self.router, "--arm", self.keys.arm, *extra, stdout=None, stderr=None
         )
-        assert wait_until(lambda: "trajectory" in bus.alive_services(self.session, self.keys, 0.3), 15.0)
+        alive = lambda: bus.alive_services(self.session, self.keys, 0.3)  # noqa: E731
+        wait_until("the trajectory token", alive, 30.0, until=lambda up: "trajectory" in up)
 
     def stop_service(self) -> None:
         self.processes.stop(self.service)
         assert self.service.returncode == 0, "the service exits cleanly on SIGTERM"
-        assert wait_until(lambda: "trajectory" not in bus.alive_services(self.session, self.keys, 0.3), 10.0)
+        alive = lambda: bus.alive_services(self.session, self.keys, 0.3)  # noqa: E731
+        wait_until("the trajectory token gone", alive, 10.0, until=lambda up: "trajectory" not in up)
 
     def gateway(self, start: np.ndarray = HOME, up: bool = True) -> FakeGateway:
         fake = FakeGateway(self.router, self.keys, start)
@@ -198,7 +199,8 @@ def stack(processes: Processes, router: str, client_session: zenoh.Session, requ
 
 def streaming(fake: FakeGateway, count: int = 3, timeout: float = 10.0) -> bool:
     start = len(fake.received())
-    return wait_until(lambda: len(fake.received()) >= start + count, timeout)
+    wait_until(f"{count} more setpoints", lambda: len(fake.received()) - start, timeout, until=lambda n: n >= count)
+    return True
 
 
 def test_a_goal_streams_at_the_rate_with_increasing_seq_and_succeeds_on_the_measured_state(stack):
@@ -354,9 +356,9 @@ def test_an_unarmed_device_gets_its_first_target_at_home_then_goals_work(stack):
     stack.start_service()
     assert streaming(fake)
     np.testing.assert_allclose(fake.received()[0].positions, HOME, atol=1e-12)
-    assert wait_until(lambda: np.allclose(fake.position, HOME), 5.0)
+    wait_until("the fake arm at home", lambda: fake.position.copy(), 10.0, until=lambda q: np.allclose(q, HOME))
     target = HOME + np.radians([10.0, 0.0, 0.0, 0.0])
-    assert wait_until(lambda: stack.watcher.latest() is not None and stack.watcher.latest().state == "holding")
+    wait_until("holding", stack.watcher.latest, until=lambda s: s is not None and s.state == "holding")
     reply = stack.goal({"kind": "joints", "positions": target.tolist()})
     assert stack.watcher.outcome(reply["goal"])[0] == "succeeded"
 

@@ -55,7 +55,12 @@ def bring_up(endpoint: str, timeout: float = 15.0) -> set[str]:
     """Wait for every service and the first joint state (the trajectory service arms the device)."""
     session = bus.open_session([endpoint])
     try:
-        wait_until(lambda: bus.alive_services(session, KEYS, 0.5) >= set(SERVICES), timeout)
+        wait_until(
+            "every service",
+            lambda: bus.alive_services(session, KEYS, 0.5),
+            timeout,
+            until=lambda up: up >= set(SERVICES),
+        )
         first_state(session, KEYS.arm)
         return bus.alive_services(session, KEYS, 0.5)
     finally:

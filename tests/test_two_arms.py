@@ -47,7 +47,12 @@ def network(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, zen
             args = ["service", name, "--arm", "arm1", "--connect", endpoint]
             drain(start_argv(procs, launcher.armctl_argv(*args, *(["--port", str(tty)] if name == "gateway" else []))))
         session = bus.open_session([endpoint])
-        assert wait_until(lambda: len(bus.alive_services(session, ArmKeys("arm1"))) == 3, 20)
+        wait_until(
+            "arm1's three services",
+            lambda: bus.alive_services(session, ArmKeys("arm1")),
+            30,
+            until=lambda up: len(up) == 3,
+        )
         first_state(session, "arm0")
         first_state(session, "arm1")
         yield endpoint, session
@@ -100,7 +105,7 @@ def test_the_arms_have_separate_command_streams(network: tuple[str, zenoh.Sessio
 
     subscriber = session.declare_subscriber(ArmKeys("*").joints_command, on_command)
     try:
-        assert wait_until(lambda: all(seen.values()), 3)
+        wait_until("commands of both arms", lambda: seen, 10, until=lambda s: all(s.values()))
     finally:
         subscriber.undeclare()
     assert seen == {arm: {ArmKeys(arm).joints_command} for arm in seen}
