@@ -77,7 +77,9 @@ class TrajectoryService:
         rate_hz: float,
         publish_command: Callable[[JointCommand], None],
         publish_status: Callable[[msg.TrajectoryStatus], None],
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        self.clock = clock  # monotonic s for the handlers' decisions (tests pass a fake one)
         self.config = config
         self.model = ArmModel.from_config(config)
         self.limits = tr.Limits.from_config(config)
@@ -176,7 +178,7 @@ class TrajectoryService:
             if status.link != "up":
                 self.measured = None  # the stream restarts from a state the device sends once back
                 if self.streaming:
-                    self._stop_stream("the gateway's link to the device is down", time.monotonic())
+                    self._stop_stream("the gateway's link to the device is down", self.clock())
                     log("stream stopped: the gateway's link to the device is down")
 
     def on_gateway(self, alive: bool, now: float) -> None:
@@ -200,7 +202,7 @@ class TrajectoryService:
 
     def on_estop(self, request: dict[str, Any]) -> dict[str, Any]:
         action = decode_estop_request(request)
-        now = time.monotonic()
+        now = self.clock()
         with self.lock:
             if action == "engage":
                 if not self.estop:
@@ -215,7 +217,7 @@ class TrajectoryService:
 
     def on_cancel(self, request: dict[str, Any]) -> dict[str, Any]:
         wanted = msg.decode_cancel_request(request)
-        now = time.monotonic()
+        now = self.clock()
         with self.lock:
             goal = self.goal
             if goal is None or (wanted is not None and wanted != goal.id):
@@ -229,11 +231,11 @@ class TrajectoryService:
             reply = self._line_from_rest(request_goal) if request_goal.kind == "line" else None
             if reply is None:
                 with self.lock:
-                    reply = self._accept(request_goal, time.monotonic())
+                    reply = self._accept(request_goal, self.clock())
         except codec.MessageError as exc:  # a PlanError too
             with self.lock:
                 self.last = msg.LastOutcome(uuid.uuid4().hex[:12], "rejected", f"{exc.code}: {exc.message}")
-                self._status(time.monotonic(), force=True)
+                self._status(self.clock(), force=True)
             raise
         return reply
 
@@ -244,7 +246,7 @@ class TrajectoryService:
         and checks, which must not stall the stream). None when the arm moves, or anything changed
         while planning: then the line is planned under the lock."""
         with self.lock:
-            self._ready(time.monotonic())
+            self._ready(self.clock())
             if self.goal is not None or self.ramp is not None or np.any(self.v != 0.0):
                 return None
             q0, version, model = self.q.copy(), self.version, self.model
@@ -252,7 +254,7 @@ class TrajectoryService:
         with self.lock:
             if self.version != version:
                 return None
-            goal = Goal(uuid.uuid4().hex[:12], "line", time.monotonic(), path.duration, path, path.q[-1])
+            goal = Goal(uuid.uuid4().hex[:12], "line", self.clock(), path.duration, path, path.q[-1])
             self._take_over(goal, goal.start)
             return msg.goal_reply(goal.id, path.duration)
 
@@ -479,19 +481,19 @@ def realtime() -> None:
 def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
     """The fixed-rate loop: tick k at anchor + k·period on the monotonic clock (no drift); a new
     goal re-anchors it so that its first setpoint leaves at once."""
-    anchor = time.monotonic()
+    anchor = service.clock()
     k = 0
     while not stop.is_set():
-        now = time.monotonic()
+        now = service.clock()
         due = anchor + k * service.period
         if due > now and service.kick.wait(due - now):
-            anchor, k = time.monotonic(), 0
+            anchor, k = service.clock(), 0
         try:
-            service.tick(time.monotonic())
+            service.tick(service.clock())
         except Exception as exc:  # a bug must not stop the stream thread silently
             log(f"internal error in the stream: {type(exc).__name__}: {exc}")
         k += 1
-        behind = time.monotonic() - (anchor + k * service.period)
+        behind = service.clock() - (anchor + k * service.period)
         if behind > service.period:
             k += int(behind / service.period)
 
