@@ -98,9 +98,8 @@ def through_service(n_queries: int) -> None:
         procs.start("services.kinematics", "--connect", endpoint)
         session = bus.open_session([endpoint])
         try:
-            if not wait_until(lambda: "kinematics" in bus.alive_services(session, keys, 0.5), 20):
-                print("ik through the service: the service did not come up")
-                return
+            alive = lambda: bus.alive_services(session, keys, 0.5)  # noqa: E731
+            wait_until("the kinematics service's token", alive, 20, until=lambda up: "kinematics" in up)
             model = ArmModel.seed()
             _, poses = sample_poses(model, n_queries, seed=3)
             requests = [dict(zip(("x", "y", "z", "phi"), p, strict=True)) for p in poses.tolist()]

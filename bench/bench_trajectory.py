@@ -93,10 +93,9 @@ class Bench:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
-        if not wait_until(lambda: "trajectory" in bus.alive_services(self.session, self.keys, 0.3), 20.0):
-            raise RuntimeError("the trajectory service did not come up")
-        if not wait_until(lambda: len(self.fake.received()) > 5, 10.0):
-            raise RuntimeError("no setpoint stream")
+        alive = lambda: bus.alive_services(self.session, self.keys, 0.3)  # noqa: E731
+        wait_until("the trajectory service's token", alive, 20.0, until=lambda up: "trajectory" in up)
+        wait_until("a setpoint stream", lambda: len(self.fake.received()), 10.0, until=lambda n: n > 5)
         return proc
 
     def window(self, seconds: float) -> list[tuple[float, JointCommand]]:
@@ -120,10 +119,13 @@ class Bench:
             reply = bus.call(self.session, self.keys.trajectory_goal, {"kind": "joints", "positions": target.tolist()})
             goal = reply["goal"]
 
-            wait_until(lambda goal=goal: self.first_setpoint(goal) is not None, 2.0, 0.005)
-            arrived = self.first_setpoint(goal)
-            if arrived is None:
-                raise RuntimeError(f"no setpoint of goal {goal}")
+            arrived = wait_until(
+                f"the first setpoint of goal {goal}",
+                lambda goal=goal: self.first_setpoint(goal),
+                2.0,
+                until=lambda t: t is not None,
+                interval=0.005,
+            )
             latencies.append(arrived - sent)
             time.sleep(0.25)
         return np.array(latencies)
