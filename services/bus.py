@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from services import security
+from services import logs, security
 from shared import codec
 from shared.calibration import load_checked_config
 from shared.config import ArmConfig
@@ -101,7 +101,7 @@ def reply_ok(query: zenoh.Query, message: dict[str, Any]) -> None:
 
 
 def reply_error(query: zenoh.Query, error: codec.MessageError | RemoteError) -> None:
-    query.reply_err(codec.encode({"code": error.code, "message": error.message}))
+    query.reply_err(codec.encode({"code": error.code, "message": logs.bounded(error.message)}))
 
 
 def request_payload(query: zenoh.Query) -> dict[str, Any]:
@@ -111,16 +111,18 @@ def request_payload(query: zenoh.Query) -> dict[str, Any]:
 
 def serve(handler: Callable[[dict[str, Any]], dict[str, Any]], name: str, log: Callable[[str], None]):
     """A queryable callback around `handler(request) -> reply`: bad requests get an error reply
-    and a log line; nothing a client sends can raise out of the callback."""
+    and a log line (bounded, and rate-limited with a count); nothing a client sends can raise out
+    of the callback."""
+    limited = logs.RateLimitedLog(log)
 
     def callback(query: zenoh.Query) -> None:
         try:
             reply_ok(query, handler(request_payload(query)))
         except (codec.MessageError, RemoteError) as exc:
-            log(f"{name}: rejected request: {exc}")
+            limited(f"{name}: rejected request", f"{name}: rejected request: {exc}")
             reply_error(query, exc)
         except Exception as exc:  # a bug must not kill the service; the client still hears why
-            log(f"{name}: internal error: {type(exc).__name__}: {exc}")
+            limited(f"{name}: internal error", f"{name}: internal error: {type(exc).__name__}: {exc}")
             reply_error(query, RemoteError("internal", f"{type(exc).__name__}: {exc}"))
 
     return callback

@@ -33,7 +33,7 @@ import serial
 import zenoh
 from serial.tools import list_ports
 
-from services import bus
+from services import bus, logs
 from shared import codec, wire
 from shared.calibration import angles_to_pulses, check_config, limit_violations, pulses_to_angles
 from shared.config import ArmConfig, ConfigError
@@ -64,7 +64,6 @@ SEQ_MAP_LEN = 256
 # Accepted setpoints not yet written: 0.64 s of a 100 Hz stream, which the link (~340 frames/s)
 # drains in 0.2 s; a setpoint arriving when it is full is refused and counted, never silently lost.
 QUEUE_LEN = 64
-LOG_REPEAT_S = 1.0
 
 
 class LinkError(Exception):
@@ -153,7 +152,7 @@ class Gateway:
         self._fw_counters = dict.fromkeys(("frames_good", "crc_errors", "framing_errors", "overruns"), 0)
         self._counters = dict.fromkeys(("frames_sent", "rx_crc_errors", "rx_framing_errors", "rejected_commands"), 0)
         self._message = "starting"
-        self._logged: tuple[str, float] = ("", 0.0)
+        self._limited = logs.RateLimitedLog(log)  # a bad stream runs at 50 Hz: one line and a count
         self._threads: list[threading.Thread] = []
         self._came_up = False
         self._state_pub: zenoh.Publisher | None = None
@@ -239,7 +238,7 @@ class Gateway:
         with self._wake:
             self._counters["rejected_commands"] += 1
             self._message = text
-        self._log_limited(text)
+        self._limited("refused command", text)
 
     def _on_trajectory_liveliness(self, sample: zenoh.Sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
@@ -396,7 +395,7 @@ class Gateway:
             self._message = why
             self._wake.notify_all()
         if changed:
-            self._log_limited(f"link down: {why}")
+            self._limited(f"link down: {why}", f"link down: {why}")
 
     def _serve(self, port: serial.SerialBase) -> None:
         """Handshake, then read reports until the link fails (raises) or the gateway stops.
@@ -450,7 +449,8 @@ class Gateway:
                     if up and not configured and configure is None and wire.Flags.ESTOP not in msg.flags:
                         configure = self._send_configure(now)  # the e-stop that refused it was reset
                 elif isinstance(msg, wire.Error):
-                    self._log_limited(f"device refused frame seq {msg.seq}: {error_name(msg.code)}")
+                    text = f"device refused frame seq {msg.seq}: {error_name(msg.code)}"
+                    self._limited("device refused frame", text)
             if not up and handshaken and synced:
                 up = True
                 self._link_up()
@@ -544,13 +544,6 @@ class Gateway:
             firmware_seq=state.last_seq,
         )
         self._state_pub.put(codec.encode(report.to_message()))
-
-    def _log_limited(self, text: str) -> None:
-        """Log, but a line repeated within a second only once (a bad stream runs at 50 Hz)."""
-        now = time.monotonic()
-        if text != self._logged[0] or now - self._logged[1] > LOG_REPEAT_S:
-            self._logged = (text, now)
-            self.log(text)
 
 
 def _log(text: str) -> None:

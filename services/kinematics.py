@@ -16,7 +16,7 @@ from typing import Any
 
 import zenoh
 
-from services import bus
+from services import bus, logs
 from shared import codec
 from shared.arm import ArmModel
 from shared.config import ArmConfig, ConfigError
@@ -86,15 +86,17 @@ class KinematicsService:
 
 
 def _state_callback(service: KinematicsService) -> Any:
-    """Joint state in, pose out; a bad sample is dropped with a log line, never raised into zenoh."""
+    """Joint state in, pose out; a bad sample is dropped with a (bounded, rate-limited) log line,
+    never raised into zenoh."""
+    limited = logs.RateLimitedLog(log)
 
     def callback(sample: zenoh.Sample) -> None:
         try:
             service.on_joint_state(codec.decode(sample.payload.to_bytes()))
         except (codec.MessageError, ValueError) as exc:
-            log(f"joints/state: ignored a bad sample: {exc}")
+            limited("joints/state: ignored a bad sample", f"joints/state: ignored a bad sample: {exc}")
         except Exception as exc:  # a bug must not silence the pose stream
-            log(f"joints/state: internal error: {type(exc).__name__}: {exc}")
+            limited("joints/state: internal error", f"joints/state: internal error: {type(exc).__name__}: {exc}")
 
     return callback
 

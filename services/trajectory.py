@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from services import bus
+from services import bus, logs
 from shared import codec
 from shared import trajectory as tr
 from shared.arm import ArmModel
@@ -499,15 +499,17 @@ def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
 
 
 def _subscriber_callback(name: str, handle: Callable[[dict[str, Any]], None]) -> Callable[[zenoh.Sample], None]:
-    """A subscriber callback that decodes a payload and drops (with a log line) what is bad."""
+    """A subscriber callback that decodes a payload and drops (with a bounded, rate-limited log
+    line) what is bad."""
+    limited = logs.RateLimitedLog(log)
 
     def callback(sample: zenoh.Sample) -> None:
         try:
             handle(codec.decode(sample.payload.to_bytes()))
         except (codec.MessageError, ConfigError, ValueError) as exc:
-            log(f"{name}: ignored a bad message: {exc}")
+            limited(f"{name}: ignored a bad message", f"{name}: ignored a bad message: {exc}")
         except Exception as exc:
-            log(f"{name}: internal error: {type(exc).__name__}: {exc}")
+            limited(f"{name}: internal error", f"{name}: internal error: {type(exc).__name__}: {exc}")
 
     return callback
 

@@ -395,3 +395,29 @@ def test_listening_beyond_loopback_without_security_is_refused_with_the_way_out(
     done = armctl(command, "--listen", f"tcp/0.0.0.0:{free_port()}", timeout=10)
     assert done.returncode == 2
     assert "armctl secure init" in done.stderr and "--secure" in done.stderr and "--insecure" in done.stderr
+
+
+def test_a_viewers_flood_of_huge_requests_logs_a_few_bounded_lines_with_a_count(
+    stack: str, secure: Path, sessions: dict[str, zenoh.Session]
+) -> None:
+    """Reading is open to the viewer, so it can flood the kinematics with requests whose unknown
+    field name is 100 kB long: each is refused, and the log holds a few short lines that count them."""
+    procs = Processes()
+    try:
+        argv = launcher.armctl_argv("service", "kinematics", "--arm", "flood", "--connect", stack)
+        out = Lines(start_argv(procs, argv, env=as_role(secure, "kinematics")))
+        out.wait("serving arm flood", 20)
+        mark = len(out.lines)
+        request = {"q": [0.0, 1.0, -1.0, 0.0], "x" * 100_000: 1}
+        for _ in range(200):
+            with pytest.raises(bus.RemoteError) as refused:
+                bus.call(sessions["viewer"], ArmKeys("flood").fk, request)
+            assert refused.value.code == "malformed" and len(refused.value.message) < 1000
+        out.wait("more like it in the last 1 s", 5, start=mark)
+        logged = [line for line in out.lines[mark:] if "fk: rejected request" in line]
+        counted = sum(int(line.rsplit("(", 1)[1].split()[0]) if "more like it" in line else 1 for line in logged)
+        assert counted == 200, logged
+        assert len(logged) <= 2 * 10, "more than two lines a second"  # the flood takes well under 10 s
+        assert all(len(line) < 500 for line in logged), max(map(len, logged))
+    finally:
+        procs.stop_all()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import random
+import re
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -166,7 +167,10 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
         figures[f"put {key.split('/', 2)[2]}"] = len(payloads)
 
     def logged(needle: str) -> int:
-        return sum(needle in line for _, line in stack.log.since(mark))
+        """Rejections logged: a line each, or a count of them ("… (37 more like it in the last 1 s)")."""
+        lines = [line for _, line in stack.log.since(mark) if needle in line]
+        counted = [re.search(r"\((\d+) more like it in the last", line) for line in lines]
+        return sum(int(m.group(1)) if m else 1 for m in counted)
 
     expected = {
         "trajectory: joints/state: ignored a bad message": counts[KEYS.joints_state],
