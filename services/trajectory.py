@@ -36,6 +36,7 @@ import zenoh
 from services import bus, logs
 from shared import codec
 from shared import trajectory as tr
+from shared import waypoints as wp
 from shared.arm import ArmModel
 from shared.config import MAX_RATE_HZ, ArmConfig, ConfigError
 from shared.keys import ArmKeys
@@ -43,6 +44,7 @@ from shared.messages import trajectory as msg
 from shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
 
 SERVICE = "trajectory"
+FROM_REST = ("line", "waypoints")  # goal kinds planned from rest (a goal arriving in motion brakes first)
 SETTLE_TIMEOUT_S = 1.0  # after the plan ends, the measured state has this long to come within tolerance
 COMMAND_HISTORY = 512  # recent setpoints kept to compare the measured state with what it answers
 MAX_CATCH_UP_PERIODS = 2  # a late tick integrates at most this many periods of a jog
@@ -228,7 +230,7 @@ class TrajectoryService:
     def on_goal(self, request: dict[str, Any]) -> dict[str, Any]:
         request_goal = msg.GoalRequest.from_message(request)
         try:
-            reply = self._line_from_rest(request_goal) if request_goal.kind == "line" else None
+            reply = self._plan_from_rest(request_goal) if request_goal.kind in FROM_REST else None
             if reply is None:
                 with self.lock:
                     reply = self._accept(request_goal, self.clock())
@@ -241,22 +243,37 @@ class TrajectoryService:
 
     # ---------------------------------------------------------------- goals
 
-    def _line_from_rest(self, request: msg.GoalRequest) -> dict[str, Any] | None:
-        """A line from an arm at rest, planned outside the lock (a slow line takes tens of ms of IK
-        and checks, which must not stall the stream). None when the arm moves, or anything changed
-        while planning: then the line is planned under the lock."""
+    def _plan_from_rest(self, request: msg.GoalRequest) -> dict[str, Any] | None:
+        """A line or waypoints from an arm at rest, planned outside the lock (a slow line or a long
+        spline takes tens of ms, which must not stall the stream). None when the arm moves, or
+        anything changed while planning: then the goal is planned under the lock."""
         with self.lock:
             self._ready(self.clock())
             if self.goal is not None or self.ramp is not None or np.any(self.v != 0.0):
                 return None
             q0, version, model = self.q.copy(), self.version, self.model
-        path = tr.line(model, q0, request.pose, request.speed, self.limits, request.profile, request.duration)
+        path, target = self._plan_at_rest(request, q0, model)
         with self.lock:
             if self.version != version:
                 return None
-            goal = Goal(uuid.uuid4().hex[:12], "line", self.clock(), path.duration, path, path.q[-1])
+            goal = Goal(uuid.uuid4().hex[:12], request.kind, self.clock(), path.duration, path, target)
             self._take_over(goal, goal.start)
             return msg.goal_reply(goal.id, path.duration)
+
+    def _plan_at_rest(
+        self, request: msg.GoalRequest, start: np.ndarray, model: ArmModel
+    ) -> tuple[tr.Motion, np.ndarray]:
+        """A line or waypoints from `start` at rest, every point checked before anything moves."""
+        if request.kind == "line":
+            path = tr.line(model, start, request.pose, request.speed, self.limits, request.profile, request.duration)
+            return path, path.q[-1]
+        command = request.waypoints
+        assert command is not None
+        points = command.points if command.points is not None else wp.solve_poses(model, command.poses, start)
+        spline, stretched = wp.plan(start, points, self.limits, command.times, command.stops)
+        if stretched:
+            log(f"waypoints: the times are too short for the limits, stretched to {spline.duration:.3f} s")
+        return spline, points[-1]
 
     def _ready(self, now: float) -> None:
         """Refuse a goal while nothing may move; start the stream if it waits for a first goal."""
@@ -280,8 +297,8 @@ class TrajectoryService:
         if request.kind == "jog":
             return self._accept_jog(request.jog, q0, v0, now)
         goal_id = uuid.uuid4().hex[:12]
-        if request.kind == "line":
-            motion, target = self._line(request, q0, v0)
+        if request.kind in FROM_REST:
+            motion, target = self._from_rest(request, q0, v0)
         else:
             target = request.positions if request.kind == "joints" else self._solve(request.pose, q0)
             motion, stretched = tr.move(q0, target, self.limits, request.profile, request.duration, v0)
@@ -301,19 +318,19 @@ class TrajectoryService:
             raise codec.MessageError(code, result.reason or "no IK solution")
         return np.asarray(result.q)
 
-    def _line(self, request: msg.GoalRequest, q0: np.ndarray, v0: np.ndarray) -> tuple[tr.Motion, np.ndarray]:
-        """A line starts at rest: a goal arriving in motion brakes first, and the line is checked
-        from where the brake ends."""
+    def _from_rest(self, request: msg.GoalRequest, q0: np.ndarray, v0: np.ndarray) -> tuple[tr.Motion, np.ndarray]:
+        """A line or waypoints start at rest: a goal arriving in motion brakes first, and the path is
+        checked from where the brake ends."""
         pieces: list[tr.Motion] = []
         start = q0
         if np.any(v0 != 0.0):
             stop = tr.brake(q0, v0, self.limits)
             pieces.append(stop)
             start = stop.end()
-        path = tr.line(self.model, start, request.pose, request.speed, self.limits, request.profile, request.duration)
+        path, target = self._plan_at_rest(request, start, self.model)
         pieces.append(path)
         motion: tr.Motion = pieces[0] if len(pieces) == 1 else tr.Plan(tuple(pieces))
-        return motion, path.q[-1]
+        return motion, target
 
     def _accept_jog(self, command: msg.JogCommand | None, q0: np.ndarray, v0: np.ndarray, now: float) -> dict[str, Any]:
         assert command is not None

@@ -18,8 +18,9 @@ from shared.config import DHRow
 from shared.messages.joints import JOINTS
 from shared.messages.kinematics import decode_dh_rows
 from shared.trajectory import JOG_AXES, PROFILES
+from shared.waypoints import MAX_WAYPOINTS, MIN_INTERVAL_S
 
-GOAL_KINDS = ("joints", "pose", "line", "jog")
+GOAL_KINDS = ("joints", "pose", "line", "jog", "waypoints")
 STATES = ("idle", "moving", "holding", "estop")
 OUTCOMES = ("succeeded", "preempted", "cancelled", "aborted", "rejected")
 # Error codes of a goal request, beyond "malformed" and "internal".
@@ -35,6 +36,7 @@ KIND_FIELDS = {
     "pose": frozenset({"kind", "pose", "duration", "profile"}),
     "line": frozenset({"kind", "pose", "duration", "profile", "speed"}),
     "jog": frozenset({"kind", "jog"}),
+    "waypoints": frozenset({"kind", "points", "poses", "times", "stops"}),
 }
 
 
@@ -69,6 +71,49 @@ class JogCommand:
 
 
 @dataclass(frozen=True)
+class WaypointsCommand:
+    """N points in joint space or N poses, each reached at its time (or as the limits allow), at
+    rest at the stops and at the last: see shared/waypoints.py."""
+
+    points: np.ndarray | None = None  # (N, 4) rad
+    poses: np.ndarray | None = None  # (N, 4): x, y, z m, phi rad
+    times: tuple[float, ...] | None = None  # s from the goal's start, one per point; None: from the limits
+    stops: tuple[int, ...] = ()  # indices of the points where the arm comes to rest
+
+    def to_message(self) -> dict[str, Any]:
+        m: dict[str, Any] = {"points": self.points} if self.points is not None else {"poses": self.poses}
+        return {**m, "times": None if self.times is None else list(self.times), "stops": list(self.stops)}
+
+    @classmethod
+    def from_message(cls, m: dict[str, Any]) -> WaypointsCommand:
+        if ("points" in m) == ("poses" in m):
+            raise codec.MessageError("malformed", "a waypoints goal has either 'points' (rad) or 'poses' (m, rad)")
+        key = "points" if "points" in m else "poses"
+        values = codec.array(m, key, (None, JOINTS))
+        if not 1 <= len(values) <= MAX_WAYPOINTS:
+            raise codec.MessageError("malformed", f"field {key!r} must hold 1..{MAX_WAYPOINTS} rows, got {len(values)}")
+        times = None
+        if m.get("times") is not None:
+            times = codec.array(m, "times", (len(values),))
+            if not np.all(np.diff(np.concatenate([[0.0], times])) >= MIN_INTERVAL_S) or times[-1] > MAX_DURATION:
+                raise codec.MessageError(
+                    "malformed",
+                    f"field 'times' must increase from 0 by {MIN_INTERVAL_S:g} s or more, up to {MAX_DURATION:g} s",
+                )
+        stops = m.get("stops", [])
+        if not isinstance(stops, list | tuple) or not all(
+            isinstance(i, int) and not isinstance(i, bool) and 0 <= i < len(values) for i in stops
+        ):
+            raise codec.MessageError("malformed", f"field 'stops' must list indices of the {key}, 0..{len(values) - 1}")
+        return cls(
+            points=values if key == "points" else None,
+            poses=values if key == "poses" else None,
+            times=None if times is None else tuple(float(t) for t in times),
+            stops=tuple(sorted(set(stops))),
+        )
+
+
+@dataclass(frozen=True)
 class GoalRequest:
     kind: str
     positions: np.ndarray | None = None  # (4,) rad, kind "joints"
@@ -77,12 +122,16 @@ class GoalRequest:
     profile: str = "cubic"
     speed: float = DEFAULT_SPEED  # m/s, kind "line"
     jog: JogCommand | None = None  # kind "jog"
+    waypoints: WaypointsCommand | None = None  # kind "waypoints"
 
     def to_message(self) -> dict[str, Any]:
         m: dict[str, Any] = {"kind": self.kind}
         if self.kind == "jog":
             assert self.jog is not None
             return {**m, "jog": self.jog.to_message()}
+        if self.kind == "waypoints":
+            assert self.waypoints is not None
+            return {**m, **self.waypoints.to_message()}
         if self.kind == "joints":
             m["positions"] = self.positions
         else:
@@ -99,6 +148,8 @@ class GoalRequest:
         codec.check_fields(m, KIND_FIELDS[kind])
         if kind == "jog":
             return cls(kind, jog=JogCommand.from_message(m.get("jog")))
+        if kind == "waypoints":
+            return cls(kind, waypoints=WaypointsCommand.from_message(m))
         duration = codec.optional_number(m, "duration")
         if duration is not None and not 0.0 < duration <= MAX_DURATION:
             raise codec.MessageError("malformed", f"field 'duration' must be in (0, {MAX_DURATION:g}] s or nil")
