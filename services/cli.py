@@ -16,7 +16,13 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 # Each module defines `add_commands(subparsers)`; its commands set `func(args) -> int`.
-COMMAND_MODULES = ("services.cli_kinematics", "services.cli_launcher", "services.cli_tui", "services.cli_trajectory")
+COMMAND_MODULES = (
+    "services.cli_kinematics",
+    "services.cli_launcher",
+    "services.cli_tui",
+    "services.cli_trajectory",
+    "services.cli_teach",
+)
 
 
 # argparse takes "-90" for a number but "-1e3" or "-.5e1" for an option; angles and mm may be either

@@ -157,7 +157,7 @@ def _follow(session: zenoh.Session, keys: ArmKeys, watch: StatusWatch, goal: str
     return 0 if outcome.outcome == "succeeded" else 1
 
 
-def _send(args: argparse.Namespace, request: msg.GoalRequest) -> int:
+def send_goal(args: argparse.Namespace, request: msg.GoalRequest) -> int:
     def body(session: zenoh.Session, keys: ArmKeys) -> int:
         watch = StatusWatch(session, keys)
         try:
@@ -177,7 +177,7 @@ def _send(args: argparse.Namespace, request: msg.GoalRequest) -> int:
 def cmd_move(args: argparse.Namespace) -> int:
     positions = [math.radians(v) for v in args.joints]
     request = msg.GoalRequest("joints", positions=positions, duration=args.duration, profile=args.profile)
-    return _send(args, request)
+    return send_goal(args, request)
 
 
 def cmd_moveto(args: argparse.Namespace) -> int:
@@ -188,7 +188,7 @@ def cmd_moveto(args: argparse.Namespace) -> int:
         return 2
     speed = msg.DEFAULT_SPEED if args.speed is None else args.speed / 1000.0
     kind = "line" if args.line else "pose"
-    return _send(args, msg.GoalRequest(kind, pose=pose, duration=args.duration, profile=args.profile, speed=speed))
+    return send_goal(args, msg.GoalRequest(kind, pose=pose, duration=args.duration, profile=args.profile, speed=speed))
 
 
 def cmd_jog(args: argparse.Namespace) -> int:

@@ -1,0 +1,101 @@
+"""`armctl waypoints add | list | move | remove | play` against the real trajectory service process
+and the fake gateway of tests/test_trajectory_service.py; the waypoint file's format on its own."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services import cli_teach, cli_trajectory
+from services.cli import OneLineParser
+from shared.config import ConfigError
+from shared.teach import Waypoint, format_waypoints, load_waypoints, parse_waypoints, to_command, waypoint_file
+from tests.test_trajectory_service import CONFIG, HOME, LIMITS, Stack, stack, streaming
+
+__all__ = ["stack"]  # the fixture, shared with the service tests
+
+
+def armctl(stack: Stack, *argv: str) -> int:
+    parser = OneLineParser(prog="armctl")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    cli_trajectory.add_commands(sub)
+    cli_teach.add_commands(sub)
+    args = parser.parse_args([*argv, "--connect", stack.router, "--arm", stack.keys.arm])
+    return args.func(args)
+
+
+@pytest.fixture
+def running(stack: Stack) -> Stack:
+    fake = stack.gateway()
+    stack.start_service()
+    streaming(fake)
+    return stack
+
+
+def test_teach_three_waypoints_reorder_remove_and_play_them_through_the_service(running, tmp_path, capsys):
+    file = str(tmp_path / "arm.waypoints.toml")
+    taught = {
+        "left": HOME + np.radians([30.0, -10.0, 10.0, 0.0]),
+        "up": HOME + np.radians([0.0, 0.0, 40.0, -20.0]),
+        "right": HOME + np.radians([-30.0, 10.0, 10.0, 10.0]),
+    }
+    fake = running.gateways[0]
+    for name, q in taught.items():
+        assert armctl(running, "move", *(f"{v:.4f}" for v in np.degrees(q)), "--duration", "0.5") == 0
+        assert armctl(running, "waypoints", "add", name, "--file", file, *(["--stop"] if name == "up" else [])) == 0
+        fake.received()
+    assert armctl(running, "waypoints", "add", "left", "--file", file) == 2  # names are unique
+    assert armctl(running, "waypoints", "move", "right", "0", "--file", file) == 0
+    assert armctl(running, "waypoints", "remove", "up", "--file", file) == 0
+    capsys.readouterr()
+    assert armctl(running, "waypoints", "list", "--file", file) == 0
+    listing = capsys.readouterr().out.splitlines()
+    assert listing[0].endswith(": 2 waypoints") and [line.split()[1] for line in listing[1:]] == ["right", "left"]
+    stored = {w.name: np.array(w.joints) for w in load_waypoints(file)}  # where the arm was measured
+    for name in stored:
+        np.testing.assert_allclose(stored[name], taught[name], atol=CONFIG.trajectory.goal_tolerance)
+    start = len(fake.received())
+    assert armctl(running, "waypoints", "play", "--file", file) == 0
+    out = capsys.readouterr().out
+    assert "accepted: waypoints" in out and "succeeded" in out
+    played = np.array([c.positions for c in fake.received()[start:]])
+    # every stored point is passed within one setpoint period's worth of motion
+    for name in ("right", "left"):
+        assert np.abs(played - stored[name]).max(axis=1).min() < LIMITS.speed.max() * 0.02, name
+    np.testing.assert_allclose(played[-1], stored["left"], atol=1e-9)
+
+
+def test_a_missing_or_bad_waypoint_file_is_one_line_and_status_2(running, tmp_path, capsys):
+    assert armctl(running, "waypoints", "play", "--file", str(tmp_path / "none.toml")) == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[waypoint]]\nname = "a"\njoints_deg = [90, 90]\n')
+    assert armctl(running, "waypoints", "play", "--file", str(bad)) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("armctl waypoints play: error: ") and "cannot be read" in err[0]
+    assert (
+        err[1]
+        == f"armctl waypoints play: error: {bad}: waypoint[0].joints_deg: must be a list of 4 numbers, got [90, 90]"
+    )
+
+
+def test_the_waypoint_file_reads_back_what_it_wrote_and_refuses_mixtures():
+    waypoints = [
+        Waypoint("home", tuple(HOME), stop=True, time=1.5),
+        Waypoint('a "quoted" name', tuple(HOME + 0.1), time=3.0),
+    ]
+    text = format_waypoints(waypoints, "my-arm.toml")
+    back = parse_waypoints(text, "w.toml")
+    assert [w.name for w in back] == [w.name for w in waypoints] and [w.stop for w in back] == [True, False]
+    np.testing.assert_allclose([w.joints for w in back], [w.joints for w in waypoints], atol=math.radians(1e-3))
+    command = to_command(back, 2.0)
+    assert command.times == (0.75, 1.5) and command.stops == (0,) and command.points.shape == (2, 4)
+    pose = Waypoint("p", pose=(0.15, 0.0, 0.2, 0.0))
+    assert parse_waypoints(format_waypoints([pose], "a.toml"), "w.toml")[0].pose == pytest.approx(pose.pose)
+    with pytest.raises(ConfigError, match="joints_deg or pose waypoints, not both"):
+        parse_waypoints(format_waypoints([waypoints[0], pose], "a.toml"), "w.toml")
+    with pytest.raises(ConfigError, match=r"w\.toml: waypoint: time_s is given for every waypoint or for none"):
+        parse_waypoints(format_waypoints([waypoints[0], Waypoint("b", tuple(HOME))], "a.toml"), "w.toml")
+    assert waypoint_file("/arms/my-arm.toml") == Path("/arms/my-arm.waypoints.toml")
