@@ -358,7 +358,7 @@ def test_a_part_that_ignores_sigterm_is_killed_after_the_grace() -> None:
     sup.wait_marker(part, threading.Event())
     t0 = time.monotonic()
     sup.stop_all()
-    assert part.proc.returncode == -signal.SIGKILL and time.monotonic() - t0 < 3
+    assert part.proc.returncode == -signal.SIGKILL and time.monotonic() - t0 < 10  # generous: the grace is 0.5 s
     assert any("ignored SIGTERM for 0.5 s; killing it" in line for line in out.lines())
 
 

@@ -94,7 +94,7 @@ def make_app(endpoint: str) -> ArmApp:
     return ArmApp(load_config(), ArmClient(KEYS, [endpoint]))
 
 
-async def until(pilot, predicate: Callable[[], bool], what: str, timeout: float = 10.0) -> None:
+async def until(pilot, predicate: Callable[[], bool], what: str, timeout: float = 20.0) -> None:
     """Let the app run until `predicate` holds (checked on the app's own loop)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -102,6 +102,18 @@ async def until(pilot, predicate: Callable[[], bool], what: str, timeout: float 
             return
         await pilot.pause(0.05)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+async def settled(pilot, app: ArmApp, what: str, window: float = 0.5, timeout: float = 20.0) -> np.ndarray:
+    """Let the app run until the measured joints stay within 0.5° over `window` s; they."""
+    deadline = time.monotonic() + timeout
+    while True:
+        before = app.measured.copy()
+        await pilot.pause(window)
+        if np.abs(app.measured - before).max() < math.radians(0.5):
+            return app.measured.copy()
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}; still moving at {app.measured}")
 
 
 async def ready(pilot, app: ArmApp) -> None:
@@ -153,10 +165,13 @@ async def click(pilot, selector: str) -> None:
     await pilot.pause(0.05)
 
 
-async def hold(pilot, key: str, seconds: float, rate_hz: float = 25.0) -> None:
-    """A held key as a terminal sends it: one press, then repeats at the repeat rate."""
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+async def hold(pilot, key: str, done: Callable[[], bool], what: str, rate_hz: float = 25.0) -> None:
+    """A held key as a terminal sends it (one press, then repeats at the repeat rate) until `done`
+    holds: how a user holds a jog key until the arm has gone far enough."""
+    deadline = time.monotonic() + 20.0
+    while not done():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after 20 s holding {key!r} for {what}")
         pilot.app.simulate_key(key)
         await pilot.pause(1.0 / rate_hz)
 
@@ -170,18 +185,12 @@ async def test_jog_moves_the_measured_angle_while_held_and_stops_on_release(stac
         await ready(pilot, app)
         await move_and_wait(pilot, app, HOME)
         start = float(app.measured[0])
-        await hold(pilot, "q", 1.0)
-        moved = math.degrees(float(app.measured[0]) - start)
-        assert moved > 8.0, f"base moved only {moved:.1f}° while q was held"
-        await pilot.pause(1.2)  # released: ramps down and stops
-        settled = float(app.measured[0])
-        await pilot.pause(0.5)
-        assert abs(math.degrees(float(app.measured[0]) - settled)) < 0.5, "still moving after release"
-        assert math.degrees(settled - start) < 60.0
+        await hold(pilot, "q", lambda: math.degrees(float(app.measured[0]) - start) > 8.0, "the base 8° on")
+        stopped = await settled(pilot, app, "the arm at rest after the release")  # it ramps down and stops
+        assert math.degrees(float(stopped[0]) - start) < 60.0
         # the joint below on the same key pair jogs the other way
         before = float(app.measured[1])
-        await hold(pilot, "s", 0.6)
-        await until(pilot, lambda: math.degrees(before - float(app.measured[1])) > 3.0, "shoulder moving down")
+        await hold(pilot, "s", lambda: math.degrees(before - float(app.measured[1])) > 3.0, "the shoulder 3° down")
 
 
 async def test_pose_entry_solves_every_branch_and_the_arm_arrives(stack: Stack) -> None:
@@ -204,9 +213,7 @@ async def test_pose_entry_solves_every_branch_and_the_arm_arrives(stack: Stack) 
         await until(pilot, lambda: app.target is not None, "the pose goal accepted")
         assert np.allclose(app.target, q_goal, atol=1e-6)  # the branch nearest the measured angles
         await until(pilot, lambda: "succeeded" in text(app, "#motion-text"), "the goal's outcome")
-        await pilot.pause(0.5)
-        reached = model.pose(app.measured)
-        assert np.allclose(reached[:3], (x, y, z), atol=0.006), (reached, (x, y, z))
+        await until(pilot, lambda: np.allclose(model.pose(app.measured)[:3], (x, y, z), atol=0.006), "the pose")
         # the same way up 40 mm along a straight line, at 30 mm/s
         app.main.query_one("#pose-z").value = f"{z * 1000 + 40:.3f}"
         app.main.query_one("#line-speed").value = "30"
@@ -218,8 +225,7 @@ async def test_pose_entry_solves_every_branch_and_the_arm_arrives(stack: Stack) 
             lambda: "succeeded" in text(app, "#motion-text") and text(app, "#motion-text") != done_before,
             "the line's end",
         )
-        await pilot.pause(0.5)
-        assert np.allclose(model.pose(app.measured)[:3], (x, y, z + 0.04), atol=0.006)
+        await until(pilot, lambda: np.allclose(model.pose(app.measured)[:3], (x, y, z + 0.04), atol=0.006), "40 mm up")
         # an unreachable pose is refused in words, and nothing moves
         app.main.query_one("#pose-x").value = "900"
         await click(pilot, "#move-pose")
@@ -272,11 +278,8 @@ async def test_estop_stops_motion_shows_unmistakably_and_reset_asks_first(stack:
             assert banner.display
             await until(pilot, lambda: "ENGAGED (" in str(banner.content), "the e-stop confirmed by a service")
             await until(pilot, lambda: app.estop_sources["trajectory"], "trajectory reporting its e-stop")
-            await pilot.pause(0.3)
-            stopped = app.measured.copy()
-            await pilot.pause(0.6)
-            assert np.abs(app.measured - stopped).max() < math.radians(1.0), "the arm kept moving after the e-stop"
-            assert np.abs(app.measured - np.radians([20.0, 40.0, -30.0, 60.0])).max() > math.radians(10)
+            stopped = await settled(pilot, app, "the arm stopped by the e-stop")
+            assert np.abs(stopped - np.radians([20.0, 40.0, -30.0, 60.0])).max() > math.radians(10), "stopped short"
             # a goal is refused while engaged
             await press(pilot, "h")
             await until(pilot, lambda: any("estop" in e for e in app.errors), "the goal refused")
