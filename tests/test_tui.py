@@ -22,10 +22,13 @@ from shared.arm import ArmModel
 from shared.calibration import load_checked_config
 from shared.config import load_config
 from shared.keys import ArmKeys
+from shared.messages import trajectory as msg
 from shared.messages.kinematics import ik_reply
+from shared.teach import load_waypoints
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Lines, first_state
 from tests.test_tui_snapshots import RecordingClient, state
+from tui import client as ev
 from tui.app import ArmApp
 from tui.client import ArmClient
 from tui.jog import Jog, JogHold
@@ -539,3 +542,61 @@ async def test_log_lines_wrap_at_the_width_and_again_when_it_changes() -> None:
         await pilot.resize_terminal(100, 24)
         await pilot.pause()
         assert len(log.lines) < narrow and log.texts[-1].endswith(words)
+
+
+async def test_teach_in_stores_reorders_deletes_and_plays_the_waypoints_once_or_looped(tmp_path: Path) -> None:
+    client = RecordingClient()
+    app = ArmApp(load_config(), client)
+    app.waypoint_path = tmp_path / "arm.waypoints.toml"
+    taught = ([90.0, 90.0, -90.0, 0.0], [120.0, 60.0, -60.0, -20.0], [60.0, 80.0, -40.0, 10.0])
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.press("5")
+        for seq, degrees in enumerate(taught):
+            app.deliver(state(seq, degrees))
+            await pilot.pause()
+            await pilot.press("t")  # from the Teach tab or any other, outside a text field
+        app.main.query_one("#teach-name").value = "named"
+        await pilot.press("tab", "enter")  # Enter in the name field stores too
+        assert [w.name for w in app.waypoints] == ["wp1", "wp2", "wp3", "named"]
+        assert load_waypoints(app.waypoint_path)[1].joints == pytest.approx(tuple(np.radians(taught[1])), abs=1e-5)
+        await click(pilot, "#teach-delete")  # the selected one: the last stored
+        app.main.query_one("#teach-list").move_cursor(row=2)
+        await click(pilot, "#teach-up")
+        assert [w.name for w in load_waypoints(app.waypoint_path)] == ["wp1", "wp3", "wp2"]
+        app.set_focus(None)
+        await pilot.press("p")
+        await app.workers.wait_for_complete()
+        (play,) = goals(client)
+        assert play.kind == "waypoints" and play.waypoints.stops == ()
+        np.testing.assert_allclose(np.degrees(play.waypoints.points), [taught[0], taught[2], taught[1]], atol=1e-3)
+        # looped: each success plays again, until c
+        await click(pilot, "#teach-loop")
+        await app.workers.wait_for_complete()
+        for _ in range(2):
+            done = msg.LastOutcome(app.loop_goal, "succeeded", "")
+            app.deliver(ev.TrajectoryUpdate(msg.TrajectoryStatus(1.0, "holding", None, None, 0.0, 0.0, done)))
+            await pilot.pause()
+            await app.workers.wait_for_complete()
+        assert len(goals(client)) == 4
+        await pilot.press("c")
+        app.deliver(ev.TrajectoryUpdate(msg.TrajectoryStatus(1.0, "holding", None, None, 0.0, 0.0, done)))
+        await pilot.pause()
+        await app.workers.wait_for_complete()
+        assert len(goals(client)) == 4 and not app.looping
+
+
+async def test_shift_and_a_jog_key_steps_the_joint_by_the_step_size_from_the_last_target() -> None:
+    client = RecordingClient()
+    app = ArmApp(load_config(), client)
+    async with app.run_test(size=(100, 30)) as pilot:
+        app.deliver(state(0, [90.0, 90.0, -90.0, 0.0]))
+        await pilot.pause()
+        for key in ("Q", "Q", "S"):  # each from the target the one before aimed at, once accepted
+            await pilot.press(key)
+            await app.workers.wait_for_complete()
+            await pilot.pause()
+        steps = [np.degrees(g.positions) for g in goals(client)]
+        assert [g.kind for g in goals(client)] == ["joints"] * 3
+        np.testing.assert_allclose(steps[0], [90.5, 90.0, -90.0, 0.0], atol=1e-9)
+        np.testing.assert_allclose(steps[-1], [91.0, 89.5, -90.0, 0.0], atol=1e-9)
+        assert not any(kind == "jog" for kind, _ in client.requests)

@@ -23,13 +23,14 @@ from textual.containers import Horizontal, Vertical
 from textual.css.query import NoMatches
 from textual.message import Message
 from textual.screen import Screen
-from textual.widgets import Button, Footer, Input, Select, TabbedContent, TabPane, Tabs
+from textual.widgets import Button, Checkbox, Footer, Input, Select, TabbedContent, TabPane, Tabs
 
 from services.bus import RemoteError
 from shared.arm import ArmModel
 from shared.config import ArmConfig, DHRow
 from shared.keys import SERVICES, ArmKeys
 from shared.messages.trajectory import GoalRequest, decode_goal_reply
+from shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
 from tui import client as ev
 from tui.widgets import (
     DH_FIELDS,
@@ -43,6 +44,7 @@ from tui.widgets import (
     MotionBar,
     PoseEntry,
     StatusBar,
+    TeachPanel,
     WrappingLog,
 )
 
@@ -134,6 +136,8 @@ class MainScreen(Screen):
                 yield DhEditor(self.model.names, id="dh")
             with Pane("Log", id="tab-log"):
                 yield WrappingLog(LOG_LINES, id="log")
+            with Pane("Teach", id="tab-teach"):
+                yield TeachPanel(id="teach")
         yield MotionBar(id="motion")
         yield Footer()
 
@@ -160,6 +164,16 @@ class ArmApp(App):
         Binding("2", "tab('tab-pose')", "Pose", show=False),
         Binding("3", "tab('tab-dh')", "DH", show=False),
         Binding("4", "tab('tab-log')", "Log", show=False),
+        Binding("5", "tab('tab-teach')", "Teach", show=False),
+        Binding("t", "store_waypoint", "Store", show=False),
+        Binding("p", "play_waypoints", "Play"),
+        *(
+            Binding(
+                key.upper(), f"step({joint + 1}, {sign})", f"step {joint + 1}{'+' if sign > 0 else '-'}", show=False
+            )
+            for joint, pair in enumerate(JOG_KEYS)
+            for key, sign in zip(pair, (1, -1), strict=True)
+        ),
     ]
 
     def __init__(self, config: ArmConfig, client: Client) -> None:
@@ -175,6 +189,10 @@ class ArmApp(App):
         self.estop_sources = {"device": False, "trajectory": False, "local": False}
         self.estop_confirmed: list[str] | None = None  # services that confirmed this client's e-stop
         self.pose_solution: np.ndarray | None = None
+        self.waypoint_path = waypoint_file(config.source)
+        self.waypoints: list[Waypoint] = []
+        self.looping = False  # play the waypoints again whenever the last play succeeded
+        self.loop_goal: str | None = None  # the play running while looping
         self.errors: deque[str] = deque(maxlen=ERRORS_KEPT)  # the latest, for tests and the curious
         self._stale_drawing = False
         self._shown: tuple | None = None  # what the joints panel and drawings show now
@@ -189,6 +207,7 @@ class ArmApp(App):
     def connect(self) -> None:
         """Once the main screen is up: show the arm file's table, then start the zenoh side."""
         self.main.query_one(DhEditor).show_table(self.model.dh, "from the arm file")
+        self._load_waypoints()
         self._redraw()
         self.set_interval(1.0 / REDRAW_HZ, self._redraw_if_stale)
         self.client.start(self.deliver)
@@ -237,6 +256,8 @@ class ArmApp(App):
             case ev.TrajectoryUpdate(status=traj):
                 self.main.query_one(MotionBar).show(traj)
                 self._set_estop("trajectory", traj.state == "estop")
+                if traj.last is not None and traj.last.goal == self.loop_goal:
+                    self._play_ended(traj.last.outcome)
             case ev.PoseUpdate():
                 self.pose = event
                 self._stale_drawing = True
@@ -401,9 +422,13 @@ class ArmApp(App):
             raise ValueError("duration must be > 0 s (blank: from the joints' speed limits)")
         return {"duration": duration, "profile": str(self.main.query_one("#profile", Select).value)}
 
-    def _send_goal(self, request: GoalRequest, target: np.ndarray | None) -> None:
+    def _send_goal(
+        self, request: GoalRequest, target: np.ndarray | None, then: Callable[[str], None] | None = None
+    ) -> None:
         def accepted(reply: dict[str, Any]) -> None:
             goal, duration = decode_goal_reply(reply)
+            if then is not None:
+                then(goal)
             self.target = target
             if target is not None:
                 self.main.query_one(JointsPanel).show_target(target)
@@ -437,6 +462,7 @@ class ArmApp(App):
         self._send_goal(request, self.model.home.copy())
 
     def action_cancel(self) -> None:
+        self.looping = False
         self.client.jog_release()
         self.run_call("cancel", self.client.cancel, lambda _: self.log_line("goal cancelled"))
 
@@ -478,6 +504,8 @@ class ArmApp(App):
             return self.active_tab in ("tab-arm", "tab-pose")
         if action == "move_line":
             return self.active_tab == "tab-pose"
+        if action == "play_waypoints":
+            return self.active_tab == "tab-teach"
         return True
 
     def action_move(self) -> None:
@@ -558,6 +586,103 @@ class ArmApp(App):
         request = GoalRequest("line", pose=pose, profile=profile, speed=speed / 1000.0)
         self._solve_then(lambda q: self._send_goal(request, q), line=True)
 
+    # -------------------------------------------------------------- teach-in
+
+    def _load_waypoints(self) -> None:
+        teach = self.main.query_one(TeachPanel)
+        if not self.waypoint_path.exists():
+            teach.show_status(f"{self.waypoint_path}: no waypoints yet (t stores where the arm is)")
+        else:
+            try:
+                self.waypoints = load_waypoints(self.waypoint_path)
+            except ValueError as exc:  # a ConfigError
+                teach.show_status(str(exc), bad=True)
+                self.log_line(str(exc), error=True)
+                return
+            teach.show_status(f"{self.waypoint_path}: {len(self.waypoints)} waypoints")
+        teach.show_waypoints(self.waypoints)
+
+    def _save_waypoints(self, done: str, selected: int | None = None) -> None:
+        teach = self.main.query_one(TeachPanel)
+        try:
+            self.waypoint_path.write_text(format_waypoints(self.waypoints, self.config.source), encoding="utf-8")
+        except OSError as exc:
+            teach.show_status(f"{self.waypoint_path}: cannot be written: {exc.strerror or exc}", bad=True)
+            return
+        teach.show_waypoints(self.waypoints, selected)
+        teach.show_status(f"{self.waypoint_path}: {done}")
+        self.log_line(f"waypoints: {done}")
+
+    def action_store_waypoint(self) -> None:
+        """Store the measured joints as a waypoint (the name typed, or the next free wpN)."""
+        if self.measured is None:
+            self._refuse("no measured joint state to store")
+            return
+        if self.waypoints and self.waypoints[0].joints is None:
+            self._refuse(f"{self.waypoint_path} holds pose waypoints; a taught waypoint is joint angles")
+            return
+        names = {w.name for w in self.waypoints}
+        name = self.main.query_one("#teach-name", Input).value.strip()
+        if not name:
+            name = next(f"wp{i}" for i in range(1, len(names) + 2) if f"wp{i}" not in names)
+        if name in names:
+            self._refuse(f"a waypoint named {name!r} exists already")
+            return
+        stop = self.main.query_one("#teach-stop", Checkbox).value
+        self.waypoints.append(Waypoint(name, tuple(float(q) for q in self.measured), stop=stop))
+        self.main.query_one("#teach-name", Input).value = ""
+        self._save_waypoints(f"stored {name!r}", len(self.waypoints) - 1)
+
+    def _reorder(self, offset: int | None) -> None:
+        """Move the selected waypoint by `offset` (None deletes it)."""
+        i = self.main.query_one(TeachPanel).selected()
+        if i is None:
+            return
+        if offset is None:
+            gone = self.waypoints.pop(i)
+            self._save_waypoints(f"deleted {gone.name!r}", i)
+            return
+        j = i + offset
+        if 0 <= j < len(self.waypoints):
+            self.waypoints.insert(j, self.waypoints.pop(i))
+            self._save_waypoints(f"moved {self.waypoints[j].name!r} to {j}", j)
+
+    def action_play_waypoints(self, loop: bool = False) -> None:
+        """Play the waypoints once (or looped until c cancels) as one waypoints goal."""
+        try:
+            request = GoalRequest("waypoints", waypoints=to_command(self.waypoints))
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self.looping = loop
+        target = None if self.waypoints[-1].joints is None else np.array(self.waypoints[-1].joints)
+        self._send_goal(request, target, self._playing)
+
+    def _playing(self, goal: str) -> None:
+        self.loop_goal = goal
+
+    def _play_ended(self, outcome: str) -> None:
+        self.loop_goal = None
+        if self.looping and outcome == "succeeded":
+            self.action_play_waypoints(loop=True)
+        else:
+            self.looping = False
+
+    def action_step(self, joint: int, sign: int) -> None:
+        """Fine jog: move one joint by the step size from where the last goal aimed (or the arm is)."""
+        try:
+            step = self._number("#step-size", "step size", 0.5)
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        base = self.target if self.target is not None else self.measured
+        if base is None or not step:
+            return
+        target = base.copy()
+        j = joint - 1
+        target[j] = min(max(target[j] + sign * math.radians(abs(step)), self.model.lower[j]), self.model.upper[j])
+        self._send_goal(GoalRequest("joints", positions=target), target)
+
     # -------------------------------------------------------------- DH table
 
     def action_apply_dh(self) -> None:
@@ -617,6 +742,12 @@ class ArmApp(App):
             "move-line": self.action_move_line,
             "dh-apply": self.action_apply_dh,
             "dh-reload": self.action_reload_dh,
+            "teach-store": self.action_store_waypoint,
+            "teach-up": lambda: self._reorder(-1),
+            "teach-down": lambda: self._reorder(+1),
+            "teach-delete": lambda: self._reorder(None),
+            "teach-play": self.action_play_waypoints,
+            "teach-loop": lambda: self.action_play_waypoints(loop=True),
         }
         if event.button.id in actions:
             actions[event.button.id]()
@@ -631,6 +762,8 @@ class ArmApp(App):
             self.action_solve()
         elif name.startswith("dh-"):
             self.action_apply_dh()
+        elif name == "teach-name":
+            self.action_store_waypoint()
 
     def get_system_commands(self, screen: Screen) -> Iterable[SystemCommand]:
         yield from super().get_system_commands(screen)
@@ -660,5 +793,22 @@ class ArmApp(App):
                     f"A short jog of joint {joint + 1} (hold {key} to keep moving)",
                     lambda j=joint + 1, s=sign: self.action_jog(j, s),
                 )
-        for tab, title in (("tab-arm", "Arm"), ("tab-pose", "Pose"), ("tab-dh", "DH"), ("tab-log", "Log")):
+        yield SystemCommand(
+            "Store waypoint", "Store where the arm is as a named waypoint (t)", self.action_store_waypoint
+        )
+        yield SystemCommand(
+            "Play waypoints", "Move through every waypoint, once (p on the Teach tab)", self.action_play_waypoints
+        )
+        yield SystemCommand(
+            "Loop waypoints",
+            "Play the waypoints again and again until cancelled (c)",
+            lambda: self.action_play_waypoints(loop=True),
+        )
+        for tab, title in (
+            ("tab-arm", "Arm"),
+            ("tab-pose", "Pose"),
+            ("tab-dh", "DH"),
+            ("tab-log", "Log"),
+            ("tab-teach", "Teach"),
+        ):
             yield SystemCommand(f"Show {title} tab", f"Switch to the {title} tab", lambda t=tab: self.action_tab(t))

@@ -19,12 +19,13 @@ from textual.events import Resize
 from textual.reactive import reactive
 from textual.screen import ModalScreen
 from textual.widget import Widget
-from textual.widgets import Button, DataTable, Input, Label, ProgressBar, RichLog, Select, Static
+from textual.widgets import Button, Checkbox, DataTable, Input, Label, ProgressBar, RichLog, Select, Static
 
 from shared.arm import ArmModel
 from shared.keys import SERVICES
 from shared.messages.joints import DeviceStatus
 from shared.messages.trajectory import TrajectoryStatus
+from shared.teach import Waypoint
 from tui.canvas import BrailleCanvas
 from tui.drawing import ARM_LAYERS, PLOT_LAYERS, draw_plot, draw_side, draw_top, plot_range
 
@@ -491,3 +492,48 @@ class DhEditor(Vertical):
             return
         x, y, z, phi_deg = pose
         label.text = f"FK at the measured angles: x {x:.1f} y {y:.1f} z {z:.1f} mm  φ {phi_deg:.1f}°"
+
+
+class TeachPanel(Vertical):
+    """Teach-in: store where the arm is as a named waypoint, reorder, delete, play once or looped;
+    the step size of the fine jog (shift + a jog key)."""
+
+    def compose(self) -> ComposeResult:
+        with Horizontal(classes="teach-row"):
+            yield Label("name", classes="field-label")
+            yield Input(placeholder="auto", id="teach-name", compact=True)
+            yield Checkbox("stop", id="teach-stop", compact=True)
+            yield Button("Store (t)", id="teach-store", compact=True)
+        yield DataTable(id="teach-list", cursor_type="row", zebra_stripes=True)
+        with Horizontal(classes="teach-row"):
+            yield Button("Up", id="teach-up", compact=True)
+            yield Button("Down", id="teach-down", compact=True)
+            yield Button("Delete", id="teach-delete", compact=True)
+            yield Button("Play (p)", id="teach-play", compact=True)
+            yield Button("Loop", id="teach-loop", compact=True)
+        with Horizontal(classes="teach-row"):
+            yield Label("fine jog step °", classes="field-label")
+            yield Input("0.5", id="step-size", compact=True, type="number")
+            yield Label("shift + a jog key", classes="field-label")
+        yield Label("", id="teach-status")
+
+    def on_mount(self) -> None:
+        self.query_one("#teach-list", DataTable).add_columns("#", "name", "θ1°", "θ2°", "θ3°", "θ4°", "stop")
+
+    def show_waypoints(self, waypoints: Sequence[Waypoint], selected: int | None = None) -> None:
+        table = self.query_one("#teach-list", DataTable)
+        table.clear()
+        for i, w in enumerate(waypoints):
+            angles = [fmt(math.degrees(q)) for q in w.joints] if w.joints is not None else ["pose"] + [""] * 3
+            table.add_row(str(i), w.name, *angles, "■" if w.stop else "")
+        if selected is not None and waypoints:
+            table.move_cursor(row=min(selected, len(waypoints) - 1))
+
+    def selected(self) -> int | None:
+        table = self.query_one("#teach-list", DataTable)
+        return table.cursor_row if table.row_count else None
+
+    def show_status(self, words: str, bad: bool = False) -> None:
+        label = self.query_one("#teach-status", Label)
+        label.update(words)
+        label.set_class(bad, "-bad")
