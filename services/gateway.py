@@ -39,7 +39,7 @@ import numpy as np
 import serial
 import zenoh
 
-from services import bus
+from services import bus, logs
 from services.seriallink import LinkError, SerialLink, error_name, open_port
 from shared import codec, wire
 from shared.calibration import angles_to_pulses, check_config, pulses_to_angles
@@ -65,7 +65,6 @@ BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 1.0
 STATUS_PERIOD_S = 1.0
 SENDER_TICK_S = 0.01  # the sender looks for a due resend at least this often
-LOG_REPEAT_S = 1.0
 
 
 def wire_seconds(msg: wire.Message, baud: int) -> float:
@@ -118,7 +117,7 @@ class Gateway:
         self._device = port_spec
         self._firmware: dict[str, Any] | None = None
         self._message = "starting"
-        self._logged: tuple[str, float] = ("", 0.0)
+        self._limited = logs.RateLimitedLog(log)  # a bad stream runs at 50 Hz: one line and a count
         self._threads: list[threading.Thread] = []
 
     # ---- running -------------------------------------------------------------------------------
@@ -166,7 +165,7 @@ class Gateway:
                 )
                 if late:
                     self._message = f"setpoint seq {cmd.seq} came too late for its frame: dropped"
-                    self._log_limited(self._message, key="late")
+                    self._limited("late setpoint", self._message)
                 elif self._last_command_at is None:
                     self._message = "command stream started"
                 self._last_command_at = mono
@@ -179,7 +178,7 @@ class Gateway:
         with self._lock:
             self._counters["rejected_commands"] += 1
             self._message = text
-        self._log_limited(text, key=reason)
+        self._limited("refused command", text)
 
     def on_trajectory(self, alive: bool) -> None:
         with self._lock:
@@ -276,7 +275,7 @@ class Gateway:
             self._counters["rx_crc_errors" if err.kind is wire.ErrorKind.CRC else "rx_framing_errors"] += 1
 
     def _on_device_error(self, err: wire.Error) -> None:
-        self._log_limited(f"device refused frame seq {err.seq}: {error_name(err.code)}")
+        self._limited("device refused frame", f"device refused frame seq {err.seq}: {error_name(err.code)}")
 
     # ---- sending -------------------------------------------------------------------------------
 
@@ -413,16 +412,7 @@ class Gateway:
             self._message = why
             self._notify()
         if changed:
-            self._log_limited(f"link down: {why}")
-
-    def _log_limited(self, text: str, key: str | None = None) -> None:
-        """Log, but a line of the same `key` (default: the text) within a second only once (a bad
-        stream runs at 50 Hz)."""
-        now = time.monotonic()
-        key = text if key is None else key
-        if key != self._logged[0] or now - self._logged[1] > LOG_REPEAT_S:
-            self._logged = (key, now)
-            self.log(text)
+            self._limited(f"link down: {why}", f"link down: {why}")
 
 
 def _log(text: str) -> None:

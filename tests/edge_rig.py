@@ -164,8 +164,8 @@ class Rig:
             busy = subprocess.Popen([sys.executable, "-c", "while True: pass"], cwd=ROOT)
             self.processes.procs.append(busy)
         # the trajectory arms the device with home; the state that follows lets goals in
-        assert wait_until(lambda: self.watch.states, 30.0), self.watch.status()
-        assert wait_until(self._accepts_goals, 20.0), self.watch.status()
+        wait_until("a joint state from the armed device", lambda: self.watch.states, 30.0)
+        wait_until("the trajectory to accept a goal", self._accepts_goals, 20.0)
         return self
 
     def _drain(self, name: str, proc: subprocess.Popen) -> None:

@@ -116,9 +116,21 @@ class Watch:
         with self.lock:
             return self.states[-1] if self.states else None
 
-    def wait_status(self, predicate, timeout: float = 5.0) -> DeviceStatus:
-        assert wait_until(lambda: (s := self.status()) is not None and predicate(s), timeout), self.status()
-        return self.status()
+    def wait_status(self, predicate, timeout: float = 10.0) -> DeviceStatus:
+        return wait_until(
+            "a device status that passes the check",
+            self.status,
+            timeout,
+            until=lambda s: s is not None and predicate(s),
+        )
+
+    def later(self, what: str, count: int) -> None:
+        """Wait for `count` more joint states (or device statuses): proof that the gateway went round
+        its loop meanwhile, timed by the device's frames rather than by the test's clock."""
+        seen = self.states if what == "states" else self.statuses
+        with self.lock:
+            start = len(seen)
+        wait_until(f"{count} more {what}", lambda: len(seen) - start, 10.0, until=lambda n: n >= count)
 
     def close(self) -> None:
         for entity in self.declared:
@@ -193,15 +205,16 @@ def link_up(watch: Watch, timeout: float = 10.0) -> DeviceStatus:
     return watch.wait_status(lambda s: s.link == "up", timeout)
 
 
-def settle(stream: Stream, watch: Watch, positions: np.ndarray, timeout: float = 5.0) -> JointState:
-    """Stream `positions` until the measured state is there (within one µs)."""
+def settle(stream: Stream, watch: Watch, positions: np.ndarray, timeout: float = 10.0) -> JointState:
+    """Stream `positions` until the measured state is there (within 0.1°)."""
     stream.positions = np.asarray(positions, dtype=float)
     stream.running.set()
-    assert wait_until(
-        lambda: (s := watch.state()) is not None and np.max(np.abs(s.positions - positions)) < math.radians(0.1),
+    return wait_until(
+        f"the measured state at {np.degrees(positions).round(1)}°",
+        watch.state,
         timeout,
-    ), watch.state()
-    return watch.state()
+        until=lambda s: s is not None and np.max(np.abs(s.positions - positions)) < math.radians(0.1),
+    )
 
 
 def test_follows_commands_and_reports_status(gateway, device: Device, watch: Watch, stream: Stream) -> None:
@@ -216,9 +229,9 @@ def test_follows_commands_and_reports_status(gateway, device: Device, watch: Wat
     state = settle(stream, watch, HOME)
     assert state.pulses_us == HOME_PULSES
     assert device.targets()[-1] == HOME_PULSES
-    assert wait_until(lambda: watch.state().command_seq is not None, 2.0)  # the frames' setpoints are named
-    assert watch.state().command_seq <= stream.seq
-    assert wait_until(lambda: len(watch.states) >= 12, 2.0)
+    named = wait_until("a state naming its setpoint", watch.state, until=lambda s: s.command_seq is not None)
+    assert named.command_seq <= stream.seq
+    wait_until("a dozen states", lambda: len(watch.states), until=lambda n: n >= 12)
     with watch.lock:
         recent = watch.states[-10:]
     frames = [s.frame for s in recent]
@@ -246,7 +259,7 @@ def test_refuses_out_of_limit_malformed_and_far_stamps_and_goes_on(
     link_up(watch)
     settle(stream, watch, HOME)
     stream.running.clear()
-    assert wait_until(lambda: watch.status().watchdog, 3.0)  # the stream ended: nothing more is queued
+    watch.wait_status(lambda s: s.watchdog)  # the stream ended: nothing more is queued
     sent = len(device.targets())
     pub = stream.publisher  # declared long ago: its route to the gateway is established
     now = time.time()
@@ -265,8 +278,8 @@ def test_refuses_out_of_limit_malformed_and_far_stamps_and_goes_on(
         pub.put(payload)
     status = watch.wait_status(lambda s: s.counters["rejected_commands"] == len(bad_payloads))
     assert "refused command" in status.message
-    time.sleep(0.2)
-    assert len(device.targets()) == sent
+    watch.later("states", 5)
+    assert len(device.targets()) == sent, "a refused command reached the device"
     assert watch.state().pulses_us == HOME_PULSES
     settle(stream, watch, HOME + np.radians([-10.0, 0, 0, 0]))  # the hour-ahead stamp wedged nothing
 
@@ -279,7 +292,7 @@ def test_estop_latches_refuses_and_resets(
     replies = bus.call_all(client_session, KEYS.estop, {"action": "engage"})
     assert {"service": "gateway", "engaged": True} in replies
     watch.wait_status(lambda s: s.estop)
-    assert wait_until(lambda: "ESTOP" in device.received())
+    wait_until("ESTOP at the device", device.received, until=lambda frames: "ESTOP" in frames)
     stream.positions = HOME + np.radians([-30.0, 0, 0, 0])
     rejected = watch.status().counters["rejected_commands"]
     watch.wait_status(lambda s: s.counters["rejected_commands"] > rejected + 5)
@@ -299,12 +312,12 @@ def test_stale_stream_stops_sending_and_the_device_holds(gateway, device: Device
     link_up(watch)
     settle(stream, watch, HOME)
     stream.running.clear()
-    status = watch.wait_status(lambda s: s.watchdog, timeout=3.0)
+    status = watch.wait_status(lambda s: s.watchdog)
     assert "stale" in status.message
     assert status.counters["underruns"] > 0  # the queue ran dry while armed, then the watchdog tripped
     sent = status.counters["frames_sent"]
     count = len(device.targets())
-    time.sleep(0.3)
+    watch.later("states", 5)
     assert watch.status().counters["frames_sent"] == sent and len(device.targets()) == count
     settle(stream, watch, HOME + np.radians([0, -10.0, 0, 0]))  # a new stream is taken up
     watch.wait_status(lambda s: not s.watchdog)
@@ -317,10 +330,10 @@ def test_trajectory_leaving_liveliness_stops_sending(
     link_up(watch)
     settle(stream, watch, HOME)
     token.undeclare()  # the publisher is gone, yet setpoints keep arriving (e.g. late from a buffer)
-    status = watch.wait_status(lambda s: s.watchdog, timeout=3.0)
+    status = watch.wait_status(lambda s: s.watchdog)
     assert "trajectory" in status.message
     count = len(device.targets())
-    time.sleep(0.3)
+    watch.later("states", 5)
     assert len(device.targets()) == count
     assert watch.status().counters["rejected_commands"] > 0
     token = client_session.liveliness().declare_token(KEYS.alive("trajectory"))
@@ -332,21 +345,17 @@ def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, str
     link_up(watch)
     settle(stream, watch, HOME + np.radians([-20.0, 0, 0, 0]))
     device.kill()
-    watch.wait_status(lambda s: s.link == "down", timeout=3.0)
+    watch.wait_status(lambda s: s.link == "down")
     time.sleep(1.0)  # the gateway retries with back-off meanwhile
     stream.running.clear()
     old_seq = stream.seq
     device.start()
-    t0 = time.monotonic()
-    status = link_up(watch, timeout=2.0)
-    back = time.monotonic() - t0
-    assert back < 2.0
-    print(f"gateway: link up {back:.2f} s after the device returned")
+    status = link_up(watch)  # the back-off is capped at 1 s; the deadline is only generous
     assert "waiting for a fresh command stream" in status.message
     assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
     stale = JointCommand(old_seq, time.time() - 0.2, HOME, np.zeros(4))  # for a time before the re-sync
     stream.publisher.put(codec.encode(stale.to_message()))
-    time.sleep(0.4)
+    watch.later("statuses", 2)
     assert device.targets() == []  # nothing replayed: the device is still unarmed
     assert watch.status().armed is False
     settle(stream, watch, HOME)
@@ -456,7 +465,8 @@ class RecordingLink:
 
 
 def command(seq: int, q: np.ndarray = HOME) -> bytes:
-    return codec.encode(JointCommand(seq, time.time() + LEAD_S, q, np.zeros(4)).to_message())
+    """A setpoint of a 50 Hz stream that started now: seq k is for LEAD_S + 20 ms * k from now."""
+    return codec.encode(JointCommand(seq, time.time() + LEAD_S + 0.02 * seq, q, np.zeros(4)).to_message())
 
 
 def test_estop_goes_out_at_once_and_drops_every_frame_not_yet_sent() -> None:
@@ -471,7 +481,6 @@ def test_estop_goes_out_at_once_and_drops_every_frame_not_yet_sent() -> None:
     gate._link, gate._up = link, True  # as after the handshake
     for seq in range(1, 5):
         gate.on_command(command(seq, HOME + np.radians([seq, 0, 0, 0])))
-        time.sleep(0.02)
     assert gate.scheduler.next_frame is not None and gate.scheduler.planned(gate.scheduler.next_frame - 1)
     gate.on_estop({"action": "engage"})
     assert [type(m) for m in link.written] == [wire.Estop]

@@ -143,7 +143,7 @@ def test_a_peer_that_is_not_our_device_gets_hello_requests_only(
             link.handshake(CONFIGURE, 4, lambda c, _at: None)
     finally:
         link.close()
-    assert wait_until(lambda: peer.received, 2.0)
+    wait_until("the peer to receive a frame", lambda: peer.received)
     peer.stop.set()
     assert {type(m) for m in peer.received} == {wire.HelloRequest}
 
