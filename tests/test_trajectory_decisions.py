@@ -1,8 +1,9 @@
 """The trajectory service's decisions, in-process on a fake clock: deterministic, no process, no sleep.
 
 `Rig` drives `TrajectoryService` the way `run()` and `run_stream()` do, with a fake monotonic clock
-and list-backed publish callbacks; its servo echoes every setpoint as the next measured state (a
-perfect follower, one period late), unless the test stops, sticks or moves it. What the real
+and list-backed publish callbacks; its device plays every setpoint at the arm-clock time it is for
+(the gateway's host clock, skewed from the service's by ARM_SKEW_S: the skew must not matter) and
+reports it as the next measured state (a perfect follower), unless the test stops, sticks or moves it. What the real
 process adds (zenoh wiring, the stream thread) is tested in tests/test_trajectory_service.py.
 """
 
@@ -31,7 +32,9 @@ HOME = MODEL.home.copy()
 RATE_HZ = CONFIG.trajectory.rate_hz
 PERIOD = 1.0 / RATE_HZ
 STATE_TIMEOUT = CONFIG.trajectory.state_timeout
+LEAD = CONFIG.trajectory.lead
 EPS = 1e-9
+ARM_SKEW_S = 5000.0  # the gateway host's clock reads this much more than the service's
 
 
 class FakeClock:
@@ -60,7 +63,7 @@ class Rig:
         self.period = 1.0 / rate_hz
         self.position = np.array(start, dtype=float)  # where the servos are
         self.command_seq: int | None = None
-        self.following = True  # the servos follow each new setpoint (one period late)
+        self.following = True  # the servos take each setpoint at the time it is for
         self.reporting = True  # the gateway publishes a joint state every period
         self.state_seq = 0
 
@@ -68,16 +71,23 @@ class Rig:
     def now(self) -> float:
         return self.clock()
 
+    @property
+    def arm_now(self) -> float:
+        """The arm clock (the gateway host's)."""
+        return self.now + ARM_SKEW_S
+
     def gateway_up(self, armed: bool = True) -> None:
         """The gateway's token appears, its link is up, and (armed) a first state arrives."""
         self.service.on_gateway(True, self.now)
-        self.service.on_device(DeviceStatus(0.0, "up", "fake", None, False, False, armed))
+        self.service.on_device(DeviceStatus(self.arm_now, "up", "fake", None, False, False, armed), self.now)
         if armed:
             self.report()
 
     def report(self) -> None:
         self.state_seq += 1
-        state = JointState(self.state_seq, 0.0, self.position.copy(), (1500,) * 4, self.command_seq, self.state_seq)
+        state = JointState(
+            self.state_seq, self.arm_now, self.position.copy(), (1500,) * 4, self.command_seq, self.state_seq, 0
+        )
         self.service.on_joint_state(state, self.now)
 
     def step(self, n: int = 1) -> list[JointCommand]:
@@ -86,10 +96,11 @@ class Rig:
         start = len(self.commands)
         for _ in range(n):
             self.clock.advance(self.period)
-            if self.commands and self.commands[-1].seq != self.command_seq:  # the gateway wrote it
-                self.command_seq = self.commands[-1].seq
+            due = [c for c in self.commands if c.stamp <= self.arm_now + EPS]
+            if due and due[-1].seq != self.command_seq:  # the device played it
+                self.command_seq = due[-1].seq
                 if self.following:
-                    self.position = self.commands[-1].positions.copy()
+                    self.position = due[-1].positions.copy()
             if self.reporting:
                 self.report()
             self.service.tick(self.now)
@@ -160,8 +171,8 @@ def test_a_goal_streams_one_setpoint_per_tick_and_succeeds_on_the_measured_state
     start = rig.now
     outcome = rig.finish(reply["goal"])
     assert outcome.outcome == "succeeded" and "within" in outcome.message
-    assert reply["duration"] <= rig.now - start < reply["duration"] + 2 * PERIOD, (
-        "it succeeds at the end of the plan, the servos (one period behind) being there"
+    assert reply["duration"] + LEAD <= rig.now - start < reply["duration"] + LEAD + 2 * PERIOD, (
+        "it succeeds once the arm, which starts it a lead after it was accepted, has had its time"
     )
     seqs = [c.seq for c in rig.commands]
     assert seqs == list(range(1, len(seqs) + 1)), "seq counts up by one"
@@ -299,7 +310,9 @@ def test_a_stale_state_aborts_on_the_first_tick_past_the_timeout_and_resumes_hol
 def test_the_link_going_down_aborts_and_stops_the_stream_until_a_fresh_state(rig: Rig) -> None:
     goal = rig.joints(HOME + np.radians([40, 0, 0, 0]), duration=2)
     rig.step(int(0.5 * RATE_HZ))
-    rig.service.on_device(DeviceStatus(0.0, "down", "fake", None, False, False, True, message="port gone"))
+    rig.service.on_device(
+        DeviceStatus(rig.arm_now, "down", "fake", None, False, False, True, message="port gone"), rig.now
+    )
     outcome = rig.outcome(goal["goal"])
     assert outcome.outcome == "aborted" and "link" in outcome.message
     rig.reporting = False
@@ -308,7 +321,7 @@ def test_the_link_going_down_aborts_and_stops_the_stream_until_a_fresh_state(rig
     elsewhere = HOME + np.radians([10.0, 0.0, 0.0, 0.0])
     rig.position = elsewhere
     rig.reporting = True
-    rig.service.on_device(DeviceStatus(0.0, "up", "fake", None, False, False, True))
+    rig.service.on_device(DeviceStatus(rig.arm_now, "up", "fake", None, False, False, True), rig.now)
     resumed = rig.step(3)
     np.testing.assert_allclose(resumed[0].positions, elsewhere, atol=1e-12)
 
@@ -359,7 +372,7 @@ def test_a_tracking_error_beyond_the_path_tolerance_aborts(rig: Rig) -> None:
 def test_a_servo_that_stops_short_aborts_after_the_settle_timeout(rig: Rig) -> None:
     target = HOME + np.radians([20, 0, 0, 0])
     reply = rig.joints(target)
-    end = rig.now + reply["duration"]
+    end = rig.now + LEAD + reply["duration"]  # when the arm is to be there
     rig.run_until(lambda: rig.now >= end - 2 * PERIOD)
     rig.following = False
     rig.position = target - np.radians([3.0, 0, 0, 0])  # within the path tolerance, outside the goal's
@@ -397,7 +410,7 @@ def test_a_jog_not_refreshed_within_its_window_stops(rig: Rig) -> None:
     assert outcome.outcome == "succeeded" and not np.any(rig.commands[-1].velocities)
 
 
-def test_a_late_tick_integrates_at_most_two_periods_of_a_jog(rig: Rig) -> None:
+def test_a_late_tick_integrates_a_jog_over_the_time_it_missed_up_to_the_lead(rig: Rig) -> None:
     rig.goal(kind="jog", jog={"joint": 1, "velocity": 0.5})
     rig.run_until(lambda: rig.commands[-1].velocities[0] >= 0.5 - EPS, 3.0)
     rig.goal(kind="jog", jog={"joint": 1, "velocity": 0.5})  # refreshed
@@ -406,7 +419,16 @@ def test_a_late_tick_integrates_at_most_two_periods_of_a_jog(rig: Rig) -> None:
     rig.report()
     rig.service.tick(rig.now)
     moved = rig.commands[-1].positions[0] - before
-    assert moved == pytest.approx(0.5 * ts.MAX_CATCH_UP_PERIODS * PERIOD, rel=1e-6)
+    assert moved == pytest.approx(0.5 * max(ts.MAX_CATCH_UP_PERIODS * PERIOD, LEAD), rel=1e-6)
+
+
+def test_every_setpoint_is_for_a_lead_ahead_on_the_arm_clock_whatever_the_skew(rig: Rig) -> None:
+    """The service learns the gateway host's clock from the stamps it receives: its setpoints are
+    stamped on that clock, a lead ahead, though the two hosts' clocks differ by ARM_SKEW_S."""
+    rig.joints(HOME + np.radians([10.0, 0, 0, 0]))
+    for _ in range(10):
+        (command,) = rig.step()
+        assert command.stamp == pytest.approx(rig.arm_now + LEAD, abs=1e-6)
 
 
 # ------------------------------------------------------------------ line

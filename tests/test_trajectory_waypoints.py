@@ -9,7 +9,7 @@ import pytest
 
 from shared import waypoints as wp
 from shared.messages.joints import JointCommand
-from tests.test_trajectory_decisions import HOME, LIMITS, MODEL, PERIOD, Rig, rig, steps_within_limits
+from tests.test_trajectory_decisions import HOME, LEAD, LIMITS, MODEL, PERIOD, Rig, rig, steps_within_limits
 
 __all__ = ["rig"]  # the fixture, shared
 
@@ -50,7 +50,7 @@ def test_given_times_are_kept_and_poses_are_solved_from_the_arm_on(rig: Rig) -> 
     assert reply["duration"] == pytest.approx(6.0)
     start = rig.now
     assert rig.finish(reply["goal"]).outcome == "succeeded"
-    assert rig.now - start == pytest.approx(6.0, abs=2 * PERIOD)
+    assert rig.now - start == pytest.approx(6.0 + LEAD, abs=2 * PERIOD)  # the arm starts it a lead later
     np.testing.assert_allclose(rig.commands[-1].positions, ROUTE[-1], atol=1e-9)  # the same branch as taught
 
 
