@@ -298,7 +298,8 @@ class Gateway:
                 status = self._status()
             if link is not None and batch is not None:
                 with contextlib.suppress(LinkError):  # the link thread reports it and reconnects
-                    link.write(wire.QueueTargets(batch.first_frame % wire.FRAME_MODULUS, batch.pulses))
+                    queued = wire.QueueTargets(batch.first_frame % wire.FRAME_MODULUS, batch.pulses)
+                    link.write(queued, unless=lambda: self.policy.estop)  # an ESTOP since is not overtaken
             c = status.counters
             signature = (status.link, status.firmware, status.estop, status.watchdog, status.armed, status.message)
             signature += (c["rejected_commands"], c["late_setpoints"])

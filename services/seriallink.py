@@ -132,10 +132,13 @@ class SerialLink:
 
     # ---- writing -----------------------------------------------------------------------------
 
-    def write(self, msg: wire.Message) -> int:
-        """Write one frame; returns its seq (1..65535: last_seq 0 means "none yet"). A failed write
-        closes the link at once."""
+    def write(self, msg: wire.Message, unless: Callable[[], bool] | None = None) -> int | None:
+        """Write one frame; returns its seq (1..65535: last_seq 0 means "none yet"). With `unless`,
+        nothing is written when it holds at the moment of writing (checked under the write lock, so
+        a frame decided before an ESTOP never follows it). A failed write closes the link at once."""
         with self._write_lock:
+            if unless is not None and unless():
+                return None
             self._seq = self._seq % 0xFFFF + 1
             seq = self._seq
             self._send(wire.encode_frame(msg, seq))

@@ -266,11 +266,12 @@ class Device:
             self.lines.append(line.rstrip())
 
     def applied(self) -> list[tuple[int, ...]]:
-        """Pulses of every SET_TARGETS the device applied, in order."""
+        """Pulses of every frame of the QUEUE_TARGETS the device queued, in order."""
         return [
-            tuple(int(v) for v in line.rsplit("pulses=", 1)[1].split(","))
+            tuple(int(v) for v in entry.split(","))
             for line in list(self.lines)
-            if line.startswith("RX SET_TARGETS") and " applied " in line
+            if line.startswith("RX QUEUE_TARGETS") and " queued " in line
+            for entry in line.rsplit("pulses=", 1)[1].split("/")
         ]
 
     def stop(self) -> None:
@@ -383,8 +384,12 @@ class Stack:
         return seen.frame.msg.pulses_us
 
     def targets(self, since: float = 0.0) -> list[tuple[float, tuple[int, ...]]]:
-        """Every SET_TARGETS the gateway put on the line since `since`: (time, pulses)."""
-        return [(s.t, s.frame.msg.pulses_us) for s in self.mitm.frames(TO_DEVICE, wire.SetTargets, since)]
+        """Every frame's pulses the gateway put on the line since `since` (QUEUE_TARGETS entries): (time, pulses)."""
+        return [
+            (s.t, pulses)
+            for s in self.mitm.frames(TO_DEVICE, wire.QueueTargets, since)
+            for pulses in s.frame.msg.pulses_us
+        ]
 
     def device_states(self, since: float = 0.0) -> list[tuple[float, wire.State]]:
         return [(s.t, s.frame.msg) for s in self.mitm.frames(TO_HOST, wire.State, since)]

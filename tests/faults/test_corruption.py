@@ -2,7 +2,9 @@
 
 The man-in-the-middle corrupts a seeded-random 8 % of the frames of each direction (bit flips,
 dropped bytes, inserted garbage, truncation) while a stream of setpoints cycles through five poses
-whose pulses are far apart, so a corrupted target that got through would show as a pulse no pose has.
+whose pulses are far apart, so a corrupted target that got through would show as a pulse off the
+commanded stream (the gateway gives each device frame the stream's value at its time: a pose, or a
+point between two consecutive setpoints).
 It runs against the simulated device and against the real firmware in simavr.
 """
 
@@ -32,6 +34,19 @@ PERIOD_S = 0.02
 CLEAN_S = 0.6
 FAULTY_S = 5.0
 PIN_JITTER_US = 10.0  # the firmware's ISR jitter bound per pulse (as in test_firmware_sim)
+LEAD_S = 0.1
+
+
+def off_the_stream(pulses: np.ndarray, stream: np.ndarray) -> np.ndarray:
+    """For each pulse set (rows), how far (µs, the worst joint) it is from the nearest point on the
+    commanded stream: the polyline through consecutive setpoints' pulse sets."""
+    a, b = stream[:-1], stream[1:]
+    d = b - a
+    length = np.maximum(np.sum(d * d, axis=1), 1e-12)
+    t = np.clip(np.einsum("pj,sj->ps", pulses, d) - np.sum(a * d, axis=1), 0.0, None) / length
+    t = np.minimum(t, 1.0)
+    nearest = a[None, :, :] + t[:, :, None] * d[None, :, :]
+    return np.min(np.max(np.abs(pulses[:, None, :] - nearest), axis=2), axis=1)
 
 
 class Streamer:
@@ -40,7 +55,7 @@ class Streamer:
     def __init__(self, session) -> None:
         self.publisher = session.declare_publisher(KEYS.joints_command)
         self.seq = 0
-        self.sent: set[tuple[float, ...]] = set()
+        self.sent: list[tuple[float, ...]] = []  # in order
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -49,8 +64,9 @@ class Streamer:
         while not self.stop.is_set():
             pose = np.radians(POSES_DEG[(self.seq // PER_POSE) % len(POSES_DEG)])
             self.seq += 1
-            self.publisher.put(codec.encode(JointCommand(self.seq, time.time(), pose, np.zeros(4)).to_message()))
-            self.sent.add(tuple(pose))
+            stamp = time.time() + LEAD_S  # for a lead ahead, as the trajectory stamps
+            self.publisher.put(codec.encode(JointCommand(self.seq, stamp, pose, np.zeros(4)).to_message()))
+            self.sent.append(tuple(pose))
             time.sleep(PERIOD_S)
 
     def close(self) -> None:
@@ -118,8 +134,8 @@ def run_corruption(processes: Processes, router: str, session, arm: Path, device
             3.0,
         )[-1]
         fw = mitm.last_state().frame.msg
-        commanded = {tuple(int(p) for p in angles_to_pulses(config.joints, np.array(q))) for q in stream.sent}
-        written = {s.frame.msg.pulses_us for s in mitm.frames(TO_DEVICE, wire.SetTargets)}
+        commanded = np.array([angles_to_pulses(config.joints, np.array(q)) for q in stream.sent], dtype=float)
+        written = {p for s in mitm.frames(TO_DEVICE, wire.QueueTargets) for p in s.frame.msg.pulses_us}
         result = {
             "mitm": mitm,
             "firmware": fw,
@@ -152,7 +168,8 @@ def check_counts(seen: dict, device_name: str) -> dict:
     assert fw.crc_errors == down.rejected_as["crc"] and fw.framing_errors == down.rejected_as["framing"]
     c = status.counters
     assert c["rx_crc_errors"] == up.rejected_as["crc"] and c["rx_framing_errors"] == up.rejected_as["framing"], (c, up)
-    assert seen["written"] <= seen["commanded"], "the gateway wrote a target nobody commanded"
+    off = off_the_stream(np.array(sorted(seen["written"]), dtype=float), seen["commanded"])
+    assert off.max() <= 1.0, "the gateway wrote a target nobody commanded"
     return {
         "device": device_name,
         "rate": RATE,
@@ -179,8 +196,8 @@ def test_corruption_against_the_simulated_device(
       overruns equal those of a shadow receiver fed the very bytes the device got, and their sum of
       errors equals the number of frames corrupted towards it; the gateway's rx_crc_errors /
       rx_framing_errors equal those corrupted towards it;
-    - no servo is set to a value that was not commanded: every SET_TARGETS the device applied (its
-      trace) and every one the gateway wrote is the calibrated pulse set of a published setpoint."""
+    - no servo is set to a value that was not commanded: every frame the device queued (its trace)
+      and every one the gateway wrote lies on the commanded stream (within the 1 µs rounding)."""
     device = Device(arm, tmp_path / "device")
     try:
         seen = run_corruption(processes, router, client_session, arm, device.pty, tmp_path / "port")
@@ -188,7 +205,7 @@ def test_corruption_against_the_simulated_device(
         device.stop()
     figures = check_counts(seen, "simdevice")
     applied = set(device.applied())
-    assert applied and applied <= seen["commanded"], applied - seen["commanded"]
+    assert applied and off_the_stream(np.array(sorted(applied), dtype=float), seen["commanded"]).max() <= 1.0
     dropped = [line for line in device.lines if line.startswith("RX error=")]
     assert len(dropped) == figures["device_crc_errors"] + figures["device_framing_errors"]
     figures["targets_applied_distinct"] = len(applied)
@@ -206,7 +223,7 @@ def test_corruption_against_the_firmware_in_simavr(
 ):
     """The same faults against the real firmware in simavr: its STATE counters equal the shadow
     receiver's, the gateway's rx counters equal what was corrupted towards it, and every pulse
-    measured on a servo pin is within the ISR jitter (10 µs) of a commanded pulse for that joint."""
+    measured on a servo pin is within the ISR jitter (10 µs) of the commanded stream for that joint."""
     with AvrSim(FIRMWARE_ELF) as sim:
         pins = PinLog(sim)
         try:
@@ -214,18 +231,20 @@ def test_corruption_against_the_firmware_in_simavr(
         finally:
             pins.close()
     figures = check_counts(seen, "firmware in simavr")
-    commanded = np.array(sorted(seen["commanded"]), dtype=float)
+    commanded = seen["commanded"]
     worst = 0.0
     for j, pin in enumerate(SERVO_PINS):
         widths = np.array(pins.widths[pin])
         assert widths.size > 100, f"pin {pin}: only {widths.size} pulses measured"
-        off = np.min(np.abs(widths[:, None] - commanded[None, :, j]), axis=1)
+        lo = np.minimum(commanded[:-1, j], commanded[1:, j])
+        hi = np.maximum(commanded[:-1, j], commanded[1:, j])
+        off = np.min(np.maximum(lo[None, :] - widths[:, None], widths[:, None] - hi[None, :]).clip(0.0), axis=1)
         worst = max(worst, float(off.max()))
         assert off.max() <= PIN_JITTER_US, f"pin {pin}: a pulse of {widths[np.argmax(off)]:.1f} µs was never commanded"
     figures["pin_pulses_measured"] = sum(len(w) for w in pins.widths.values())
     figures["worst_pulse_off_commanded_us"] = round(worst, 2)
     record(
         "serial corruption, firmware in simavr",
-        "as for the simulated device; every pin pulse within 10 µs of a commanded pulse",
+        "as for the simulated device; every pin pulse within 10 µs of the commanded stream",
         figures,
     )

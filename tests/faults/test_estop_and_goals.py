@@ -31,8 +31,8 @@ def test_estop_from_a_second_client_stops_at_once_and_latches_until_reset(stack:
       target follows it until the reset;
     - while latched, for at least 15 of the device's STATEs: every STATE has the e-stop flag,
       goals from either client are refused with code "estop", setpoints published straight onto
-      joints/command are refused by the gateway, and a SET_TARGETS frame written straight to the
-      device (bypassing the gateway) is refused by it with ERROR 3 and not applied;
+      joints/command are refused by the gateway, and a QUEUE_TARGETS frame written straight to the
+      device (bypassing the gateway) is refused by it with ERROR 3 and not queued;
     - after a reset the e-stop flag clears, the stream resumes within one step of the measured
       state, and a new goal succeeds."""
     stack.wait_healthy()
@@ -77,11 +77,13 @@ def _estop_mid_move(stack: Stack) -> None:
     publisher = second.declare_publisher(KEYS.joints_command)
     home = np.radians(HOME_DEG)
     for seq in range(10):
-        publisher.put(codec.encode(JointCommand(10_000 + seq, time.time(), home, np.zeros(4)).to_message()))
+        stamp = time.time() + config.trajectory.lead  # for a lead ahead, as the trajectory stamps
+        publisher.put(codec.encode(JointCommand(10_000 + seq, stamp, home, np.zeros(4)).to_message()))
         time.sleep(1.0 / config.trajectory.rate_hz)
     publisher.undeclare()
     pulses = tuple(int(p) for p in angles_to_pulses(config.joints, home))
-    stack.mitm.send_to_device(wire.encode_frame(wire.SetTargets(pulses), 54321))
+    ahead = stack.mitm.last_state().frame.msg.frame + 10  # a frame the device's queue could take
+    stack.mitm.send_to_device(wire.encode_frame(wire.QueueTargets(ahead, (pulses,)), 54321))
 
     errors = wait_until(
         "ERROR 3 from the device to the direct target",

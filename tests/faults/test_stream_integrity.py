@@ -1,4 +1,4 @@
-"""No setpoint lost between publisher and firmware, even when two arrive close together."""
+"""No setpoint lost between publisher and firmware, even when several arrive back to back."""
 
 from __future__ import annotations
 
@@ -17,47 +17,72 @@ from tests.faults.conftest import HOME_DEG, KEYS, Device, Recorder, record, writ
 
 BURSTS = 20
 PER_BURST = 3
+PERIOD_S = 0.02  # the stamps' spacing: a 50 Hz stream
+LEAD_S = 0.1
+RAMP_DEG_S = 30.0  # joint 1, so every frame of the span has its own pulse
 
 
-def test_back_to_back_setpoints_each_reach_the_device(
+def test_back_to_back_setpoints_each_reach_their_frames(
     processes: Processes, router: str, client_session, tmp_path: Path
 ) -> None:
-    """20 bursts of 3 setpoints published back to back (as the trajectory does when a new goal's
-    first setpoint follows a tick at once), 50 ms apart, each with its own pulses: every one must be
-    written to the line as its own SET_TARGETS, or be counted as refused; none may vanish."""
+    """20 bursts of 3 setpoints published back to back every 60 ms (as the trajectory does after a
+    stalled tick), stamped 20 ms apart on one ramp: every device frame of their span gets its own
+    pulse, on the ramp, sent to the line; no setpoint is refused or late, none vanishes."""
     arm = write_arm_file(tmp_path)
     config = load_config(arm)
     device = Device(arm, tmp_path / "device")
     recorder = Recorder(client_session)
     publisher = client_session.declare_publisher(KEYS.joints_command)
+    home = np.radians(HOME_DEG)
     try:
         with Mitm(device.pty, tmp_path / "port") as mitm:
             args = ("--config", str(arm), "--connect", router, "--port", str(mitm.link))
             processes.start("services.gateway", *args)
             wait_until("link up", lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0)
+            start = time.time() + LEAD_S
             published = []
             seq = 0
-            for burst in range(BURSTS):
-                for i in range(PER_BURST):
+            for _ in range(BURSTS):
+                for _ in range(PER_BURST):
+                    q = home + np.radians([RAMP_DEG_S * PERIOD_S * seq, 0.0, 0.0, 0.0])
+                    stamp = start + PERIOD_S * seq
+                    publisher.put(codec.encode(JointCommand(seq + 1, stamp, q, np.zeros(4)).to_message()))
+                    published.append(angles_to_pulses(config.joints, q))
                     seq += 1
-                    q = np.radians(np.asarray(HOME_DEG) + np.array([burst * 0.5, i * 2.0, 0.0, 0.0]))
-                    publisher.put(codec.encode(JointCommand(seq, time.time(), q, np.zeros(4)).to_message()))
-                    published.append(tuple(int(p) for p in angles_to_pulses(config.joints, q)))
-                time.sleep(0.05)
-            time.sleep(0.3)
-            written = [s.frame.msg.pulses_us for s in mitm.frames(TO_DEVICE, wire.SetTargets)]
-            refused = recorder.latest(recorder.devices).counters["rejected_commands"]
+                time.sleep(PER_BURST * PERIOD_S)
+            status = wait_until(
+                "the gateway's status after the bursts",
+                lambda: recorder.latest(recorder.devices),
+                5.0,
+                until=lambda s: s is not None and s.counters["frames_sent"] > BURSTS,
+            )
+            frames: dict[int, tuple[int, ...]] = {}
+            for sent in mitm.frames(TO_DEVICE, wire.QueueTargets):
+                for k, pulses in enumerate(sent.frame.msg.pulses_us):
+                    frames[sent.frame.msg.first_frame + k] = pulses
     finally:
         publisher.undeclare()
         recorder.close()
         device.stop()
-    missing = [p for p in published if p not in written]
-    record(
-        "back-to-back setpoints",
-        "every setpoint of 20 bursts of 3 written to the line or counted as refused",
-        {"published": len(published), "written": len(written), "refused": refused, "vanished": len(missing)},
-        None
-        if len(missing) <= refused
-        else f"{len(missing)} setpoints vanished uncounted between the gateway's subscriber and the line",
-    )
-    assert len(missing) <= refused, f"{len(missing)} of {len(published)} setpoints vanished uncounted"
+    numbers = sorted(frames)
+    missing = sorted(set(range(numbers[0], numbers[-1] + 1)) - set(numbers))
+    widths = np.array([frames[n][0] for n in numbers], dtype=float)
+    ramp = np.array(published, dtype=float)[:, 0]
+    off = np.max(np.maximum(ramp.min() - widths, widths - ramp.max()).clip(0.0))
+    steps = np.diff(widths)
+    counters = status.counters
+    figures = {
+        "published": len(published),
+        "frames_sent": len(numbers),
+        "frames_missing": len(missing),
+        "refused": counters["rejected_commands"],
+        "late": counters["late_setpoints"],
+        "held_frames": int(np.sum(steps < 0.5 * np.median(steps))),
+    }
+    problem = None
+    if missing or counters["rejected_commands"] or counters["late_setpoints"] or figures["held_frames"]:
+        problem = f"frames missing {missing[:5]}, or setpoints refused or late: {figures}"
+    record("back-to-back setpoints", "every frame of 20 bursts of 3 setpoints sent, on the ramp", figures, problem)
+    assert not missing and off <= 1.0, figures
+    assert counters["rejected_commands"] == 0 and counters["late_setpoints"] == 0, figures
+    assert figures["held_frames"] == 0, steps
