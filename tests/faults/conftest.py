@@ -31,7 +31,6 @@ import zenoh
 
 from services import bus, launcher
 from services.serial_mitm import TO_DEVICE, TO_HOST, Mitm
-from services.simdevice import STATE_PERIOD_S
 from shared import codec, wire
 from shared.calibration import pulses_to_angles
 from shared.config import ArmConfig, load_config
@@ -42,9 +41,9 @@ from tests.conftest import ROOT, free_port, wait_for_port, wait_until
 
 SEED_ARM = ROOT / "config" / "seed-arm.toml"
 WATCHDOG_MS = 250  # short, so a held arm is seen quickly; the seed arm's is 500
-# The device's watchdog is timed by its own STATEs (one every STATE_PERIOD_S of its clock), not by
+# The device's watchdog is timed by its own STATEs (one every frame of its clock), not by
 # the test's: a trip is flagged by the STATE after the timeout, whatever the load on this machine.
-WATCHDOG_STATES = math.ceil(WATCHDOG_MS / 1000 / STATE_PERIOD_S) + 1
+WATCHDOG_STATES = math.ceil(WATCHDOG_MS * 1000 / wire.FRAME_US) + 1
 # What a test asserts of a delay that takes milliseconds on an idle machine (a loss seen, a link
 # down reported, an ESTOP written): a bound generous enough that only a hang fails it. The
 # delays themselves are figures for the reliability report (bench/reliability_report.py).
