@@ -12,9 +12,11 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,6 +24,7 @@ import numpy as np
 from services import bus
 from services.avrsim import FIRMWARE_ELF, AvrSim, Pulse
 from services.delay_proxy import DelayProxy
+from services.serial_mitm import FaultPlan, Mitm
 from shared import codec, wire
 from shared.keys import ArmKeys
 from shared.messages import trajectory as msg
@@ -36,6 +39,7 @@ DOUBLED_ABOVE = 1.5  # and one over 1.5x it carried two frames' worth
 MOVING = 0.6  # the frames judged: where the local median step is at least this share of the largest
 LOCAL = 5  # the local median spans this many frames each side
 JOG_REFRESH_S = 0.1
+CORRUPTION_SEED = 20261212
 
 
 @dataclass(frozen=True)
@@ -124,7 +128,8 @@ class Watch:
 
 class Rig:
     """Router (given), the firmware in simavr, the gateway and the trajectory service; optionally
-    the trajectory's zenoh link through a delay proxy and a busy process beside the stack."""
+    the trajectory's zenoh link through a delay proxy, a busy process beside the stack, and the
+    serial line through the fault suite's man in the middle corrupting a share of its frames."""
 
     def __init__(
         self,
@@ -134,9 +139,12 @@ class Rig:
         delay: tuple[float, float] | None = None,
         busy: bool = False,
         trace_uart: bool = False,
+        corrupt: float | None = None,
     ) -> None:
         self.processes, self.router, self.session = processes, router, session
-        self.delay, self.busy, self.trace_uart = delay, busy, trace_uart
+        self.delay, self.busy, self.trace_uart, self.corrupt = delay, busy, trace_uart, corrupt
+        self.mitm: Mitm | None = None
+        self._tmp = tempfile.TemporaryDirectory(prefix="edge-rig-")
         self.sim = AvrSim(FIRMWARE_ELF, trace_uart=trace_uart)
         self.proxy: DelayProxy | None = None
         self.watch = Watch()
@@ -152,7 +160,11 @@ class Rig:
             self.session.declare_subscriber(KEYS.joints_state, self.watch.on_state),
         ]
         self.logs: dict[str, list[str]] = {}
-        gateway = self.processes.start("services.gateway", "--connect", self.router, "--port", str(self.sim.pty))
+        port = str(self.sim.pty)
+        if self.corrupt is not None:
+            self.mitm = Mitm(port, Path(self._tmp.name) / "port").start()
+            port = str(self.mitm.link)
+        gateway = self.processes.start("services.gateway", "--connect", self.router, "--port", port)
         self._drain("gateway", gateway)
         connect = self.router
         if self.delay is not None:
@@ -166,6 +178,8 @@ class Rig:
         # the trajectory arms the device with home; the state that follows lets goals in
         wait_until("a joint state from the armed device", lambda: self.watch.states, 30.0)
         wait_until("the trajectory to accept a goal", self._accepts_goals, 20.0)
+        if self.mitm is not None and self.corrupt is not None:
+            self.mitm.set_faults(FaultPlan(self.corrupt, CORRUPTION_SEED))
         return self
 
     def _drain(self, name: str, proc: subprocess.Popen) -> None:
@@ -188,7 +202,10 @@ class Rig:
         self.processes.stop_all()
         if self.proxy is not None:
             self.proxy.close()
+        if self.mitm is not None:
+            self.mitm.stop()
         self.sim.stop()
+        self._tmp.cleanup()
 
     def call(self, goal: dict[str, Any]) -> dict[str, Any]:
         return bus.call(self.session, KEYS.trajectory_goal, msg.GoalRequest.from_message(goal).to_message())
