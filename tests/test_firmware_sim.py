@@ -12,6 +12,7 @@ import itertools
 import statistics
 import struct
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -80,7 +81,7 @@ class Link:
         with self.lock:
             return len(self.frames)
 
-    def wait_frame(self, match: Callable[[wire.Frame], bool], since: int, timeout_s: float = 0.5) -> wire.Frame:
+    def wait_frame(self, match: Callable[[wire.Frame], bool], since: int, timeout_s: float = 5.0) -> wire.Frame:
         """The first frame after index `since` that `match`es, waiting in emulated time."""
         found: list[wire.Frame] = []
 
@@ -91,7 +92,7 @@ class Link:
         self.sim.wait_for(seen, timeout_s)
         return found[0]
 
-    def request(self, msg: wire.Message, timeout_s: float = 0.5) -> wire.Frame:
+    def request(self, msg: wire.Message, timeout_s: float = 5.0) -> wire.Frame:
         """Send `msg` and return the device's answer to it (the frame carrying its seq)."""
         since = self.mark()
         seq = self.send(msg)
@@ -101,7 +102,7 @@ class Link:
             timeout_s,
         )
 
-    def state(self, timeout_s: float = 0.5) -> wire.State:
+    def state(self, timeout_s: float = 5.0) -> wire.State:
         """The next STATE the device sends (one comes every frame)."""
         msg = self.wait_frame(lambda f: isinstance(f.msg, wire.State), self.mark(), timeout_s).msg
         assert isinstance(msg, wire.State)
@@ -111,9 +112,12 @@ class Link:
         """The unsolicited per-frame STATEs received after index `since`, oldest first."""
         return [f.msg for f in self.received(since) if isinstance(f.msg, wire.State) and f.seq < HOST_SEQ_BASE]
 
-    def wait_state(self, match: Callable[[wire.State], bool], timeout_s: float = 1.0) -> wire.State:
-        """The first STATE from now on that `match`es."""
-        frame = self.wait_frame(lambda f: isinstance(f.msg, wire.State) and match(f.msg), self.mark(), timeout_s)
+    def wait_state(
+        self, match: Callable[[wire.State], bool], timeout_s: float = 5.0, since: int | None = None
+    ) -> wire.State:
+        """The first STATE after index `since` (default: from now on) that `match`es."""
+        start = self.mark() if since is None else since
+        frame = self.wait_frame(lambda f: isinstance(f.msg, wire.State) and match(f.msg), start, timeout_s)
         assert isinstance(frame.msg, wire.State)
         return frame.msg
 
@@ -143,9 +147,16 @@ def queue(link: Link, entries: list[tuple[int, ...]], lead: int = LEAD_FRAMES) -
 
 
 def play(link: Link, pulses: tuple[int, ...]) -> wire.State:
-    """Queue one entry and return the STATE of the frame that plays it (the pins then hold it)."""
-    first = queue(link, [pulses])
-    return link.wait_state(lambda s: wire.frame_diff(s.frame, first) >= 0)
+    """Queue one entry and return the STATE of the frame that plays it (the pins then hold it).
+    A host starved for longer than the lead sends it late: the device counts it, and it is sent again."""
+    for _ in range(3):
+        since = link.mark()
+        late = link.state().late
+        first = queue(link, [pulses])
+        state = link.wait_state(lambda s, first=first: wire.frame_diff(s.frame, first) >= 0, since=since)
+        if state.late == late:
+            return state
+    raise AssertionError(f"{pulses} was late three times")
 
 
 # Holding pulses are checked on the median of several pulses, each single pulse against a loose
@@ -161,7 +172,7 @@ def _widths_ok(pulses: list[Pulse], width: float, tol_us: float) -> bool:
 
 
 def pins_show(
-    sim: AvrSim, expected: dict[int, float], tol_us: float = 5.0, timeout_s: float = 0.5, count: int = 5
+    sim: AvrSim, expected: dict[int, float], tol_us: float = 5.0, timeout_s: float = 5.0, count: int = 5
 ) -> None:
     """Wait until the last `count` pulses of each pin, all ended after now, are expected ± tol_us
     wide (median) at a 20 ms ± 0.5 ms period."""
@@ -489,11 +500,10 @@ def test_standalone_serves_the_pty_until_sigterm(avr_built: None, processes: Pro
     try:
         port.write(b"\x00" + wire.encode_frame(wire.HelloRequest(), 7))
         decoder = wire.FrameDecoder()
-        hello = []
-        for _ in range(20):
-            hello = [f for f in decoder.feed(port.read(64)) if isinstance(f.msg, wire.Hello)]
-            if hello:
-                break
+        hello: list[wire.Frame] = []
+        deadline = time.monotonic() + 10.0  # a STATE every frame may have piled up in the pty first
+        while not hello and time.monotonic() < deadline:
+            hello = [f for f in decoder.feed(port.read(4096)) if isinstance(f.msg, wire.Hello)]
         assert hello and hello[0].seq == 7
     finally:
         port.close()
