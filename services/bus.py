@@ -18,8 +18,10 @@ from typing import Any
 
 import zenoh
 
+from services import logs, security
 from shared import codec
-from shared.config import ArmConfig, load_config
+from shared.calibration import load_checked_config
+from shared.config import ArmConfig
 from shared.keys import ArmKeys
 
 DEFAULT_QUERY_TIMEOUT_S = 2.0
@@ -40,13 +42,18 @@ def zenoh_config(
     connect: Sequence[str] = (),
     listen: Sequence[str] = (),
     extra: dict[str, Any] | None = None,
+    base: str | os.PathLike[str] | None = None,
 ) -> zenoh.Config:
     """A zenoh config: explicit endpoints switch multicast scouting off (it only adds noise then).
 
-    It starts from the zenoh config file named by $ARMCTL_ZENOH_CONFIG when that is set, so
-    credentials, TLS or lease settings reach every armctl process alike (docs/security.md)."""
-    path = os.environ.get(ZENOH_CONFIG_ENV)
-    config = zenoh.Config.from_file(path) if path else zenoh.Config()
+    It starts from the zenoh config file `base`, else the one named by $ARMCTL_ZENOH_CONFIG, so a
+    role's TLS identity or lease settings reach every armctl process alike (docs/security.md). A
+    config that carries a TLS identity reaches and serves `tcp/` endpoints as `tls/` ones: a role
+    never falls back to plain text."""
+    path = base or os.environ.get(ZENOH_CONFIG_ENV)
+    config = zenoh.Config.from_file(str(path)) if path else zenoh.Config()
+    if security.has_tls_identity(config):
+        connect, listen = security.tls_endpoints(connect), security.tls_endpoints(listen)
     config.insert_json5("mode", json.dumps(mode))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -59,9 +66,13 @@ def zenoh_config(
 
 
 def open_session(
-    connect: Sequence[str] = (), mode: str = "client", listen: Sequence[str] = (), extra: dict[str, Any] | None = None
+    connect: Sequence[str] = (),
+    mode: str = "client",
+    listen: Sequence[str] = (),
+    extra: dict[str, Any] | None = None,
+    base: str | os.PathLike[str] | None = None,
 ) -> zenoh.Session:
-    return zenoh.open(zenoh_config(mode, connect, listen, extra))
+    return zenoh.open(zenoh_config(mode, connect, listen, extra, base))
 
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:
@@ -77,8 +88,9 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
 
 
 def resolve(args: argparse.Namespace) -> tuple[ArmConfig, ArmKeys, list[str]]:
-    """The arm config, its keys and the endpoints to connect to, from the common arguments."""
-    config = load_config(args.config)
+    """The arm config (checked as `armctl up` checks it), its keys and the endpoints to connect to,
+    from the common arguments."""
+    config = load_checked_config(args.config)
     arm = args.arm or config.arm_id
     connect = list(args.connect) if args.connect else list(config.zenoh.connect)
     return config, ArmKeys(arm), connect
@@ -89,7 +101,7 @@ def reply_ok(query: zenoh.Query, message: dict[str, Any]) -> None:
 
 
 def reply_error(query: zenoh.Query, error: codec.MessageError | RemoteError) -> None:
-    query.reply_err(codec.encode({"code": error.code, "message": error.message}))
+    query.reply_err(codec.encode({"code": error.code, "message": logs.bounded(error.message)}))
 
 
 def request_payload(query: zenoh.Query) -> dict[str, Any]:
@@ -99,16 +111,18 @@ def request_payload(query: zenoh.Query) -> dict[str, Any]:
 
 def serve(handler: Callable[[dict[str, Any]], dict[str, Any]], name: str, log: Callable[[str], None]):
     """A queryable callback around `handler(request) -> reply`: bad requests get an error reply
-    and a log line; nothing a client sends can raise out of the callback."""
+    and a log line (bounded, and rate-limited with a count); nothing a client sends can raise out
+    of the callback."""
+    limited = logs.RateLimitedLog(log)
 
     def callback(query: zenoh.Query) -> None:
         try:
             reply_ok(query, handler(request_payload(query)))
         except (codec.MessageError, RemoteError) as exc:
-            log(f"{name}: rejected request: {exc}")
+            limited(f"{name}: rejected request", f"{name}: rejected request: {exc}")
             reply_error(query, exc)
         except Exception as exc:  # a bug must not kill the service; the client still hears why
-            log(f"{name}: internal error: {type(exc).__name__}: {exc}")
+            limited(f"{name}: internal error", f"{name}: internal error: {type(exc).__name__}: {exc}")
             reply_error(query, RemoteError("internal", f"{type(exc).__name__}: {exc}"))
 
     return callback

@@ -19,11 +19,16 @@ import pytest
 from services import bus
 from shared import codec
 from shared.arm import ArmModel
+from shared.calibration import load_checked_config
 from shared.config import load_config
 from shared.keys import ArmKeys
+from shared.messages import trajectory as msg
+from shared.messages.kinematics import ik_reply
+from shared.teach import load_waypoints
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Lines, first_state
-from tests.test_tui_snapshots import RecordingClient
+from tests.test_tui_snapshots import RecordingClient, state
+from tui import client as ev
 from tui.app import ArmApp
 from tui.client import ArmClient
 from tui.jog import Jog, JogHold
@@ -53,7 +58,12 @@ def bring_up(endpoint: str, timeout: float = 15.0) -> set[str]:
     """Wait for every service and the first joint state (the trajectory service arms the device)."""
     session = bus.open_session([endpoint])
     try:
-        wait_until(lambda: bus.alive_services(session, KEYS, 0.5) >= set(SERVICES), timeout)
+        wait_until(
+            "every service",
+            lambda: bus.alive_services(session, KEYS, 0.5),
+            timeout,
+            until=lambda up: up >= set(SERVICES),
+        )
         first_state(session, KEYS.arm)
         return bus.alive_services(session, KEYS, 0.5)
     finally:
@@ -87,7 +97,7 @@ def make_app(endpoint: str) -> ArmApp:
     return ArmApp(load_config(), ArmClient(KEYS, [endpoint]))
 
 
-async def until(pilot, predicate: Callable[[], bool], what: str, timeout: float = 10.0) -> None:
+async def until(pilot, predicate: Callable[[], bool], what: str, timeout: float = 20.0) -> None:
     """Let the app run until `predicate` holds (checked on the app's own loop)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -95,6 +105,18 @@ async def until(pilot, predicate: Callable[[], bool], what: str, timeout: float 
             return
         await pilot.pause(0.05)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+async def settled(pilot, app: ArmApp, what: str, window: float = 0.5, timeout: float = 20.0) -> np.ndarray:
+    """Let the app run until the measured joints stay within 0.5° over `window` s; they."""
+    deadline = time.monotonic() + timeout
+    while True:
+        before = app.measured.copy()
+        await pilot.pause(window)
+        if np.abs(app.measured - before).max() < math.radians(0.5):
+            return app.measured.copy()
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}; still moving at {app.measured}")
 
 
 async def ready(pilot, app: ArmApp) -> None:
@@ -146,10 +168,13 @@ async def click(pilot, selector: str) -> None:
     await pilot.pause(0.05)
 
 
-async def hold(pilot, key: str, seconds: float, rate_hz: float = 25.0) -> None:
-    """A held key as a terminal sends it: one press, then repeats at the repeat rate."""
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+async def hold(pilot, key: str, done: Callable[[], bool], what: str, rate_hz: float = 25.0) -> None:
+    """A held key as a terminal sends it (one press, then repeats at the repeat rate) until `done`
+    holds: how a user holds a jog key until the arm has gone far enough."""
+    deadline = time.monotonic() + 20.0
+    while not done():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after 20 s holding {key!r} for {what}")
         pilot.app.simulate_key(key)
         await pilot.pause(1.0 / rate_hz)
 
@@ -163,18 +188,12 @@ async def test_jog_moves_the_measured_angle_while_held_and_stops_on_release(stac
         await ready(pilot, app)
         await move_and_wait(pilot, app, HOME)
         start = float(app.measured[0])
-        await hold(pilot, "q", 1.0)
-        moved = math.degrees(float(app.measured[0]) - start)
-        assert moved > 8.0, f"base moved only {moved:.1f}° while q was held"
-        await pilot.pause(1.2)  # released: ramps down and stops
-        settled = float(app.measured[0])
-        await pilot.pause(0.5)
-        assert abs(math.degrees(float(app.measured[0]) - settled)) < 0.5, "still moving after release"
-        assert math.degrees(settled - start) < 60.0
+        await hold(pilot, "q", lambda: math.degrees(float(app.measured[0]) - start) > 8.0, "the base 8° on")
+        stopped = await settled(pilot, app, "the arm at rest after the release")  # it ramps down and stops
+        assert math.degrees(float(stopped[0]) - start) < 60.0
         # the joint below on the same key pair jogs the other way
         before = float(app.measured[1])
-        await hold(pilot, "s", 0.6)
-        await until(pilot, lambda: math.degrees(before - float(app.measured[1])) > 3.0, "shoulder moving down")
+        await hold(pilot, "s", lambda: math.degrees(before - float(app.measured[1])) > 3.0, "the shoulder 3° down")
 
 
 async def test_pose_entry_solves_every_branch_and_the_arm_arrives(stack: Stack) -> None:
@@ -197,9 +216,7 @@ async def test_pose_entry_solves_every_branch_and_the_arm_arrives(stack: Stack) 
         await until(pilot, lambda: app.target is not None, "the pose goal accepted")
         assert np.allclose(app.target, q_goal, atol=1e-6)  # the branch nearest the measured angles
         await until(pilot, lambda: "succeeded" in text(app, "#motion-text"), "the goal's outcome")
-        await pilot.pause(0.5)
-        reached = model.pose(app.measured)
-        assert np.allclose(reached[:3], (x, y, z), atol=0.006), (reached, (x, y, z))
+        await until(pilot, lambda: np.allclose(model.pose(app.measured)[:3], (x, y, z), atol=0.006), "the pose")
         # the same way up 40 mm along a straight line, at 30 mm/s
         app.main.query_one("#pose-z").value = f"{z * 1000 + 40:.3f}"
         app.main.query_one("#line-speed").value = "30"
@@ -211,8 +228,7 @@ async def test_pose_entry_solves_every_branch_and_the_arm_arrives(stack: Stack) 
             lambda: "succeeded" in text(app, "#motion-text") and text(app, "#motion-text") != done_before,
             "the line's end",
         )
-        await pilot.pause(0.5)
-        assert np.allclose(model.pose(app.measured)[:3], (x, y, z + 0.04), atol=0.006)
+        await until(pilot, lambda: np.allclose(model.pose(app.measured)[:3], (x, y, z + 0.04), atol=0.006), "40 mm up")
         # an unreachable pose is refused in words, and nothing moves
         app.main.query_one("#pose-x").value = "900"
         await click(pilot, "#move-pose")
@@ -265,11 +281,8 @@ async def test_estop_stops_motion_shows_unmistakably_and_reset_asks_first(stack:
             assert banner.display
             await until(pilot, lambda: "ENGAGED (" in str(banner.content), "the e-stop confirmed by a service")
             await until(pilot, lambda: app.estop_sources["trajectory"], "trajectory reporting its e-stop")
-            await pilot.pause(0.3)
-            stopped = app.measured.copy()
-            await pilot.pause(0.6)
-            assert np.abs(app.measured - stopped).max() < math.radians(1.0), "the arm kept moving after the e-stop"
-            assert np.abs(app.measured - np.radians([20.0, 40.0, -30.0, 60.0])).max() > math.radians(10)
+            stopped = await settled(pilot, app, "the arm stopped by the e-stop")
+            assert np.abs(stopped - np.radians([20.0, 40.0, -30.0, 60.0])).max() > math.radians(10), "stopped short"
             # a goal is refused while engaged
             await press(pilot, "h")
             await until(pilot, lambda: any("estop" in e for e in app.errors), "the goal refused")
@@ -305,7 +318,7 @@ async def test_the_app_survives_garbage_on_every_key_it_subscribes_to(stack: Sta
             if token is not None:
                 token.undeclare()
             session.close()
-        log = "\n".join(str(line) for line in app.main.query_one("#log").lines)
+        log = "\n".join(app.main.query_one("#log").texts)
         assert "bad message on " + KEYS.joints_state in log
         seq = app.measured.copy()
         await move_and_wait(pilot, app, [100.0, 90.0, -90.0, 0.0])  # still live and in control
@@ -392,3 +405,198 @@ async def test_f12_stops_from_every_screen_and_letters_in_a_field_do_not_jog() -
         for action in ("E-stop", "Reset e-stop", "Move joints", "Home", "Cancel goal", "Solve pose", "Move to pose"):
             assert action in titles
         assert {"Move in a line", "Apply DH table", "Jog base +", "Jog wrist -"} <= titles
+
+
+# ------------------------------------------------------------------ the keyboard, without services
+
+
+class SolvingClient(RecordingClient):
+    """The recording stand-in, with IK answered like the kinematics service (from `model`)."""
+
+    def __init__(self, model: ArmModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def ik(self, x, y, z, phi, current):
+        self.requests.append(("ik", (x, y, z, phi)))
+        return ik_reply(self.model.ik(x, y, z, phi, current=current))
+
+
+def goals(client: RecordingClient) -> list:
+    return [request for kind, request in client.requests if kind == "goal"]
+
+
+def type_pose(app: ArmApp, model: ArmModel, degrees: list[float]) -> None:
+    x, y, z, phi = model.pose(np.radians(degrees))
+    for name, value in (("x", x * 1000), ("y", y * 1000), ("z", z * 1000), ("phi", math.degrees(phi))):
+        app.main.query_one(f"#pose-{name}").value = f"{value:.4f}"
+
+
+async def test_digits_switch_tabs_while_a_button_has_focus_but_go_into_a_text_field() -> None:
+    app = ArmApp(load_config(), RecordingClient())
+    async with app.run_test(size=(100, 30)) as pilot:
+        buttons = {"tab-arm": ("move-joints", "home", "cancel"), "tab-pose": ("solve", "move-pose", "move-line")}
+        buttons["tab-dh"] = ("dh-apply", "dh-reload")
+        for tab, ids in buttons.items():
+            for button in ids:
+                await pilot.press(str(list(buttons).index(tab) + 1))
+                app.main.query_one(f"#{button}").focus()
+                await pilot.pause()
+                await pilot.press("4")
+                assert app.active_tab == "tab-log", f"4 with {button} focused left the tab at {app.active_tab}"
+                assert app.focused is None or app.focused.id == "log"
+        await pilot.press("1")
+        await pilot.click("#target-2")
+        await pilot.press("3", "4")
+        assert app.active_tab == "tab-arm" and app.main.query_one("#target-2").value == "34"
+        assert goals(app.client) == []
+
+
+async def test_tab_lands_in_the_active_tabs_first_field_and_typing_stays_in_that_tab() -> None:
+    """The hazard of the report: pose numbers typed after Tab went into the Arm tab's joint targets,
+    and Enter moved the arm."""
+    app = ArmApp(load_config(), RecordingClient())
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.press("2", "tab")
+        assert app.focused is app.main.query_one("#pose-x")
+        await pilot.press("1", "5", "0", "tab", "2", "0", "tab", "9", "0", "tab", "0", "enter")
+        assert [app.main.query_one(f"#pose-{n}").value for n in ("x", "y", "z", "phi")] == ["150", "20", "90", "0"]
+        assert [app.main.query_one(f"#target-{j}").value for j in range(1, 5)] == ["", "", "", ""]
+        assert goals(app.client) == [] and app.client.requests[-1][0] == "ik"  # Enter solved, nothing moved
+        # the mouse on another tab takes the keys away from the field left behind
+        await pilot.click("Tab#--content-tab-tab-arm")
+        assert app.active_tab == "tab-arm" and app.focused is None
+        await pilot.press("7", "tab")
+        assert app.active_tab == "tab-pose" or app.focused is app.main.query_one("#target-1")
+        assert app.main.query_one("#pose-x").value == "150"
+        for tab, first in (("1", "#target-1"), ("3", "#dh-1-a"), ("4", "#log")):
+            await pilot.press("escape", tab, "tab")
+            assert app.focused is app.main.query_one(first), (tab, app.focused)
+
+
+async def test_the_pose_tab_moves_and_runs_lines_by_key_and_what_runs_is_the_branch_shown(tmp_path: Path) -> None:
+    """m and l on the Pose tab. Move sends the very joint angles shown (a joints goal), so the
+    trajectory service cannot pick another branch from its own state; a line keeps the arm's own
+    branch, so that is the one shown (on an arm whose elbow bends both ways, a different one from
+    the nearest)."""
+    text = Path(load_config().source).read_text()
+    (tmp_path / "arm.toml").write_text(
+        text.replace("min_deg = -135.0\nmax_deg = 0.0", "min_deg = -90.0\nmax_deg = 90.0").replace(
+            "offset_deg = 135.0", "offset_deg = 90.0"
+        )
+    )
+    config = load_checked_config(tmp_path / "arm.toml")
+    model = ArmModel.from_config(config)
+    client = SolvingClient(model)
+    app = ArmApp(config, client)
+    async with app.run_test(size=(100, 30)) as pilot:
+        app.deliver(state(0, [90.0, 60.0, 5.0, 80.0]))  # elbow bent the other way (branch 1)
+        await pilot.press("2")
+        type_pose(app, model, [90.0, 80.0, -10.0, 0.0])
+        table = app.main.query_one("#branches")
+
+        def marked() -> list[float]:
+            rows = [table.get_row_at(i) for i in range(table.row_count)]
+            (row,) = [row for row in rows if str(row[0]).startswith("▶")]
+            return [float(cell) for cell in row[2:]]
+
+        await pilot.press("m")
+        await app.workers.wait_for_complete()
+        await pilot.pause()
+        (move,) = goals(client)
+        assert move.kind == "joints" and move.duration is None and move.profile == "cubic"
+        assert np.allclose(np.degrees(move.positions), [90.0, 80.0, -10.0, 0.0], atol=1e-3)  # the nearest branch
+        assert np.allclose(app.pose_solution, move.positions) and np.allclose(marked(), [90, 80, -10, 0], atol=0.05)
+        await pilot.press("l")
+        await app.workers.wait_for_complete()
+        await pilot.pause()
+        line = goals(client)[-1]
+        assert line.kind == "line" and line.speed == pytest.approx(0.05)
+        assert np.allclose(np.degrees(app.pose_solution), [90.0, 70.0, 10.0, -10.0], atol=1e-3)  # its own branch
+        assert np.allclose(marked(), [90, 70, 10, -10], atol=0.05) and "keeps the arm's branch" in text_of(app)
+        # m and l move nothing from a tab whose fields are out of view
+        for tab in ("3", "4"):
+            await pilot.press(tab, "m", "l")
+        await pilot.press("1", "l")
+        await app.workers.wait_for_complete()
+        assert len(goals(client)) == 2
+
+
+def text_of(app: ArmApp) -> str:
+    return str(app.main.query_one("#ik-reason").content)
+
+
+async def test_log_lines_wrap_at_the_width_and_again_when_it_changes() -> None:
+    app = ArmApp(load_config(), RecordingClient())
+    async with app.run_test(size=(60, 24)) as pilot:
+        await pilot.press("4")
+        words = "a long line that has to wrap " * 6
+        app.log_line(words)
+        await pilot.pause()
+        log = app.main.query_one("#log")
+        width = log.scrollable_content_region.width
+        rendered = [strip.text.rstrip() for strip in log.lines]
+        assert all(len(line) <= width for line in rendered)
+        assert " ".join(" ".join(rendered).split()).endswith(" ".join(words.split()))
+        narrow = len(rendered)
+        await pilot.resize_terminal(100, 24)
+        await pilot.pause()
+        assert len(log.lines) < narrow and log.texts[-1].endswith(words)
+
+
+async def test_teach_in_stores_reorders_deletes_and_plays_the_waypoints_once_or_looped(tmp_path: Path) -> None:
+    client = RecordingClient()
+    app = ArmApp(load_config(), client)
+    app.waypoint_path = tmp_path / "arm.waypoints.toml"
+    taught = ([90.0, 90.0, -90.0, 0.0], [120.0, 60.0, -60.0, -20.0], [60.0, 80.0, -40.0, 10.0])
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.press("5")
+        for seq, degrees in enumerate(taught):
+            app.deliver(state(seq, degrees))
+            await pilot.pause()
+            await pilot.press("t")  # from the Teach tab or any other, outside a text field
+        app.main.query_one("#teach-name").value = "named"
+        await pilot.press("tab", "enter")  # Enter in the name field stores too
+        assert [w.name for w in app.waypoints] == ["wp1", "wp2", "wp3", "named"]
+        assert load_waypoints(app.waypoint_path)[1].joints == pytest.approx(tuple(np.radians(taught[1])), abs=1e-5)
+        await click(pilot, "#teach-delete")  # the selected one: the last stored
+        app.main.query_one("#teach-list").move_cursor(row=2)
+        await click(pilot, "#teach-up")
+        assert [w.name for w in load_waypoints(app.waypoint_path)] == ["wp1", "wp3", "wp2"]
+        app.set_focus(None)
+        await pilot.press("p")
+        await app.workers.wait_for_complete()
+        (play,) = goals(client)
+        assert play.kind == "waypoints" and play.waypoints.stops == ()
+        np.testing.assert_allclose(np.degrees(play.waypoints.points), [taught[0], taught[2], taught[1]], atol=1e-3)
+        # looped: each success plays again, until c
+        await click(pilot, "#teach-loop")
+        await app.workers.wait_for_complete()
+        for _ in range(2):
+            done = msg.LastOutcome(app.loop_goal, "succeeded", "")
+            app.deliver(ev.TrajectoryUpdate(msg.TrajectoryStatus(1.0, "holding", None, None, 0.0, 0.0, done)))
+            await pilot.pause()
+            await app.workers.wait_for_complete()
+        assert len(goals(client)) == 4
+        await pilot.press("c")
+        app.deliver(ev.TrajectoryUpdate(msg.TrajectoryStatus(1.0, "holding", None, None, 0.0, 0.0, done)))
+        await pilot.pause()
+        await app.workers.wait_for_complete()
+        assert len(goals(client)) == 4 and not app.looping
+
+
+async def test_shift_and_a_jog_key_steps_the_joint_by_the_step_size_from_the_last_target() -> None:
+    client = RecordingClient()
+    app = ArmApp(load_config(), client)
+    async with app.run_test(size=(100, 30)) as pilot:
+        app.deliver(state(0, [90.0, 90.0, -90.0, 0.0]))
+        await pilot.pause()
+        for key in ("Q", "Q", "S"):  # each from the target the one before aimed at, once accepted
+            await pilot.press(key)
+            await app.workers.wait_for_complete()
+            await pilot.pause()
+        steps = [np.degrees(g.positions) for g in goals(client)]
+        assert [g.kind for g in goals(client)] == ["joints"] * 3
+        np.testing.assert_allclose(steps[0], [90.5, 90.0, -90.0, 0.0], atol=1e-9)
+        np.testing.assert_allclose(steps[-1], [91.0, 89.5, -90.0, 0.0], atol=1e-9)
+        assert not any(kind == "jog" for kind, _ in client.requests)

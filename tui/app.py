@@ -23,13 +23,14 @@ from textual.containers import Horizontal, Vertical
 from textual.css.query import NoMatches
 from textual.message import Message
 from textual.screen import Screen
-from textual.widgets import Button, Footer, Input, Log, Select, TabbedContent, TabPane
+from textual.widgets import Button, Checkbox, Footer, Input, Select, TabbedContent, TabPane, Tabs
 
 from services.bus import RemoteError
 from shared.arm import ArmModel
 from shared.config import ArmConfig, DHRow
 from shared.keys import SERVICES, ArmKeys
 from shared.messages.trajectory import GoalRequest, decode_goal_reply
+from shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
 from tui import client as ev
 from tui.widgets import (
     DH_FIELDS,
@@ -43,12 +44,15 @@ from tui.widgets import (
     MotionBar,
     PoseEntry,
     StatusBar,
+    TeachPanel,
+    WrappingLog,
 )
 
 HISTORY_S = 10.0
 REDRAW_HZ = 20.0
 PLOT_HZ = 10.0
 ESTOP_KEY = "f12"
+LOG_LINES = 2000
 ERRORS_KEPT = 500  # a flood of bad messages must not grow memory without bound
 _DH_CELL = re.compile(r"joint\[(\d)\]\.(a|alpha|d|theta_offset)\b")
 
@@ -87,10 +91,24 @@ class ClientEvent(Message):
         )
 
 
+class Pane(TabPane):
+    """A tab pane that never pulls the view back to itself once hidden. Textual may hand the focus of
+    a button hidden by a tab switch to a sibling of it, in the hidden pane, which would switch the
+    tabs straight back (so the digits "did nothing" while a button had focus); the focus goes nowhere
+    instead, and the letter keys jog again."""
+
+    def on_tab_pane_focused(self, event: TabPane.Focused) -> None:
+        if not self.display:
+            event.stop()
+            self.screen.set_focus(None)
+
+
 class MainScreen(Screen):
     """Everything on one screen, in tabs; the status bar, progress and footer stay in view.
 
-    Nothing has focus at first, so the jog keys work at once (Escape leaves an input again)."""
+    Nothing has focus at first, so the jog keys work at once (Escape leaves an input again). The tab
+    bar takes no focus (the digits and the mouse switch tabs): Tab from nothing lands in the active
+    tab's first field, never on the bar, whose digit keys would switch tabs under the typing."""
 
     AUTO_FOCUS = None
 
@@ -99,24 +117,27 @@ class MainScreen(Screen):
         self.model = model
 
     def on_mount(self) -> None:
+        self.query_one(Tabs).can_focus = False
         self.app.call_after_refresh(self.app.connect)
 
     def compose(self) -> ComposeResult:
         yield StatusBar(id="status")
         yield EstopBanner(id="estop-banner")
         with TabbedContent(id="tabs", initial="tab-arm"):
-            with TabPane("Arm", id="tab-arm"), Horizontal(classes="split"):
+            with Pane("Arm", id="tab-arm"), Horizontal(classes="split"):
                 yield JointsPanel(self.model, id="joints")
                 with Vertical(classes="views"):
                     yield ArmView(id="arm-view")
                     yield JointPlot(HISTORY_S, id="plot")
-            with TabPane("Pose", id="tab-pose"), Horizontal(classes="split"):
+            with Pane("Pose", id="tab-pose"), Horizontal(classes="split"):
                 yield PoseEntry(id="pose-entry")
                 yield ArmView(id="pose-view")
-            with TabPane("DH", id="tab-dh"):
+            with Pane("DH", id="tab-dh"):
                 yield DhEditor(self.model.names, id="dh")
-            with TabPane("Log", id="tab-log"):
-                yield Log(id="log", max_lines=2000)
+            with Pane("Log", id="tab-log"):
+                yield WrappingLog(LOG_LINES, id="log")
+            with Pane("Teach", id="tab-teach"):
+                yield TeachPanel(id="teach")
         yield MotionBar(id="motion")
         yield Footer()
 
@@ -129,7 +150,8 @@ class ArmApp(App):
     BINDINGS: ClassVar[list[Binding]] = [
         Binding(ESTOP_KEY, "estop", "E-STOP", priority=True, key_display="F12"),
         Binding("ctrl+r", "reset_estop", "Reset e-stop", priority=True),
-        Binding("m", "move_joints", "Move"),
+        Binding("m", "move", "Move"),
+        Binding("l", "move_line", "Line"),
         Binding("c", "cancel", "Cancel"),
         Binding("h", "home", "Home"),
         Binding("escape", "leave_input", "Jog keys", show=False),
@@ -142,6 +164,16 @@ class ArmApp(App):
         Binding("2", "tab('tab-pose')", "Pose", show=False),
         Binding("3", "tab('tab-dh')", "DH", show=False),
         Binding("4", "tab('tab-log')", "Log", show=False),
+        Binding("5", "tab('tab-teach')", "Teach", show=False),
+        Binding("t", "store_waypoint", "Store", show=False),
+        Binding("p", "play_waypoints", "Play"),
+        *(
+            Binding(
+                key.upper(), f"step({joint + 1}, {sign})", f"step {joint + 1}{'+' if sign > 0 else '-'}", show=False
+            )
+            for joint, pair in enumerate(JOG_KEYS)
+            for key, sign in zip(pair, (1, -1), strict=True)
+        ),
     ]
 
     def __init__(self, config: ArmConfig, client: Client) -> None:
@@ -157,6 +189,10 @@ class ArmApp(App):
         self.estop_sources = {"device": False, "trajectory": False, "local": False}
         self.estop_confirmed: list[str] | None = None  # services that confirmed this client's e-stop
         self.pose_solution: np.ndarray | None = None
+        self.waypoint_path = waypoint_file(config.source)
+        self.waypoints: list[Waypoint] = []
+        self.looping = False  # play the waypoints again whenever the last play succeeded
+        self.loop_goal: str | None = None  # the play running while looping
         self.errors: deque[str] = deque(maxlen=ERRORS_KEPT)  # the latest, for tests and the curious
         self._stale_drawing = False
         self._shown: tuple | None = None  # what the joints panel and drawings show now
@@ -171,6 +207,7 @@ class ArmApp(App):
     def connect(self) -> None:
         """Once the main screen is up: show the arm file's table, then start the zenoh side."""
         self.main.query_one(DhEditor).show_table(self.model.dh, "from the arm file")
+        self._load_waypoints()
         self._redraw()
         self.set_interval(1.0 / REDRAW_HZ, self._redraw_if_stale)
         self.client.start(self.deliver)
@@ -184,7 +221,7 @@ class ArmApp(App):
 
     def log_line(self, line: str, error: bool = False) -> None:
         stamp = time.strftime("%H:%M:%S")
-        self.main.query_one("#log", Log).write_line(f"{stamp} {'ERROR ' if error else ''}{line}")
+        self.main.query_one("#log", WrappingLog).write_line(f"{stamp} {'ERROR ' if error else ''}{line}")
         if error:
             self.errors.append(line)
 
@@ -219,6 +256,8 @@ class ArmApp(App):
             case ev.TrajectoryUpdate(status=traj):
                 self.main.query_one(MotionBar).show(traj)
                 self._set_estop("trajectory", traj.state == "estop")
+                if traj.last is not None and traj.last.goal == self.loop_goal:
+                    self._play_ended(traj.last.outcome)
             case ev.PoseUpdate():
                 self.pose = event
                 self._stale_drawing = True
@@ -383,9 +422,13 @@ class ArmApp(App):
             raise ValueError("duration must be > 0 s (blank: from the joints' speed limits)")
         return {"duration": duration, "profile": str(self.main.query_one("#profile", Select).value)}
 
-    def _send_goal(self, request: GoalRequest, target: np.ndarray | None) -> None:
+    def _send_goal(
+        self, request: GoalRequest, target: np.ndarray | None, then: Callable[[str], None] | None = None
+    ) -> None:
         def accepted(reply: dict[str, Any]) -> None:
             goal, duration = decode_goal_reply(reply)
+            if then is not None:
+                then(goal)
             self.target = target
             if target is not None:
                 self.main.query_one(JointsPanel).show_target(target)
@@ -419,6 +462,7 @@ class ArmApp(App):
         self._send_goal(request, self.model.home.copy())
 
     def action_cancel(self) -> None:
+        self.looping = False
         self.client.jog_release()
         self.run_call("cancel", self.client.cancel, lambda _: self.log_line("goal cancelled"))
 
@@ -440,6 +484,36 @@ class ArmApp(App):
     def action_tab(self, tab: str) -> None:
         self.main.query_one(TabbedContent).active = tab
 
+    @property
+    def active_tab(self) -> str:
+        return self.main.query_one(TabbedContent).active
+
+    @on(TabbedContent.TabActivated)
+    def _tab_shown(self, event: TabbedContent.TabActivated) -> None:
+        """Keys never go to a field out of view: a focus left in the hidden tab goes nowhere (the
+        letter keys jog again, Tab lands in this tab's first field); the footer shows this tab's keys."""
+        focused = self.focused
+        if focused is not None and event.pane not in focused.ancestors:
+            self.set_focus(None)
+        self.refresh_bindings()
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        """m moves what the tab in view shows (the Arm tab's targets, the Pose tab's pose) and l runs
+        the Pose tab's line; neither moves the arm from a tab whose fields are out of view."""
+        if action == "move":
+            return self.active_tab in ("tab-arm", "tab-pose")
+        if action == "move_line":
+            return self.active_tab == "tab-pose"
+        if action == "play_waypoints":
+            return self.active_tab == "tab-teach"
+        return True
+
+    def action_move(self) -> None:
+        if self.active_tab == "tab-pose":
+            self.action_move_pose()
+        elif self.active_tab == "tab-arm":
+            self.action_move_joints()
+
     # -------------------------------------------------------------- pose entry
 
     def _pose(self) -> tuple[float, float, float, float]:
@@ -449,48 +523,165 @@ class ArmApp(App):
         x, y, z, phi = values
         return x / 1000.0, y / 1000.0, z / 1000.0, math.radians(phi)
 
-    def _solve_then(self, then: Callable[[dict[str, Any]], None] | None) -> None:
+    def _solve_then(self, then: Callable[[np.ndarray], None] | None, line: bool = False) -> None:
+        """Solve the typed pose, list every branch, mark and ghost the one that will run, then `then(q)`.
+
+        A joint-space move runs the branch nearest the measured angles (kinematics' choice); a line
+        cannot change branch on the way, so it runs the branch the arm is on now (or nothing)."""
         try:
             x, y, z, phi = self._pose()
         except ValueError as exc:
             self.main.query_one(PoseEntry).show_reason(str(exc))
             return
+        measured = self.measured
 
         def solved(reply: dict[str, Any]) -> None:
-            self.main.query_one(PoseEntry).show_solution(reply)
+            why = "valid and nearest the measured angles"
+            if line and reply.get("q") is not None and measured is not None:
+                reply, why = self._line_branch(reply, measured)
+            self.main.query_one(PoseEntry).show_solution(reply, why)
             q = reply.get("q")
             self.pose_solution = None if q is None else np.asarray(q, dtype=float)
             self._redraw()
-            if then is not None and q is not None:
-                then(reply)
+            if then is not None and self.pose_solution is not None:
+                then(self.pose_solution)
 
-        self.run_call("pose solve", lambda: self.client.ik(x, y, z, phi, self.measured), solved)
+        self.run_call("pose solve", lambda: self.client.ik(x, y, z, phi, measured), solved)
+
+    def _line_branch(self, reply: dict[str, Any], measured: np.ndarray) -> tuple[dict[str, Any], str]:
+        """The IK reply with the branch of the measured configuration chosen (a line keeps it), or
+        nothing chosen and the reason when the target lies off that branch."""
+        here = self.model.ik(*(float(c) for c in self.model.pose(measured)), current=measured).branches
+        own = min((b for b in here if b.q is not None), key=lambda b: float(np.sum((np.asarray(b.q) - measured) ** 2)))
+        branch = reply["branches"][own.index]
+        if branch.get("valid"):
+            return {**reply, "chosen": own.index, "q": branch["q"]}, f"a line keeps the arm's branch ({own.name})"
+        reason = f"a line cannot change IK branch, and the target is not reachable on the arm's ({own.name}): use Move"
+        return {**reply, "chosen": None, "q": None, "reason": reason}, ""
 
     def action_solve(self) -> None:
         self._solve_then(None)
 
     def action_move_pose(self) -> None:
-        """Solve first (to show the branch and ghost it), then let trajectory move in joint space."""
-        self._move_pose("pose")
-
-    def action_move_line(self) -> None:
-        self._move_pose("line")
-
-    def _move_pose(self, kind: str) -> None:
+        """Solve (to list the branches and ghost the chosen one), then move to exactly that branch: it
+        goes as a joints goal, so the trajectory service cannot choose another from its own state."""
         try:
-            pose = self._pose()
             options = self._motion_options()
-            if kind == "line":
-                speed = self._number("#line-speed", "line speed", 50.0)
-                if speed is None or speed <= 0:
-                    raise ValueError("line speed must be > 0 mm/s")
-                request = GoalRequest(kind, pose=pose, profile=options["profile"], speed=speed / 1000.0)
-            else:
-                request = GoalRequest(kind, pose=pose, **options)
         except ValueError as exc:
             self.main.query_one(PoseEntry).show_reason(str(exc))
             return
-        self._solve_then(lambda reply: self._send_goal(request, np.asarray(reply["q"], dtype=float)))
+        self._solve_then(lambda q: self._send_goal(GoalRequest("joints", positions=q, **options), q))
+
+    def action_move_line(self) -> None:
+        """Solve on the arm's own branch (the one a line keeps) and ghost it, then run the line."""
+        try:
+            pose = self._pose()
+            profile = self._motion_options()["profile"]
+            speed = self._number("#line-speed", "line speed", 50.0)
+            if speed is None or speed <= 0:
+                raise ValueError("line speed must be > 0 mm/s")
+        except ValueError as exc:
+            self.main.query_one(PoseEntry).show_reason(str(exc))
+            return
+        request = GoalRequest("line", pose=pose, profile=profile, speed=speed / 1000.0)
+        self._solve_then(lambda q: self._send_goal(request, q), line=True)
+
+    # -------------------------------------------------------------- teach-in
+
+    def _load_waypoints(self) -> None:
+        teach = self.main.query_one(TeachPanel)
+        if not self.waypoint_path.exists():
+            teach.show_status(f"{self.waypoint_path}: no waypoints yet (t stores where the arm is)")
+        else:
+            try:
+                self.waypoints = load_waypoints(self.waypoint_path)
+            except ValueError as exc:  # a ConfigError
+                teach.show_status(str(exc), bad=True)
+                self.log_line(str(exc), error=True)
+                return
+            teach.show_status(f"{self.waypoint_path}: {len(self.waypoints)} waypoints")
+        teach.show_waypoints(self.waypoints)
+
+    def _save_waypoints(self, done: str, selected: int | None = None) -> None:
+        teach = self.main.query_one(TeachPanel)
+        try:
+            self.waypoint_path.write_text(format_waypoints(self.waypoints, self.config.source), encoding="utf-8")
+        except OSError as exc:
+            teach.show_status(f"{self.waypoint_path}: cannot be written: {exc.strerror or exc}", bad=True)
+            return
+        teach.show_waypoints(self.waypoints, selected)
+        teach.show_status(f"{self.waypoint_path}: {done}")
+        self.log_line(f"waypoints: {done}")
+
+    def action_store_waypoint(self) -> None:
+        """Store the measured joints as a waypoint (the name typed, or the next free wpN)."""
+        if self.measured is None:
+            self._refuse("no measured joint state to store")
+            return
+        if self.waypoints and self.waypoints[0].joints is None:
+            self._refuse(f"{self.waypoint_path} holds pose waypoints; a taught waypoint is joint angles")
+            return
+        names = {w.name for w in self.waypoints}
+        name = self.main.query_one("#teach-name", Input).value.strip()
+        if not name:
+            name = next(f"wp{i}" for i in range(1, len(names) + 2) if f"wp{i}" not in names)
+        if name in names:
+            self._refuse(f"a waypoint named {name!r} exists already")
+            return
+        stop = self.main.query_one("#teach-stop", Checkbox).value
+        self.waypoints.append(Waypoint(name, tuple(float(q) for q in self.measured), stop=stop))
+        self.main.query_one("#teach-name", Input).value = ""
+        self._save_waypoints(f"stored {name!r}", len(self.waypoints) - 1)
+
+    def _reorder(self, offset: int | None) -> None:
+        """Move the selected waypoint by `offset` (None deletes it)."""
+        i = self.main.query_one(TeachPanel).selected()
+        if i is None:
+            return
+        if offset is None:
+            gone = self.waypoints.pop(i)
+            self._save_waypoints(f"deleted {gone.name!r}", i)
+            return
+        j = i + offset
+        if 0 <= j < len(self.waypoints):
+            self.waypoints.insert(j, self.waypoints.pop(i))
+            self._save_waypoints(f"moved {self.waypoints[j].name!r} to {j}", j)
+
+    def action_play_waypoints(self, loop: bool = False) -> None:
+        """Play the waypoints once (or looped until c cancels) as one waypoints goal."""
+        try:
+            request = GoalRequest("waypoints", waypoints=to_command(self.waypoints))
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self.looping = loop
+        target = None if self.waypoints[-1].joints is None else np.array(self.waypoints[-1].joints)
+        self._send_goal(request, target, self._playing)
+
+    def _playing(self, goal: str) -> None:
+        self.loop_goal = goal
+
+    def _play_ended(self, outcome: str) -> None:
+        self.loop_goal = None
+        if self.looping and outcome == "succeeded":
+            self.action_play_waypoints(loop=True)
+        else:
+            self.looping = False
+
+    def action_step(self, joint: int, sign: int) -> None:
+        """Fine jog: move one joint by the step size from where the last goal aimed (or the arm is)."""
+        try:
+            step = self._number("#step-size", "step size", 0.5)
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        base = self.target if self.target is not None else self.measured
+        if base is None or not step:
+            return
+        target = base.copy()
+        j = joint - 1
+        target[j] = min(max(target[j] + sign * math.radians(abs(step)), self.model.lower[j]), self.model.upper[j])
+        self._send_goal(GoalRequest("joints", positions=target), target)
 
     # -------------------------------------------------------------- DH table
 
@@ -551,6 +742,12 @@ class ArmApp(App):
             "move-line": self.action_move_line,
             "dh-apply": self.action_apply_dh,
             "dh-reload": self.action_reload_dh,
+            "teach-store": self.action_store_waypoint,
+            "teach-up": lambda: self._reorder(-1),
+            "teach-down": lambda: self._reorder(+1),
+            "teach-delete": lambda: self._reorder(None),
+            "teach-play": self.action_play_waypoints,
+            "teach-loop": lambda: self.action_play_waypoints(loop=True),
         }
         if event.button.id in actions:
             actions[event.button.id]()
@@ -565,17 +762,25 @@ class ArmApp(App):
             self.action_solve()
         elif name.startswith("dh-"):
             self.action_apply_dh()
+        elif name == "teach-name":
+            self.action_store_waypoint()
 
     def get_system_commands(self, screen: Screen) -> Iterable[SystemCommand]:
         yield from super().get_system_commands(screen)
         yield SystemCommand("E-stop", f"Stop all motion now ({ESTOP_KEY.upper()} on every screen)", self.action_estop)
         yield SystemCommand("Reset e-stop", "Let the arm move again (asks first; ctrl+r)", self.action_reset_estop)
-        yield SystemCommand("Move joints", "Move to the typed target angles (m)", self.action_move_joints)
+        yield SystemCommand(
+            "Move joints", "Move to the typed target angles (m on the Arm tab)", self.action_move_joints
+        )
         yield SystemCommand("Home", "Move every joint to its home angle (h)", self.action_home)
         yield SystemCommand("Cancel goal", "Stop the running goal with a smooth ramp (c)", self.action_cancel)
         yield SystemCommand("Solve pose", "List every IK branch of the typed pose", self.action_solve)
-        yield SystemCommand("Move to pose", "Move to the typed pose in joint space", self.action_move_pose)
-        yield SystemCommand("Move in a line", "Move to the typed pose along a straight line", self.action_move_line)
+        yield SystemCommand(
+            "Move to pose", "Move to the typed pose in joint space (m on the Pose tab)", self.action_move_pose
+        )
+        yield SystemCommand(
+            "Move in a line", "Move to the typed pose along a straight line (l on the Pose tab)", self.action_move_line
+        )
         yield SystemCommand(
             "Apply DH table", "Send the edited DH table to the kinematics service", self.action_apply_dh
         )
@@ -588,5 +793,22 @@ class ArmApp(App):
                     f"A short jog of joint {joint + 1} (hold {key} to keep moving)",
                     lambda j=joint + 1, s=sign: self.action_jog(j, s),
                 )
-        for tab, title in (("tab-arm", "Arm"), ("tab-pose", "Pose"), ("tab-dh", "DH"), ("tab-log", "Log")):
+        yield SystemCommand(
+            "Store waypoint", "Store where the arm is as a named waypoint (t)", self.action_store_waypoint
+        )
+        yield SystemCommand(
+            "Play waypoints", "Move through every waypoint, once (p on the Teach tab)", self.action_play_waypoints
+        )
+        yield SystemCommand(
+            "Loop waypoints",
+            "Play the waypoints again and again until cancelled (c)",
+            lambda: self.action_play_waypoints(loop=True),
+        )
+        for tab, title in (
+            ("tab-arm", "Arm"),
+            ("tab-pose", "Pose"),
+            ("tab-dh", "DH"),
+            ("tab-log", "Log"),
+            ("tab-teach", "Teach"),
+        ):
             yield SystemCommand(f"Show {title} tab", f"Switch to the {title} tab", lambda t=tab: self.action_tab(t))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections import deque
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -14,15 +15,17 @@ import numpy as np
 from rich.text import Text
 from textual.app import ComposeResult
 from textual.containers import Horizontal, Vertical
+from textual.events import Resize
 from textual.reactive import reactive
 from textual.screen import ModalScreen
 from textual.widget import Widget
-from textual.widgets import Button, DataTable, Input, Label, ProgressBar, Select, Static
+from textual.widgets import Button, Checkbox, DataTable, Input, Label, ProgressBar, RichLog, Select, Static
 
 from shared.arm import ArmModel
 from shared.keys import SERVICES
 from shared.messages.joints import DeviceStatus
 from shared.messages.trajectory import TrajectoryStatus
+from shared.teach import Waypoint
 from tui.canvas import BrailleCanvas
 from tui.drawing import ARM_LAYERS, PLOT_LAYERS, draw_plot, draw_side, draw_top, plot_range
 
@@ -105,6 +108,29 @@ class Readout(Widget):
 
     def render(self) -> str:
         return self.text
+
+
+class WrappingLog(RichLog):
+    """The Log tab: every line wraps at the widget's width, and is wrapped again when that changes
+    (RichLog wraps once, when written). `texts` keeps the latest lines as written."""
+
+    def __init__(self, max_lines: int, **kwargs) -> None:
+        super().__init__(max_lines=max_lines, wrap=True, markup=False, highlight=False, min_width=1, **kwargs)
+        self.texts: deque[str] = deque(maxlen=max_lines)
+        self._wrapped_width = 0
+
+    def write_line(self, text: str) -> None:
+        self.texts.append(text)
+        self.write(text)
+
+    def on_resize(self, event: Resize) -> None:
+        width = event.size.width
+        if self._wrapped_width and width and width != self._wrapped_width:
+            self.clear()
+            for text in self.texts:
+                self.write(text)
+        super().on_resize(event)
+        self._wrapped_width = width or self._wrapped_width
 
 
 class EstopBanner(Static):
@@ -374,7 +400,7 @@ class PoseEntry(Vertical):
         table = self.query_one("#branches", DataTable)
         table.add_columns("branch", "ok", "θ1°", "θ2°", "θ3°", "θ4°")
 
-    def show_solution(self, reply: dict) -> None:
+    def show_solution(self, reply: dict, why: str = "valid and nearest the measured angles") -> None:
         table = self.query_one("#branches", DataTable)
         table.clear()
         why_not = []
@@ -394,7 +420,7 @@ class PoseEntry(Vertical):
         chosen = reply.get("chosen")
         lines = [reply["reason"]] if reply.get("reason") else []
         if chosen is not None:
-            lines.append("▶ chosen: valid and nearest the measured angles")
+            lines.append(f"▶ chosen: {why}")
         if reply.get("note"):
             lines.append(reply["note"])
         self.show_reason("\n".join(lines + why_not), bad=bool(reply.get("reason")))
@@ -466,3 +492,48 @@ class DhEditor(Vertical):
             return
         x, y, z, phi_deg = pose
         label.text = f"FK at the measured angles: x {x:.1f} y {y:.1f} z {z:.1f} mm  φ {phi_deg:.1f}°"
+
+
+class TeachPanel(Vertical):
+    """Teach-in: store where the arm is as a named waypoint, reorder, delete, play once or looped;
+    the step size of the fine jog (shift + a jog key)."""
+
+    def compose(self) -> ComposeResult:
+        with Horizontal(classes="teach-row"):
+            yield Label("name", classes="field-label")
+            yield Input(placeholder="auto", id="teach-name", compact=True)
+            yield Checkbox("stop", id="teach-stop", compact=True)
+            yield Button("Store (t)", id="teach-store", compact=True)
+        yield DataTable(id="teach-list", cursor_type="row", zebra_stripes=True)
+        with Horizontal(classes="teach-row"):
+            yield Button("Up", id="teach-up", compact=True)
+            yield Button("Down", id="teach-down", compact=True)
+            yield Button("Delete", id="teach-delete", compact=True)
+            yield Button("Play (p)", id="teach-play", compact=True)
+            yield Button("Loop", id="teach-loop", compact=True)
+        with Horizontal(classes="teach-row"):
+            yield Label("fine jog step °", classes="field-label")
+            yield Input("0.5", id="step-size", compact=True, type="number")
+            yield Label("shift + a jog key", classes="field-label")
+        yield Label("", id="teach-status")
+
+    def on_mount(self) -> None:
+        self.query_one("#teach-list", DataTable).add_columns("#", "name", "θ1°", "θ2°", "θ3°", "θ4°", "stop")
+
+    def show_waypoints(self, waypoints: Sequence[Waypoint], selected: int | None = None) -> None:
+        table = self.query_one("#teach-list", DataTable)
+        table.clear()
+        for i, w in enumerate(waypoints):
+            angles = [fmt(math.degrees(q)) for q in w.joints] if w.joints is not None else ["pose"] + [""] * 3
+            table.add_row(str(i), w.name, *angles, "■" if w.stop else "")
+        if selected is not None and waypoints:
+            table.move_cursor(row=min(selected, len(waypoints) - 1))
+
+    def selected(self) -> int | None:
+        table = self.query_one("#teach-list", DataTable)
+        return table.cursor_row if table.row_count else None
+
+    def show_status(self, words: str, bad: bool = False) -> None:
+        label = self.query_one("#teach-status", Label)
+        label.update(words)
+        label.set_class(bad, "-bad")
