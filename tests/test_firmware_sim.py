@@ -367,6 +367,26 @@ def test_late_and_early_entries_are_refused_and_counted(armed: tuple[AvrSim, Lin
     assert_pins_hold(sim, expected, 0.2)
 
 
+def test_a_burst_of_queued_frames_written_at_once_is_taken_whole(armed: tuple[AvrSim, Link]) -> None:
+    _sim, link = armed
+    before = link.state()
+    first = before.frame + 2
+    entries = ramp(1200, 2, 30)
+    burst = b"".join(
+        wire.encode_frame(wire.QueueTargets(first + k, tuple(entries[k : k + 5])), HOST_SEQ_BASE - 100 + k)
+        for k in range(0, 30, 5)
+    )
+    assert len(burst) > 2 * 128, "more than the receive ring holds"
+    link.send_raw(burst)
+    after = link.wait_state(lambda s: s.frames_good - before.frames_good >= 6)
+    assert (after.overruns, after.framing_errors, after.crc_errors) == (
+        before.overruns,
+        before.framing_errors,
+        before.crc_errors,
+    )
+    assert after.frames_good - before.frames_good == 6 and after.last_seq == HOST_SEQ_BASE - 75
+
+
 def test_watchdog_trips_clears_the_queue_and_pins_hold(armed: tuple[AvrSim, Link]) -> None:
     sim, link = armed
     configure(link, 544, 2400, 500)

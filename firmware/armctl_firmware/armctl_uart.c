@@ -6,13 +6,15 @@
 
 /*
  * Protocol v2 keeps both directions light: QUEUE_TARGETS draws no reply, and the device sends one
- * 54-byte STATE per 20 ms frame, so uart_write() never waits for the transmit ring in service. The
- * rings are sized for bursts (a host that stalls, then writes what it queued meanwhile at once,
- * or a burst of replies): 256 entries each. 256 is also the largest size for which the uint8_t
- * indices below stay single-byte (atomic).
+ * 54-byte STATE per 20 ms frame, so the main loop drains the receive ring as fast as bytes come
+ * (tests/test_firmware_sim.py: a burst of six full QUEUE_TARGETS at once loses nothing) and waits
+ * for the transmit ring only when a host asks several questions at once. 128 entries each hold 11 ms
+ * of the line in either direction; the Uno's 2 KB of RAM must also hold the 32-frame queue and
+ * leave 1 KB for the stack. Powers of two, at most 256 so the uint8_t indices stay single-byte
+ * (atomic).
  */
-#define RX_RING 256u /* powers of two, at most 256 */
-#define TX_RING 256u
+#define RX_RING 128u
+#define TX_RING 128u
 
 static volatile uint16_t rx_ring[RX_RING]; /* low byte: data, high byte: bytes lost before it */
 static volatile uint8_t rx_head;
