@@ -4,12 +4,13 @@
 
 Runs the firmware in the harness twice, paced to real time and free running (`--fast`). In each
 run the host streams a sawtooth ramp the way the gateway does (protocol v2): every STATE (one per
-device frame) is answered with a QUEUE_TARGETS carrying the next five frames from a few frames
-ahead, so both UART interrupts are as busy as in service. Each joint's target moves 4 µs per frame
-(1200 + 100·j + 4·(frame mod 100)). The script maps every measured pulse to its device frame
-(pin 3's rising edges are the frame starts) and prints, per pin, how far the measured widths
-(emulated time, 62.5 ns resolution) are from their frame's target, and the one-frame steps as a
-multiple of the planned 4 µs. Needs `make -C firmware` and `make -C firmware/sim`.
+device frame) is answered with QUEUE_TARGETS that keep the next ten frames queued, five entries a
+message, so both UART interrupts are as busy as in service. Each joint's target moves 4 µs per
+frame (1200 + 100·j + 4·(frame mod 100)); the device's late and underrun counters should stay 0.
+The script maps every measured pulse to its device frame (pin 3's rising edges are the frame
+starts) and prints, per pin, how far the measured widths (emulated time, 62.5 ns resolution) are
+from their frame's target, and the one-frame steps as a multiple of the planned 4 µs. Needs
+`make -C firmware` and `make -C firmware/sim`.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def stream(port: serial.Serial, sim: AvrSim, seconds: float) -> list[wire.State]
         received += states
         if states:
             now = states[-1].frame
-            first = now + 2 if queued_until is None else max(queued_until + 1, now + 2)
+            first = now + 5 if queued_until is None else max(queued_until + 1, now + 2)
             while first <= now + LEAD_FRAMES:  # keep LEAD_FRAMES queued, without gaps
                 entries = tuple(tuple(target(first + k, j) for j in range(4)) for k in range(wire.BATCH_MAX))
                 port.write(wire.encode_frame(wire.QueueTargets(first, entries), seq))
