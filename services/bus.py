@@ -8,6 +8,7 @@ process waits on an event set by SIGINT/SIGTERM, then undeclares what it declare
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import signal
@@ -173,6 +174,65 @@ def alive_services(session: zenoh.Session, keys: ArmKeys, timeout: float = 1.0) 
         if reply.ok is not None:
             found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
     return found
+
+
+def declare_alive(session: zenoh.Session, keys: ArmKeys, service: str) -> list[zenoh.LivelinessToken]:
+    """A service's liveliness tokens: `alive/<service>` (what `armctl status` lists) and the one that
+    names its zenoh session (what its peers' PeerFilter goes by)."""
+    tokens = session.liveliness()
+    return [tokens.declare_token(keys.alive(service)), tokens.declare_token(keys.holder(service, str(session.zid())))]
+
+
+class SourcedPublisher:
+    """A publisher whose samples carry its id as zenoh's source info, so that a subscriber can tell
+    which session sent them (PeerFilter)."""
+
+    def __init__(self, session: zenoh.Session, key: str, **options: Any) -> None:
+        self._publisher = session.declare_publisher(key, **options)
+        self._sequence = itertools.count()
+
+    def put(self, payload: bytes) -> None:
+        self._publisher.put(payload, source_info=zenoh.SourceInfo(self._publisher.id, next(self._sequence)))
+
+    def undeclare(self) -> None:
+        self._publisher.undeclare()
+
+
+class PeerFilter:
+    """Which zenoh session runs a peer service (by its `alive/<service>/<zid>` token), so that a
+    service takes what it hears on the peer's keys from that session only.
+
+    Defence in depth for stacks without access control (docs/security.md): a second gateway started
+    for the same arm, or a tool publishing on a live stack, is ignored instead of mixed in. It
+    does not stop a deliberate attacker, who can stamp the peer's id on its own samples (source
+    info is not authenticated): that is what `--secure` is for. While no session holds the token
+    (a peer run by hand, or a test's stand-in), there is nobody to tell apart and every sample is taken."""
+
+    def __init__(self, session: zenoh.Session, keys: ArmKeys, service: str) -> None:
+        self.service = service
+        self._holders: set[str] = set()
+        self._lock = threading.Lock()
+        self.subscriber = session.liveliness().declare_subscriber(keys.holders(service), self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        zid = str(sample.key_expr).rsplit("/", 1)[1]
+        with self._lock:
+            (self._holders.add if sample.kind == zenoh.SampleKind.PUT else self._holders.discard)(zid)
+
+    def refusal(self, sample: zenoh.Sample) -> str | None:
+        """Why `sample` is not to be taken from its sender; None when it is."""
+        with self._lock:
+            holders = sorted(self._holders)
+        if not holders:
+            return None
+        info = sample.source_info
+        source = str(info.source_id.zid) if info is not None else None
+        if len(holders) > 1:
+            return f"{len(holders)} sessions claim to run the {self.service} ({', '.join(holders)}): taking from none"
+        if source != holders[0]:
+            sender = source or "unknown"
+            return f"not from the {self.service} (sent by session {sender}; the {self.service} is {holders[0]})"
+        return None
 
 
 def wait_for_signal(extra_stop: threading.Event | None = None) -> None:

@@ -155,16 +155,18 @@ class Gateway:
         self._limited = logs.RateLimitedLog(log)  # a bad stream runs at 50 Hz: one line and a count
         self._threads: list[threading.Thread] = []
         self._came_up = False
-        self._state_pub: zenoh.Publisher | None = None
-        self._status_pub: zenoh.Publisher | None = None
+        self._state_pub: bus.SourcedPublisher | None = None
+        self._status_pub: bus.SourcedPublisher | None = None
 
     # ---- zenoh side -------------------------------------------------------------------------
 
     def start(self, session: zenoh.Session) -> list[Any]:
         """Declare everything and start the threads; returns what must be undeclared at the end."""
-        self._state_pub = session.declare_publisher(self.keys.joints_state)
-        self._status_pub = session.declare_publisher(self.keys.device_status)
+        self._state_pub = bus.SourcedPublisher(session, self.keys.joints_state)
+        self._status_pub = bus.SourcedPublisher(session, self.keys.device_status)
+        self._trajectory = bus.PeerFilter(session, self.keys, "trajectory")  # joints/command: from it only
         declared: list[Any] = [
+            self._trajectory.subscriber,
             session.declare_subscriber(self.keys.joints_command, self._on_command),
             session.liveliness().declare_subscriber(
                 self.keys.alive("trajectory"), self._on_trajectory_liveliness, history=True
@@ -172,7 +174,7 @@ class Gateway:
             session.declare_queryable(self.keys.estop, bus.serve(self._on_estop, "estop", self.log)),
             self._state_pub,
             self._status_pub,
-            session.liveliness().declare_token(self.keys.alive(SERVICE)),
+            *bus.declare_alive(session, self.keys, SERVICE),
         ]
         for target in (self._link_loop, self._control_loop):
             thread = threading.Thread(target=target, name=target.__name__, daemon=True)
@@ -189,6 +191,9 @@ class Gateway:
             thread.join(5.0)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
+        if why := self._trajectory.refusal(sample):
+            self._reject(None, why)
+            return
         try:
             cmd = JointCommand.from_message(codec.decode(sample.payload.to_bytes()))
         except codec.MessageError as exc:

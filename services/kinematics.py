@@ -117,7 +117,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
         session.declare_queryable(keys.config_dh, bus.serve(service.config_dh, "config/dh", log)),
         session.declare_subscriber(keys.joints_state, _state_callback(service)),
     ]
-    declared.append(session.liveliness().declare_token(keys.alive(SERVICE)))
+    declared += bus.declare_alive(session, keys, SERVICE)
     service.announce()
     log(f"serving arm {keys.arm} ({config.source})")
     try:

@@ -515,12 +515,17 @@ def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
             k += int(behind / service.period)
 
 
-def _subscriber_callback(name: str, handle: Callable[[dict[str, Any]], None]) -> Callable[[zenoh.Sample], None]:
+def _subscriber_callback(
+    name: str, handle: Callable[[dict[str, Any]], None], peer: bus.PeerFilter | None = None
+) -> Callable[[zenoh.Sample], None]:
     """A subscriber callback that decodes a payload and drops (with a bounded, rate-limited log
-    line) what is bad."""
+    line) what is bad, or not from the peer that owns the key."""
     limited = logs.RateLimitedLog(log)
 
     def callback(sample: zenoh.Sample) -> None:
+        if peer is not None and (why := peer.refusal(sample)):
+            limited(f"{name}: ignored a sample", f"{name}: ignored a sample {why}")
+            return
         try:
             handle(codec.decode(sample.payload.to_bytes()))
         except (codec.MessageError, ConfigError, ValueError) as exc:
@@ -535,13 +540,15 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     realtime()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     session = bus.open_session(connect)
-    commands = session.declare_publisher(
+    commands = bus.SourcedPublisher(
+        session,
         keys.joints_command,
         priority=zenoh.Priority.REAL_TIME,
         express=True,
         congestion_control=zenoh.CongestionControl.BLOCK,  # a setpoint is never dropped on the way out
     )
-    statuses = session.declare_publisher(keys.trajectory_status)
+    statuses = bus.SourcedPublisher(session, keys.trajectory_status)
+    gateway = bus.PeerFilter(session, keys, "gateway")  # joints/state and device/status: from it only
     service = TrajectoryService(
         config,
         keys,
@@ -563,9 +570,10 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
         service.on_gateway(sample.kind == zenoh.SampleKind.PUT, time.monotonic())
 
     declared: list[Any] = [
-        session.declare_subscriber(keys.joints_state, _subscriber_callback("joints/state", on_state)),
+        gateway.subscriber,
+        session.declare_subscriber(keys.joints_state, _subscriber_callback("joints/state", on_state, gateway)),
         session.declare_subscriber(keys.config_dh, _subscriber_callback("config/dh", on_dh)),
-        session.declare_subscriber(keys.device_status, _subscriber_callback("device/status", on_device)),
+        session.declare_subscriber(keys.device_status, _subscriber_callback("device/status", on_device, gateway)),
         session.liveliness().declare_subscriber(keys.alive("gateway"), on_alive, history=True),
         session.declare_queryable(keys.trajectory_goal, bus.serve(service.on_goal, "goal", log)),
         session.declare_queryable(keys.trajectory_cancel, bus.serve(service.on_cancel, "cancel", log)),
@@ -576,7 +584,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     stop = threading.Event()
     stream = threading.Thread(target=run_stream, args=(service, stop), name="stream", daemon=True)
     stream.start()
-    declared.append(session.liveliness().declare_token(keys.alive(SERVICE)))
+    declared += bus.declare_alive(session, keys, SERVICE)
     log(f"serving arm {keys.arm} at {rate_hz:g} Hz")
     try:
         bus.wait_for_signal()

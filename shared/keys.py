@@ -12,6 +12,7 @@ The tree, for one arm (`<arm>` is the arm id from the arm file, `arm0` by defaul
     armctl/<arm>/device/status                   publication         (gateway)
     armctl/<arm>/estop                           queryable           (trajectory and gateway)
     armctl/<arm>/alive/<service>                 liveliness tokens   (every service)
+    armctl/<arm>/alive/<service>/<zid>           liveliness tokens   (every service: the zenoh session it runs in)
 
 Payloads and units are documented in docs/protocol.md.
 """
@@ -86,6 +87,14 @@ class ArmKeys:
         if service not in SERVICES:
             raise ValueError(f"unknown service {service!r}; known: {', '.join(SERVICES)}")
         return self._key(f"alive/{service}")
+
+    def holder(self, service: str, zid: str) -> str:
+        """The token naming the zenoh session a service runs in, so that its peers take its samples
+        and nobody else's (services/bus.PeerFilter). `alive/*` does not match it."""
+        return f"{self.alive(service)}/{zid}"
+
+    def holders(self, service: str) -> str:
+        return f"{self.alive(service)}/*"
 
     @property
     def alive_any(self) -> str:
