@@ -157,6 +157,7 @@ class Gateway:
         self._came_up = False
         self._state_pub: bus.SourcedPublisher | None = None
         self._status_pub: bus.SourcedPublisher | None = None
+        self._trajectory: bus.PeerFilter | None = None  # who runs the trajectory service, once started
 
     # ---- zenoh side -------------------------------------------------------------------------
 
@@ -191,7 +192,7 @@ class Gateway:
             thread.join(5.0)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        if why := self._trajectory.refusal(sample):
+        if self._trajectory is not None and (why := self._trajectory.refusal(sample)):
             self._reject(None, why)
             return
         try:
