@@ -173,7 +173,8 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
         return sum(int(m.group(1)) if m else 1 for m in counted)
 
     expected = {
-        "trajectory: joints/state: ignored a bad message": counts[KEYS.joints_state],
+        # not from the gateway's session: the trajectory service ignores it before decoding (PeerFilter)
+        "trajectory: joints/state: ignored a sample": counts[KEYS.joints_state],
         "trajectory: config/dh: ignored a bad message": counts[KEYS.config_dh],
     }
     if HAVE_KINEMATICS:
