@@ -1,10 +1,11 @@
 # armctl: `make run` sets up and runs the whole stack on a simulated arm with the TUI;
-# `make test` sets up and runs the tests. Both create .venv and install armctl into it.
+# `make test` sets up and runs the tests; `make test-loaded` runs them with two busy processes
+# beside them. Each creates .venv and installs armctl into it.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test lint firmware bench clean
+.PHONY: run test test-loaded lint firmware bench clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,6 +19,11 @@ run: $(BIN)/.installed
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
+
+# the same suite with two busy processes beside it (tests/loaded.py stops them by PID afterwards)
+test-loaded: $(BIN)/.installed
+	$(BIN)/ruff check .
+	$(BIN)/python tests/loaded.py $(BIN)/pytest -q
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .
