@@ -117,3 +117,18 @@ def wait_until(
             shown = shown if len(shown) <= 2000 else shown[:2000] + " …"
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what}; last seen: {shown}")
         time.sleep(interval)
+
+
+def wait_routed(endpoint: str, key: str, timeout: float = 10.0) -> None:
+    """Wait until the router knows a subscriber on `key` (a publisher in a fresh session of its own
+    sees a match): a put on `key` from then on reaches that subscriber. Use it where the test's
+    own subscriber is the only one on the key, instead of sleeping for its declaration to travel."""
+    from services import bus
+
+    session = bus.open_session([endpoint])
+    try:
+        publisher = session.declare_publisher(key)
+        wait_until(f"a subscriber on {key} known to the router", lambda: publisher.matching_status.matching, timeout)
+        publisher.undeclare()
+    finally:
+        session.close()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 import signal
 import threading
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -21,7 +20,7 @@ from shared.config import load_config
 from shared.keys import ArmKeys
 from shared.messages.joints import JointState
 from shared.messages.kinematics import Pose
-from tests.conftest import Processes, wait_until
+from tests.conftest import Processes, wait_routed, wait_until
 
 KEYS = ArmKeys("arm0")
 CONFIG = load_config()
@@ -221,9 +220,9 @@ def test_a_bad_dh_table_is_refused_naming_row_and_parameter(kinematics, client_s
 # ------------------------------------------------------------------ DH changes
 
 
-def test_a_new_dh_table_is_served_used_and_announced(kinematics, client_session, subscribe):
+def test_a_new_dh_table_is_served_used_and_announced(kinematics, router, client_session, subscribe):
     announcements = subscribe(KEYS.config_dh)
-    time.sleep(0.3)  # the subscription reaches the router
+    wait_routed(router, KEYS.config_dh)
     longer = [
         r.__class__(r.a * (1.5 if i in (1, 2) else 1.0), r.alpha, r.d, r.theta_offset) for i, r in enumerate(CONFIG.dh)
     ]
@@ -240,7 +239,7 @@ def test_a_new_dh_table_is_served_used_and_announced(kinematics, client_session,
 
 def test_the_service_announces_its_table_when_it_starts(processes, router, client_session, subscribe):
     announcements = subscribe(KEYS.config_dh)
-    time.sleep(0.3)
+    wait_routed(router, KEYS.config_dh)
     processes.start("services.kinematics", "--connect", router)
     announced = {"dh": dh_table(CONFIG.dh), "version": 1}
     wait_until("the table announced at start", announcements.snapshot, 30, until=lambda seen: announced in seen)
@@ -249,13 +248,14 @@ def test_the_service_announces_its_table_when_it_starts(processes, router, clien
 # ------------------------------------------------------------------ pose publication
 
 
-def test_every_joint_state_sample_becomes_a_pose(kinematics, client_session, subscribe):
+def test_every_joint_state_sample_becomes_a_pose(kinematics, router, client_session, subscribe):
     poses = subscribe(KEYS.pose)
-    time.sleep(0.3)
+    wait_routed(router, KEYS.pose)
     q = np.radians([30, 70, -60, 15])
     state = JointState(seq=7, stamp=1234.5, positions=q, pulses_us=(1500,) * 4, command_seq=3, firmware_seq=9)
     publisher = client_session.declare_publisher(KEYS.joints_state)
     try:
+        wait_until("the service's joints/state subscriber", lambda: publisher.matching_status.matching)
         publisher.put(b"\x00 not msgpack")  # dropped with a log line
         publisher.put(codec.encode({"seq": 1}))  # missing fields: dropped
         publisher.put(codec.encode(state.to_message()))
