@@ -22,7 +22,7 @@ from cobs import cobs
 from services import avrsim
 from services.avrsim import AvrSim, Pulse, Snapshot
 from shared import wire
-from tests.conftest import Processes
+from tests.conftest import Processes, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 ECHO_ELF = ROOT / "firmware" / "sim" / "build" / "echo_pulses.elf"
@@ -183,8 +183,14 @@ def test_harness_measures_pins_and_paces_the_uart(avr_built: None) -> None:
         assert got == data, "a byte was lost or reordered between pty and UART"
         assert not sim.snapshot().events, sim.snapshot().events
         # fed one UART frame time apart although the pty delivered them in one burst
-        starts = [b.t_us for b in sim.uart_bytes("rx")]
-        assert bytes(b.byte for b in sim.uart_bytes("rx")) == data
+        traced = wait_until(  # the harness's trace lines come a little after the echo
+            "every received byte in the UART trace",
+            lambda: sim.uart_bytes("rx"),
+            10.0,
+            until=lambda rx: len(rx) >= len(data),
+        )
+        assert bytes(b.byte for b in traced) == data
+        starts = [b.t_us for b in traced]
         assert min(b - a for a, b in itertools.pairwise(starts)) >= UART_BYTE_US - 0.1
         assert starts[-1] - starts[0] < (len(data) - 1) * UART_BYTE_US + 1_000
         # 1472 us from the OC1A compare output, three pulses bit-banged by an interrupt

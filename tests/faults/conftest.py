@@ -43,7 +43,8 @@ from tests.conftest import ROOT, free_port, wait_for_port, wait_until
 SEED_ARM = ROOT / "config" / "seed-arm.toml"
 WATCHDOG_MS = 250  # short, so a held arm is seen quickly; the seed arm's is 500
 # The device's watchdog is timed by its own STATEs (one every STATE_PERIOD_S of its clock), not by
-# the test's: a trip is flagged by the STATE after the timeout, whatever the load on this machine.
+# the test's: a trip is flagged by the STATE after the timeout, whatever the load on this machine
+# (a starved proxy thread reads a burst of STATEs late, and their arrival times say nothing).
 WATCHDOG_STATES = math.ceil(WATCHDOG_MS / 1000 / STATE_PERIOD_S) + 1
 # What a test asserts of a delay that takes milliseconds on an idle machine (a loss seen, a link
 # down reported, an ESTOP written): a bound generous enough that only a hang fails it. The
@@ -389,9 +390,15 @@ class Stack:
     def device_states(self, since: float = 0.0) -> list[tuple[float, wire.State]]:
         return [(s.t, s.frame.msg) for s in self.mitm.frames(TO_HOST, wire.State, since)]
 
-    def states_between(self, start: float, end: float) -> int:
-        """How many device STATEs crossed the line after `start` up to and including `end`."""
-        return sum(start < t <= end for t, _ in self.device_states(start))
+    def states_to_watchdog(self, t_trip: float, since: float) -> int:
+        """The device's STATEs from its first report of the last target it applied to the STATE
+        with the watchdog flag read at `t_trip`, in the order it sent them: how long its watchdog
+        took, in the device's own time (an unsolicited STATE per STATE_PERIOD_S of its clock),
+        whenever this process got to read the line."""
+        seen = self.device_states(since)
+        trip = next(i for i, (t, s) in enumerate(seen) if t >= t_trip and wire.Flags.WATCHDOG in s.flags)
+        first = next(i for i, (_, s) in enumerate(seen) if s.last_seq == seen[trip][1].last_seq)
+        return trip - first
 
     def held_targets(self, since: float, count: int = 10) -> list[tuple[int, ...]]:
         """The first `count` targets at or after `since` (waited for), to check the stream holds."""

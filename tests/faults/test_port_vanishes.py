@@ -46,7 +46,7 @@ def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state
     t_trip = wait_until("the device's watchdog", tripped, 10.0)
     last_t, _ = stack.targets(t_unplug - 1.0)[-1]
     figures["watchdog_after_last_target_s"] = round(t_trip - last_t, 3)
-    figures["watchdog_after_last_target_states"] = stack.states_between(last_t, t_trip)
+    figures["watchdog_after_last_target_states"] = stack.states_to_watchdog(t_trip, t_unplug - 1.0)
     assert figures["watchdog_after_last_target_states"] <= WATCHDOG_STATES
     time.sleep(max(0.0, t_unplug + GONE_S - time.time()))
     assert not stack.targets(last_t + 1e-6), "a target reached the device while the port was gone"
