@@ -167,9 +167,9 @@ def cmd_router(args: argparse.Namespace) -> int:
             print(f"armctl router: error: {exc}", file=sys.stderr)
             return 2
         base, listen = secure.config(security.ROUTER), security.tls_endpoints(listen)
-    if not all(security.is_loopback(e) for e in listen):
+    if security.beyond_loopback(listen):
         extra["scouting/multicast/enabled"] = True  # answer `armctl service`'s scouting on the network
-    if args.insecure:
+    if args.insecure and security.beyond_loopback(listen):
         print(f"router: {security.insecure_warning(listen)}", file=sys.stderr, flush=True)
     router.run(listen, extra, base)
     return 0
@@ -190,7 +190,7 @@ def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
     scout = zenoh.scout(hello, what="router", config=bus.zenoh_config(mode="client"))
     done.wait(timeout)
     scout.stop()
-    reachable = [e for e in found if not security.is_loopback(e)]
+    reachable = security.beyond_loopback(found)
     return reachable or found
 
 

@@ -29,7 +29,15 @@ from typing import Any, TextIO
 import zenoh
 
 from services import bus
-from services.security import LAUNCHER_ROLE, TUI_ROLE, SecureDir, SecurityError, insecure_warning, tls_endpoints
+from services.security import (
+    LAUNCHER_ROLE,
+    TUI_ROLE,
+    SecureDir,
+    SecurityError,
+    beyond_loopback,
+    insecure_warning,
+    tls_endpoints,
+)
 from shared.keys import SERVICES, ArmKeys, parse_alive
 
 BACKOFF_START_S = 0.5
@@ -449,7 +457,7 @@ def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
     if log_path is not None:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         print(f"armctl: the services' logs go to {log_path}", file=out, flush=True)
-        if opts.insecure:  # the router says it in the log file; say it where the operator looks too
+        if opts.insecure and beyond_loopback(opts.listen):  # the router says it in the log file; here too
             print(f"armctl: {insecure_warning(opts.listen)}", file=out, flush=True)
     names = ("armctl", "router", "simdevice", "avrsim", *SERVICES, "tui")
     with contextlib.ExitStack() as files:

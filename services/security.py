@@ -36,9 +36,14 @@ def is_loopback(endpoint: str) -> bool:
     return host.startswith("127.") or host in ("localhost", "[::1]")
 
 
+def beyond_loopback(endpoints: Sequence[str]) -> list[str]:
+    """The endpoints that other hosts can reach."""
+    return [e for e in endpoints if not is_loopback(e)]
+
+
 def insecure_refusal(command: str, endpoints: Sequence[str]) -> str | None:
     """Why `command` must not listen on `endpoints` without --secure (None: loopback only)."""
-    open_ = [e for e in endpoints if not is_loopback(e)]
+    open_ = beyond_loopback(endpoints)
     if not open_:
         return None
     return (
@@ -49,7 +54,7 @@ def insecure_refusal(command: str, endpoints: Sequence[str]) -> str | None:
 
 
 def insecure_warning(endpoints: Sequence[str]) -> str:
-    open_ = ", ".join(e for e in endpoints if not is_loopback(e))
+    open_ = ", ".join(beyond_loopback(endpoints))
     return (
         f"WARNING: --insecure: listening on {open_} with no authentication, access control or encryption; "
         "anyone who reaches it can read and move the arm (docs/security.md)"

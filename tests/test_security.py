@@ -9,7 +9,9 @@ each with its own role's identity; the test's sessions hold one role each.
 from __future__ import annotations
 
 import json
+import secrets
 import socket
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -421,3 +423,49 @@ def test_a_viewers_flood_of_huge_requests_logs_a_few_bounded_lines_with_a_count(
         assert all(len(line) < 500 for line in logged), max(map(len, logged))
     finally:
         procs.stop_all()
+
+
+def test_a_role_key_cannot_pose_as_the_router(secure: Path, tmp_path: Path) -> None:
+    """An on-path attacker holding the viewer's key ends TLS itself, presenting the viewer's
+    certificate (signed by the right CA) as a router's: the operator's client refuses to talk to it."""
+    from services import identities
+
+    read = lambda name: (secure / name).read_bytes()  # noqa: E731
+    impostor = tmp_path / "impostor.json5"
+    impostor.write_text(identities.role_config("router", read("ca.pem"), read("viewer.pem"), read("viewer.key")))
+    port = free_port()
+    router = bus.open_session(mode="router", listen=[f"tls/127.0.0.1:{port}"], base=impostor)
+    try:
+        wait_for_port(port)
+        with pytest.raises(zenoh.ZError):
+            login(f"tls/127.0.0.1:{port}", secure, "operator")
+    finally:
+        router.close()
+
+
+def test_up_insecure_beyond_loopback_warns(secure: Path) -> None:
+    """`armctl up --insecure --listen tcp/0.0.0.0:…`, run inside a network namespace of its own
+    that has nothing but loopback (so nothing it sends, scouting included, leaves it)."""
+    from tests.test_multihost import _namespaces_unavailable
+
+    reason = _namespaces_unavailable()
+    if reason:
+        pytest.skip(reason)
+    namespace = f"armctl-insecure-{secrets.token_hex(3)}"
+    subprocess.run(["ip", "netns", "add", namespace], check=True, timeout=10)
+    procs = Processes()
+    try:
+        subprocess.run(["ip", "-n", namespace, "link", "set", "lo", "up"], check=True, timeout=10)
+        argv = (
+            "ip",
+            "netns",
+            "exec",
+            namespace,
+            *launcher.armctl_argv("up", "--insecure", "--listen", "tcp/0.0.0.0:7447"),
+        )
+        up = Lines(start_argv(procs, argv))
+        assert "anyone who reaches it can read and move the arm" in up.wait("WARNING: --insecure", 30)
+        up.wait("ready —", 60)
+    finally:
+        procs.stop_all()
+        subprocess.run(["ip", "netns", "del", namespace], capture_output=True, timeout=10)
