@@ -5,8 +5,10 @@
     ns3 (the desktop)         the armctl CLI                                           10.77.1.2
 
 Every address lives on a veth made by this test inside its own namespaces; nothing is sent
-anywhere else. A move from ns3 moves the arm in ns1; cutting ns2's link makes the gateway hold
-(its command stream goes stale) and `armctl status` on ns3 says so.
+anywhere else. Open (`--insecure`): a move from ns3 moves the arm in ns1; cutting ns2's link makes
+the gateway hold (its command stream goes stale) and `armctl status` on ns3 says so. Secure (the
+README's recipe: `secure init --host`, `router --secure`, one role's config per process): the same
+move as the operator, refused as the viewer and without any identity.
 """
 
 from __future__ import annotations
@@ -195,3 +197,71 @@ def test_a_move_from_the_desktop_moves_the_arm_and_a_cut_link_holds_it(
     text = h.run(3, ["status", "--connect", f"tcp/10.77.1.1:{PORT}"], env).stdout
     assert "missing: kinematics, trajectory" in text and "holding" in text, text
     print(f"multihost: status lists ns2's services missing {time.monotonic() - t_cut:.2f} s after the cut")
+
+
+@pytest.fixture(scope="module")
+def secure_hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hosts, Path]]:
+    """The README's secure recipe across the three hosts: `armctl secure init --host` for the
+    router's two addresses, the router with `--secure`, each service with its own role's config."""
+    reason = _namespaces_unavailable()
+    if reason:
+        pytest.skip(reason)
+    secure = tmp_path_factory.mktemp("secure") / "set-up"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "secure",
+            "init",
+            str(secure),
+            "--host",
+            "10.77.0.1",
+            "--host",
+            "10.77.1.1",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert done.returncode == 0, done.stderr
+    role = lambda name: {bus.ZENOH_CONFIG_ENV: str(secure / f"{name}.json5")}  # noqa: E731
+    tty = Path(tmp_path_factory.mktemp("dev")) / "tty"
+    h = Hosts()
+    try:
+        h.build()
+        h.start(1, ["router", "--listen", f"tcp/0.0.0.0:{PORT}", "--secure", str(secure)], {}).wait(
+            "router: listening", 20
+        )
+        h.start(1, ["-m", "services.simdevice", "--link", str(tty)], {}).wait("PTY ", 20)
+        gateway = ["service", "gateway", "--connect", f"tcp/127.0.0.1:{PORT}", "--port", str(tty)]
+        h.start(1, gateway, role("gateway"))
+        kinematics = h.start(2, ["service", "kinematics"], role("kinematics"))
+        h.start(2, ["service", "trajectory", "--connect", f"tcp/10.77.0.1:{PORT}"], role("trajectory"))
+        assert "tls/10.77.0.1" in kinematics.wait("router found by scouting", 20)
+        yield h, secure
+    finally:
+        h.close()
+
+
+def test_the_secure_recipe_across_hosts_moves_for_the_operator_only(secure_hosts: tuple[Hosts, Path]) -> None:
+    h, secure = secure_hosts
+    viewer = {bus.ZENOH_CONFIG_ENV: str(secure / "viewer.json5")}
+    operator = {bus.ZENOH_CONFIG_ENV: str(secure / "operator.json5")}
+    wait_until("every service", lambda: (status(h, viewer) or {}).get("missing"), 30, until=lambda m: m == [])
+    wait_until(
+        "a state",
+        lambda: h.run(3, ["state", "--connect", f"tcp/10.77.1.1:{PORT}"], viewer).returncode,
+        20,
+        until=lambda rc: rc == 0,
+    )
+    start = state_deg(h, viewer)
+    refused = h.run(3, ["move", *map(str, TARGET_DEG), "--connect", f"tcp/10.77.1.1:{PORT}"], viewer)
+    assert refused.returncode != 0 and "no_reply" in refused.stderr
+    assert np.allclose(state_deg(h, viewer), start, atol=0.5), "a viewer's move moved the arm"
+    moved = h.run(3, ["move", *map(str, TARGET_DEG), "--connect", f"tcp/10.77.1.1:{PORT}"], operator)
+    assert moved.returncode == 0, moved.stdout + moved.stderr
+    assert np.allclose(state_deg(h, viewer), TARGET_DEG, atol=2.0)
+    anonymous = h.run(3, ["status", "--connect", f"tcp/10.77.1.1:{PORT}"], {})
+    assert anonymous.returncode == 1 and bus.ZENOH_CONFIG_ENV in anonymous.stderr
