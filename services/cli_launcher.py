@@ -314,7 +314,10 @@ def open_client(endpoints: list[str]) -> zenoh.Session:
     try:
         return bus.open_session(endpoints)
     except zenoh.ZError as exc:
-        login = f"; a secured router (--secure) needs a role's identity: set ${bus.ZENOH_CONFIG_ENV} (docs/security.md)"
+        login = (
+            f"; a secured router (--secure) needs a role's identity in ${bus.ZENOH_CONFIG_ENV} and an address its "
+            "certificate names (`armctl secure init --host`; docs/security.md)"
+        )
         raise Unreachable(f"no zenoh router reachable at {', '.join(endpoints)} ({exc}){login}") from None
 
 
