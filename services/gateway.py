@@ -240,7 +240,7 @@ class Gateway:
     def _reject(self, seq: int | None, reason: str) -> None:
         if not reason:
             return
-        text = f"refused command{'' if seq is None else f' seq {seq}'}: {reason}"
+        text = logs.bounded(f"refused command{'' if seq is None else f' seq {seq}'}: {reason}")  # also on device/status
         with self._wake:
             self._counters["rejected_commands"] += 1
             self._message = text

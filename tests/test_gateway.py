@@ -481,6 +481,16 @@ def test_estop_goes_out_before_any_queued_target() -> None:
     ]
 
 
+def test_a_huge_malformed_command_is_refused_with_a_bounded_line_and_status() -> None:
+    """A 1 MB unknown field name: refused and counted; the log line and device/status quote a bounded part."""
+    lines: list[str] = []
+    gate = gw.Gateway(load_config(), KEYS, "unused", lines.append)
+    message = JointCommand(1, time.time(), HOME, np.zeros(4)).to_message()
+    gate._on_command(FakeSample(codec.encode({**message, "x" * 1_000_000: 1})))
+    assert gate._counters["rejected_commands"] == 1 and "malformed" in gate._message
+    assert len(gate._message) < 400 and lines and all(len(line) < 400 for line in lines), (len(gate._message), lines)
+
+
 def test_every_accepted_setpoint_is_queued_in_order_and_a_full_queue_refuses_and_counts() -> None:
     """Setpoints arriving faster than the writer takes them are all written, oldest first; past
     QUEUE_LEN the newest is refused and counted (never one silently replaced by the next)."""
