@@ -1,31 +1,44 @@
-"""`armctl waypoints play | add | list | remove | move`: teach-in and waypoint trajectories.
+"""`armctl waypoints play | add | list | remove | move`, `armctl record` and `armctl replay`:
+teach-in, recording and replaying through waypoint trajectories.
 
 Waypoints live in a file beside the arm file (`my-arm.toml` → `my-arm.waypoints.toml`, format in
 shared/teach.py; `--file` picks another). `add` stores where the arm is now (its measured joints),
 `play` runs them as one waypoints goal through the trajectory service, once or looped until Ctrl-C.
+`record` writes measured states and goals as JSON lines (shared/recording.py) until Ctrl-C; `replay`
+moves to the recording's start, then plays it as one waypoints goal within REPLAY_TOLERANCE_DEG.
 Exit status as for `armctl move`: 0 succeeded, 1 did not, 2 a bad argument or file.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import queue
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
 from services import bus
 from services.cli import OneLineParser, positive_number
 from services.cli_launcher import Unreachable, open_client, read_state
-from services.cli_trajectory import send_goal
+from services.cli_trajectory import Interrupt, send_goal
+from shared import codec
+from shared import recording as rec
+from shared import waypoints as wp
 from shared.config import ConfigError
 from shared.keys import ArmKeys
 from shared.messages import trajectory as msg
+from shared.messages.joints import JointState
 from shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
+from shared.trajectory import Limits, PlanError
 
 STATE_WAIT_S = 2.0
+REPLAY_TOLERANCE_DEG = 1.0  # the replayed path stays this close to every recorded state
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -58,6 +71,26 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     for name, func in (("play", cmd_play), ("add", cmd_add), ("list", cmd_list), ("remove", cmd_remove)):
         actions.choices[name].set_defaults(func=func)
     move.set_defaults(func=cmd_move)
+
+    record = sub.add_parser("record", help="record measured joint states and goals (JSON lines) until Ctrl-C")
+    record.add_argument("file", metavar="FILE")
+    record.add_argument("--for", dest="seconds", type=positive_number, metavar="S", help="stop after S seconds")
+    record.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
+    bus.add_common_args(record)
+    record.set_defaults(func=cmd_record)
+
+    replay = sub.add_parser("replay", help="move to a recording's start, then replay it as a waypoint trajectory")
+    replay.add_argument("file", metavar="FILE")
+    replay.add_argument(
+        "--speed",
+        type=positive_number,
+        default=1.0,
+        metavar="S",
+        help="at the recorded timing divided by S (default 1)",
+    )
+    replay.add_argument("--csv", metavar="OUT", help="instead: write the recording as CSV (t_s, joints in °) to OUT")
+    bus.add_common_args(replay)
+    replay.set_defaults(func=cmd_replay)
 
 
 def _fail(args: argparse.Namespace, words: str, status: int = 2) -> int:
@@ -179,3 +212,116 @@ def cmd_play(args: argparse.Namespace) -> int:
         status = send_goal(args, request)
         if status != 0 or not args.loop:
             return status
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """Zenoh's callbacks only queue what arrives; this thread writes the lines, and on Ctrl-C (or
+    --for) undeclares, writes what is left and closes the file."""
+    path = Path(args.file)
+    if path.exists() and not args.force:
+        print(f"armctl record: error: {path} exists (--force overwrites it)", file=sys.stderr)
+        return 2
+    try:
+        config, keys, connect = bus.resolve(args)
+        session = open_client(connect)
+    except ConfigError as exc:
+        print(f"armctl record: error: {exc}", file=sys.stderr)
+        return 2
+    except Unreachable as exc:
+        print(f"armctl record: {exc}", file=sys.stderr)
+        return 1
+    arrived: queue.Queue[tuple[str, Any, float]] = queue.Queue()
+
+    def listen(kind: str, decode: Callable[[dict[str, Any]], Any]) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            with contextlib.suppress(codec.MessageError):  # a bad message is no part of the recording
+                arrived.put((kind, decode(codec.decode(sample.payload.to_bytes())), time.monotonic()))
+
+        return on_sample
+
+    start = time.monotonic()
+    counts = {"state": 0, "goal": 0}
+    seen: dict[str, Any] = {"goal": None, "last": None}
+    with path.open("w", encoding="utf-8") as out:
+        out.write(rec.header_line(keys.arm, [j.name for j in config.joints], time.time()) + "\n")
+        subscribers = [
+            session.declare_subscriber(keys.joints_state, listen("state", JointState.from_message)),
+            session.declare_subscriber(keys.trajectory_status, listen("status", msg.TrajectoryStatus.from_message)),
+        ]
+        print(f"recording arm {keys.arm} to {path}; Ctrl-C stops", flush=True)
+        end = math.inf if args.seconds is None else start + args.seconds
+        try:
+            with Interrupt() as interrupted:
+                while not interrupted.is_set() and time.monotonic() < end:
+                    try:
+                        item = arrived.get(timeout=0.1)
+                    except queue.Empty:
+                        continue
+                    _write(out, item, start, counts, seen)
+        finally:
+            for subscriber in subscribers:
+                subscriber.undeclare()
+            while not arrived.empty():
+                _write(out, arrived.get_nowait(), start, counts, seen)
+            session.close()
+    elapsed = time.monotonic() - start
+    print(f"{path}: {counts['state']} states and {counts['goal']} goals over {elapsed:.1f} s")
+    return 0
+
+
+def _write(out: Any, item: tuple[str, Any, float], start: float, counts: dict[str, int], seen: dict[str, Any]) -> None:
+    """One arrival as its line(s): a state, or what changed in the status (a new goal, an outcome)."""
+    kind, value, at = item
+    t = at - start
+    if kind == "state":
+        out.write(rec.state_line(t, value.stamp, value.positions) + "\n")
+        counts["state"] += 1
+        return
+    if value.goal is not None and value.goal != seen["goal"]:
+        out.write(rec.goal_line(t, value.goal, value.kind) + "\n")
+        counts["goal"] += 1
+    seen["goal"] = value.goal
+    if value.last is not None and value.last != seen["last"]:
+        last = value.last
+        out.write(rec.outcome_line(t, last.goal, last.outcome, last.message) + "\n")
+    seen["last"] = value.last
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    try:
+        config, keys, _ = bus.resolve(args)
+        with Path(args.file).open(encoding="utf-8") as lines:
+            recording = rec.parse_recording(lines, args.file)
+    except OSError as exc:
+        print(f"armctl replay: error: {args.file}: cannot be read: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except ConfigError as exc:
+        print(f"armctl replay: error: {exc}", file=sys.stderr)
+        return 2
+    if args.csv:
+        Path(args.csv).write_text(rec.to_csv(recording), encoding="utf-8")
+        print(f"{args.csv}: {len(recording.times)} states of {args.file}")
+        return 0
+    try:
+        points, times, stops, path = wp.fit(
+            recording.times,
+            recording.positions,
+            Limits.from_config(config),
+            math.radians(REPLAY_TOLERANCE_DEG),
+            args.speed,
+        )
+    except (ValueError, PlanError) as exc:
+        print(f"armctl replay: error: {args.file}: {exc}", file=sys.stderr)
+        return 1
+    if recording.arm and recording.arm != keys.arm:
+        print(f"note: recorded on arm {recording.arm}, replayed on {keys.arm}")
+    print(
+        f"replaying {len(recording.times)} states as {len(points)} waypoints over {path.duration:.1f} s "
+        f"(within {REPLAY_TOLERANCE_DEG:g}°), first to the recording's start",
+        flush=True,
+    )
+    status = send_goal(args, msg.GoalRequest("joints", positions=recording.positions[0].copy()))
+    if status != 0:
+        return status
+    command = msg.WaypointsCommand(points=points, times=tuple(float(t) for t in times), stops=tuple(stops))
+    return send_goal(args, msg.GoalRequest("waypoints", waypoints=command))

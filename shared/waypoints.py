@@ -22,6 +22,7 @@ is timed again: waypoints taught at a joint's limit are fine.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -35,6 +36,8 @@ MAX_WAYPOINTS = 2000
 MIN_INTERVAL_S = 1e-3  # the shortest interval between two waypoints (duplicate points included)
 TIMING_ROUNDS = 4  # rounds of per-interval stretching before the last, exact, uniform factor
 ROUND_STEP = (0.5, 2.0)  # how far one round may shrink or stretch an interval
+FIT_SPACING_S = 0.15  # s: a replay's waypoints are at least this far apart in the recording
+REST_SPEED = math.radians(5.0)  # rad/s: a recording this slow at a waypoint is at rest there
 
 
 @dataclass(frozen=True)
@@ -223,3 +226,110 @@ def solve_poses(model: ArmModel, poses: Any, q_start: Any) -> np.ndarray:
         previous = np.asarray(result.q)
         points.append(previous)
     return np.array(points)
+
+
+def simplify(times: np.ndarray, positions: np.ndarray, tolerance: float) -> list[int]:
+    """Indices of the samples to keep (the first and last included) so that straight lines between
+    them, in time, stay within `tolerance` (rad, every joint) of every sample: Douglas–Peucker."""
+    keep = {0, len(times) - 1}
+    spans = [(0, len(times) - 1)]
+    while spans:
+        i, j = spans.pop()
+        if j - i < 2:
+            continue
+        f = ((times[i + 1 : j] - times[i]) / (times[j] - times[i]))[:, None]
+        error = np.abs(positions[i] + f * (positions[j] - positions[i]) - positions[i + 1 : j]).max(axis=1)
+        k = int(np.argmax(error))
+        if error[k] > tolerance:
+            keep.add(i + 1 + k)
+            spans += [(i, i + 1 + k), (i + 1 + k, j)]
+    return sorted(keep)
+
+
+def _speeds(t: np.ndarray, q: np.ndarray, samples: np.ndarray) -> np.ndarray:
+    """The recording's speed (rad/s, the fastest joint) at the samples, over ±FIT_SPACING_S (a
+    state's arrival jitters and repeats: one sample to the next tells little)."""
+    before = np.searchsorted(t, t[samples] - FIT_SPACING_S)
+    after = np.minimum(np.searchsorted(t, t[samples] + FIT_SPACING_S), len(t) - 1)
+    span = np.maximum(t[after] - t[before], MIN_INTERVAL_S)[:, None]
+    return (np.abs(q[after] - q[before]) / span).max(axis=1)
+
+
+def _rests(t: np.ndarray, q: np.ndarray, candidates: np.ndarray) -> set[int]:
+    """The samples where the recording comes to rest, or turns back: both ends of every run of
+    candidates slower than REST_SPEED."""
+    slow = _speeds(t, q, candidates) < REST_SPEED
+    ends: set[int] = set()
+    for k in np.flatnonzero(slow):
+        if k == 0 or not slow[k - 1] or k == len(slow) - 1 or not slow[k + 1]:
+            ends.add(int(candidates[k]))
+    return ends
+
+
+def _still(chosen: list[int], t: np.ndarray, q: np.ndarray, tolerance: float) -> list[int]:
+    """Indices into `chosen` of the points where the recording is at rest: it holds still (within
+    half the tolerance) up to or from there, or is slower than REST_SPEED there. A replay rests at
+    them: a C2 spline through a stop-and-go would overshoot it."""
+    stops: set[int] = set()
+    for i, (a, b) in enumerate(itertools.pairwise([0, *chosen])):
+        if np.abs(q[a : b + 1] - q[a]).max() <= tolerance / 2.0:
+            stops |= {i - 1, i} - {-1}
+    stops |= {int(i) for i in np.flatnonzero(_speeds(t, q, np.array(chosen)) < REST_SPEED)}
+    return sorted(stops)
+
+
+def _misses(path: Spline, t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """How far (rad, the worst joint) the path passes from each recorded sample, near its time: the
+    nearest of the path's positions between the samples before and after (a state's arrival time
+    jitters by up to a sample interval), at the same share of the duration (should it be stretched)."""
+    share = path.duration / t[-1]
+    before = np.concatenate([t[:1], t[:-1]])
+    after = np.concatenate([t[1:], t[-1:]])
+    probes = np.stack([before, (before + t) / 2.0, t, (t + after) / 2.0, after])
+    near = path.sample(probes.ravel() * share)[0].reshape(*probes.shape, q.shape[1])
+    return np.abs(near - q[None]).max(axis=2).min(axis=0)
+
+
+def fit(
+    times: Any, positions: Any, limits: Limits, tolerance: float, speed: float = 1.0
+) -> tuple[np.ndarray, np.ndarray, list[int], Spline]:
+    """Waypoints (points, times, stops) that replay a recording from rest at its first sample, at
+    its timing divided by `speed`, and their spline, which passes within `tolerance` (rad, every
+    joint) of every recorded sample near its time (see _misses). Few points, at least FIT_SPACING_S
+    apart in the recording (states arrive with jitter in time: points close together would turn
+    it into sharp corners), resting where the recording comes to rest or turns back:
+    Douglas–Peucker at half the tolerance and the rests, then the candidate nearest the sample the
+    spline misses most (or that sample, with no candidate near) is added until none is missed.
+    ValueError when it cannot be."""
+    t = np.asarray(times, dtype=float)
+    q = np.asarray(positions, dtype=float)
+    if len(t) < 2 or speed <= 0 or t[-1] - t[0] < FIT_SPACING_S:
+        raise ValueError(f"a replay needs states over {FIT_SPACING_S:g} s or more, and a speed > 0")
+    spaced = [0]
+    for k in range(1, len(t)):
+        if t[k] - t[spaced[-1]] >= FIT_SPACING_S:
+            spaced.append(k)
+    if spaced[-1] != len(t) - 1:
+        spaced[-1] = len(t) - 1  # the last sample, in place of one too close to it
+    candidates = np.array(spaced)
+    t = (t - t[0]) / speed
+    keep = {int(candidates[i]) for i in simplify(t[candidates], q[candidates], tolerance / 2.0)}
+    keep |= _rests(t * speed, q, candidates)
+    for _ in range(len(t)):
+        chosen = sorted(keep - {0})
+        if len(chosen) > MAX_WAYPOINTS:
+            raise ValueError(f"the recording needs more than {MAX_WAYPOINTS} waypoints: record a shorter one")
+        stops = _still(chosen, t * speed, q, tolerance)
+        path, _ = plan(q[0], q[chosen], limits, times=t[chosen], stops=stops)
+        error = _misses(path, t, q)
+        worst = int(np.argmax(error))
+        if error[worst] <= tolerance:
+            return q[chosen], t[chosen], stops, path
+        free = [int(c) for c in candidates if int(c) not in keep]
+        nearest = min(free, key=lambda c: abs(t[c] - t[worst]), default=worst)
+        if abs(t[nearest] - t[worst]) * speed > FIT_SPACING_S / 2.0:
+            nearest = worst  # no candidate near the miss: the recording needs a point there
+        if min(abs(t[k] - t[nearest]) for k in keep) < MIN_INTERVAL_S:
+            break
+        keep.add(nearest)
+    raise ValueError(f"no spline through the recording stays within {math.degrees(tolerance):g}° of it")

@@ -4,6 +4,7 @@ and the fake gateway of tests/test_trajectory_service.py; the waypoint file's fo
 from __future__ import annotations
 
 import math
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,10 @@ import pytest
 from services import cli_teach, cli_trajectory
 from services.cli import OneLineParser
 from shared.config import ConfigError
+from shared.recording import goal_line, header_line, outcome_line, parse_recording, state_line
 from shared.teach import Waypoint, format_waypoints, load_waypoints, parse_waypoints, to_command, waypoint_file
+from tests.conftest import wait_until
+from tests.stackutil import Lines
 from tests.test_trajectory_service import CONFIG, HOME, LIMITS, Stack, stack, streaming
 
 __all__ = ["stack"]  # the fixture, shared with the service tests
@@ -99,3 +103,60 @@ def test_the_waypoint_file_reads_back_what_it_wrote_and_refuses_mixtures():
     with pytest.raises(ConfigError, match=r"w\.toml: waypoint: time_s is given for every waypoint or for none"):
         parse_waypoints(format_waypoints([waypoints[0], Waypoint("b", tuple(HOME))], "a.toml"), "w.toml")
     assert waypoint_file("/arms/my-arm.toml") == Path("/arms/my-arm.waypoints.toml")
+
+
+def test_record_until_ctrl_c_then_replay_slower_within_a_degree(running, processes, tmp_path, capsys):
+    fake = running.gateways[0]
+    file = tmp_path / "session.jsonl"
+    recorder = processes.start(
+        "services.cli", "record", str(file), "--connect", running.router, "--arm", running.keys.arm
+    )
+    out = Lines(recorder)
+    out.wait("Ctrl-C stops")
+    wait_until("states recorded", lambda: file.read_text().count('"state"'), 10.0, until=lambda n: n >= 5)
+    for q in (HOME + np.radians([40.0, -20.0, 30.0, 10.0]), HOME + np.radians([-20.0, 10.0, -20.0, -30.0])):
+        assert armctl(running, "move", *(f"{v:.4f}" for v in np.degrees(q)), "--duration", "1") == 0
+    recorder.send_signal(signal.SIGINT)  # a clean stop: the file is complete and the process exits 0
+    assert recorder.wait(10) == 0
+    assert out.wait(" goals over ").endswith(" s") and "2 goals" in out.lines[-1]
+    recording = parse_recording(file.read_text().splitlines(), str(file))
+    kinds = [e["type"] for e in recording.events]
+    assert kinds.count("goal") == 2 and kinds.count("outcome") == 2 and recording.arm == running.keys.arm
+    assert len(recording.times) > 50 and np.all(np.diff(recording.times) >= 0)
+    capsys.readouterr()
+    start = len(fake.received())
+    assert armctl(running, "replay", str(file), "--speed", "0.6") == 0
+    said = capsys.readouterr().out
+    assert "first to the recording's start" in said and said.count("succeeded") == 2
+    accepted = [line for line in said.splitlines() if "accepted: waypoints" in line]
+    duration = float(accepted[0].split(", ")[-1].removesuffix(" s"))
+    # at the recorded timing, unless the limits need longer: the fake gateway's states repeat and skip
+    # setpoints (it samples them on its own clock), corners a replay may smooth only by stretching a
+    # little; the timing itself is pinned in tests/test_waypoints.py
+    recorded = (recording.times[-1] - recording.times[0]) / 0.6
+    assert recorded - 0.006 <= duration <= 1.6 * recorded
+    replayed = np.array([c.positions for c in fake.received()[start:]])
+    off = np.array([np.abs(replayed - q).max(axis=1).min() for q in recording.positions])
+    # within 1° of every recorded state, give or take what one setpoint period can hide
+    assert off.max() <= math.radians(1.0) + LIMITS.speed.max() * 0.02, math.degrees(off.max())
+    csv = tmp_path / "session.csv"
+    assert armctl(running, "replay", str(file), "--csv", str(csv)) == 0
+    rows = csv.read_text().splitlines()
+    assert rows[0] == "t_s,base_deg,shoulder_deg,elbow_deg,wrist_deg" and len(rows) == len(recording.times) + 1
+
+
+def test_a_recording_reads_back_and_a_bad_line_is_named_by_its_number():
+    lines = [
+        header_line("arm0", ["base", "shoulder", "elbow", "wrist"], 1.0),
+        state_line(0.0, 1.0, HOME),
+        goal_line(0.1, "g1", "joints"),
+        state_line(0.2, 1.2, HOME + 0.1),
+        outcome_line(1.5, "g1", "succeeded", "within 0.1°"),
+    ]
+    recording = parse_recording(lines, "r.jsonl")
+    assert recording.times.tolist() == [0.0, 0.2] and recording.positions.shape == (2, 4)
+    assert [e["type"] for e in recording.events] == ["goal", "outcome"]
+    with pytest.raises(ConfigError, match=r"r\.jsonl: line 3: not JSON"):
+        parse_recording([lines[0], lines[1], "{oops"], "r.jsonl")
+    with pytest.raises(ConfigError, match=r"line 1: no header line"):
+        parse_recording(lines[1:], "r.jsonl")

@@ -17,6 +17,7 @@ from shared.config import load_config
 CONFIG = load_config()
 LIMITS = tr.Limits.from_config(CONFIG)
 MODEL = ArmModel.from_config(CONFIG)
+HOME = MODEL.home.copy()
 TOL = 1e-9
 SETTINGS = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -136,8 +137,11 @@ def test_bad_waypoints_are_refused_before_anything_moves():
         wp.plan(q0, np.radians([[90, 90, -45, 0]]), LIMITS, stops=[1])
 
 
+inner = st.lists(st.floats(0.01, 0.99), min_size=4, max_size=4).map(np.array)  # IK is exact inside the limits
+
+
 @SETTINGS
-@given(st.lists(fractions, min_size=1, max_size=6))
+@given(st.lists(inner, min_size=1, max_size=6))
 def test_poses_are_solved_point_by_point_each_nearest_the_one_before(fs):
     q_start = config_at(np.full(4, 0.5))
     configs = np.array([config_at(f) for f in fs])
@@ -156,3 +160,38 @@ def test_an_unreachable_pose_names_its_waypoint():
     with pytest.raises(tr.PlanError, match=r"waypoint 1: out of reach by") as e:
         wp.solve_poses(MODEL, poses, q_start)
     assert e.value.code == "unreachable"
+
+
+def recorded(moves: list[np.ndarray], rate_hz: float = 50.0, jitter_s: float = 0.005, seed: int = 1):
+    """States of an arm that made these rest-to-rest moves back to back, pausing 0.3 s between,
+    sampled at `rate_hz` with arrival times off by up to `jitter_s`."""
+    rng = np.random.default_rng(seed)
+    pieces: list[tr.Motion] = []
+    here = moves[0]
+    for target in moves[1:]:
+        pieces += [tr.move(here, here, LIMITS, duration=0.3)[0], tr.move(here, target, LIMITS, duration=1.5)[0]]
+        here = target
+    motion = tr.Plan(tuple(pieces))
+    times = np.arange(0.0, motion.duration, 1.0 / rate_hz)
+    positions = motion.sample(times)[0]
+    return np.sort(times + rng.uniform(-jitter_s, jitter_s, len(times))), positions
+
+
+def test_a_recording_is_fitted_within_the_tolerance_at_its_timing_resting_where_it_rested():
+    moves = [HOME, HOME + np.radians([40.0, -20.0, 30.0, 10.0]), HOME + np.radians([-20.0, 10.0, -20.0, -30.0])]
+    times, positions = recorded(moves)
+    tolerance = math.radians(1.0)
+    for speed in (0.5, 1.0):
+        points, _, stops, path = wp.fit(times, positions, LIMITS, tolerance, speed)
+        assert len(points) < len(times) / 5
+        assert path.duration == pytest.approx((times[-1] - times[0]) / speed)  # at the recorded timing
+        assert wp._misses(path, (times - times[0]) / speed, positions).max() <= tolerance
+        assert_within_limits(path)
+        for q in moves[1:]:  # it comes to rest where the recording did
+            resting = points[[*stops, len(points) - 1]]  # (the last point always rests)
+            assert np.abs(resting - q).max(axis=1).min() < math.radians(0.5)
+
+
+def test_a_recording_too_short_to_replay_is_refused():
+    with pytest.raises(ValueError, match="needs states over"):
+        wp.fit([0.0, 0.01], [HOME, HOME], LIMITS, math.radians(1.0))
