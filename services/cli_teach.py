@@ -1,5 +1,5 @@
-"""`armctl waypoints play | add | list | remove | move`, `armctl record` and `armctl replay`:
-teach-in, recording and replaying through waypoint trajectories.
+"""`armctl waypoints play | add | list | remove | move`, `armctl step`, `armctl record` and
+`armctl replay`: teach-in, recording and replaying through waypoint trajectories.
 
 Waypoints live in a file beside the arm file (`my-arm.toml` → `my-arm.waypoints.toml`, format in
 shared/teach.py; `--file` picks another). `add` stores where the arm is now (its measured joints),
@@ -21,10 +21,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from services import bus
-from services.cli import OneLineParser, positive_number
+from services.cli import OneLineParser, finite_number, positive_number
 from services.cli_launcher import Unreachable, open_client, read_state
 from services.cli_trajectory import Interrupt, send_goal
 from shared import codec
@@ -71,6 +72,14 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     for name, func in (("play", cmd_play), ("add", cmd_add), ("list", cmd_list), ("remove", cmd_remove)):
         actions.choices[name].set_defaults(func=func)
     move.set_defaults(func=cmd_move)
+
+    step = sub.add_parser(
+        "step", help="move one joint by DEGREES from where it is measured (fine placing for teach-in)"
+    )
+    step.add_argument("joint", type=int, choices=range(1, 5), metavar="JOINT", help="1-4")
+    step.add_argument("degrees", type=finite_number, metavar="DEGREES", help="e.g. 0.2 or -0.5")
+    bus.add_common_args(step)
+    step.set_defaults(func=cmd_step)
 
     record = sub.add_parser("record", help="record measured joint states and goals (JSON lines) until Ctrl-C")
     record.add_argument("file", metavar="FILE")
@@ -212,6 +221,30 @@ def cmd_play(args: argparse.Namespace) -> int:
         status = send_goal(args, request)
         if status != 0 or not args.loop:
             return status
+
+
+def cmd_step(args: argparse.Namespace) -> int:
+    """A joints goal: the measured angles with one joint moved by the step (stopping at its limit)."""
+    try:
+        config, keys, connect = bus.resolve(args)
+        session = open_client(connect)
+    except ConfigError as exc:
+        print(f"armctl step: error: {exc}", file=sys.stderr)
+        return 2
+    except Unreachable as exc:
+        print(f"armctl step: {exc}", file=sys.stderr)
+        return 1
+    try:
+        state = read_state(session, keys, STATE_WAIT_S)
+    finally:
+        session.close()
+    if state is None:
+        print(f"armctl step: no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", file=sys.stderr)
+        return 1
+    target = np.array(state.positions, dtype=float)
+    joint = config.joints[args.joint - 1]
+    target[args.joint - 1] = min(max(target[args.joint - 1] + math.radians(args.degrees), joint.min), joint.max)
+    return send_goal(args, msg.GoalRequest("joints", positions=target))
 
 
 def cmd_record(args: argparse.Namespace) -> int:
