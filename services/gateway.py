@@ -146,7 +146,7 @@ class Gateway:
         try:
             cmd = JointCommand.from_message(codec.decode(payload))
         except codec.MessageError as exc:
-            self._reject(None, f"malformed: {exc.message}")
+            self.reject(None, f"malformed: {exc.message}")
             return
         wall, mono = time.time(), time.monotonic()
         with self._lock:
@@ -171,10 +171,11 @@ class Gateway:
                 self._last_command_at = mono
                 self._notify()
         if reason:
-            self._reject(cmd.seq, reason)
+            self.reject(cmd.seq, reason)
 
-    def _reject(self, seq: int | None, reason: str) -> None:
-        text = f"refused command{'' if seq is None else f' seq {seq}'}: {reason}"
+    def reject(self, seq: int | None, reason: str) -> None:
+        """Count and name a refused setpoint (the zenoh shell refuses one from another sender)."""
+        text = logs.bounded(f"refused command{'' if seq is None else f' seq {seq}'}: {reason}")  # also on device/status
         with self._lock:
             self._counters["rejected_commands"] += 1
             self._message = text
@@ -424,8 +425,9 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str
     """The zenoh shell: declare, wire the callbacks to a Gateway, serve until a signal."""
     bus.realtime(_log)
     session = bus.open_session(connect)
-    states = session.declare_publisher(keys.joints_state)
-    statuses = session.declare_publisher(keys.device_status)
+    states = bus.SourcedPublisher(session, keys.joints_state)
+    statuses = bus.SourcedPublisher(session, keys.device_status)
+    trajectory = bus.PeerFilter(session, keys, "trajectory")  # joints/command: from it only
     gateway = Gateway(
         config,
         port_spec,
@@ -433,8 +435,17 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str
         lambda s: states.put(codec.encode(s.to_message())),
         lambda s: statuses.put(codec.encode(s.to_message())),
     )
+
+    def on_command(sample: zenoh.Sample) -> None:
+        why = trajectory.refusal(sample)
+        if why:
+            gateway.reject(None, why)
+        else:
+            gateway.on_command(sample.payload.to_bytes())
+
     declared: list[Any] = [
-        session.declare_subscriber(keys.joints_command, lambda s: gateway.on_command(s.payload.to_bytes())),
+        trajectory.subscriber,
+        session.declare_subscriber(keys.joints_command, on_command),
         session.liveliness().declare_subscriber(
             keys.alive("trajectory"), lambda s: gateway.on_trajectory(s.kind == zenoh.SampleKind.PUT), history=True
         ),
@@ -443,7 +454,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str
         statuses,
     ]
     gateway.start()
-    declared.append(session.liveliness().declare_token(keys.alive(SERVICE)))
+    declared += bus.declare_alive(session, keys, SERVICE)
     print(f"gateway: serving {keys.arm} on {port_spec}", flush=True)
     try:
         bus.wait_for_signal()

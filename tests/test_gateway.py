@@ -493,3 +493,13 @@ def test_estop_goes_out_at_once_and_drops_every_frame_not_yet_sent() -> None:
     gate.on_command(command(6))
     gate.on_command(command(7))
     assert gate.scheduler.next_frame is not None and gate._counters["rejected_commands"] == 1
+
+
+def test_a_huge_malformed_command_is_refused_with_a_bounded_line_and_status() -> None:
+    """A 1 MB unknown field name: refused and counted; the log line and device/status quote a bounded part."""
+    lines: list[str] = []
+    gate = gw.Gateway(load_config(), "unused", lines.append, lambda _: None, lambda _: None)
+    message = JointCommand(1, time.time() + LEAD_S, HOME, np.zeros(4)).to_message()
+    gate.on_command(codec.encode({**message, "x" * 1_000_000: 1}))
+    assert gate._counters["rejected_commands"] == 1 and "malformed" in gate._message
+    assert len(gate._message) < 400 and lines and all(len(line) < 400 for line in lines), (len(gate._message), lines)
