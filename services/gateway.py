@@ -156,12 +156,19 @@ class Gateway:
             if reason is None and not (self._up and self.clock.ready):
                 return  # no link: nothing to refuse, the stream goes on without us
             if reason is None:
-                pulses = np.clip(angles_to_pulses(self.joints, cmd.positions), self.pulse_lo, self.pulse_hi)
+                at = angles_to_pulses(self.joints, cmd.positions)
+                rate = angles_to_pulses(self.joints, cmd.positions + cmd.velocities) - at  # µs/s (affine map)
+                pulses = np.clip(at, self.pulse_lo, self.pulse_hi)
                 fit = self.clock.fit
                 assert fit is not None
                 stamp = cmd.stamp - wall + mono  # the arm clock is this host's: its monotonic time
                 late = self.scheduler.add(
-                    stamp, tuple(int(p) for p in pulses), cmd.seq, fit, earliest_frame(fit, mono, FRAME_S)
+                    stamp,
+                    tuple(int(p) for p in pulses),
+                    cmd.seq,
+                    fit,
+                    earliest_frame(fit, mono, FRAME_S),
+                    tuple(float(r) for r in rate),
                 )
                 if late:
                     self._message = f"setpoint seq {cmd.seq} came too late for its frame: dropped"
@@ -292,7 +299,9 @@ class Gateway:
                 link, batch = self._link if self._up else None, None
                 fit = self.clock.fit
                 if link is not None and fit is not None and not self.policy.estop:
-                    batch = self.scheduler.batch(now, earliest_frame(fit, now, FRAME_S))
+                    earliest = earliest_frame(fit, now, FRAME_S)
+                    self.scheduler.extend(fit, earliest, self.pulse_lo, self.pulse_hi)
+                    batch = self.scheduler.batch(now, earliest)
                 if self._last_command_at is not None and now - self._last_command_at > STALE_S:
                     self._last_command_at = None
                     self._message = f"command stream stale: silent for {STALE_S:g} s; holding"
@@ -327,6 +336,7 @@ class Gateway:
                 **self._counters,
                 "frames_sent": sent,
                 "late_setpoints": self.scheduler.late_setpoints,
+                "extrapolated_frames": self.scheduler.extrapolated,
             },
             message=self._message,
             clock=None

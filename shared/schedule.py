@@ -32,6 +32,10 @@ LATCH_S = 0.011
 MAX_GAP_S = 0.25
 # With nothing new to send, frames the device has not acknowledged are sent again after this long.
 RESEND_S = 0.03
+# A frame about to become unreachable before any setpoint reached its time is filled from the newest
+# setpoint's velocity, up to this long past its stamp (a little over one period of a 50 Hz stream):
+# a setpoint held up on the network then costs no frame, only a prediction of its plan's next step.
+EXTRAPOLATE_S = 0.03
 # Frames kept after they were played, to name the setpoint each reported frame came from.
 HISTORY_FRAMES = 64
 # A frame's time follows the clock sync, but one frame's duration never differs from the fitted
@@ -65,6 +69,7 @@ class _Point:
     stamp: float
     pulses: np.ndarray
     seq: int
+    rate: np.ndarray  # µs/s: the plan's velocity at the setpoint, in pulse terms
 
 
 def earliest_frame(fit: Fit, now: float, frame_s: float) -> int:
@@ -89,6 +94,7 @@ class FrameScheduler:
         self._sent_upto: int | None = None  # the newest frame sent since the stream (re)started
         self._sent_at = -math.inf
         self.late_setpoints = 0
+        self.extrapolated = 0  # frames filled from a setpoint's velocity (EXTRAPOLATE_S)
 
     def clear(self) -> None:
         """Forget the stream and every planned frame (e-stop, reset, a new link): it starts afresh."""
@@ -98,10 +104,21 @@ class FrameScheduler:
         self._sent_upto = None
         self._sent_at = -math.inf
 
-    def add(self, stamp: float, pulses: tuple[int, ...], seq: int, fit: Fit, earliest: int) -> bool:
-        """Take a setpoint for host time `stamp`; fixes every frame it reaches. Returns whether it
-        came too late for one of its frames (then also counted in `late_setpoints`)."""
-        point = _Point(stamp, np.asarray(pulses, dtype=float), seq)
+    def add(
+        self,
+        stamp: float,
+        pulses: tuple[int, ...],
+        seq: int,
+        fit: Fit,
+        earliest: int,
+        rate: tuple[float, ...] | None = None,
+    ) -> bool:
+        """Take a setpoint for host time `stamp` (and its velocity, µs/s); fixes every frame it
+        reaches. Returns whether it came too late for one of its frames (then also counted in
+        `late_setpoints`)."""
+        point = _Point(
+            stamp, np.asarray(pulses, dtype=float), seq, np.zeros(len(pulses)) if rate is None else np.asarray(rate)
+        )
         late = False
         if self.next_frame is None or not self._points or stamp - self._points[-1].stamp > MAX_GAP_S:
             first = math.ceil(fit.remote(stamp) / self.frame_s - 1e-9)  # the first frame at or after it
@@ -112,18 +129,37 @@ class FrameScheduler:
             self._sent_upto = self.next_frame - 1
         self._points = [*self._points[-1:], point]
         n, t = self.next_frame, self._next_time
-        period = fit.rate * self.frame_s
         while t <= stamp:
             if n >= earliest:
                 self._frames[n] = Planned(self._at(t), seq)
             else:
                 late = True
-            n += 1
-            t = min(max(fit.local(n * self.frame_s), t + (1 - SLEW) * period), t + (1 + SLEW) * period)
+            n, t = n + 1, self._time_after(n, t, fit)
         self.next_frame, self._next_time = n, t
         if late:
             self.late_setpoints += 1
         return late
+
+    def extend(self, fit: Fit, earliest: int, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """At its last chance (it is the earliest frame still reachable), fix the next frame no
+        setpoint reached yet from the newest one's velocity, within [lo, hi] µs, when it lies at most
+        EXTRAPOLATE_S past that setpoint. Returns whether it did."""
+        if self.next_frame != earliest or not self._points:
+            return False
+        newest = self._points[-1]
+        t = self._next_time
+        if t - newest.stamp > EXTRAPOLATE_S:
+            return False
+        value = np.clip(newest.pulses + newest.rate * (t - newest.stamp), lo, hi)
+        self._frames[earliest] = Planned(tuple(int(p) for p in np.rint(value)), newest.seq)
+        self.next_frame, self._next_time = earliest + 1, self._time_after(earliest, t, fit)
+        self.extrapolated += 1
+        return True
+
+    def _time_after(self, n: int, t: float, fit: Fit) -> float:
+        """Frame n + 1's time, given frame n's: the fit's, slewed to within SLEW of its period."""
+        period = fit.rate * self.frame_s
+        return min(max(fit.local((n + 1) * self.frame_s), t + (1 - SLEW) * period), t + (1 + SLEW) * period)
 
     def _at(self, t: float) -> tuple[int, ...]:
         """The pulses at host time t, interpolated between the setpoints around it."""

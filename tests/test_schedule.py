@@ -81,6 +81,24 @@ def test_a_jump_of_the_clock_fit_is_slewed_in_not_stepped() -> None:
     assert np.any(steps > 20 + 1), "the jump was slewed in"
 
 
+def test_a_frame_due_before_its_setpoint_came_is_filled_from_the_last_ones_velocity() -> None:
+    """The next setpoint is held up on the network: at its last chance the frame is predicted from
+    the newest setpoint's velocity (on the ramp), and the next setpoint, once in, carries on."""
+    fit = Fit(0.0, 1.0)
+    sched = scheduler()
+    lo, hi = np.full(4, 500.0), np.full(4, 2500.0)
+    for seq, stamp in enumerate(10.1 + 0.02 * np.arange(5), start=1):
+        sched.add(stamp, ramp(stamp), seq, fit, earliest_frame(fit, 10.0, FRAME_S), (1000.0, 0.0, 0.0, 0.0))
+    waiting = sched.next_frame
+    assert not sched.extend(fit, waiting - 1, lo, hi), "not before its last chance"
+    assert sched.extend(fit, waiting, lo, hi) and sched.extrapolated == 1
+    assert not sched.extend(fit, waiting + 1, lo, hi), "at most EXTRAPOLATE_S past the newest setpoint"
+    later = 10.1 + 0.02 * 7
+    sched.add(later, ramp(later), 6, fit, waiting + 1, (1000.0, 0.0, 0.0, 0.0))
+    steps = np.diff(planned_run(sched, sched.stream_start, sched.next_frame - 1))
+    assert np.all(np.abs(steps - 20) <= 1) and sched.late_setpoints == 0
+
+
 def test_batches_carry_what_the_device_has_not_acknowledged_so_a_lost_one_is_sent_again() -> None:
     fit = Fit(0.0, 1.0)
     sched = scheduler()

@@ -105,6 +105,7 @@ COUNTER_NAMES = (
     "rx_framing_errors",  # gateway: bad frames from the firmware
     "rejected_commands",  # gateway: setpoints refused (malformed, outside the joint limits, stale, far ahead, ...)
     "late_setpoints",  # gateway: setpoints that came too late for a frame they were for (dropped, never late)
+    "extrapolated_frames",  # gateway: frames due before their setpoint came, from the previous one's velocity
 )
 CLOCK_FIELDS = frozenset({"offset_s", "drift_ppm", "samples"})
 
