@@ -58,8 +58,8 @@ from shared.setpoints import STALE_S, SetpointPolicy
 
 SERVICE = "gateway"
 FRAME_S = wire.FRAME_US / 1e6
-CLOCK_WINDOW_S = 1.0  # the clock sync fits the device's rate over this much device time
-CLOCK_OFFSET_WINDOW_S = 0.2  # and its offset over this much: simavr's speed wanders within a second
+CLOCK_WINDOW_S = 0.4  # the clock sync fits the device's rate over this much device time (20 frames)
+CLOCK_OFFSET_WINDOW_S = 0.1  # and its offset over this much: simavr's speed wanders within a second
 REPORT_TIMEOUT_S = 1.0  # the device sends STATE every frame; silence this long = gone
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 1.0

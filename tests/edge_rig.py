@@ -40,6 +40,7 @@ MOVING = 0.6  # the frames judged: where the local median step is at least this 
 LOCAL = 5  # the local median spans this many frames each side
 JOG_REFRESH_S = 0.1
 CORRUPTION_SEED = 20261212
+WARM_UP_FRAMES = 150  # 3 s of device frames after the link came up
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,7 @@ class Judgement:
     largest: float  # the largest step / local median
     smallest: float  # the smallest step / local median
     gaps: int  # periods between pulses longer than 1.5 frames (a frame without its pulse)
+    steps: tuple[float, ...] = ()  # every one-frame step of the motion, µs (to show a failure)
 
     @property
     def smooth(self) -> bool:
@@ -62,7 +64,7 @@ def judge(pulses: list[Pulse]) -> Judgement:
     """Held and doubled frames of a motion on one pin, from its pulses in order."""
     widths = np.array([p.width_us for p in pulses])
     if widths.size < 2 * LOCAL + 3:
-        return Judgement(0, 0, 0, 0.0, 0.0, 0)
+        return Judgement(0, 0, 0, 0.0, 0.0, 0, tuple(np.round(np.diff(widths), 1)))
     steps = np.abs(np.diff(widths))
     local = np.array([np.median(steps[max(0, k - LOCAL) : k + LOCAL + 1]) for k in range(steps.size)])
     moving = local >= MOVING * local.max()
@@ -76,6 +78,7 @@ def judge(pulses: list[Pulse]) -> Judgement:
         largest=float(ratios.max()),
         smallest=float(ratios.min()),
         gaps=int(np.sum(np.array(periods) > 1.5 * FRAME_US)),
+        steps=tuple(float(d) for d in np.round(np.diff(widths), 1)),
     )
 
 
@@ -178,6 +181,13 @@ class Rig:
         # the trajectory arms the device with home; the state that follows lets goals in
         wait_until("a joint state from the armed device", lambda: self.watch.states, 30.0)
         wait_until("the trajectory to accept a goal", self._accepts_goals, 20.0)
+        # simavr starts slow and catches up while the stack starts: move once that is over
+        wait_until(
+            f"{WARM_UP_FRAMES} device frames in the clock sync",
+            self.watch.status,
+            30.0,
+            until=lambda s: s is not None and s.clock is not None and s.clock["samples"] >= WARM_UP_FRAMES,
+        )
         if self.mitm is not None and self.corrupt is not None:
             self.mitm.set_faults(FaultPlan(self.corrupt, CORRUPTION_SEED))
         return self

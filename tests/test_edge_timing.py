@@ -45,8 +45,9 @@ def motions(rig: Rig, stall: bool = False) -> list[tuple[str, Judgement]]:
 
 def assert_smooth(seen: list[tuple[str, Judgement]], rig: Rig) -> None:
     for name, j in seen:
-        assert j.frames >= 20, f"{name}: only {j.frames} moving frames measured"
-        assert j.smooth, f"{name}: {j} (gateway: {rig.watch.status().counters})"
+        shown = f"{name}: {j.frames} frames judged, held {j.held}, doubled {j.doubled}, steps {list(j.steps)}"
+        assert j.frames >= 20, f"too few moving frames: {shown}"
+        assert j.smooth, f"{shown}; gateway {rig.watch.status().counters}"
 
 
 def test_every_frame_steps_once_on_the_curve(processes: Processes, router: str, client_session) -> None:
