@@ -58,8 +58,12 @@ from shared.setpoints import STALE_S, SetpointPolicy
 
 SERVICE = "gateway"
 FRAME_S = wire.FRAME_US / 1e6
-CLOCK_WINDOW_S = 0.4  # the clock sync fits the device's rate over this much device time (20 frames)
-CLOCK_OFFSET_WINDOW_S = 0.1  # and its offset over this much: simavr's speed wanders within a second
+# The clock sync fits the device's rate over this much device time (20 frames) and its offset over
+# the last 0.1 s: the firmware in simavr runs as fast as its core lets it (0.5-1.5x real time,
+# changing within a second), and a prediction 100 ms ahead must follow that; a crystal would allow
+# far longer windows.
+CLOCK_WINDOW_S = 0.4
+CLOCK_OFFSET_WINDOW_S = 0.1
 REPORT_TIMEOUT_S = 1.0  # the device sends STATE every frame; silence this long = gone
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 1.0

@@ -47,7 +47,11 @@ class ClockSync:
     the rate is the last fitted one (1 at first) and only the offset follows the samples."""
 
     def __init__(
-        self, window_s: float, fit_rate: bool = True, min_span_s: float = 0.2, offset_window_s: float | None = None
+        self,
+        window_s: float,
+        fit_rate: bool = True,
+        min_span_s: float = 0.2,
+        offset_window_s: float | None = None,
     ) -> None:
         self.window_s = window_s
         self.offset_window_s = window_s if offset_window_s is None else offset_window_s

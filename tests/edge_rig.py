@@ -181,7 +181,7 @@ class Rig:
         # the trajectory arms the device with home; the state that follows lets goals in
         wait_until("a joint state from the armed device", lambda: self.watch.states, 30.0)
         wait_until("the trajectory to accept a goal", self._accepts_goals, 20.0)
-        # simavr starts slow and catches up while the stack starts: move once that is over
+        # simavr is slowest while the stack starts (every process starting beside it): move after that
         wait_until(
             f"{WARM_UP_FRAMES} device frames in the clock sync",
             self.watch.status,
