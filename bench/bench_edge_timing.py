@@ -23,8 +23,7 @@ from services import bus
 from services.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
 from services.loopback import free_port, wait_for_port
 from tests.conftest import Processes
-from tests.edge_rig import FRAME_US, Judgement, Rig
-from tests.test_edge_timing import CUBIC_S, HOME, JOG_RAD_S, JOG_S, estop_arrival_us
+from tests.edge_rig import CUBIC_S, FRAME_US, HOME, JOG_RAD_S, JOG_S, Judgement, Rig, estop_arrival_us
 
 CONDITIONS = {
     "idle": {},

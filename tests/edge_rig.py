@@ -8,6 +8,7 @@ median step of the frames around it, not with an absolute figure.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -39,6 +40,11 @@ DOUBLED_ABOVE = 1.5  # and one over 1.5x it carried two frames' worth
 MOVING = 0.6  # the frames judged: where the local median step is at least this share of the largest
 LOCAL = 5  # the local median spans this many frames each side
 JOG_REFRESH_S = 0.1
+JOG_RAD_S = math.radians(60.0)  # the issue's `armctl jog 1 60`: 12 µs of pulse a frame
+JOG_S = 1.0
+CUBIC_DEG = 100.0
+CUBIC_S = 1.5
+HOME = np.radians([90.0, 90.0, -90.0, 0.0])
 CORRUPTION_SEED = 20261212
 WARM_UP_FRAMES = 150  # 3 s of device frames after the link came up
 
@@ -268,3 +274,15 @@ class Rig:
     def judge(self, span: tuple[float, float]) -> Judgement:
         assert self.pins is not None
         return judge(self.pins.between(*span))
+
+
+def estop_arrival_us(rig: Rig, since_us: float) -> float:
+    """The emulated time the ESTOP frame's delimiter reached the device's RX pin (needs trace_uart)."""
+    decoder = wire.FrameDecoder()
+    for byte in rig.sim.uart_bytes("rx"):
+        if byte.t_us < since_us:
+            continue
+        for frame in decoder.feed(bytes([byte.byte])):
+            if isinstance(frame.msg, wire.Estop):
+                return byte.t_us
+    raise AssertionError(f"no ESTOP reached the device (pin {PIN})")

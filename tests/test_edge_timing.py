@@ -13,18 +13,22 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 
-from shared import wire
 from tests.conftest import Processes
-from tests.edge_rig import FRAME_US, PIN, Judgement, Rig, judge
+from tests.edge_rig import (
+    CUBIC_DEG,
+    CUBIC_S,
+    FRAME_US,
+    HOME,
+    JOG_RAD_S,
+    JOG_S,
+    Judgement,
+    Rig,
+    estop_arrival_us,
+    judge,
+)
 
-JOG_RAD_S = math.radians(60.0)
-JOG_S = 1.0
-CUBIC_DEG = 100.0
-CUBIC_S = 1.5
-HOME = np.radians([90.0, 90.0, -90.0, 0.0])
 CORRUPTION = 0.08
 
 pytestmark = pytest.mark.usefixtures("avr_built")
@@ -104,15 +108,3 @@ def test_estop_holds_the_pins_from_the_frame_after_it_arrives(
         assert len(moving_after) <= 1, [round(p.width_us, 1) for p in after[:5]]
         assert after[-1].t_us - arrival >= 5 * FRAME_US and all(abs(p.width_us - held) <= 1.0 for p in after[2:])
         rig.estop("reset")
-
-
-def estop_arrival_us(rig: Rig, since_us: float) -> float:
-    """The emulated time the ESTOP frame's delimiter reached the device's RX pin."""
-    decoder = wire.FrameDecoder()
-    for byte in rig.sim.uart_bytes("rx"):
-        if byte.t_us < since_us:
-            continue
-        for frame in decoder.feed(bytes([byte.byte])):
-            if isinstance(frame.msg, wire.Estop):
-                return byte.t_us
-    raise AssertionError(f"no ESTOP reached the device (pin {PIN})")
