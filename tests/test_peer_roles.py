@@ -65,7 +65,7 @@ def test_the_trajectory_service_ignores_state_and_status_not_from_the_gateway(
     status = DeviceStatus(time.time(), "down", "fake", None, False, False, False).to_message()
     client_session.put(KEYS.device_status, codec.encode(status))
     for seq in range(20):
-        fake = JointState(10_000 + seq, time.time(), np.radians(FAKE_DEG), (1500,) * 4, None, seq).to_message()
+        fake = JointState(10_000 + seq, time.time(), np.radians(FAKE_DEG), (1500,) * 4, None, seq, seq).to_message()
         client_session.put(KEYS.joints_state, codec.encode(fake))
         time.sleep(0.02)
     log = stack["trajectory"]
