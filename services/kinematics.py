@@ -103,14 +103,16 @@ def _state_callback(service: KinematicsService) -> Any:
 
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
     session = bus.open_session(connect)
-    poses = session.declare_publisher(keys.pose)
+    poses = bus.SourcedPublisher(session, keys.pose)
+    announcements = bus.SourcedPublisher(session, keys.config_dh)
     service = KinematicsService(
         config,
-        announce=lambda m: session.put(keys.config_dh, codec.encode(m)),
+        announce=lambda m: announcements.put(codec.encode(m)),
         publish_pose=lambda m: poses.put(codec.encode(m)),
     )
     declared: list[Any] = [
         poses,
+        announcements,
         session.declare_queryable(keys.fk, bus.serve(service.fk, "fk", log)),
         session.declare_queryable(keys.ik, bus.serve(service.ik, "ik", log)),
         session.declare_queryable(keys.jacobian, bus.serve(service.jacobian, "jacobian", log)),

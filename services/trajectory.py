@@ -549,6 +549,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     )
     statuses = bus.SourcedPublisher(session, keys.trajectory_status)
     gateway = bus.PeerFilter(session, keys, "gateway")  # joints/state and device/status: from it only
+    kinematics = bus.PeerFilter(session, keys, "kinematics")  # config/dh announcements: from it only
     service = TrajectoryService(
         config,
         keys,
@@ -571,8 +572,9 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
 
     declared: list[Any] = [
         gateway.subscriber,
+        kinematics.subscriber,
         session.declare_subscriber(keys.joints_state, _subscriber_callback("joints/state", on_state, gateway)),
-        session.declare_subscriber(keys.config_dh, _subscriber_callback("config/dh", on_dh)),
+        session.declare_subscriber(keys.config_dh, _subscriber_callback("config/dh", on_dh, kinematics)),
         session.declare_subscriber(keys.device_status, _subscriber_callback("device/status", on_device, gateway)),
         session.liveliness().declare_subscriber(keys.alive("gateway"), on_alive, history=True),
         session.declare_queryable(keys.trajectory_goal, bus.serve(service.on_goal, "goal", log)),

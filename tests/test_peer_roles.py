@@ -8,6 +8,7 @@ own session is the intruder.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,7 +18,9 @@ import pytest
 import zenoh
 
 from shared import codec
+from shared.config import load_config
 from shared.keys import ArmKeys
+from shared.messages import kinematics as msg
 from shared.messages.joints import DeviceStatus, JointState
 from tests.conftest import Processes, wait_until
 from tests.stackutil import HOME_DEG, Latest, Lines, first_state, move, reaches, stream_joint_command
@@ -32,7 +35,10 @@ def stack(processes: Processes, router: str, client_session: zenoh.Session, tmp_
     Lines(processes.start("services.simdevice", "--link", str(tty))).wait("PTY ", 20)
     gateway = Lines(processes.start("services.gateway", "--connect", router, "--port", str(tty)))
     trajectory = Lines(processes.start("services.trajectory", "--connect", router))
+    trajectory.wait("serving arm arm0", 20)
+    processes.start("services.kinematics", "--connect", router)  # its first announcement, heard
     first_state(client_session, "arm0", 20)
+    wait_until("the kinematics' DH table taken", lambda: trajectory.text(), 20, until=lambda t: "new DH table" in t)
     yield {"gateway": gateway, "trajectory": trajectory}
 
 
@@ -76,3 +82,16 @@ def test_the_trajectory_service_ignores_state_and_status_not_from_the_gateway(
     target = (100.0, 80.0, -80.0, 10.0)
     assert move(client_session, "arm0", target).get("goal")
     assert reaches(client_session, "arm0", target), "the real stream goes on"
+
+
+def test_the_trajectory_service_ignores_a_dh_table_not_from_the_kinematics(
+    stack: dict, client_session: zenoh.Session
+) -> None:
+    """A valid DH announcement with a longer upper arm, from an intruder: taken, every pose goal
+    would be solved for an arm that is not there."""
+    config = load_config()
+    longer = [dataclasses.replace(row, a=row.a * 1.5) if i == 1 else row for i, row in enumerate(config.dh)]
+    client_session.put(KEYS.config_dh, codec.encode(msg.dh_message(longer, 99)))
+    log = stack["trajectory"]
+    assert "not from the kinematics" in log.wait("config/dh: ignored a sample", 5)
+    assert sum("new DH table" in line for line in log.lines) == 1, "the intruder's table was taken"

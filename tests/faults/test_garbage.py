@@ -175,8 +175,11 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
     expected = {
         # not from the gateway's session: the trajectory service ignores it before decoding (PeerFilter)
         "trajectory: joints/state: ignored a sample": counts[KEYS.joints_state],
-        "trajectory: config/dh: ignored a bad message": counts[KEYS.config_dh],
     }
+    # like the state: not from the kinematics' session, a DH announcement is ignored before decoding
+    expected[f"trajectory: config/dh: ignored a {'sample' if HAVE_KINEMATICS else 'bad message'}"] = counts[
+        KEYS.config_dh
+    ]
     if HAVE_KINEMATICS:
         expected["kinematics: joints/state: ignored a bad sample"] = counts[KEYS.joints_state]
     wait_until(
