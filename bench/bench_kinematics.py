@@ -2,8 +2,9 @@
 
 Prints: single-pose fk and ik in this process; batch ik throughput on 10⁶ poses (pinned to one
 core); the ik round trip through the running service (router and service as their own processes,
-median and p99); and, on the same poses, robotics-toolbox-python's `ik_LM` (Levenberg-Marquardt)
-on a DHRobot built from the same DH table and limits: time per pose and success rate.
+median and p99), over plain TCP and over TLS with the access control of `armctl secure init`;
+and, on the same poses, robotics-toolbox-python's `ik_LM` (Levenberg-Marquardt) on a DHRobot
+built from the same DH table and limits: time per pose and success rate.
 
 Targets: batch ik ≥ 2 million poses/s on one core; single ik < 20 µs; ik through zenoh on
 loopback < 1 ms at the median.
@@ -20,6 +21,7 @@ import math
 import os
 import statistics
 import sys
+import tempfile
 import time
 import timeit
 from pathlib import Path
@@ -29,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from services import bus
+from services import bus, identities, security
 from shared.arm import ArmModel
 from shared.config import load_config
 from shared.keys import ArmKeys
@@ -87,16 +89,23 @@ def in_process(model: ArmModel, n_batch: int, n_single: int = 200) -> None:
     )
 
 
-def through_service(n_queries: int) -> None:
+def through_service(n_queries: int, secure: Path | None = None) -> None:
+    """The ik round trip through a router and the service; with `secure` (a `secure init` set-up),
+    over TLS with mutual certificates and the router's access control, as the viewer."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = ArmKeys(load_config().arm_id)
     procs = Processes()
+    roles = security.SecureDir(secure) if secure else None
     try:
-        procs.start("services.router", "--listen", endpoint)
+        if roles is None:
+            procs.start("services.router", "--listen", endpoint)
+        else:
+            procs.start("services.cli", "router", "--listen", endpoint, "--secure", str(secure))
         wait_for_port(port)
-        procs.start("services.kinematics", "--connect", endpoint)
-        session = bus.open_session([endpoint])
+        env = {bus.ZENOH_CONFIG_ENV: str(roles.config("kinematics"))} if roles else {}
+        procs.start("services.kinematics", "--connect", endpoint, env=env)
+        session = bus.open_session([endpoint], base=roles.config("viewer") if roles else None)
         try:
             alive = lambda: bus.alive_services(session, keys, 0.5)  # noqa: E731
             wait_until("the kinematics service's token", alive, 20, until=lambda up: "kinematics" in up)
@@ -116,8 +125,9 @@ def through_service(n_queries: int) -> None:
         procs.stop_all()
     ms = np.array(rtt) * 1000
     median = float(np.median(ms))
+    link = "TLS + ACL" if secure else "plain TCP"
     print(
-        f"ik through the service         median {median:.3f} ms   p99 {np.percentile(ms, 99):.3f} ms   "
+        f"ik through the service, {link:9} median {median:.3f} ms   p99 {np.percentile(ms, 99):.3f} ms   "
         f"({n_queries} queries, router + service processes on loopback)   "
         f"target median < {TARGET_SERVICE_MEDIAN_MS:g} ms: {verdict(median < TARGET_SERVICE_MEDIAN_MS)}"
     )
@@ -213,6 +223,9 @@ def main() -> int:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, range(os.cpu_count() or 1))
     through_service(args.queries)
+    with tempfile.TemporaryDirectory() as directory:
+        identities.secure_init(Path(directory) / "secure")
+        through_service(args.queries, Path(directory) / "secure")
     return 0
 
 
