@@ -15,10 +15,9 @@ from shared.calibration import angles_to_pulses
 from shared.messages.joints import JointCommand
 from shared.messages.trajectory import OUTCOMES
 from tests.conftest import wait_until
-from tests.faults.conftest import HOME_DEG, KEYS, Stack, record
+from tests.faults.conftest import HOME_DEG, KEYS, LOADED_BOUND_S, Stack, record
 from tests.faults.test_kill import TARGET_DEG, max_step
 
-ESTOP_BOUND_S = 1.0  # generous: the figure itself (a few ms) goes to the reliability report
 LATCHED_STATES = 15
 GOALS_PER_CLIENT = 8
 
@@ -62,7 +61,7 @@ def _estop_mid_move(stack: Stack) -> None:
     )
     t_estop = estops[0].t
     figures["estop_frame_after_request_ms"] = round((t_estop - t_request) * 1000, 2)
-    assert t_estop - t_request <= ESTOP_BOUND_S
+    assert t_estop - t_request <= LOADED_BOUND_S
 
     refused = 0
     for client in (stack.session, second):
