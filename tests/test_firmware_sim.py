@@ -29,6 +29,9 @@ ECHO_ELF = ROOT / "firmware" / "sim" / "build" / "echo_pulses.elf"
 PINS = avrsim.SERVO_PINS
 PERIOD_US = 20_000.0
 HOST_SEQ_BASE = 40_000  # far from the device's own unsolicited-STATE counter, which starts at 0
+# Emulated seconds to wait for an answer: generous, because a fast emulator runs ahead of this
+# process, which on a busy machine writes the request and reads the answer late in emulated time.
+ANSWER_TIMEOUT_S = 5.0
 UART_BYTE_US = 10 / 117_647 * 1e6  # 115200 requested, UBRR 16 with U2X gives 117647 baud
 
 
@@ -80,7 +83,9 @@ class Link:
         with self.lock:
             return len(self.frames)
 
-    def wait_frame(self, match: Callable[[wire.Frame], bool], since: int, timeout_s: float = 0.5) -> wire.Frame:
+    def wait_frame(
+        self, match: Callable[[wire.Frame], bool], since: int, timeout_s: float = ANSWER_TIMEOUT_S
+    ) -> wire.Frame:
         """The first frame after index `since` that `match`es, waiting in emulated time."""
         found: list[wire.Frame] = []
 
@@ -91,7 +96,7 @@ class Link:
         self.sim.wait_for(seen, timeout_s)
         return found[0]
 
-    def request(self, msg: wire.Message, timeout_s: float = 0.5) -> wire.Frame:
+    def request(self, msg: wire.Message, timeout_s: float = ANSWER_TIMEOUT_S) -> wire.Frame:
         """Send `msg` and return the device's answer to it (the frame carrying its seq)."""
         since = self.mark()
         seq = self.send(msg)
@@ -101,7 +106,7 @@ class Link:
             timeout_s,
         )
 
-    def state(self, timeout_s: float = 0.5) -> wire.State:
+    def state(self, timeout_s: float = ANSWER_TIMEOUT_S) -> wire.State:
         """The next STATE the device sends (unsolicited ones come at least every 50 ms)."""
         msg = self.wait_frame(lambda f: isinstance(f.msg, wire.State), self.mark(), timeout_s).msg
         assert isinstance(msg, wire.State)

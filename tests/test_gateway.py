@@ -82,6 +82,10 @@ class Device:
         """The frame types the device received, in order."""
         return [line.split()[1] for line in list(self.lines) if line.startswith("RX ")]
 
+    def first_received(self, count: int) -> list[str]:
+        """The first `count` frame types the device received, once its trace has them."""
+        return wait_until(f"{count} frames at the device", self.received, until=lambda got: len(got) >= count)[:count]
+
 
 class Watch:
     """What the gateway publishes: joint states and device statuses, as decoded."""
@@ -218,12 +222,12 @@ def test_follows_commands_and_reports_status(gateway, device: Device, watch: Wat
     status = link_up(watch)
     assert status.firmware == {"protocol": 1, "build": "simdev01", "joints": 4}
     assert status.port == str(device.link)
-    assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
+    assert device.first_received(3) == ["HELLO_REQ", "CONFIGURE", "PING"]
     assert watch.state() is None  # unarmed: no angle to report yet
 
     state = settle(stream, watch, HOME)
     assert state.pulses_us == HOME_PULSES
-    assert device.targets()[-1] == HOME_PULSES
+    assert wait_until("a target in the device's trace", device.targets)[-1] == HOME_PULSES
     assert state.command_seq is not None and state.command_seq <= stream.seq
 
     step = HOME + np.radians([-60.0, 0.0, 0.0, 0.0])
@@ -285,7 +289,11 @@ def test_estop_latches_refuses_and_resets(
     assert {"service": "gateway", "engaged": False} in replies
     watch.wait_status(lambda s: not s.estop)
     settle(stream, watch, stream.positions)
-    assert device.received().index("RESET") < len(device.received()) - 1
+    wait_until(
+        "a frame after RESET at the device",
+        device.received,
+        until=lambda got: "RESET" in got and got.index("RESET") < len(got) - 1,
+    )
 
 
 def test_stale_stream_stops_writing_and_watchdog_holds(gateway, device: Device, watch: Watch, stream: Stream):
@@ -295,6 +303,7 @@ def test_stale_stream_stops_writing_and_watchdog_holds(gateway, device: Device, 
     status = watch.wait_status(lambda s: s.watchdog)
     assert "stale" in status.message
     sent = status.counters["frames_sent"]
+    watch.later("states", 2)  # the device's trace has caught up with what came before the watchdog
     count = len(device.targets())
     watch.later("states", 5)
     assert watch.status().counters["frames_sent"] == sent and len(device.targets()) == count
@@ -311,6 +320,7 @@ def test_trajectory_leaving_liveliness_stops_writing(
     token.undeclare()  # the publisher is gone, yet setpoints keep arriving (e.g. late from a buffer)
     status = watch.wait_status(lambda s: s.watchdog)
     assert "trajectory" in status.message
+    watch.later("states", 2)  # the device's trace has caught up with what came before the watchdog
     count = len(device.targets())
     watch.later("states", 5)
     assert len(device.targets()) == count
@@ -331,7 +341,7 @@ def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, str
     device.start()
     status = link_up(watch)  # the back-off is capped at 1 s; the deadline is only generous
     assert "waiting for a fresh command stream" in status.message
-    assert device.received()[:3] == ["HELLO_REQ", "CONFIGURE", "PING"]
+    assert device.first_received(3) == ["HELLO_REQ", "CONFIGURE", "PING"]
     stale = JointCommand(old_seq, time.time() - 0.2, HOME, np.zeros(4))  # stamped before the re-sync
     stream.publisher.put(codec.encode(stale.to_message()))
     watch.later("statuses", 2)
