@@ -31,7 +31,8 @@ from services.cli_trajectory import Interrupt, send_goal
 from shared import codec
 from shared import recording as rec
 from shared import waypoints as wp
-from shared.config import ConfigError
+from shared.calibration import calibrate_servo, pulses_to_angles, reachable_range
+from shared.config import ArmConfig, ConfigError
 from shared.keys import ArmKeys
 from shared.messages import trajectory as msg
 from shared.messages.joints import JointState
@@ -80,6 +81,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     step.add_argument("degrees", type=finite_number, metavar="DEGREES", help="e.g. 0.2 or -0.5")
     bus.add_common_args(step)
     step.set_defaults(func=cmd_step)
+
+    calibrate = sub.add_parser(
+        "calibrate", help="calibrate a joint's servo from two reference angles you can see, into the arm file"
+    )
+    calibrate.add_argument("joint", type=int, choices=range(1, 5), metavar="JOINT", help="1-4")
+    bus.add_common_args(calibrate)
+    calibrate.set_defaults(func=cmd_calibrate)
 
     record = sub.add_parser("record", help="record measured joint states and goals (JSON lines) until Ctrl-C")
     record.add_argument("file", metavar="FILE")
@@ -245,6 +253,130 @@ def cmd_step(args: argparse.Namespace) -> int:
     joint = config.joints[args.joint - 1]
     target[args.joint - 1] = min(max(target[args.joint - 1] + math.radians(args.degrees), joint.min), joint.max)
     return send_goal(args, msg.GoalRequest("joints", positions=target))
+
+
+CALIBRATE_HELP = """\
+Step the servo until the link sits at an angle you can see, then say which:
+  + / -      step the pulse by 5 µs (++ / -- by 20 µs, +N / -N by N µs)
+  at DEG     the link is at DEG° now, in the joint's own angle (e.g. at 0 for level, at 90 for straight up)
+  write      write the calibration to the arm file (after two references at least 10° apart)
+  quit       leave without writing"""
+
+
+def _pulse_step(line: str) -> int | None:
+    """The µs of a step command (+, -, ++, --, +N, -N), or None when the line is none."""
+    steps = {"+": 5, "-": -5, "++": 20, "--": -20}
+    if line in steps:
+        return steps[line]
+    if line[:1] in "+-" and line[1:].isdigit():
+        return int(line)
+    return None
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Line by line from stdin (a terminal or a script): step the servo live through the trajectory
+    service, take two references, derive the servo calibration (shared/calibration.py) and write it
+    into the arm file, comments kept (shared/arm_file.py). The running gateway keeps the old
+    calibration until the stack restarts."""
+    if args.config is None:
+        print("armctl calibrate: error: give --config FILE, the arm file to calibrate", file=sys.stderr)
+        return 2
+    try:
+        config, keys, connect = bus.resolve(args)
+        session = open_client(connect)
+    except ConfigError as exc:
+        print(f"armctl calibrate: error: {exc}", file=sys.stderr)
+        return 2
+    except Unreachable as exc:
+        print(f"armctl calibrate: {exc}", file=sys.stderr)
+        return 1
+    j = args.joint - 1
+    joint = config.joints[j]
+    references: list[tuple[float, float]] = []
+    found: tuple[str, ArmConfig] | None = None
+    commanded: int | None = None  # the pulse of the latest step, which the servo reports once there
+    print(f"joint {args.joint} ({joint.name}), arm file {config.source}\n{CALIBRATE_HELP}", flush=True)
+    try:
+        for raw in sys.stdin:
+            line = raw.strip()
+            state = read_state(session, keys, STATE_WAIT_S)
+            if state is None:
+                print(f"no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", file=sys.stderr)
+                return 1
+            deadline = time.monotonic() + STATE_WAIT_S
+            while state.pulses_us[j] != commanded and time.monotonic() < deadline and commanded is not None:
+                state = read_state(session, keys, STATE_WAIT_S) or state  # the servo is still on its way
+            pulse = state.pulses_us[j]
+            step = _pulse_step(line)
+            if step is not None:
+                pulses = np.array(state.pulses_us, dtype=float)
+                pulses[j] += step
+                angle = float(pulses_to_angles(config.joints, pulses)[j])
+                if not joint.min <= angle <= joint.max:
+                    print(f"{pulse + step} µs lies beyond the joint's limits in the present calibration")
+                    continue
+                target = np.array(state.positions, dtype=float)
+                target[j] = angle
+                quiet = argparse.Namespace(**{**vars(args), "command": "calibrate"})
+                if send_goal(quiet, msg.GoalRequest("joints", positions=target)) != 0:
+                    return 1
+                commanded = pulse + step
+                print(f"servo to {commanded} µs", flush=True)
+            elif line.startswith("at "):
+                try:
+                    seen = math.radians(float(line[3:]))
+                except ValueError:
+                    print(f"not an angle: {line[3:]!r}")
+                    continue
+                references = [*references[-1:], (seen, float(pulse))]
+                print(f"reference {len(references)}: {math.degrees(seen):g}° at {pulse} µs", flush=True)
+                if len(references) == 2:
+                    found = _calibration(config, j, references)
+            elif line == "write":
+                if found is None:
+                    print("take two references first (at DEG, twice)")
+                    continue
+                Path(config.source).write_text(found[0], encoding="utf-8")
+                print(f"wrote {config.source}; restart the stack (armctl up) for the gateway to use it")
+                return 0
+            elif line in ("quit", "q"):
+                break
+            elif line:
+                print(f"unknown: {line!r}\n{CALIBRATE_HELP}")
+    finally:
+        session.close()
+    print("nothing written")
+    return 1
+
+
+def _calibration(config: ArmConfig, j: int, references: list[tuple[float, float]]) -> tuple[str, ArmConfig] | None:
+    """The arm file's new text from two references (limits shrunk into the servo's reach), said in
+    words; None, with the reason, when they do not make one."""
+    from shared.arm_file import with_servo_calibration  # tomlkit: only this command needs it
+
+    joint = config.joints[j]
+    try:
+        servo = calibrate_servo(joint.servo, references[0], references[1])
+        low, high = reachable_range(servo)
+        limits = (max(joint.min, low), min(joint.max, high))
+        text, new = with_servo_calibration(
+            Path(config.source).read_text(encoding="utf-8"), config.source, j, servo, limits
+        )
+    except (ConfigError, ValueError) as exc:
+        print(f"no calibration: {exc}")
+        return None
+    print(
+        f"calibration: direction {servo.direction}, offset {math.degrees(servo.offset):.2f}°, "
+        f"pulses {servo.min_pulse_us}..{servo.max_pulse_us} µs; the servo reaches "
+        f"{math.degrees(low):.1f}°..{math.degrees(high):.1f}°"
+    )
+    if limits != (joint.min, joint.max):
+        print(
+            f"limits shrink to {math.degrees(limits[0]):.1f}°..{math.degrees(limits[1]):.1f}° "
+            "(the servo cannot go beyond)"
+        )
+    print("write saves it", flush=True)
+    return text, new
 
 
 def cmd_record(args: argparse.Namespace) -> int:

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from shared import wire
-from shared.config import ArmConfig, ConfigError, JointConfig, load_config
+from shared.config import ArmConfig, ConfigError, JointConfig, ServoCalibration, load_config
 
 SERVO_RANGE_DEG = 180.0
 LIMIT_TOLERANCE_RAD = 1e-9
@@ -115,3 +116,37 @@ def limit_violations(joints: Sequence[JointConfig], angles: np.ndarray) -> list[
 def command_within_limits(joints: Sequence[JointConfig], angles: np.ndarray) -> bool:
     """True when every angle is finite and within its joint's limits (tolerance 1e-9 rad)."""
     return not limit_violations(joints, angles)
+
+
+MIN_REFERENCE_SPAN_DEG = 10.0  # two references closer than this make a poor calibration
+
+
+def calibrate_servo(
+    servo: ServoCalibration, first: tuple[float, float], second: tuple[float, float]
+) -> ServoCalibration:
+    """The servo calibration that puts the joint at two observed references, each (joint angle rad,
+    pulse µs): the pulse that put the link at an angle the user could see (straight up, level, …).
+
+    Direction is the sign of pulse over angle; the pulse range is what 1° of servo takes
+    (max − min = 180·|Δpulse/Δθ|), keeping min_pulse_us (the pulse of servo 0°) and rounding
+    max_pulse_us to a whole µs; offset puts the first reference where it was seen. ValueError for
+    references too close together to tell."""
+    (a1, p1), (a2, p2) = first, second
+    span = math.degrees(a2 - a1)
+    if abs(span) < MIN_REFERENCE_SPAN_DEG or p1 == p2:
+        raise ValueError(
+            f"the two references are {abs(span):.1f}° and {abs(p2 - p1):.0f} µs apart: "
+            f"take them at least {MIN_REFERENCE_SPAN_DEG:g}° apart (e.g. level and straight up)"
+        )
+    per_deg = (p2 - p1) / span
+    direction = 1 if per_deg > 0 else -1
+    max_pulse = servo.min_pulse_us + round(SERVO_RANGE_DEG * abs(per_deg))
+    per_deg_used = (max_pulse - servo.min_pulse_us) / SERVO_RANGE_DEG
+    offset_deg = (p1 - servo.min_pulse_us) / per_deg_used - direction * math.degrees(a1)
+    return replace(servo, direction=direction, offset=math.radians(offset_deg), max_pulse_us=max_pulse)
+
+
+def reachable_range(servo: ServoCalibration) -> tuple[float, float]:
+    """The joint angles (rad, low to high) the servo's 0..180° travel covers with this calibration."""
+    ends = [(s - math.degrees(servo.offset)) / servo.direction for s in (0.0, SERVO_RANGE_DEG)]
+    return math.radians(min(ends)), math.radians(max(ends))
