@@ -26,7 +26,7 @@ import zenoh
 
 from services import bus
 from services.cli import OneLineParser, finite_number, positive_number
-from services.cli_launcher import Unreachable, open_client, read_state
+from services.cli_launcher import Unreachable, first_sample, open_client, read_state
 from services.cli_trajectory import Interrupt, send_goal
 from shared import codec
 from shared import recording as rec
@@ -35,7 +35,7 @@ from shared.calibration import calibrate_servo, pulses_to_angles, reachable_rang
 from shared.config import ArmConfig, ConfigError
 from shared.keys import ArmKeys
 from shared.messages import trajectory as msg
-from shared.messages.joints import JointState
+from shared.messages.joints import JointCommand, JointState
 from shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
 from shared.trajectory import Limits, PlanError
 
@@ -232,7 +232,9 @@ def cmd_play(args: argparse.Namespace) -> int:
 
 
 def cmd_step(args: argparse.Namespace) -> int:
-    """A joints goal: the measured angles with one joint moved by the step (stopping at its limit)."""
+    """A joints goal: where the arm is held (the trajectory stream's latest setpoint: exact, and
+    steps add up even while the servo settles; the measured state when nothing streams) with one
+    joint moved by the step, stopping at its limit."""
     try:
         config, keys, connect = bus.resolve(args)
         session = open_client(connect)
@@ -243,7 +245,8 @@ def cmd_step(args: argparse.Namespace) -> int:
         print(f"armctl step: {exc}", file=sys.stderr)
         return 1
     try:
-        state = read_state(session, keys, STATE_WAIT_S)
+        held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
+        state = held or read_state(session, keys, STATE_WAIT_S)
     finally:
         session.close()
     if state is None:
@@ -315,7 +318,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 if not joint.min <= angle <= joint.max:
                     print(f"{pulse + step} µs lies beyond the joint's limits in the present calibration")
                     continue
-                target = np.array(state.positions, dtype=float)
+                held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
+                target = np.array((held or state).positions, dtype=float)  # the other joints stay put
                 target[j] = angle
                 quiet = argparse.Namespace(**{**vars(args), "command": "calibrate"})
                 if send_goal(quiet, msg.GoalRequest("joints", positions=target)) != 0:

@@ -162,11 +162,11 @@ def test_a_recording_reads_back_and_a_bad_line_is_named_by_its_number():
         parse_recording(lines[1:], "r.jsonl")
 
 
-def test_step_moves_one_joint_by_a_fraction_of_a_degree_from_where_it_is(running, capsys):
+def test_step_moves_one_joint_by_a_fraction_of_a_degree_from_where_it_is_held(running, capsys):
     fake = running.gateways[0]
     before = fake.received()[-1].positions.copy()
     assert armctl(running, "step", "2", "0.2") == 0
     assert armctl(running, "step", "2", "-0.5") == 0
     assert "succeeded" in capsys.readouterr().out
     moved = fake.received()[-1].positions - before
-    np.testing.assert_allclose(np.degrees(moved), [0.0, -0.3, 0.0, 0.0], atol=0.05)  # from the measured state
+    np.testing.assert_allclose(np.degrees(moved), [0.0, -0.3, 0.0, 0.0], atol=1e-9)  # steps add up exactly
