@@ -129,6 +129,28 @@ def serve(handler: Callable[[dict[str, Any]], dict[str, Any]], name: str, log: C
     return callback
 
 
+def subscriber_callback(
+    name: str, handle: Callable[[dict[str, Any]], None], log: Callable[[str], None], peer: PeerFilter | None = None
+) -> Callable[[zenoh.Sample], None]:
+    """A subscriber callback around `handle(message)`: it drops what is not from `peer` (the owner
+    of the key) or does not decode, with a bounded, rate-limited log line; nothing a publisher
+    sends can raise out of the callback."""
+    limited = logs.RateLimitedLog(log)
+
+    def callback(sample: zenoh.Sample) -> None:
+        if peer is not None and (why := peer.refusal(sample)):
+            limited(f"{name}: ignored a sample", f"{name}: ignored a sample {why}")
+            return
+        try:
+            handle(codec.decode(sample.payload.to_bytes()))
+        except ValueError as exc:  # codec.MessageError, ConfigError: a bad message
+            limited(f"{name}: ignored a bad message", f"{name}: ignored a bad message: {exc}")
+        except Exception as exc:  # a bug must not silence the subscriber
+            limited(f"{name}: internal error", f"{name}: internal error: {type(exc).__name__}: {exc}")
+
+    return callback
+
+
 def _replies(session: zenoh.Session, key: str, request: dict[str, Any] | None, timeout: float, target: Any):
     payload = codec.encode(request) if request is not None else None
     # No consolidation: several queryables answer on the same key (e-stop), and AUTO keeps only one.

@@ -14,9 +14,7 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
-import zenoh
-
-from services import bus, logs
+from services import bus
 from shared import codec
 from shared.arm import ArmModel
 from shared.config import ArmConfig, ConfigError
@@ -85,22 +83,6 @@ class KinematicsService:
         self._publish_pose(msg.Pose(state.stamp, pose[:3], float(pose[3]), state.positions).to_message())
 
 
-def _state_callback(service: KinematicsService) -> Any:
-    """Joint state in, pose out; a bad sample is dropped with a (bounded, rate-limited) log line,
-    never raised into zenoh."""
-    limited = logs.RateLimitedLog(log)
-
-    def callback(sample: zenoh.Sample) -> None:
-        try:
-            service.on_joint_state(codec.decode(sample.payload.to_bytes()))
-        except (codec.MessageError, ValueError) as exc:
-            limited("joints/state: ignored a bad sample", f"joints/state: ignored a bad sample: {exc}")
-        except Exception as exc:  # a bug must not silence the pose stream
-            limited("joints/state: internal error", f"joints/state: internal error: {type(exc).__name__}: {exc}")
-
-    return callback
-
-
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
     session = bus.open_session(connect)
     poses = bus.SourcedPublisher(session, keys.pose)
@@ -110,6 +92,11 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
         announce=lambda m: announcements.put(codec.encode(m)),
         publish_pose=lambda m: poses.put(codec.encode(m)),
     )
+    gateway = bus.PeerFilter(session, keys, "gateway")  # joints/state: from it only
+
+    def on_state(message: dict[str, Any]) -> None:
+        service.on_joint_state(message)
+
     declared: list[Any] = [
         poses,
         announcements,
@@ -117,7 +104,8 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
         session.declare_queryable(keys.ik, bus.serve(service.ik, "ik", log)),
         session.declare_queryable(keys.jacobian, bus.serve(service.jacobian, "jacobian", log)),
         session.declare_queryable(keys.config_dh, bus.serve(service.config_dh, "config/dh", log)),
-        session.declare_subscriber(keys.joints_state, _state_callback(service)),
+        gateway.subscriber,
+        session.declare_subscriber(keys.joints_state, bus.subscriber_callback("joints/state", on_state, log, gateway)),
     ]
     declared += bus.declare_alive(session, keys, SERVICE)
     service.announce()

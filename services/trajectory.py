@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from services import bus, logs
+from services import bus
 from shared import codec
 from shared import trajectory as tr
 from shared import waypoints as wp
@@ -515,27 +515,6 @@ def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
             k += int(behind / service.period)
 
 
-def _subscriber_callback(
-    name: str, handle: Callable[[dict[str, Any]], None], peer: bus.PeerFilter | None = None
-) -> Callable[[zenoh.Sample], None]:
-    """A subscriber callback that decodes a payload and drops (with a bounded, rate-limited log
-    line) what is bad, or not from the peer that owns the key."""
-    limited = logs.RateLimitedLog(log)
-
-    def callback(sample: zenoh.Sample) -> None:
-        if peer is not None and (why := peer.refusal(sample)):
-            limited(f"{name}: ignored a sample", f"{name}: ignored a sample {why}")
-            return
-        try:
-            handle(codec.decode(sample.payload.to_bytes()))
-        except (codec.MessageError, ConfigError, ValueError) as exc:
-            limited(f"{name}: ignored a bad message", f"{name}: ignored a bad message: {exc}")
-        except Exception as exc:
-            limited(f"{name}: internal error", f"{name}: internal error: {type(exc).__name__}: {exc}")
-
-    return callback
-
-
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float) -> None:
     realtime()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
@@ -573,9 +552,11 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     declared: list[Any] = [
         gateway.subscriber,
         kinematics.subscriber,
-        session.declare_subscriber(keys.joints_state, _subscriber_callback("joints/state", on_state, gateway)),
-        session.declare_subscriber(keys.config_dh, _subscriber_callback("config/dh", on_dh, kinematics)),
-        session.declare_subscriber(keys.device_status, _subscriber_callback("device/status", on_device, gateway)),
+        session.declare_subscriber(keys.joints_state, bus.subscriber_callback("joints/state", on_state, log, gateway)),
+        session.declare_subscriber(keys.config_dh, bus.subscriber_callback("config/dh", on_dh, log, kinematics)),
+        session.declare_subscriber(
+            keys.device_status, bus.subscriber_callback("device/status", on_device, log, gateway)
+        ),
         session.liveliness().declare_subscriber(keys.alive("gateway"), on_alive, history=True),
         session.declare_queryable(keys.trajectory_goal, bus.serve(service.on_goal, "goal", log)),
         session.declare_queryable(keys.trajectory_cancel, bus.serve(service.on_cancel, "cancel", log)),

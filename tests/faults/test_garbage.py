@@ -181,7 +181,7 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
         KEYS.config_dh
     ]
     if HAVE_KINEMATICS:
-        expected["kinematics: joints/state: ignored a bad sample"] = counts[KEYS.joints_state]
+        expected["kinematics: joints/state: ignored a sample"] = counts[KEYS.joints_state]  # not the gateway's
     wait_until(
         "every rejection logged",
         lambda: {k: logged(k) for k in expected},

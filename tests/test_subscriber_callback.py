@@ -1,0 +1,68 @@
+"""The one subscriber callback of every service: what does not decode, or comes from a session that
+is not the key's owner, is dropped with a log line and never raised into zenoh."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from services import bus
+from shared import codec
+
+
+class Sample:
+    def __init__(self, payload: bytes) -> None:
+        self.payload = self
+        self._bytes = payload
+        self.source_info = None
+
+    def to_bytes(self) -> bytes:
+        return self._bytes
+
+
+class Owner:
+    """A PeerFilter's answer, fixed."""
+
+    def __init__(self, refusal: str | None) -> None:
+        self._refusal = refusal
+
+    def refusal(self, sample: Any) -> str | None:
+        return self._refusal
+
+
+def callback(peer: Any = None, handle: Any = None) -> tuple[Any, list[dict], list[str]]:
+    handled: list[dict] = []
+    lines: list[str] = []
+    return bus.subscriber_callback("joints/state", handle or handled.append, lines.append, peer), handled, lines
+
+
+@pytest.mark.parametrize("payload", [b"\xc1\xff\x00garbage", codec.encode([1, 2]), codec.encode({"x" * 10_000: 1})])
+def test_what_does_not_decode_is_logged_once_and_never_handled(payload: bytes) -> None:
+    on_sample, handled, lines = callback(handle=lambda m: codec.check_fields(m, {"seq"}))
+    on_sample(Sample(payload))
+    assert handled == [] and len(lines) == 1 and "joints/state: ignored a bad message" in lines[0]
+    assert len(lines[0]) < 400
+
+
+def test_a_good_message_from_the_owner_is_handled() -> None:
+    on_sample, handled, lines = callback(Owner(None))
+    on_sample(Sample(codec.encode({"seq": 1})))
+    assert handled == [{"seq": 1}] and lines == []
+
+
+def test_a_message_from_another_session_is_dropped_before_decoding() -> None:
+    on_sample, handled, lines = callback(Owner("not from the gateway (sent by session abc; the gateway is def)"))
+    on_sample(Sample(codec.encode({"seq": 1})))
+    assert handled == [] and lines == [
+        "joints/state: ignored a sample not from the gateway (sent by session abc; the gateway is def)"
+    ]
+
+
+def test_a_bug_in_the_handler_is_logged_not_raised() -> None:
+    def broken(message: dict) -> None:
+        raise KeyError("bug")
+
+    on_sample, _, lines = callback(handle=broken)
+    on_sample(Sample(codec.encode({"seq": 1})))
+    assert lines == ["joints/state: internal error: KeyError: 'bug'"]
