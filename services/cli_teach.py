@@ -19,7 +19,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -31,13 +31,16 @@ from services.cli_trajectory import Interrupt, send_goal
 from shared import codec
 from shared import recording as rec
 from shared import waypoints as wp
-from shared.calibration import calibrate_servo, pulses_to_angles, reachable_range
+from shared.calibration import pulses_to_angles
 from shared.config import ArmConfig, ConfigError
 from shared.keys import ArmKeys
 from shared.messages import trajectory as msg
 from shared.messages.joints import JointCommand, JointState
 from shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
 from shared.trajectory import Limits, PlanError
+
+if TYPE_CHECKING:
+    from shared.arm_file import Calibration
 
 STATE_WAIT_S = 2.0
 REPLAY_TOLERANCE_DEG = 1.0  # the replayed path stays this close to every recorded state
@@ -296,7 +299,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     j = args.joint - 1
     joint = config.joints[j]
     references: list[tuple[float, float]] = []
-    found: tuple[str, ArmConfig] | None = None
+    found: Calibration | None = None
     commanded: int | None = None  # the pulse of the latest step, which the servo reports once there
     print(f"joint {args.joint} ({joint.name}), arm file {config.source}\n{CALIBRATE_HELP}", flush=True)
     try:
@@ -340,7 +343,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 if found is None:
                     print("take two references first (at DEG, twice)")
                     continue
-                Path(config.source).write_text(found[0], encoding="utf-8")
+                Path(config.source).write_text(found.text, encoding="utf-8")
                 print(f"wrote {config.source}; restart the stack (armctl up) for the gateway to use it")
                 return 0
             elif line in ("quit", "q"):
@@ -353,34 +356,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 1
 
 
-def _calibration(config: ArmConfig, j: int, references: list[tuple[float, float]]) -> tuple[str, ArmConfig] | None:
-    """The arm file's new text from two references (limits shrunk into the servo's reach), said in
-    words; None, with the reason, when they do not make one."""
-    from shared.arm_file import with_servo_calibration  # tomlkit: only this command needs it
+def _calibration(config: ArmConfig, j: int, references: list[tuple[float, float]]) -> Calibration | None:
+    """The calibration of two references, said in words; None, with the reason, when they make none."""
+    from shared.arm_file import calibrate_joint  # tomlkit: only this command needs it
 
-    joint = config.joints[j]
     try:
-        servo = calibrate_servo(joint.servo, references[0], references[1])
-        low, high = reachable_range(servo)
-        limits = (max(joint.min, low), min(joint.max, high))
-        text, new = with_servo_calibration(
-            Path(config.source).read_text(encoding="utf-8"), config.source, j, servo, limits
-        )
-    except (ConfigError, ValueError) as exc:
+        found = calibrate_joint(config, Path(config.source).read_text(encoding="utf-8"), j, *references)
+    except ValueError as exc:  # a ConfigError too
         print(f"no calibration: {exc}")
         return None
-    print(
-        f"calibration: direction {servo.direction}, offset {math.degrees(servo.offset):.2f}°, "
-        f"pulses {servo.min_pulse_us}..{servo.max_pulse_us} µs; the servo reaches "
-        f"{math.degrees(low):.1f}°..{math.degrees(high):.1f}°"
-    )
-    if limits != (joint.min, joint.max):
-        print(
-            f"limits shrink to {math.degrees(limits[0]):.1f}°..{math.degrees(limits[1]):.1f}° "
-            "(the servo cannot go beyond)"
-        )
-    print("write saves it", flush=True)
-    return text, new
+    print("\n".join([*found.words(config), "write saves it"]), flush=True)
+    return found
 
 
 def cmd_record(args: argparse.Namespace) -> int:

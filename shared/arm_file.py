@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import math
 import tomllib
+from dataclasses import dataclass
 
 import tomlkit
 
-from shared.calibration import check_config
+from shared.calibration import calibrate_servo, check_config, reachable_range
 from shared.config import ArmConfig, ServoCalibration, parse_config
 
 
@@ -35,3 +36,43 @@ def with_servo_calibration(
     config = parse_config(tomllib.loads(result), source)
     check_config(config)
     return result, config
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A joint's servo calibrated from two references, and the arm file that holds it."""
+
+    joint: int  # 0-based
+    servo: ServoCalibration
+    reach: tuple[float, float]  # rad: the joint angles the servo's travel covers
+    limits: tuple[float, float]  # rad: the joint's limits, shrunk into the reach
+    text: str  # the arm file's new text
+    config: ArmConfig
+
+    def words(self, before: ArmConfig) -> list[str]:
+        """What changed, for the user, in degrees and µs."""
+        servo, (low, high) = self.servo, self.reach
+        lines = [
+            f"calibration: direction {servo.direction}, offset {math.degrees(servo.offset):.2f}°, "
+            f"pulses {servo.min_pulse_us}..{servo.max_pulse_us} µs; the servo reaches "
+            f"{math.degrees(low):.1f}°..{math.degrees(high):.1f}°"
+        ]
+        old = before.joints[self.joint]
+        if self.limits != (old.min, old.max):
+            lo, hi = (math.degrees(v) for v in self.limits)
+            lines.append(f"limits shrink to {lo:.1f}°..{hi:.1f}° (the servo cannot go beyond)")
+        return lines
+
+
+def calibrate_joint(
+    config: ArmConfig, text: str, joint: int, first: tuple[float, float], second: tuple[float, float]
+) -> Calibration:
+    """Joint `joint` (0-based) of the arm file `text` calibrated from two references (angle rad,
+    pulse µs), its limits shrunk into the servo's reach. ValueError (ConfigError) when they do not
+    make a calibration the stack would take."""
+    old = config.joints[joint]
+    servo = calibrate_servo(old.servo, first, second)
+    reach = reachable_range(servo)
+    limits = (max(old.min, reach[0]), min(old.max, reach[1]))
+    new_text, new_config = with_servo_calibration(text, config.source, joint, servo, limits)
+    return Calibration(joint, servo, reach, limits, new_text, new_config)

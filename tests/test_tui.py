@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -600,3 +600,49 @@ async def test_shift_and_a_jog_key_steps_the_joint_by_the_step_size_from_the_las
         np.testing.assert_allclose(steps[0], [90.5, 90.0, -90.0, 0.0], atol=1e-9)
         np.testing.assert_allclose(steps[-1], [91.0, 89.5, -90.0, 0.0], atol=1e-9)
         assert not any(kind == "jog" for kind, _ in client.requests)
+
+
+def pulses_state(seq: int, degrees: list[float], base_pulse: int) -> ev.JointsUpdate:
+    """A measured state whose base servo reports `base_pulse`."""
+    update = state(seq, degrees)
+    return ev.JointsUpdate(replace(update.state, pulses_us=(base_pulse, 1500, 1500, 1500)))
+
+
+async def test_the_calibration_dialog_steps_the_servo_takes_two_references_and_writes_the_arm_file(
+    tmp_path: Path,
+) -> None:
+    """A base horn mounted 7° off: at 1472 µs (90° in the file) the link is seen at 83°."""
+    arm_file = tmp_path / "arm.toml"
+    arm_file.write_text(Path(load_config().source).read_text())
+    client = RecordingClient()
+    app = ArmApp(load_config(arm_file), client)
+    async with app.run_test(size=(100, 30)) as pilot:
+        app.deliver(pulses_state(0, [90.0, 90.0, -90.0, 0.0], 1472))
+        await pilot.pause()
+        app.action_calibrate(1)
+        await pilot.pause()
+        assert "Calibrate joint 1 (base)" in str(app.screen.query_one("#calibrate-title").content)
+        await pilot.press("minus", "left_square_bracket")  # −5, then −20 µs: 1447 µs
+        await app.workers.wait_for_complete()
+        stepped = np.degrees(goals(client)[-1].positions)
+        assert stepped[0] == pytest.approx((1447 - 544) * 180 / 1856) and list(stepped[1:]) == [90.0, -90.0, 0.0]
+        app.screen.query_one("#calibrate-angle").value = "83"
+        await click_on(pilot, "#calibrate-take")
+        app.deliver(pulses_state(1, [60.9, 90.0, -90.0, 0.0], 1172))
+        await pilot.pause()
+        assert "1172 µs" in app.screen.query_one("#calibrate-pulse").text
+        app.screen.query_one("#calibrate-angle").value = f"{(1172 - 544) * 180 / 1856 - 7:.4f}"
+        await click_on(pilot, "#calibrate-take")
+        result = str(app.screen.query_one("#calibrate-result").content)
+        assert "offset 7.00°" in result and "limits shrink to 0.0°..173.0°" in result
+        await click_on(pilot, "#calibrate-write")
+        assert "restart the stack" in str(app.screen.query_one("#calibrate-result").content)
+        written = load_checked_config(arm_file)
+        assert math.degrees(written.joints[0].servo.offset) == pytest.approx(7.0, abs=0.01)
+        assert "# One [[joint]] per joint" in arm_file.read_text()
+
+
+async def click_on(pilot, selector: str) -> None:
+    """Press a button of the screen on top (a dialog)."""
+    pilot.app.screen.query_one(selector).press()
+    await pilot.pause()

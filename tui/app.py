@@ -13,6 +13,7 @@ import re
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
@@ -27,6 +28,7 @@ from textual.widgets import Button, Checkbox, Footer, Input, Select, TabbedConte
 
 from services.bus import RemoteError
 from shared.arm import ArmModel
+from shared.calibration import pulses_to_angles
 from shared.config import ArmConfig, DHRow
 from shared.keys import SERVICES, ArmKeys
 from shared.messages.trajectory import GoalRequest, decode_goal_reply
@@ -36,6 +38,7 @@ from tui.widgets import (
     DH_FIELDS,
     JOG_KEYS,
     ArmView,
+    CalibrateScreen,
     ConfirmReset,
     DhEditor,
     EstopBanner,
@@ -191,6 +194,10 @@ class ArmApp(App):
         self.pose_solution: np.ndarray | None = None
         self.waypoint_path = waypoint_file(config.source)
         self.waypoints: list[Waypoint] = []
+        self.pulses: tuple[int, ...] | None = None  # the measured servo pulses, µs
+        self.calibration_references: list[tuple[float, float]] = []  # (joint angle rad, pulse µs)
+        self.calibration: Any = None  # a shared.arm_file.Calibration, once two references make one
+        self.calibration_pulse: int | None = None  # the pulse the latest calibration step aimed at
         self.looping = False  # play the waypoints again whenever the last play succeeded
         self.loop_goal: str | None = None  # the play running while looping
         self.errors: deque[str] = deque(maxlen=ERRORS_KEPT)  # the latest, for tests and the curious
@@ -247,6 +254,9 @@ class ArmApp(App):
                     self.fetch_dh()
             case ev.JointsUpdate(state=state):
                 self.measured = np.asarray(state.positions, dtype=float)
+                self.pulses = tuple(state.pulses_us)
+                if isinstance(self.screen, CalibrateScreen):
+                    self.screen.show_pulse(self.pulses[self.screen.joint])
                 self.history.append((state.stamp, self.measured))
                 while self.history and self.history[0][0] < state.stamp - HISTORY_S:
                     self.history.popleft()
@@ -683,6 +693,74 @@ class ArmApp(App):
         target[j] = min(max(target[j] + sign * math.radians(abs(step)), self.model.lower[j]), self.model.upper[j])
         self._send_goal(GoalRequest("joints", positions=target), target)
 
+    # -------------------------------------------------------------- calibration
+
+    def action_calibrate(self, joint: int) -> None:
+        """The calibration dialog of one joint (1-4): step its servo live, take two references."""
+        self.calibration_references, self.calibration, self.calibration_pulse = [], None, None
+        self.push_screen(CalibrateScreen(joint - 1, self.model.names[joint - 1], self.config.source))
+
+    def calibration_step(self, pulse_us: int) -> None:
+        """Move the joint to `pulse_us` µs from the last step's pulse (or the measured one), the other
+        joints where the last goal aimed (or where they are)."""
+        screen = self.screen
+        if not isinstance(screen, CalibrateScreen) or self.pulses is None or self.measured is None:
+            return
+        j = screen.joint
+        pulse = (self.calibration_pulse if self.calibration_pulse is not None else self.pulses[j]) + pulse_us
+        joint = self.config.joints[j]
+        angle = float(pulses_to_angles([joint], np.array([pulse]))[0])
+        if not joint.min <= angle <= joint.max:
+            screen.show_result(f"{pulse} µs lies beyond the joint's limits in the present calibration", bad=True)
+            return
+        target = (self.target if self.target is not None else self.measured).copy()
+        target[j] = angle
+        self.calibration_pulse = pulse
+        self._send_goal(GoalRequest("joints", positions=target), target)
+
+    def calibration_take(self, text: str) -> None:
+        """The link sits at `text` degrees now: a reference at the measured pulse; two make a calibration."""
+        from shared.arm_file import calibrate_joint  # tomlkit: only calibration needs it
+
+        screen = self.screen
+        if not isinstance(screen, CalibrateScreen) or self.pulses is None:
+            return
+        try:
+            seen = math.radians(float(text))
+        except ValueError:
+            screen.show_result(f"the angle the link is at, in degrees: {text!r} is not a number", bad=True)
+            return
+        j = screen.joint
+        self.calibration_references = [*self.calibration_references[-1:], (seen, float(self.pulses[j]))]
+        taken = [
+            f"reference {i + 1}: {math.degrees(a):g}° at {p:.0f} µs"
+            for i, (a, p) in enumerate(self.calibration_references)
+        ]
+        if len(self.calibration_references) < 2:
+            screen.show_result("\n".join([*taken, "now step to a second angle at least 10° away"]))
+            return
+        try:
+            text_now = Path(self.config.source).read_text(encoding="utf-8")
+            self.calibration = calibrate_joint(self.config, text_now, j, *self.calibration_references)
+        except (OSError, ValueError) as exc:
+            self.calibration = None
+            screen.show_result("\n".join([*taken, f"no calibration: {exc}"]), bad=True)
+            return
+        screen.show_result("\n".join([*taken, *self.calibration.words(self.config), "Write saves it"]))
+
+    def calibration_write(self) -> None:
+        screen = self.screen
+        if not isinstance(screen, CalibrateScreen) or self.calibration is None:
+            return
+        try:
+            Path(self.config.source).write_text(self.calibration.text, encoding="utf-8")
+        except OSError as exc:
+            screen.show_result(f"{self.config.source} cannot be written: {exc.strerror or exc}", bad=True)
+            return
+        words = f"wrote {self.config.source}; restart the stack (armctl up) for the gateway to use it"
+        self.log_line(f"calibration of joint {screen.joint + 1}: {words}")
+        screen.show_result(words)
+
     # -------------------------------------------------------------- DH table
 
     def action_apply_dh(self) -> None:
@@ -804,6 +882,12 @@ class ArmApp(App):
             "Play the waypoints again and again until cancelled (c)",
             lambda: self.action_play_waypoints(loop=True),
         )
+        for joint, name in enumerate(self.model.names, start=1):
+            yield SystemCommand(
+                f"Calibrate {name}",
+                f"Step joint {joint}'s servo to two angles you can see; write its calibration to the arm file",
+                lambda j=joint: self.action_calibrate(j),
+            )
         for tab, title in (
             ("tab-arm", "Arm"),
             ("tab-pose", "Pose"),

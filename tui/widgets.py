@@ -537,3 +537,64 @@ class TeachPanel(Vertical):
         label = self.query_one("#teach-status", Label)
         label.update(words)
         label.set_class(bad, "-bad")
+
+
+class CalibrateScreen(ModalScreen[None]):
+    """Calibrate one joint's servo: step it live in µs until the link sits at an angle the user can
+    see, take that as a reference, twice; the app derives the calibration and writes the arm file."""
+
+    BINDINGS: ClassVar[list[tuple[str, str, str]]] = [
+        ("minus", "step(-5)", "−5 µs"),
+        ("plus", "step(5)", "+5 µs"),
+        ("left_square_bracket", "step(-20)", "−20 µs"),
+        ("right_square_bracket", "step(20)", "+20 µs"),
+        ("escape", "dismiss", "Close"),
+    ]
+
+    def __init__(self, joint: int, name: str, arm_file: str) -> None:
+        super().__init__()
+        self.joint = joint  # 0-based
+        self.title_text = f"Calibrate joint {joint + 1} ({name}) — {arm_file}"
+
+    def compose(self) -> ComposeResult:
+        with Vertical(id="calibrate"):
+            yield Label(self.title_text, id="calibrate-title")
+            yield Label("Step the servo until the link sits at an angle you can see, then take it.")
+            with Horizontal(classes="calibrate-row"):
+                for step in (-20, -5, 5, 20):
+                    yield Button(f"{step:+d} µs", id=f"calibrate-step{step:+d}".replace("+", "p").replace("-", "m"))
+                yield Readout("servo — µs", id="calibrate-pulse")
+            with Horizontal(classes="calibrate-row"):
+                yield Label("the link is at °", classes="field-label")
+                yield Input(id="calibrate-angle", compact=True, type="number")
+                yield Button("Take", id="calibrate-take", compact=True)
+            yield Label("", id="calibrate-result")
+            with Horizontal(classes="calibrate-row"):
+                yield Button("Write", id="calibrate-write", variant="warning", compact=True)
+                yield Button("Close", id="calibrate-close", compact=True)
+
+    def on_button_pressed(self, event: Button.Pressed) -> None:
+        button = event.button.id or ""
+        if button.startswith("calibrate-step"):
+            sign = 1 if button[len("calibrate-step")] == "p" else -1
+            self.action_step(sign * int(button[len("calibrate-step") + 1 :]))
+        elif button == "calibrate-take":
+            self.app.calibration_take(self.query_one("#calibrate-angle", Input).value)
+        elif button == "calibrate-write":
+            self.app.calibration_write()
+        elif button == "calibrate-close":
+            self.dismiss()
+
+    def on_input_submitted(self, event: Input.Submitted) -> None:
+        self.app.calibration_take(event.value)
+
+    def action_step(self, pulse_us: int) -> None:
+        self.app.calibration_step(pulse_us)
+
+    def show_pulse(self, pulse: int | None) -> None:
+        self.query_one("#calibrate-pulse", Readout).text = f"servo {pulse if pulse is not None else '—'} µs"
+
+    def show_result(self, words: str, bad: bool = False) -> None:
+        label = self.query_one("#calibrate-result", Label)
+        label.update(words)
+        label.set_class(bad, "-bad")
