@@ -130,6 +130,22 @@ def test_no_session_without_a_certificate_of_this_set_up(
         login(stack, secure, "router")
 
 
+def routed_after(sessions: dict[str, zenoh.Session], role: str) -> None:
+    """Wait until the router has taken in every declaration `role`'s session made so far (and so
+    denied those its role may not make): a subscriber it declares now, on a key of its own, becomes
+    known to a publisher in another session (the gateway's on `*/device/status`, or for the gateway
+    the kinematics' on `*/pose`); the router takes in one session's declarations in order."""
+    keys = ArmKeys(f"barrier-{role}")
+    owner, key = ("kinematics", keys.pose) if role == "gateway" else ("gateway", keys.device_status)
+    subscriber = sessions[role].declare_subscriber(key, lambda _: None)
+    publisher = sessions[owner].declare_publisher(key)
+    try:
+        wait_until(f"the {role}'s declarations routed", lambda: publisher.matching_status.matching, 10)
+    finally:
+        publisher.undeclare()
+        subscriber.undeclare()
+
+
 class Heard:
     """Every sample on a set of keys, with its payload, as one role's subscriber receives it."""
 
@@ -156,15 +172,22 @@ def test_each_role_publishes_only_on_the_keys_its_role_owns(sessions: dict[str, 
     DH announcement: the router drops every put on a key its sender's role does not own."""
     listener = Heard(sessions["viewer"], list(OWNERS))
     listener2 = Heard(sessions["operator"], list(OWNERS))
-    try:
-        time.sleep(0.3)
+
+    def put_all() -> bool:
+        """Every role puts on every key (again, until the listeners' subscriptions are routed and the
+        owners' puts arrive); whether they all did."""
         for role, session in sessions.items():
             for key in OWNERS:
                 session.put(key, f"fake from {role}".encode())  # undecodable: every service ignores it
-        for key, owner in OWNERS.items():
-            sample = (key, f"fake from {owner}".encode())
-            wait_until(f"{owner}'s put on {key}", lambda sample=sample: listener.has(*sample), 10)
-        time.sleep(0.3)
+        return all(
+            heard.has(k, f"fake from {o}".encode()) for heard in (listener, listener2) for k, o in OWNERS.items()
+        )
+
+    try:
+        wait_until("every owner's put heard", put_all, 10, interval=0.2)
+        for role in sessions:
+            routed_after(sessions, role)
+        time.sleep(0.3)  # the last non-owner puts, had the router let them through, would be here by now
         for heard, own in ((listener, "viewer"), (listener2, "operator")):
             leaked = {(k, p) for k, p in heard.samples if p.startswith(b"fake") and p != f"fake from {own}".encode()}
             assert leaked == {(k, f"fake from {o}".encode()) for k, o in OWNERS.items()}
@@ -192,7 +215,9 @@ def test_each_service_role_declares_only_its_own_liveliness_token(sessions: dict
         return found - {("probe-viewer", s) for s in SERVICES}  # the viewer's own, seen locally
 
     try:
-        wait_until("every expected sample", seen, 10, until=lambda s: s >= expected)
+        for role in sessions:
+            routed_after(sessions, role)
+        wait_until("the owners' tokens", seen, 10, until=lambda s: s >= expected)
         assert seen() == expected
     finally:
         for token in tokens:
@@ -213,7 +238,8 @@ def test_a_fake_estop_queryable_is_never_asked_and_fake_replies_never_arrive(
     ]
     other_operator = login(stack, secure, "operator")
     try:
-        time.sleep(0.3)
+        for role in ("operator", "viewer", "kinematics"):
+            routed_after(sessions, role)
         replies = bus.call_all(other_operator, KEYS.estop, {"action": "reset"})
         assert sorted(r["service"] for r in replies) == ["gateway", "trajectory"], replies
         assert not any(r["engaged"] for r in replies), replies
