@@ -310,7 +310,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 print(f"no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", file=sys.stderr)
                 return 1
             deadline = time.monotonic() + STATE_WAIT_S
-            while state.pulses_us[j] != commanded and time.monotonic() < deadline and commanded is not None:
+            while commanded is not None and state.pulses_us[j] != commanded and time.monotonic() < deadline:
                 state = read_state(session, keys, STATE_WAIT_S) or state  # the servo is still on its way
             pulse = state.pulses_us[j]
             step = _pulse_step(line)
@@ -324,16 +324,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
                 target = np.array((held or state).positions, dtype=float)  # the other joints stay put
                 target[j] = angle
-                quiet = argparse.Namespace(**{**vars(args), "command": "calibrate"})
-                if send_goal(quiet, msg.GoalRequest("joints", positions=target)) != 0:
+                if send_goal(args, msg.GoalRequest("joints", positions=target)) != 0:
                     return 1
                 commanded = pulse + step
                 print(f"servo to {commanded} µs", flush=True)
             elif line.startswith("at "):
                 try:
-                    seen = math.radians(float(line[3:]))
-                except ValueError:
-                    print(f"not an angle: {line[3:]!r}")
+                    seen = math.radians(finite_number(line[3:]))
+                except argparse.ArgumentTypeError as exc:
+                    print(f"the angle the link is at, in degrees: {exc}")
                     continue
                 references = [*references[-1:], (seen, float(pulse))]
                 print(f"reference {len(references)}: {math.degrees(seen):g}° at {pulse} µs", flush=True)

@@ -728,6 +728,8 @@ class ArmApp(App):
         try:
             seen = math.radians(float(text))
         except ValueError:
+            seen = math.nan
+        if not math.isfinite(seen):
             screen.show_result(f"the angle the link is at, in degrees: {text!r} is not a number", bad=True)
             return
         j = screen.joint
