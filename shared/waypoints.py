@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from shared.arm import ArmModel
-from shared.trajectory import JUMP_FACTOR, Limits, PlanError, rest_to_rest_duration
+from shared.trajectory import JUMP_FACTOR, PEAK_ACCEL, PEAK_SPEED, Limits, PlanError
 
 MAX_WAYPOINTS = 2000
 MIN_INTERVAL_S = 1e-3  # the shortest interval between two waypoints (duplicate points included)
@@ -96,9 +96,40 @@ class Spline:
         return positions.min(axis=0), positions.max(axis=0), speeds.max(axis=0), accels.max(axis=0)
 
 
+def _affine_scan(alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    """x_i = alpha_i·x_{i-1} + beta_i (rows of beta) with x_{-1} = 0, for every i at once: a
+    doubling scan, log2(n) vectorised steps instead of a Python loop over n."""
+    a, b = alpha.astype(float), beta.astype(float)
+    shift = 1
+    while shift < len(a):
+        b = np.concatenate([b[:shift], b[shift:] + a[shift:, None] * b[:-shift]])
+        a = np.concatenate([a[:shift], a[shift:] * a[:-shift]])
+        shift *= 2
+    return b
+
+
+def _solve_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """x with lower_i·x_{i-1} + diag_i·x_i + upper_i·x_{i+1} = rhs_i (x_{-1} = x_m = 0): Thomas's
+    algorithm with each of its three recurrences as a scan. The forward ratio c_i = upper_i/(diag_i −
+    lower_i·c_{i-1}) is a product of 2×2 matrices (scaled at each step: only ratios matter); the
+    system is diagonally dominant (diag = 2(lower + upper)), so every step is stable."""
+    m = len(diag)
+    steps = np.zeros((m, 2, 2))
+    steps[:, 0, 1], steps[:, 1, 0], steps[:, 1, 1] = upper, -lower, diag
+    shift = 1
+    while shift < m:
+        product = steps[shift:] @ steps[:-shift]
+        steps = np.concatenate([steps[:shift], product / np.abs(product).max(axis=(1, 2), keepdims=True)])
+        shift *= 2
+    c = steps[:, 0, 1] / steps[:, 1, 1]
+    denominator = diag - lower * np.concatenate([[0.0], c[:-1]])
+    forward = _affine_scan(-lower / denominator, rhs / denominator[:, None])
+    return _affine_scan(-np.concatenate([c[:-1], [0.0]])[::-1], forward[::-1])[::-1]
+
+
 def _clamped_slopes(knots: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Velocities (n + 1, 4) at the knots of the cubic spline through y (n + 1, 4) with continuous
-    acceleration inside and velocity zero at both ends (a tridiagonal system, solved by Thomas)."""
+    acceleration inside and velocity zero at both ends (a tridiagonal system)."""
     n = len(knots) - 1
     m = np.zeros_like(y)
     if n < 2:
@@ -107,17 +138,8 @@ def _clamped_slopes(knots: np.ndarray, y: np.ndarray) -> np.ndarray:
     delta = np.diff(y, axis=0) / h[:, None]
     # row i (1..n-1): h_i·m_{i-1} + 2(h_{i-1} + h_i)·m_i + h_{i-1}·m_{i+1} = 3(h_i·δ_{i-1} + h_{i-1}·δ_i)
     lower, upper = h[1:], h[:-1]
-    diag = 2.0 * (h[:-1] + h[1:])
     rhs = 3.0 * (h[1:, None] * delta[:-1] + h[:-1, None] * delta[1:])
-    size = n - 1
-    c_prime = np.zeros(size)
-    d_prime = np.zeros((size, y.shape[1]))
-    for i in range(size):
-        denominator = diag[i] - (lower[i] * c_prime[i - 1] if i else 0.0)
-        c_prime[i] = upper[i] / denominator if i < size - 1 else 0.0
-        d_prime[i] = (rhs[i] - (lower[i] * d_prime[i - 1] if i else 0.0)) / denominator
-    for i in range(size - 1, -1, -1):
-        m[i + 1] = d_prime[i] - (c_prime[i] * m[i + 2] if i < size - 1 else 0.0)
+    m[1:-1] = _solve_tridiagonal(lower, 2.0 * (lower + upper), upper, rhs)
     return m
 
 
@@ -201,7 +223,13 @@ def _timed(y: np.ndarray, limits: Limits, knots: np.ndarray | None, rests: set[i
         if factor <= JUMP_FACTOR:
             return path, False
         return spline(knots * factor, y, rests), True
-    h = np.array([max(rest_to_rest_duration(d, limits), MIN_INTERVAL_S) for d in np.diff(y, axis=0)])
+    d = np.abs(np.diff(y, axis=0))  # each interval as a rest-to-rest cubic would take it
+    h = np.maximum(
+        np.max(
+            np.maximum(PEAK_SPEED["cubic"] * d / limits.speed, np.sqrt(PEAK_ACCEL["cubic"] * d / limits.accel)), axis=1
+        ),
+        MIN_INTERVAL_S,
+    )
     for _ in range(TIMING_ROUNDS):
         ratios = _ratios(spline(np.concatenate([[0.0], np.cumsum(h)]), y, rests), limits)
         h = np.maximum(h * np.clip(ratios, *ROUND_STEP), MIN_INTERVAL_S)
