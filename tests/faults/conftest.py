@@ -42,6 +42,10 @@ from tests.conftest import ROOT, free_port, wait_for_port, wait_until
 
 SEED_ARM = ROOT / "config" / "seed-arm.toml"
 WATCHDOG_MS = 250  # short, so a held arm is seen quickly; the seed arm's is 500
+# Long, where the seed arm's is 500 ms: here every state crosses this test process's proxy thread,
+# which a busy machine can starve for half a second; a stale-state abort would then fail a test
+# about something else. The stale-state decision itself is tested on a fake clock.
+STATE_TIMEOUT_MS = 3000
 # The device's watchdog is timed by its own STATEs (one every STATE_PERIOD_S of its clock), not by
 # the test's: a trip is flagged by the STATE after the timeout, whatever the load on this machine
 # (a starved proxy thread reads a burst of STATEs late, and their arrival times say nothing).
@@ -57,10 +61,12 @@ HAVE_KINEMATICS = importlib.util.find_spec("services.kinematics") is not None
 
 
 def write_arm_file(directory: Path) -> Path:
-    """The seed arm with a short watchdog: the test arm file."""
+    """The seed arm with a short watchdog and a long stale-state timeout: the test arm file."""
     text = SEED_ARM.read_text(encoding="utf-8")
     text, n = re.subn(r"(?m)^watchdog_ms = \d+", f"watchdog_ms = {WATCHDOG_MS}", text)
     assert n == 1, "the seed arm file has no watchdog_ms line"
+    text, n = re.subn(r"(?m)^state_timeout_ms = \d+", f"state_timeout_ms = {STATE_TIMEOUT_MS}", text)
+    assert n == 1, "the seed arm file has no state_timeout_ms line"
     path = directory / "fault-arm.toml"
     path.write_text(text, encoding="utf-8")
     return path
@@ -408,7 +414,8 @@ class Stack:
     def go_home(self) -> None:
         """Back to home (a fresh goal), so each test starts from the same place."""
         reply = self.goal(HOME_DEG, 1.0)
-        assert self.outcome(reply["goal"]).outcome == "succeeded"
+        outcome = self.outcome(reply["goal"])
+        assert outcome.outcome == "succeeded", outcome
 
     def close(self) -> None:
         if self.recorder is not None:

@@ -110,14 +110,24 @@ def run_corruption(processes: Processes, router: str, session, arm: Path, device
             time.sleep(CLEAN_S)
         finally:
             stream.close()
-        t_quiet = time.time() + 0.3
-        wait_until("a quiet STATE", lambda: [s for s in mitm.frames(TO_HOST, wire.State) if s.t > t_quiet], 5.0)
+        # Both ends' counters converge on what the line carried (a wrong count never does): wait for
+        # them rather than read them once, as a busy machine delays either end's reading of the line.
+        down, up = mitm.dirs[TO_DEVICE], mitm.dirs[TO_HOST]
+        fw = wait_until(
+            "the device's receive counters to match the line",
+            lambda: mitm.last_state().frame.msg,
+            20.0,
+            until=lambda m: {k: getattr(m, k) for k in down.counts()} == down.counts(),
+        )
         status = wait_until(
-            "a device status after the faults",
-            lambda: [s.value for s in recorder.since(recorder.devices, t_quiet)],
-            3.0,
-        )[-1]
-        fw = mitm.last_state().frame.msg
+            "the gateway's receive counters to match the line",
+            lambda: recorder.latest(recorder.devices),
+            20.0,
+            until=lambda s: (
+                (s.counters["rx_crc_errors"], s.counters["rx_framing_errors"])
+                == (up.rejected_as["crc"], up.rejected_as["framing"])
+            ),
+        )
         commanded = {tuple(int(p) for p in angles_to_pulses(config.joints, np.array(q))) for q in stream.sent}
         written = {s.frame.msg.pulses_us for s in mitm.frames(TO_DEVICE, wire.SetTargets)}
         result = {

@@ -102,22 +102,36 @@ def _estop_mid_move(stack: Stack) -> None:
         10.0,
         until=lambda s: len(s) >= LATCHED_STATES,
     )
-    states = stack.device_states(t_estop + 0.05)
-    assert all(wire.Flags.ESTOP in s.flags for _, s in states), "a STATE without the e-stop flag while latched"
-    assert all(s.last_seq != 54321 for _, s in states), "the device applied a target while stopped"
-    assert not stack.targets(t_estop), "a target reached the device during the e-stop"
+    # judged by the order of the frames on the line, not by when a (maybe starved) proxy read them
+    reported = [s.frame.msg for s in stack.mitm.frames("to_host", wire.State, t_request)]
+    states = reported[next(i for i, s in enumerate(reported) if wire.Flags.ESTOP in s.flags) :]
+    assert all(wire.Flags.ESTOP in s.flags for s in states), "a STATE without the e-stop flag while latched"
+    assert all(s.last_seq != 54321 for s in states), "the device applied a target while stopped"
+    written = [s.frame.msg for s in stack.mitm.frames("to_device", since=t_request)]
+    after_estop = written[next(i for i, m in enumerate(written) if isinstance(m, wire.Estop)) + 1 :]
+    assert not [m for m in after_estop if isinstance(m, wire.SetTargets)], (
+        "a target reached the device during the e-stop"
+    )
     figures["latched_states_seen"] = len(states)
 
     t_reset = time.time()
     replies = bus.call_all(second, KEYS.estop, {"action": "reset"})
     assert sorted(replies, key=str) == [{"engaged": False, "service": s} for s in ("gateway", "trajectory")], replies
-    first_t, first = wait_until("targets after the reset", lambda: stack.targets(t_reset), 10.0)[0]
-    measured = [s.pulses_us for t, s in stack.device_states(t_reset) if t < first_t][-1]
+    _, first = wait_until("targets after the reset", lambda: stack.targets(t_reset), 10.0)[0]
+    measured = states[-1].pulses_us  # where the arm stood, latched (nothing moves it meanwhile)
     figures["resume_vs_measured_steps"] = round(max_step(config, first, measured), 3)
     assert figures["resume_vs_measured_steps"] <= 1.0
-    assert not any(wire.Flags.ESTOP in s.flags for t, s in stack.device_states(first_t))
+    released = wait_until(
+        "a STATE without the e-stop flag",
+        lambda: [s.frame.msg for s in stack.mitm.frames("to_host", wire.State, t_reset)],
+        10.0,
+        until=lambda got: any(wire.Flags.ESTOP not in s.flags for s in got),
+    )
+    released = released[next(i for i, s in enumerate(released) if wire.Flags.ESTOP not in s.flags) :]
+    assert not any(wire.Flags.ESTOP in s.flags for s in released), "the e-stop flag came back after the reset"
     reply = stack.goal(HOME_DEG, 1.0)
-    assert stack.outcome(reply["goal"]).outcome == "succeeded"
+    outcome = stack.outcome(reply["goal"])
+    assert outcome.outcome == "succeeded", outcome
     record(
         "e-stop from a second client mid-move",
         "ESTOP on the line (delay recorded); no target after it; latched in the device (STATE "

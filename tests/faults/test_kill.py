@@ -86,7 +86,8 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
         assert t_said - mono_kill <= LOADED_BOUND_S, needle
 
     if name not in IN_COMMAND_PATH:
-        assert stack.outcome(reply["goal"]).outcome == "succeeded"
+        outcome = stack.outcome(reply["goal"])
+        assert outcome.outcome == "succeeded", outcome
         wait_until(f"{name} restarted", lambda: part.restarts > restarts and stack.healthy(), 20.0)
         # a figure, not a check: on a loaded machine any part of the chain (this test's proxy
         # thread too) may stall past the 250 ms watchdog without a defect
@@ -120,7 +121,8 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
     t_goal = time.time()
     measured = stack.measured_pulses()
     again = stack.goal(HOME_DEG, 1.0)
-    assert stack.outcome(again["goal"]).outcome == "succeeded"
+    outcome = stack.outcome(again["goal"])
+    assert outcome.outcome == "succeeded", outcome
     moving = [p for _, p in stack.targets(t_goal)]
     steps = [max_step(config, a, b) for a, b in itertools.pairwise(moving)]
     figures["new_goal_first_step"] = round(max_step(config, moving[0], measured), 3)

@@ -70,7 +70,8 @@ def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state
     assert set(hold) == {first}, "the arm moved without a new goal"
 
     reply = stack.goal(HOME_DEG, 1.0)
-    assert stack.outcome(reply["goal"]).outcome == "succeeded"
+    outcome = stack.outcome(reply["goal"])
+    assert outcome.outcome == "succeeded", outcome
     steps = figures["first_target_vs_measured_steps"]
     problem = None
     if steps > 1.0:
