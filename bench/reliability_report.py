@@ -34,8 +34,8 @@ trajectory, gateway, the device on a pty behind a man-in-the-middle proxy, `serv
     ARMCTL_FAULT_RESULTS=bench/results/faults.json .venv/bin/pytest -q tests/faults
 
 (`--run-faults` does that). Each test states in its docstring what must hold; the test arm file
-is the seed arm with a 250 ms watchdog and the stream at 50 Hz (one step = 20 ms at each joint's
-speed limit). Times are wall-clock seconds on the test machine (2 shared cores).
+is the seed arm with a 250 ms watchdog, a 3 s stale-state timeout and the stream at 50 Hz (one step =
+20 ms at each joint's speed limit). Times are wall-clock seconds on the test machine (2 shared cores).
 """
 
 SOAK_INTRO = """## Soak
