@@ -406,6 +406,15 @@ class Stack:
         first = next(i for i, (_, s) in enumerate(seen) if s.last_seq == seen[trip][1].last_seq)
         return trip - first
 
+    def last_applied_target(self, t_trip: float, since: float) -> tuple[float, tuple[int, ...]]:
+        """The SET_TARGETS the device reports (in the STATE with the watchdog flag read at `t_trip`)
+        as the last it applied: (time, pulses). Found by its seq, not by arrival times, which a
+        starved proxy thread can give to frames of both directions alike."""
+        trip = next(s for t, s in self.device_states(since) if t >= t_trip and wire.Flags.WATCHDOG in s.flags)
+        sent = self.mitm.frames(TO_DEVICE, wire.SetTargets, since)
+        last = next(s for s in reversed(sent) if s.frame.seq == trip.last_seq)
+        return last.t, last.frame.msg.pulses_us
+
     def held_targets(self, since: float, count: int = 10) -> list[tuple[int, ...]]:
         """The first `count` targets at or after `since` (waited for), to check the stream holds."""
         found = wait_until(f"{count} targets", lambda: self.targets(since), 10.0, until=lambda t: len(t) >= count)

@@ -102,7 +102,7 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
         return trips[0] if trips else None
 
     t_trip = wait_until("the device's watchdog to trip", tripped, 10.0)
-    last_t, last_pulses = [x for x in stack.targets(t_kill - 1.0) if x[0] < t_trip][-1]
+    last_t, last_pulses = stack.last_applied_target(t_trip, t_kill - 1.0)
     figures["watchdog_after_last_target_s"] = round(t_trip - last_t, 3)
     figures["watchdog_after_last_target_states"] = stack.states_to_watchdog(t_trip, t_kill - 1.0)
     assert figures["watchdog_after_last_target_states"] <= WATCHDOG_STATES
