@@ -41,6 +41,10 @@ from tests.conftest import ROOT, free_port, wait_for_port, wait_until
 
 SEED_ARM = ROOT / "config" / "seed-arm.toml"
 WATCHDOG_MS = 250  # short, so a held arm is seen quickly; the seed arm's is 500
+# Long, where the seed arm's is 500 ms: here every state crosses this test process's proxy thread,
+# which a busy machine can starve for half a second; a stale-state abort would then fail a test
+# about something else. The stale-state decision itself is tested on a fake clock.
+STATE_TIMEOUT_MS = 3000
 # The device's watchdog is timed by its own STATEs (one every frame of its clock), not by the test's:
 # a trip is flagged by the STATE after the timeout, whatever the load on this machine (a starved
 # proxy thread reads a burst of STATEs late, and their arrival times say nothing).
@@ -56,10 +60,12 @@ HAVE_KINEMATICS = importlib.util.find_spec("services.kinematics") is not None
 
 
 def write_arm_file(directory: Path) -> Path:
-    """The seed arm with a short watchdog: the test arm file."""
+    """The seed arm with a short watchdog and a long stale-state timeout: the test arm file."""
     text = SEED_ARM.read_text(encoding="utf-8")
     text, n = re.subn(r"(?m)^watchdog_ms = \d+", f"watchdog_ms = {WATCHDOG_MS}", text)
     assert n == 1, "the seed arm file has no watchdog_ms line"
+    text, n = re.subn(r"(?m)^state_timeout_ms = \d+", f"state_timeout_ms = {STATE_TIMEOUT_MS}", text)
+    assert n == 1, "the seed arm file has no state_timeout_ms line"
     path = directory / "fault-arm.toml"
     path.write_text(text, encoding="utf-8")
     return path
@@ -397,12 +403,22 @@ class Stack:
     def states_to_watchdog(self, t_trip: float, since: float) -> int:
         """The device's STATEs from its first report of the last target it applied to the STATE
         with the watchdog flag read at `t_trip`, in the order it sent them: how long its watchdog
-        took, in the device's own time (an unsolicited STATE per STATE_PERIOD_S of its clock),
+        took, in the device's own time (an unsolicited STATE per frame of its clock),
         whenever this process got to read the line."""
         seen = self.device_states(since)
         trip = next(i for i, (t, s) in enumerate(seen) if t >= t_trip and wire.Flags.WATCHDOG in s.flags)
         first = next(i for i, (_, s) in enumerate(seen) if s.last_seq == seen[trip][1].last_seq)
         return trip - first
+
+    def last_applied_target(self, t_trip: float, since: float) -> tuple[float, tuple[int, ...]]:
+        """The QUEUE_TARGETS the device reports (in the STATE with the watchdog flag read at `t_trip`)
+        as the last it took: (time, the pulses of its last frame, where the device came to hold).
+        Found by its seq, not by arrival times, which a starved proxy thread can give to frames of
+        both directions alike."""
+        trip = next(s for t, s in self.device_states(since) if t >= t_trip and wire.Flags.WATCHDOG in s.flags)
+        sent = self.mitm.frames(TO_DEVICE, wire.QueueTargets, since)
+        last = next(s for s in reversed(sent) if s.frame.seq == trip.last_seq)
+        return last.t, last.frame.msg.pulses_us[-1]
 
     def held_targets(self, since: float, count: int = 10) -> list[tuple[int, ...]]:
         """The first `count` targets at or after `since` (waited for), to check the stream holds."""
@@ -412,7 +428,8 @@ class Stack:
     def go_home(self) -> None:
         """Back to home (a fresh goal), so each test starts from the same place."""
         reply = self.goal(HOME_DEG, 1.0)
-        assert self.outcome(reply["goal"]).outcome == "succeeded"
+        outcome = self.outcome(reply["goal"])
+        assert outcome.outcome == "succeeded", outcome
 
     def close(self) -> None:
         if self.recorder is not None:
