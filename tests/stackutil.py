@@ -187,22 +187,6 @@ def running(pid: int) -> bool:
         return False
 
 
-def wake(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
-    """Arm an unarmed device with its first target, at the arm file's home, for a gateway that
-    runs without a trajectory service (which arms it by itself); a no-op once a state comes."""
-    keys = ArmKeys(arm)
-    state = Latest(session, keys.joints_state)
-    try:
-        deadline = time.monotonic() + timeout
-        time.sleep(0.5)  # the state of an armed device comes every 50 ms or faster
-        while state.count == 0:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"{arm}: no joints/state after {timeout} s of first targets")
-            stream_joint_command(session, keys.joints_command, HOME_DEG, n=5)
-    finally:
-        state.close()
-
-
 def first_state(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
     """Wait for the arm's first joints/state: from then on its trajectory service takes goals."""
     from services.cli_launcher import read_state
