@@ -1,6 +1,6 @@
 """Motion timed at the edge, measured at the pins of the firmware in simavr (the whole stack in front).
 
-    .venv/bin/python bench/bench_edge_timing.py [--runs N] [--clock-seconds S]
+    .venv/bin/python -m bench.bench_edge_timing [--runs N] [--clock-seconds S]
 
 Prints, per condition (idle, one busy process beside the stack, the trajectory SIGSTOPped for 60 ms
 mid-move, its zenoh link through a 20 ± 15 ms delay proxy), over N jogs at 60 °/s and N cubic moves:
@@ -160,7 +160,7 @@ def main() -> int:
     clock = clock_run(args.clock_seconds)
     print(
         f"clock sync over {args.clock_seconds:.0f} s: drift {clock['drift_min']:+.0f} / {clock['drift_median']:+.0f} / "
-        f"{clock['drift_max']:+.0f} ppm (min / median / max of 1 s fits: simavr's own speed), offset moved "
+        f"{clock['drift_max']:+.0f} ppm (min / median / max, sampled each second: simavr's own speed), offset moved "
         f"{clock['offset_span_ms']:.0f} ms, underruns {clock['underruns']}"
     )
     return 0

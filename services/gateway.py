@@ -43,7 +43,7 @@ from services import bus, logs
 from services.seriallink import LinkError, SerialLink, error_name, open_port
 from shared import codec, wire
 from shared.calibration import angles_to_pulses, check_config, pulses_to_angles
-from shared.clocksync import ClockSync
+from shared.clocksync import ClockSync, Fit
 from shared.config import ArmConfig, ConfigError
 from shared.keys import ArmKeys
 from shared.messages.joints import (
@@ -343,10 +343,19 @@ class Gateway:
                 "extrapolated_frames": self.scheduler.extrapolated,
             },
             message=self._message,
-            clock=None
-            if fit is None or not self._up
-            else {"offset_s": fit.offset, "drift_ppm": (1.0 / fit.rate - 1.0) * 1e6, "samples": self.clock.count},
+            clock=None if fit is None or not self._up or self._frame is None else self._clock_report(fit),
         )
+
+    def _clock_report(self, fit: Fit) -> dict[str, float]:
+        """The clock sync for device/status: host minus device time at the device's latest frame (it
+        moves as the device lags or gains), the device's rate against the host's, the samples taken."""
+        assert self._frame is not None
+        now = self._frame * FRAME_S
+        return {
+            "offset_s": fit.local(now) - now,
+            "drift_ppm": (1.0 / fit.rate - 1.0) * 1e6,
+            "samples": self.clock.count,
+        }
 
     # ---- the link -----------------------------------------------------------------------------
 

@@ -121,8 +121,9 @@ class DeviceStatus:
     armed: bool  # the firmware drives the servos (it has had a first target)
     counters: dict[str, int] = field(default_factory=dict)
     message: str = ""  # the latest event in words (e.g. why the link is down)
-    # the clock sync while the link is up: host monotonic s at device time 0 (offset_s), how much
-    # faster the device's clock runs than the host's (drift_ppm), samples taken; nil while down
+    # the clock sync while the link is up: host monotonic minus device time at its latest frame, s
+    # (offset_s), how much faster the device's clock runs than the host's (drift_ppm), samples taken
+    # since link up; nil while down
     clock: dict[str, float] | None = None
 
     FIELDS = frozenset(
