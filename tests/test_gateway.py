@@ -355,8 +355,8 @@ def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, str
     settle(stream, watch, HOME + np.radians([-20.0, 0, 0, 0]))
     device.kill()
     watch.wait_status(lambda s: s.link == "down")
+    stream.running.clear()  # (a setpoint is for a lead ahead: stopped well before the link returns)
     time.sleep(1.0)  # the gateway retries with back-off meanwhile
-    stream.running.clear()
     old_seq = stream.seq
     device.start()
     status = link_up(watch)  # the back-off is capped at 1 s; the deadline is only generous
