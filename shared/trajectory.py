@@ -408,6 +408,10 @@ def line(
     previous = np.vstack([q_start, np.where(np.isnan(follow[:-1]), q_start, follow[:-1])])
     batch = model.ik_batch(poses, previous)
     q = batch.q[:, max(branch, 0)]
+    if branch >= 0:
+        # The line starts where the arm is: IK of q_start's own pose loses ~1e-8 rad at the straight
+        # elbow, which must not become a first step.
+        q[0] = q_start
     dt = np.diff(times)
     step = np.abs(np.diff(np.vstack([q_start, q]), axis=0))  # (N, 4): from the previous sample
     step_limit = limits.speed * JUMP_FACTOR * np.concatenate([[dt[0]], dt])[:, None]

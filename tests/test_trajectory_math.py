@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from shared import trajectory as tr
@@ -209,6 +209,7 @@ def test_line_out_of_the_workspace_is_rejected_with_the_first_bad_point():
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(fractions, st.lists(st.floats(-0.08, 0.08), min_size=3, max_size=3), st.floats(-0.5, 0.5), profiles)
+@example(np.array([0.0, 0.5, 1.0, 0.0]), [0.0, 0.0, 0.0], 0.0, "cubic")  # a zero-length line at the straight elbow
 def test_an_accepted_line_respects_every_limit_and_ends_on_the_target(f0, offset, dphi, profile):
     q0 = config_at(f0)
     target = pose_of(q0) + np.array([*offset, dphi])
