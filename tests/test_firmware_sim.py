@@ -118,7 +118,7 @@ class Link:
         return [f.msg for f in self.received(since) if isinstance(f.msg, wire.State) and f.seq < HOST_SEQ_BASE]
 
     def wait_state(
-        self, match: Callable[[wire.State], bool], timeout_s: float = 5.0, since: int | None = None
+        self, match: Callable[[wire.State], bool], timeout_s: float = ANSWER_TIMEOUT_S, since: int | None = None
     ) -> wire.State:
         """The first STATE after index `since` (default: from now on) that `match`es."""
         start = self.mark() if since is None else since
@@ -177,7 +177,7 @@ def _widths_ok(pulses: list[Pulse], width: float, tol_us: float) -> bool:
 
 
 def pins_show(
-    sim: AvrSim, expected: dict[int, float], tol_us: float = 5.0, timeout_s: float = 5.0, count: int = 5
+    sim: AvrSim, expected: dict[int, float], tol_us: float = 5.0, timeout_s: float = ANSWER_TIMEOUT_S, count: int = 5
 ) -> None:
     """Wait until the last `count` pulses of each pin, all ended after now, are expected ± tol_us
     wide (median) at a 20 ms ± 0.5 ms period."""
