@@ -6,7 +6,8 @@ median and p99 of their magnitude; the time from a goal request to the first set
 and lost or reordered setpoints (gaps and inversions of seq) over the run. `--minutes M` adds a
 soak at 50 Hz with goals all along (the issue's 10-minute run: --minutes 10).
 
-Targets on this machine: p99 period jitter < 2 ms at 50 Hz; first setpoint < 25 ms after the goal;
+Targets on this machine: p99 period jitter < 2 ms at 50 Hz; first setpoint < 25 ms after the goal
+(it leaves with the stream's next tick, so at most one period plus jitter);
 no lost or reordered setpoint.
 
     .venv/bin/python bench/bench_trajectory.py [--seconds 10] [--goals 40] [--minutes 0]
@@ -15,7 +16,6 @@ no lost or reordered setpoint.
 from __future__ import annotations
 
 import argparse
-import itertools
 import os
 import subprocess
 import sys
@@ -49,18 +49,12 @@ def losses(commands: list[JointCommand]) -> tuple[int, int]:
     return int(np.sum(steps[steps > 1] - 1)), int(np.sum(steps <= 0))
 
 
-def stream_figures(
-    received: list[tuple[float, JointCommand]], period: float, skip_goal_starts: bool = False
-) -> tuple[np.ndarray, np.ndarray]:
-    """Period deviations at arrival and of the publisher's stamps; optionally without the intervals
-    that end at a goal's first setpoint (the schedule re-anchors there on purpose)."""
+def stream_figures(received: list[tuple[float, JointCommand]], period: float) -> tuple[np.ndarray, np.ndarray]:
+    """Period deviations at arrival and of the publisher's stamps (a goal adds no tick: every
+    interval is one period)."""
     arrive = np.array([t for t, _ in received])
     stamps = np.array([c.stamp for _, c in received])
-    keep = np.ones(len(received) - 1, dtype=bool)
-    if skip_goal_starts:
-        goals = [c.goal for _, c in received]
-        keep = np.array([g is None or g == before for before, g in itertools.pairwise(goals)])
-    return (np.diff(arrive) - period)[keep], (np.diff(stamps) - period)[keep]
+    return np.diff(arrive) - period, np.diff(stamps) - period
 
 
 def realtime() -> None:
@@ -190,11 +184,9 @@ def main() -> int:
                     soaked = bench.soak(args.minutes)
                     lost, reordered = losses([c for _, c in soaked])
                     print(f"soak {args.minutes:g} min at 50 Hz with a goal every 0.7 s: {len(soaked)} setpoints")
-                    for skip, words in ((False, "all intervals"), (True, "without each goal's re-anchor")):
-                        dev, stamp_dev = stream_figures(soaked, period, skip)
-                        print(f"  {words}:")
-                        print(f"    period deviation at the subscriber : {ms(dev)}")
-                        print(f"    publisher stamp deviation          : {ms(stamp_dev)}")
+                    dev, stamp_dev = stream_figures(soaked, period)
+                    print(f"  period deviation at the subscriber : {ms(dev)}")
+                    print(f"  publisher stamp deviation          : {ms(stamp_dev)}")
                     print(f"  lost {lost}, reordered {reordered}")
                     ok &= lost == 0 and reordered == 0
             processes.stop(proc)

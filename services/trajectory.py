@@ -100,7 +100,6 @@ class TrajectoryService:
         self.publish_command = publish_command
         self.publish_status = publish_status
         self.lock = threading.RLock()
-        self.kick = threading.Event()  # set when a new goal wants its first setpoint at once; a tick clears it
         self.estop = False
         self.gateway_alive = False
         self.measured: JointState | None = None
@@ -367,7 +366,6 @@ class TrajectoryService:
         self.ramp = None
         self.goal = goal
         self.version += 1
-        self.kick.set()  # its first setpoint at once, unless a tick takes it first
         log(f"goal {goal.id} accepted: {goal.kind}, {goal.duration:.3f} s")
         self._status(now, force=True)
 
@@ -418,7 +416,6 @@ class TrajectoryService:
     def tick(self, now: float) -> None:
         """One stream period: advance, check, publish a setpoint (when streaming) and the status."""
         with self.lock:
-            self.kick.clear()
             # a late tick (a stalled process) integrates a jog over the time it missed, up to the lead:
             # the setpoints on either side of the gap stay on the curve and the gateway fills it
             dt = min(max(now - self.last_tick, 0.0), max(MAX_CATCH_UP_PERIODS * self.period, self.lead))
@@ -513,15 +510,17 @@ class TrajectoryService:
 
 
 def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
-    """The fixed-rate loop: tick k at anchor + k·period on the monotonic clock (no drift); a new
-    goal re-anchors it so that its first setpoint leaves at once."""
+    """The fixed-rate loop: tick k at anchor + k·period on the monotonic clock (no drift). A goal
+    never adds a tick: its first setpoint leaves with the next one (within a period, and for a time a
+    lead ahead, so the pins see it on time), so however many goals arrive, joints/command keeps the
+    stream's rate and the gateway's queue never floods."""
     anchor = service.clock()
     k = 0
     while not stop.is_set():
         now = service.clock()
         due = anchor + k * service.period
-        if due > now and service.kick.wait(due - now):
-            anchor, k = service.clock(), 0
+        if due > now and stop.wait(due - now):
+            break
         try:
             service.tick(service.clock())
         except Exception as exc:  # a bug must not stop the stream thread silently

@@ -10,7 +10,6 @@ process adds (zenoh wiring, the stream thread) is tested in tests/test_trajector
 from __future__ import annotations
 
 import math
-import threading
 from typing import Any
 
 import numpy as np
@@ -167,7 +166,6 @@ def test_a_goal_streams_one_setpoint_per_tick_and_succeeds_on_the_measured_state
     assert reply["accepted"] is True
     assert reply["duration"] == pytest.approx(tr.rest_to_rest_duration(target - HOME, LIMITS), rel=1e-9)
     assert rig.statuses[-1].state == "moving" and rig.statuses[-1].goal == reply["goal"]
-    assert rig.service.kick.is_set(), "the stream is told to send the goal's first setpoint at once"
     start = rig.now
     outcome = rig.finish(reply["goal"])
     assert outcome.outcome == "succeeded" and "within" in outcome.message
@@ -464,84 +462,85 @@ def test_a_line_leaving_the_workspace_is_rejected_with_code_path(rig: Rig) -> No
 # ------------------------------------------------------------------ the stream's schedule
 
 
-class FakeKick:
-    """Stands in for the service's kick event under `run_stream`: waiting moves the fake clock, and
-    a kick scheduled at a fake time ends the wait then, as a goal arriving on zenoh's thread would."""
+class FakeStop:
+    """Stands in for `run_stream`'s stop event: waiting moves the fake clock instead of sleeping, and
+    runs what is scheduled meanwhile (a goal arriving on zenoh's thread between two ticks)."""
 
     def __init__(self, clock: FakeClock) -> None:
         self.clock = clock
         self.flag = False
-        self.at: list[float] = []  # fake times of scheduled kicks
+        self.meanwhile: list[tuple[float, Any]] = []  # (fake time, call), in time order
 
     def set(self) -> None:
         self.flag = True
-
-    def clear(self) -> None:
-        self.flag = False
 
     def is_set(self) -> bool:
         return self.flag
 
     def wait(self, timeout: float) -> bool:
         end = self.clock() + timeout
-        due = [t for t in self.at if t <= end]
-        if due:
-            self.at.remove(due[0])
-            self.clock.t = max(self.clock(), due[0])
-            return True
+        while self.meanwhile and self.meanwhile[0][0] <= end:
+            at, call = self.meanwhile.pop(0)
+            self.clock.t = max(self.clock(), at)
+            call()
         self.clock.t = end
-        return False
+        return self.flag
 
 
 def schedule(
-    ticks: int, rate_hz: float = RATE_HZ, work: Any = lambda k: 0.0, kicks: tuple[float, ...] = ()
-) -> list[float]:
-    """Fake times of the first `ticks` ticks of `run_stream`; tick k takes `work(k)` s of the clock."""
+    ticks: int, rate_hz: float = RATE_HZ, work: Any = lambda k: 0.0, goals: tuple[float, ...] = ()
+) -> tuple[list[float], Rig]:
+    """Fake times of the first `ticks` ticks of `run_stream` (from its start); tick k takes `work(k)`
+    s of the clock; a joint goal arrives at each fake time in `goals`."""
     rig = Rig(rate_hz=rate_hz)
-    kick = FakeKick(rig.clock)
-    kick.at = [rig.now + t for t in kicks]
-    rig.service.kick = kick  # type: ignore[assignment]
+    rig.gateway_up()
+    rig.step()  # a stream to send goals to
+    origin = rig.now
+    stop = FakeStop(rig.clock)
+    target = HOME + np.radians([5.0, 0.0, 0.0, 0.0])
+    stop.meanwhile = [(origin + t, lambda: rig.joints(target)) for t in sorted(goals)]
     times: list[float] = []
-    stop = threading.Event()
+    real_tick = rig.service.tick
 
     def tick(now: float) -> None:
-        times.append(now - 1000.0)
+        times.append(now - origin)
+        real_tick(now)
         rig.clock.advance(work(len(times) - 1))
         if len(times) == ticks:
             stop.set()
 
     rig.service.tick = tick  # type: ignore[method-assign]
-    ts.run_stream(rig.service, stop)
-    return times
+    ts.run_stream(rig.service, stop)  # type: ignore[arg-type]
+    return times, rig
 
 
 def test_the_stream_ticks_on_a_fixed_grid_whatever_each_tick_takes() -> None:
-    times = schedule(50, work=lambda k: 0.004 if k % 2 else 0.011)
+    times, _ = schedule(50, work=lambda k: 0.004 if k % 2 else 0.011)
     np.testing.assert_allclose(times, np.arange(50) * PERIOD, atol=1e-9)
 
 
 def test_the_rate_sets_the_period() -> None:
-    np.testing.assert_allclose(schedule(20, rate_hz=100.0), np.arange(20) * 0.01, atol=1e-9)
+    np.testing.assert_allclose(schedule(20, rate_hz=100.0)[0], np.arange(20) * 0.01, atol=1e-9)
 
 
 def test_a_late_tick_is_followed_by_one_at_once_then_the_grid_resumes_without_the_missed_periods() -> None:
-    times = schedule(8, work=lambda k: 3.5 * PERIOD if k == 2 else 0.0)
+    times, _ = schedule(8, work=lambda k: 3.5 * PERIOD if k == 2 else 0.0)
     # tick 2 ran until 5.5 periods: one overdue tick then, ticks 3..4 skipped, tick 6 on the grid
     np.testing.assert_allclose(times, np.array([0, 1, 2, 5.5, 6, 7, 8, 9]) * PERIOD, atol=1e-9)
 
 
-def test_a_kick_ticks_at_once_and_re_anchors_the_grid() -> None:
-    kick_at = 3.3 * PERIOD
-    times = schedule(7, kicks=(kick_at,))
-    np.testing.assert_allclose(
-        times, [0, PERIOD, 2 * PERIOD, 3 * PERIOD, kick_at, kick_at + PERIOD, kick_at + 2 * PERIOD]
-    )
+def test_a_flood_of_goals_adds_no_setpoint_so_joints_command_keeps_the_stream_rate() -> None:
+    flood = tuple(2.05 * PERIOD + i * PERIOD / 10 for i in range(40))  # 500 goals/s for 4 periods
+    times, rig = schedule(12, goals=flood)
+    np.testing.assert_allclose(times, np.arange(12) * PERIOD, atol=1e-9)
+    streamed_goals = {c.goal for c in rig.commands if c.goal is not None}
+    assert len(streamed_goals) > 1, "the flood's goals were accepted, each preempting the last"
+    assert len(rig.commands) == 1 + 12, "one setpoint per tick (and the one before the loop), none added by a goal"
 
 
 def test_a_bug_in_a_tick_does_not_stop_the_stream(capsys: pytest.CaptureFixture[str]) -> None:
     rig = Rig()
-    rig.service.kick = FakeKick(rig.clock)  # type: ignore[assignment]
-    stop = threading.Event()
+    stop = FakeStop(rig.clock)
     calls: list[float] = []
 
     def tick(now: float) -> None:
@@ -551,6 +550,6 @@ def test_a_bug_in_a_tick_does_not_stop_the_stream(capsys: pytest.CaptureFixture[
         raise RuntimeError("boom")
 
     rig.service.tick = tick  # type: ignore[method-assign]
-    ts.run_stream(rig.service, stop)
+    ts.run_stream(rig.service, stop)  # type: ignore[arg-type]
     assert len(calls) == 3
     assert "internal error in the stream: RuntimeError: boom" in capsys.readouterr().err
