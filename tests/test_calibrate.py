@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from services import bus
+from services.cli_launcher import read_state
 from shared.arm_file import with_servo_calibration
 from shared.calibration import angles_to_pulses_exact, calibrate_servo, load_checked_config, reachable_range
 from shared.config import ConfigError, load_config
@@ -24,6 +25,7 @@ from tests.stackutil import first_state
 SEED = load_config()
 KEYS = ArmKeys("arm0")
 HORN_OFF_DEG = 7.0  # the base's horn, mounted 7° off: at servo s the link is at s − 7°
+HOME_PULSE_US = 1472  # the base at its home, 90°, in the seed file's calibration
 
 
 def seen_at(pulse: float) -> float:
@@ -83,6 +85,12 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
                 until=lambda up: {"gateway", "trajectory"} <= up,
             )
             first_state(session, KEYS.arm)
+            wait_until(  # the test's first reference is taken where the stack put the arm: at home
+                "the base at its home pulse",
+                lambda: read_state(session, KEYS, 1.0),
+                20.0,
+                until=lambda state: state is not None and state.pulses_us[0] == HOME_PULSE_US,
+            )
         finally:
             session.close()
         yield endpoint, arm_file
@@ -92,7 +100,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
 
 def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_file(stack):
     endpoint, arm_file = stack
-    home_pulse = 1472  # the base at its home, 90°, in the file's calibration
+    home_pulse = HOME_PULSE_US
     script = f"at {seen_at(home_pulse):.4f}\n-300\nat {seen_at(home_pulse - 300):.4f}\nwrite\n"
     done = subprocess.run(
         [sys.executable, "-m", "services.cli", "calibrate", "1", "--config", str(arm_file), "--connect", endpoint],
