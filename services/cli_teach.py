@@ -282,8 +282,8 @@ def _pulse_step(line: str) -> int | None:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Line by line from stdin (a terminal or a script): step the servo live through the trajectory
     service, take two references, derive the servo calibration (shared/calibration.py) and write it
-    into the arm file, comments kept (shared/arm_file.py). The running gateway keeps the old
-    calibration until the stack restarts."""
+    into the arm file, comments kept (shared/arm_file.py), then apply it to the running gateway
+    (config/servo)."""
     if args.config is None:
         print("armctl calibrate: error: give --config FILE, the arm file to calibrate", file=sys.stderr)
         return 2
@@ -343,7 +343,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                     print("take two references first (at DEG, twice)")
                     continue
                 Path(config.source).write_text(found.text, encoding="utf-8")
-                print(f"wrote {config.source}; restart the stack (armctl up) for the gateway to use it")
+                print(_apply(session, keys, found, config.source))
                 return 0
             elif line in ("quit", "q"):
                 break
@@ -353,6 +353,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         session.close()
     print("nothing written")
     return 1
+
+
+def _apply(session: zenoh.Session, keys: ArmKeys, found: Calibration, source: str) -> str:
+    """Send a written calibration to the running gateway; the words saying whether it took it."""
+    from shared.arm_file import applied_words  # tomlkit: only this command needs it
+
+    try:
+        bus.call(session, keys.config_servo, found.request())
+    except bus.RemoteError as exc:
+        return applied_words(source, (exc.code, exc.message))
+    return applied_words(source, None)
 
 
 def _calibration(config: ArmConfig, j: int, references: list[tuple[float, float]]) -> Calibration | None:

@@ -51,7 +51,9 @@ from shared.messages.joints import (
     JointCommand,
     JointState,
     decode_estop_request,
+    decode_servo_request,
     estop_reply,
+    servo_message,
 )
 from shared.schedule import FrameScheduler, earliest_frame
 from shared.setpoints import STALE_S, SetpointPolicy
@@ -123,6 +125,7 @@ class Gateway:
         self._message = "starting"
         self._limited = logs.RateLimitedLog(log)  # a bad stream runs at 50 Hz: one line and a count
         self._threads: list[threading.Thread] = []
+        self._calibrating = threading.Lock()  # one calibration change at a time, CONFIGURE included
 
     # ---- running -------------------------------------------------------------------------------
 
@@ -235,6 +238,41 @@ class Gateway:
             self._notify()
         self.log("e-stop reset")
         return estop_reply(SERVICE, False)
+
+    def on_servo(self, request: dict[str, Any]) -> dict[str, Any]:
+        """config/servo: a get answers the calibration in use; a set, validated as `armctl up`
+        validates an arm file, is CONFIGUREd first (the firmware then clamps everything it plays,
+        queued frames too, to the new limits' pulses), then converts every frame planned from now
+        on. Frames already planned or in the device's queue (at most the lead) keep their pulses.
+        A refusal (bad calibration, no link, latched e-stop, the firmware's no) changes nothing."""
+        with self._calibrating:
+            with self._lock:
+                changed = decode_servo_request(request, self.config)
+                if changed is None:
+                    return servo_message(self.config)
+                link, configured = (self._link, self._configured) if self._up else (None, False)
+            if link is None:
+                raise bus.RemoteError("link_down", "the device is not connected; nothing changed")
+            if not configured:
+                raise bus.RemoteError("estop", "the firmware's e-stop is latched: reset it first; nothing changed")
+            frame = check_config(changed)
+            try:
+                refused = link.configure(frame)
+            except LinkError as exc:
+                raise bus.RemoteError("link_down", f"{exc}; nothing changed") from None
+            if refused is not None:
+                why = f"the firmware refused CONFIGURE ({error_name(refused)}); nothing changed"
+                raise bus.RemoteError("device", why)
+            with self._lock:
+                if self._link is not link:  # it went down and up meanwhile: the handshake CONFIGUREd the old
+                    raise bus.RemoteError("link_down", "the link restarted meanwhile; nothing changed")
+                self.config, self.joints, self.configure_frame = changed, changed.joints, frame
+                self.pulse_lo, self.pulse_hi = np.array(frame.min_us), np.array(frame.max_us)
+                self.policy.joints = changed.joints
+                self._message = "servo calibration changed"
+                self._notify()
+        self.log(f"servo calibration in use: pulse ranges {list(zip(frame.min_us, frame.max_us, strict=True))} µs")
+        return servo_message(changed)
 
     # ---- the device (the link's reader thread) -------------------------------------------------
 
@@ -473,6 +511,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str
             keys.alive("trajectory"), lambda s: gateway.on_trajectory(s.kind == zenoh.SampleKind.PUT), history=True
         ),
         session.declare_queryable(keys.estop, bus.serve(gateway.on_estop, "estop", _log)),
+        session.declare_queryable(keys.config_servo, bus.serve(gateway.on_servo, "config/servo", _log)),
         states,
         statuses,
     ]

@@ -9,11 +9,13 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
+from typing import Any
 
 import tomlkit
 
 from shared.calibration import calibrate_servo, check_config, reachable_range
 from shared.config import ArmConfig, ServoCalibration, parse_config
+from shared.messages.joints import servo_request
 
 
 def with_servo_calibration(
@@ -62,6 +64,20 @@ class Calibration:
             lo, hi = (math.degrees(v) for v in self.limits)
             lines.append(f"limits shrink to {lo:.1f}°..{hi:.1f}° (the servo cannot go beyond)")
         return lines
+
+    def request(self) -> dict[str, Any]:
+        """What config/servo takes to apply it to the running gateway."""
+        return servo_request(self.joint, self.servo, self.limits)
+
+
+def applied_words(source: str, refusal: tuple[str, str] | None) -> str:
+    """What became of a written calibration sent to the running gateway: `refusal` is its error
+    (code, message), None when it took it."""
+    if refusal is None:
+        return f"wrote {source}; applied to the running gateway"
+    code, message = refusal
+    why = "no gateway answered (is the stack up?)" if code == "no_reply" else f"the gateway refused it: {message}"
+    return f"wrote {source}; not applied to the running gateway, {why}; the stack uses it from its next start"
 
 
 def calibrate_joint(

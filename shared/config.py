@@ -20,6 +20,7 @@ MAX_RATE_HZ = 200.0
 # How far ahead the trajectory stamps each setpoint (the time it is for): at least two servo frames
 # plus the link's latency, at most what the firmware's queue holds (32 frames of 20 ms) with room.
 LEAD_MS_RANGE = (40, 500)
+PULSE_US_RANGE = (100, 3000)  # what an arm file may give as a servo's pulse at 0° and 180°
 # The structure this project's closed-form IK solves: a yaw base (alpha1 = 90°) carrying a planar
 # shoulder-elbow-wrist chain (alpha = 0, d = 0). Lengths are free.
 STRUCTURE_ALPHA_DEG = (90.0, 0.0, 0.0, 0.0)
@@ -108,6 +109,19 @@ class ArmConfig:
         validate_dh(rows, source)
         joints = tuple(replace(j, dh=row) for j, row in zip(self.joints, rows, strict=True))
         return replace(self, joints=joints)
+
+    def with_servo(self, index: int, servo: ServoCalibration, limits: tuple[float, float]) -> ArmConfig:
+        """A copy with joint `index`'s (0-based) servo calibration and limits (rad) replaced, its home
+        kept inside them, validated like the file's (check_joint; the servo's reach is
+        shared/calibration.check_config's)."""
+        if not 0 <= index < len(self.joints):
+            raise ConfigError(self.source, "joint", f"there is no joint {index + 1}")
+        old = self.joints[index]
+        low, high = limits
+        home = min(max(old.home, low), high)
+        joint = replace(old, servo=replace(servo, pin=old.servo.pin), min=low, max=high, home=home)
+        check_joint(joint, self.source, index)
+        return replace(self, joints=(*self.joints[:index], joint, *self.joints[index + 1 :]))
 
 
 def validate_dh(rows: Sequence[DHRow], source: str) -> None:
@@ -211,33 +225,20 @@ def _joint(table: Any, source: str, index: int) -> JointConfig:
         theta_offset=math.radians(r.number("theta_offset_deg", 0.0)),
     )
     lo, hi = r.number("min_deg"), r.number("max_deg")
-    if lo >= hi:
-        raise ConfigError(source, f"{where}.min_deg", f"must be below max_deg ({lo:g} >= {hi:g})")
-    if hi - lo > 360:
-        raise ConfigError(source, f"{where}.max_deg", "the range of a revolute joint cannot exceed 360°")
     home = r.number("home_deg", (lo + hi) / 2)
-    if not lo <= home <= hi:
-        raise ConfigError(source, f"{where}.home_deg", f"{home:g}° lies outside [{lo:g}°, {hi:g}°]")
     speed = r.number("max_speed_deg_s", positive=True)
     accel = r.number("max_accel_deg_s2", positive=True)
     s = r.table_of("servo")
-    min_pulse = s.integer("min_pulse_us", 544, lo=100, hi=3000)
-    max_pulse = s.integer("max_pulse_us", 2400, lo=100, hi=3000)
-    if min_pulse >= max_pulse:
-        raise ConfigError(source, f"{where}.servo.min_pulse_us", "must be below max_pulse_us")
-    direction = s.integer("direction", 1, lo=-1, hi=1)
-    if direction == 0:
-        raise ConfigError(source, f"{where}.servo.direction", "must be 1 or -1")
     servo = ServoCalibration(
         pin=s.integer("pin", lo=0, hi=19),
-        direction=direction,
+        direction=s.integer("direction", 1, lo=-1, hi=1),
         offset=math.radians(s.number("offset_deg", 0.0)),
-        min_pulse_us=min_pulse,
-        max_pulse_us=max_pulse,
+        min_pulse_us=s.integer("min_pulse_us", 544, lo=PULSE_US_RANGE[0], hi=PULSE_US_RANGE[1]),
+        max_pulse_us=s.integer("max_pulse_us", 2400, lo=PULSE_US_RANGE[0], hi=PULSE_US_RANGE[1]),
     )
     s.done()
     r.done()
-    return JointConfig(
+    joint = JointConfig(
         name=name,
         dh=dh,
         min=math.radians(lo),
@@ -247,6 +248,34 @@ def _joint(table: Any, source: str, index: int) -> JointConfig:
         max_accel=math.radians(accel),
         servo=servo,
     )
+    check_joint(joint, source, index)
+    return joint
+
+
+def check_joint(joint: JointConfig, source: str, index: int) -> None:
+    """The rules one joint's limits and servo calibration must keep beyond their types, for the arm
+    file and for a calibration sent to the running gateway alike; ConfigError naming the file's key
+    (joint `index`, 0-based)."""
+    where = f"joint[{index + 1}]"
+    lo, hi, home = (math.degrees(v) for v in (joint.min, joint.max, joint.home))
+    if not all(math.isfinite(v) for v in (lo, hi, home, joint.servo.offset)):
+        raise ConfigError(source, where, "limits, home and servo offset must be finite numbers")
+    if lo >= hi:
+        raise ConfigError(source, f"{where}.min_deg", f"must be below max_deg ({lo:g} >= {hi:g})")
+    if hi - lo > 360:
+        raise ConfigError(source, f"{where}.max_deg", "the range of a revolute joint cannot exceed 360°")
+    if not lo <= home <= hi:
+        raise ConfigError(source, f"{where}.home_deg", f"{home:g}° lies outside [{lo:g}°, {hi:g}°]")
+    servo = joint.servo
+    for name in ("min_pulse_us", "max_pulse_us"):
+        if not PULSE_US_RANGE[0] <= getattr(servo, name) <= PULSE_US_RANGE[1]:
+            raise ConfigError(
+                source, f"{where}.servo.{name}", f"must be between {PULSE_US_RANGE[0]} and {PULSE_US_RANGE[1]}"
+            )
+    if servo.min_pulse_us >= servo.max_pulse_us:
+        raise ConfigError(source, f"{where}.servo.min_pulse_us", "must be below max_pulse_us")
+    if servo.direction not in (1, -1):
+        raise ConfigError(source, f"{where}.servo.direction", "must be 1 or -1")
 
 
 def parse_config(data: Mapping[str, Any], source: str) -> ArmConfig:

@@ -4,6 +4,7 @@ The tree, for one arm (`<arm>` is the arm id from the arm file, `arm0` by defaul
 
     armctl/<arm>/kinematics/fk | ik | jacobian   queryables          (kinematics)
     armctl/<arm>/config/dh                       queryable get + put (kinematics); publication of changes
+    armctl/<arm>/config/servo                    queryable get + set (gateway): its servo calibration
     armctl/<arm>/pose                            publication         (kinematics)
     armctl/<arm>/trajectory/goal | cancel        queryables          (trajectory)
     armctl/<arm>/trajectory/status               publication         (trajectory)
@@ -50,6 +51,10 @@ class ArmKeys:
     @property
     def config_dh(self) -> str:
         return self._key("config/dh")
+
+    @property
+    def config_servo(self) -> str:
+        return self._key("config/servo")
 
     @property
     def pose(self) -> str:

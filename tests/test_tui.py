@@ -636,7 +636,12 @@ async def test_the_calibration_dialog_steps_the_servo_takes_two_references_and_w
         result = str(app.screen.query_one("#calibrate-result").content)
         assert "offset 7.00°" in result and "limits shrink to 0.0°..173.0°" in result
         await click_on(pilot, "#calibrate-write")
-        assert "restart the stack" in str(app.screen.query_one("#calibrate-result").content)
+        await app.workers.wait_for_complete()
+        await pilot.pause()
+        assert "applied to the running gateway" in str(app.screen.query_one("#calibrate-result").content)
+        (_, sent), *_ = [r for r in client.requests if r[0] == "set_servo"]
+        assert sent["joint"] == 1 and math.degrees(sent["offset"]) == pytest.approx(7.0, abs=0.01)
+        assert math.degrees(sent["max"]) == pytest.approx(173.0, abs=0.01)
         written = load_checked_config(arm_file)
         assert math.degrees(written.joints[0].servo.offset) == pytest.approx(7.0, abs=0.01)
         assert "# One [[joint]] per joint" in arm_file.read_text()

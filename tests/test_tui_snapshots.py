@@ -45,6 +45,10 @@ class RecordingClient:
         self.requests.append(("set_dh", rows))
         return tuple(rows), 2
 
+    def set_servo(self, request: dict[str, Any]) -> dict[str, Any]:
+        self.requests.append(("set_servo", request))
+        return {"servo": []}
+
     def goal(self, request: GoalRequest) -> dict[str, Any]:
         self.requests.append(("goal", request))
         return {"accepted": True, "goal": "g3", "duration": 2.0}

@@ -71,6 +71,7 @@ class Client(Protocol):
     def ik(self, x: float, y: float, z: float, phi: float, current: Any) -> dict[str, Any]: ...
     def get_dh(self) -> tuple[tuple[DHRow, ...], Any]: ...
     def set_dh(self, rows: Any) -> tuple[tuple[DHRow, ...], Any]: ...
+    def set_servo(self, request: dict[str, Any]) -> dict[str, Any]: ...
     def goal(self, request: GoalRequest) -> dict[str, Any]: ...
     def cancel(self) -> dict[str, Any]: ...
     def estop(self, action: str) -> list[Any]: ...
@@ -752,16 +753,32 @@ class ArmApp(App):
 
     def calibration_write(self) -> None:
         screen = self.screen
-        if not isinstance(screen, CalibrateScreen) or self.calibration is None:
+        calibration = self.calibration
+        if not isinstance(screen, CalibrateScreen) or calibration is None:
             return
         try:
-            Path(self.config.source).write_text(self.calibration.text, encoding="utf-8")
+            Path(self.config.source).write_text(calibration.text, encoding="utf-8")
         except OSError as exc:
             screen.show_result(f"{self.config.source} cannot be written: {exc.strerror or exc}", bad=True)
             return
-        words = f"wrote {self.config.source}; restart the stack (armctl up) for the gateway to use it"
-        self.log_line(f"calibration of joint {screen.joint + 1}: {words}")
-        screen.show_result(words)
+        self.run_call("calibration", lambda: self._apply_calibration(calibration), self._calibration_applied)
+
+    def _apply_calibration(self, calibration: Any) -> tuple[int, str]:
+        """(joint, words): the written calibration sent to the running gateway (a worker thread)."""
+        from shared.arm_file import applied_words  # tomlkit: only calibration needs it
+
+        try:
+            self.client.set_servo(calibration.request())
+        except RemoteError as exc:
+            return calibration.joint, applied_words(self.config.source, (exc.code, exc.message))
+        return calibration.joint, applied_words(self.config.source, None)
+
+    def _calibration_applied(self, result: tuple[int, str]) -> None:
+        joint, words = result
+        self.log_line(f"calibration of joint {joint + 1}: {words}")
+        screen = self.screen
+        if isinstance(screen, CalibrateScreen):
+            screen.show_result(words)
 
     # -------------------------------------------------------------- DH table
 

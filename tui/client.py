@@ -275,6 +275,10 @@ class ArmClient:
             request["current"] = [float(v) for v in current]
         return self.call(self.keys.ik, request)
 
+    def set_servo(self, request: dict[str, Any]) -> dict[str, Any]:
+        """A joint's servo calibration to the running gateway (shared/arm_file.Calibration.request)."""
+        return self.call(self.keys.config_servo, request)
+
     def get_dh(self) -> tuple[tuple[DHRow, ...], Any]:
         return decode_dh(self.call(self.keys.config_dh, {}))
 

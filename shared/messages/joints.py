@@ -5,16 +5,19 @@ joints/command  trajectory -> gateway, one setpoint per stream period, stamped w
 joints/state    gateway, one per device servo frame, stamped with that frame's start (same clock).
 device/status   gateway, on every change and at least once a second.
 estop           queryable of trajectory and gateway.
+config/servo    queryable of the gateway: the servo calibration it converts with, get and set.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from shared import codec
+from shared.calibration import check_config
+from shared.config import ArmConfig, ConfigError, ServoCalibration
 
 JOINTS = 4
 
@@ -191,3 +194,63 @@ def decode_estop_request(m: dict[str, Any]) -> str:
 def estop_reply(service: str, engaged: bool) -> dict[str, Any]:
     """Each e-stop queryable answers {"service": name, "engaged": bool}."""
     return {"service": service, "engaged": engaged}
+
+
+SERVO_FIELDS = ("direction", "offset", "min_pulse_us", "max_pulse_us", "min", "max")
+
+
+def servo_message(config: ArmConfig) -> dict[str, Any]:
+    """{"servo": 4 × {"direction" ±1, "offset" rad, "min_pulse_us", "max_pulse_us" µs, "min", "max"
+    rad}}: the calibration the gateway converts with, the reply to a get or a set of config/servo."""
+    return {
+        "servo": [
+            {
+                "direction": j.servo.direction,
+                "offset": j.servo.offset,
+                "min_pulse_us": j.servo.min_pulse_us,
+                "max_pulse_us": j.servo.max_pulse_us,
+                "min": j.min,
+                "max": j.max,
+            }
+            for j in config.joints
+        ]
+    }
+
+
+def decode_servo_request(m: dict[str, Any], config: ArmConfig) -> ArmConfig | None:
+    """None for a get (an empty request); for a set ({"joint": 1-4} and every field of
+    SERVO_FIELDS), the arm with that joint's servo calibration and limits replaced, validated as
+    `armctl up` validates an arm file (`invalid_calibration` naming the key and the problem)."""
+    codec.check_fields(m, {"joint", *SERVO_FIELDS})
+    if not m:
+        return None
+    joint = codec.integer(m, "joint")
+    if not 1 <= joint <= JOINTS:
+        raise codec.MessageError("malformed", f"field 'joint' must be 1..{JOINTS}, got {joint}")
+    old = config.joints[joint - 1].servo
+    servo = replace(
+        old,
+        direction=codec.integer(m, "direction"),
+        offset=codec.number(m, "offset"),
+        min_pulse_us=codec.integer(m, "min_pulse_us"),
+        max_pulse_us=codec.integer(m, "max_pulse_us"),
+    )
+    try:
+        changed = config.with_servo(joint - 1, servo, (codec.number(m, "min"), codec.number(m, "max")))
+        check_config(changed)
+    except ConfigError as exc:
+        raise codec.MessageError("invalid_calibration", f"{exc.key}: {exc.problem}; nothing changed") from None
+    return changed
+
+
+def servo_request(joint: int, servo: ServoCalibration, limits: tuple[float, float]) -> dict[str, Any]:
+    """The set request of joint `joint`'s (0-based) calibration and limits (rad)."""
+    return {
+        "joint": joint + 1,
+        "direction": servo.direction,
+        "offset": servo.offset,
+        "min_pulse_us": servo.min_pulse_us,
+        "max_pulse_us": servo.max_pulse_us,
+        "min": limits[0],
+        "max": limits[1],
+    }
