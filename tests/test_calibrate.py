@@ -14,13 +14,22 @@ import numpy as np
 import pytest
 
 from services import bus
-from services.cli_launcher import read_state
+from services.cli_launcher import first_sample, read_state
+from shared import codec
 from shared.arm_file import with_servo_calibration
-from shared.calibration import angles_to_pulses_exact, calibrate_servo, load_checked_config, reachable_range
+from shared.calibration import (
+    angles_to_pulses,
+    angles_to_pulses_exact,
+    calibrate_servo,
+    load_checked_config,
+    reachable_range,
+)
 from shared.config import ConfigError, load_config
 from shared.keys import ArmKeys
+from shared.messages.joints import JointCommand, JointState, servo_request
+from shared.messages.trajectory import GoalRequest
 from tests.conftest import ROOT, Processes, free_port, wait_for_port, wait_until
-from tests.stackutil import first_state
+from tests.stackutil import Latest, first_state
 
 SEED = load_config()
 KEYS = ArmKeys("arm0")
@@ -98,6 +107,30 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
         procs.stop_all()
 
 
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        ({"offset": math.radians(30.0)}, "its max limit 180° puts the servo at 210°"),
+        ({"min_pulse_us": 2400}, "min_pulse_us: must be below max_pulse_us"),
+        ({"direction": 0}, "direction: must be 1 or -1"),
+    ],
+)
+def test_the_gateway_refuses_a_calibration_up_would_refuse_and_changes_nothing(stack, change, words):
+    endpoint, _ = stack
+    session = bus.open_session([endpoint])
+    try:
+        before = bus.call(session, KEYS.config_servo, {})
+        base = SEED.joints[0]
+        request = {**servo_request(0, base.servo, (base.min, base.max)), **change}
+        with pytest.raises(bus.RemoteError) as refused:
+            bus.call(session, KEYS.config_servo, request)
+        assert refused.value.code == "invalid_calibration" and words in refused.value.message
+        assert "nothing changed" in refused.value.message
+        assert bus.call(session, KEYS.config_servo, {}) == before
+    finally:
+        session.close()
+
+
 def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_file(stack):
     endpoint, arm_file = stack
     home_pulse = HOME_PULSE_US
@@ -113,8 +146,49 @@ def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_
     assert done.returncode == 0, done.stdout + done.stderr
     assert "reference 1: 83° at 1472 µs" in done.stdout and "reference 2: " in done.stdout
     assert "calibration: direction 1, offset 7.00°, pulses 544..2400 µs" in done.stdout
-    assert "limits shrink to 0.0°..173.0°" in done.stdout and "restart the stack" in done.stdout
+    assert "limits shrink to 0.0°..173.0°" in done.stdout and "applied to the running gateway" in done.stdout
     config = load_checked_config(arm_file)  # exactly what `armctl up` would take
     assert math.degrees(config.joints[0].servo.offset) == pytest.approx(HORN_OFF_DEG, abs=0.01)
     assert math.degrees(config.joints[0].max) == pytest.approx(173.0, abs=0.01)
     assert "# One [[joint]] per joint" in arm_file.read_text()  # its comments kept
+
+    session = bus.open_session([endpoint])
+    try:  # the gateway converts with the new calibration, no restart: the held angle, 7° more of servo
+        in_use = bus.call(session, KEYS.config_servo, {})["servo"][0]
+        assert math.degrees(in_use["offset"]) == pytest.approx(HORN_OFF_DEG, abs=0.01)
+        assert math.degrees(in_use["max"]) == pytest.approx(173.0, abs=0.01)
+        held = first_sample(session, KEYS.joints_command, JointCommand.from_message, 5.0)
+        assert held is not None
+        pulse = int(angles_to_pulses(config.joints, held.positions)[0])
+        assert pulse == home_pulse - 300 + round(HORN_OFF_DEG * 1856 / 180)
+        wait_until(
+            f"the base at {pulse} µs",
+            lambda: read_state(session, KEYS, 1.0),
+            20.0,
+            until=lambda state: state is not None and state.pulses_us[0] == pulse,
+        )
+        # The trajectory service still plans within its own limits (180°): the gateway refuses every
+        # setpoint past the new 173°, so the base never goes beyond them.
+        base_deg: list[float] = []
+        states = session.declare_subscriber(
+            KEYS.joints_state,
+            lambda s: base_deg.append(
+                math.degrees(JointState.from_message(codec.decode(s.payload.to_bytes())).positions[0])
+            ),
+        )
+        status = Latest(session, KEYS.device_status)
+        target = np.array(held.positions, dtype=float)
+        target[0] = math.radians(178.0)
+        assert bus.call(
+            session, KEYS.trajectory_goal, GoalRequest("joints", positions=target, duration=0.5).to_message()
+        )
+        wait_until(
+            "the gateway refusing setpoints beyond the new limit",
+            status.get,
+            20.0,
+            until=lambda m: m is not None and "outside the joint limits" in m["message"],
+        )
+        states.undeclare()
+        assert base_deg and max(base_deg) <= 173.0 + 1e-6
+    finally:
+        session.close()
