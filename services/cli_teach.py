@@ -265,7 +265,8 @@ CALIBRATE_HELP = """\
 Step the servo until the link sits at an angle you can see, then say which:
   + / -      step the pulse by 5 µs (++ / -- by 20 µs, +N / -N by N µs)
   at DEG     the link is at DEG° now, in the joint's own angle (e.g. at 0 for level, at 90 for straight up)
-  write      write the calibration to the arm file (after two references at least 10° apart)
+  write      write the calibration to the arm file (after two references at least 10° apart) and
+             apply it to the running gateway
   quit       leave without writing"""
 
 

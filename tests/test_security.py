@@ -253,7 +253,9 @@ def goal(deg: tuple[float, ...]) -> dict:
     return GoalRequest("joints", positions=np.radians(deg), duration=0.5).to_message()
 
 
-def test_only_an_operator_commands_goals_estop_and_the_dh_table(sessions: dict[str, zenoh.Session]) -> None:
+def test_only_an_operator_commands_goals_estop_the_dh_table_and_the_servo_calibration(
+    sessions: dict[str, zenoh.Session],
+) -> None:
     viewer, operator = sessions["viewer"], sessions["operator"]
     state = Latest(viewer, KEYS.joints_state)
     try:
@@ -264,6 +266,7 @@ def test_only_an_operator_commands_goals_estop_and_the_dh_table(sessions: dict[s
             (KEYS.trajectory_cancel, {}),
             (KEYS.estop, {}),
             (KEYS.config_dh, None),
+            (KEYS.config_servo, None),
         )
         for role in ("viewer", "gateway", "kinematics", "trajectory"):
             for key, request in requests:
@@ -275,6 +278,7 @@ def test_only_an_operator_commands_goals_estop_and_the_dh_table(sessions: dict[s
         assert np.allclose(np.degrees(moved["positions"]), start, atol=0.5), "a refused goal moved the arm"
 
         assert bus.call(operator, KEYS.config_dh)["dh"], "the operator reads the DH table"
+        assert bus.call(operator, KEYS.config_servo)["servo"], "the operator reads the servo calibration"
         assert bus.call(operator, KEYS.trajectory_goal, goal(TARGET_DEG)).get("goal")
         assert reaches(operator, "arm0", TARGET_DEG)
         assert bus.call(operator, KEYS.trajectory_goal, goal(HOME_DEG)).get("goal")
