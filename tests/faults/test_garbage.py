@@ -19,7 +19,7 @@ from shared.calibration import limit_violations
 from shared.config import ConfigError
 from shared.messages import kinematics as kin
 from shared.messages import trajectory as traj
-from shared.messages.joints import JointCommand, JointState, decode_estop_request
+from shared.messages.joints import JointCommand, JointState, decode_estop_request, decode_servo_request, servo_request
 from tests.conftest import wait_until
 from tests.faults.conftest import HAVE_KINEMATICS, HOME_DEG, KEYS, Stack, record
 
@@ -119,11 +119,14 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
     stack.wait_healthy()
     rng = random.Random(SEED)
     rows = kin.dh_rows_message(stack.config.dh)
+    base = stack.config.joints[0]
     queries: list[tuple[str, dict[str, Any], Check, int]] = [
         (KEYS.trajectory_goal, {"kind": "joints", "positions": HOME, "duration": 0.5, "profile": "cubic"},
          traj.GoalRequest.from_message, 1),
         (KEYS.trajectory_cancel, {"goal": "nosuchgoal"}, traj.decode_cancel_request, 1),
         (KEYS.estop, {"action": "engage"}, decode_estop_request, 2),
+        (KEYS.config_servo, servo_request(0, base.servo, (base.min, base.max)),
+         lambda m: decode_servo_request(m, stack.config), 1),
     ]  # fmt: skip
     if HAVE_KINEMATICS:
         queries += [
