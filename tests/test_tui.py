@@ -642,6 +642,7 @@ async def test_the_calibration_dialog_steps_the_servo_takes_two_references_and_w
         (_, sent), *_ = [r for r in client.requests if r[0] == "set_servo"]
         assert sent["joint"] == 1 and math.degrees(sent["offset"]) == pytest.approx(7.0, abs=0.01)
         assert math.degrees(sent["max"]) == pytest.approx(173.0, abs=0.01)
+        assert math.degrees(app.config.joints[0].servo.offset) == pytest.approx(7.0, abs=0.01)  # its next steps
         written = load_checked_config(arm_file)
         assert math.degrees(written.joints[0].servo.offset) == pytest.approx(7.0, abs=0.01)
         assert "# One [[joint]] per joint" in arm_file.read_text()

@@ -763,19 +763,22 @@ class ArmApp(App):
             return
         self.run_call("calibration", lambda: self._apply_calibration(calibration), self._calibration_applied)
 
-    def _apply_calibration(self, calibration: Any) -> tuple[int, str]:
-        """(joint, words): the written calibration sent to the running gateway (a worker thread)."""
+    def _apply_calibration(self, calibration: Any) -> tuple[Any, str, bool]:
+        """(calibration, words, applied): the written calibration sent to the running gateway (a
+        worker thread)."""
         from shared.arm_file import applied_words  # tomlkit: only calibration needs it
 
         try:
             self.client.set_servo(calibration.request())
         except RemoteError as exc:
-            return calibration.joint, applied_words(self.config.source, (exc.code, exc.message))
-        return calibration.joint, applied_words(self.config.source, None)
+            return calibration, applied_words(self.config.source, (exc.code, exc.message)), False
+        return calibration, applied_words(self.config.source, None), True
 
-    def _calibration_applied(self, result: tuple[int, str]) -> None:
-        joint, words = result
-        self.log_line(f"calibration of joint {joint + 1}: {words}")
+    def _calibration_applied(self, result: tuple[Any, str, bool]) -> None:
+        calibration, words, applied = result
+        if applied:  # the next calibration steps convert pulses as the gateway now does
+            self.config = self.config.with_servo(calibration.joint, calibration.servo, calibration.limits)
+        self.log_line(f"calibration of joint {calibration.joint + 1}: {words}")
         screen = self.screen
         if isinstance(screen, CalibrateScreen):
             screen.show_result(words)
