@@ -114,6 +114,14 @@ def test_targets_outside_the_range_are_refused():
 
 @SETTINGS
 @given(fractions, fractions, fractions, st.floats(0.05, 0.95), profiles, profiles)
+@example(  # a joint at 2e-9 rad/s, whose brake would take under MIN_DURATION: it counts as stopped
+    np.array([0.0, 0.0, 1.0, 0.0]),
+    np.array([0.0, 0.0, 0.0, 1e-9]),
+    np.array([0.0, 0.0, 0.0, 1.0]),
+    0.5,
+    "cubic",
+    "cubic",
+)
 def test_preemption_continues_position_and_velocity_within_limits(f0, f1, f2, when, p1, p2):
     first, _ = tr.move(config_at(f0), config_at(f1), LIMITS, p1)
     assume(first.duration > 1e-3)
@@ -122,7 +130,8 @@ def test_preemption_continues_position_and_velocity_within_limits(f0, f1, f2, wh
     second, _ = tr.move(q[0], target, LIMITS, p2, v0=v[0])
     q2, v2, a2 = dense(second)
     np.testing.assert_allclose(q2[0], q[0], atol=1e-12)
-    np.testing.assert_allclose(v2[0], v[0], atol=1e-9)
+    # velocity continues to within what a brake shorter than MIN_DURATION drops (accel · MIN_DURATION)
+    np.testing.assert_allclose(v2[0], v[0], atol=max(1e-9, float(LIMITS.accel.max()) * tr.MIN_DURATION))
     np.testing.assert_allclose(q2[-1], target, atol=1e-9)
     np.testing.assert_allclose(v2[-1], 0.0, atol=1e-9)
     assert_within_limits(q2, v2, a2)
