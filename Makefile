@@ -20,10 +20,11 @@ test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 
-# the same suite with two busy processes beside it (tests/loaded.py stops them by PID afterwards)
+# the same suite with two busy processes beside it (tests/loaded.py stops them by PID afterwards);
+# the pin-timing proof brings its own load and is left out (see its marker in pyproject.toml)
 test-loaded: $(BIN)/.installed
 	$(BIN)/ruff check .
-	$(BIN)/python tests/loaded.py $(BIN)/pytest -q
+	$(BIN)/python tests/loaded.py $(BIN)/pytest -q -m "not pin_timing"
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .

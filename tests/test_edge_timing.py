@@ -31,7 +31,7 @@ from tests.edge_rig import (
 
 CORRUPTION = 0.08
 
-pytestmark = pytest.mark.usefixtures("avr_built")
+pytestmark = [pytest.mark.usefixtures("avr_built"), pytest.mark.pin_timing]
 
 
 def motions(rig: Rig, stall: bool = False) -> list[tuple[str, Judgement]]:
