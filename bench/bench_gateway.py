@@ -1,19 +1,30 @@
-"""Serial link figures: frame size, the highest SET_TARGETS rate the link sustains, and the round trip
-joints/command -> joints/state through the gateway.
+"""Serial link figures (protocol v2): frame sizes, the link budget, how many QUEUE_TARGETS batches
+a device absorbs, and the CLOCK_REQ -> CLOCK round trip.
 
-    .venv/bin/python bench/bench_gateway.py [--device avr|sim] [--seconds S] [--rates 50,100,...]
+    .venv/bin/python -m bench.bench_gateway [--device avr|sim|both] [--sweep-seconds S] [--rates 50,100,...]
 
-The rate sweep talks to the device's pty directly (no gateway): at each rate it writes SET_TARGETS
-for `--sweep-seconds`, then counts how many were answered with their STATE and what the firmware's
-counters say about lost bytes. "Sustained" means every frame answered and no overrun or framing
-error. Against the firmware in simavr (`--device avr`, the default when it is built) the UART is
-paced at the real baud rate by the harness; the pure-Python sim device (`--device sim`) does not
-pace bytes, so its sweep only shows the host side and is labelled so. Open-loop steps fail on a
-busy host when the emulator stalls and then receives the queued frames back to back; the closed-loop
-run (a bounded number of frames in flight, throughput in device time) is the load-proof figure.
+The absorb sweep talks to the device's pty directly (no gateway): at each rate it writes
+BATCH_MAX-entry QUEUE_TARGETS for the frames just ahead of the device's for `--sweep-seconds`, then
+reads the device's STATE counters: "absorbed" means every batch counted in `frames_good` with no
+overrun, framing or CRC error. Against the firmware in simavr the UART is paced at 115200 baud by
+the harness, so a rate above the line's bound (221 batches/s of 52 bytes) only queues in the pty;
+`emu x` is emulated/wall time over the step and `device rate` the batch rate in the firmware's own
+time. The pure-Python sim device paces no bytes and has no receive ring, so its figures are the
+host side only and are labelled so.
 
-The round trip runs router, gateway and device as separate processes; a client publishes
-setpoints at 50 Hz and times each one to the first joints/state whose command_seq is its seq.
+The round trip writes one CLOCK_REQ at a time and times it to its CLOCK (same seq); a CLOCK may
+wait behind a STATE being sent (4.69 ms on the line).
+
+Measured 2026-12-15 on the shared 2-core host (`nice -n 10 .venv/bin/python -m bench.bench_gateway
+--clocks 200`; quoted in docs/serial-protocol.md, "Timing and throughput"):
+
+    QUEUE_TARGETS, 1 entry 20 bytes 1.74 ms; 5 entries 52 bytes 4.51 ms; STATE 54 bytes 4.69 ms
+    link budget: STATE every frame 23.4 %, one 5-entry batch a frame 22.6 % (1-entry 8.7 %);
+    line bound for 5-entry batches 222/s
+    sim device: 50..250 batches/s all absorbed (no overrun); CLOCK round trip median 0.27 ms, p99 3.19 ms
+    firmware in simavr (emu x 1.00): 50..250 batches/s all absorbed, 0 overruns / framing / CRC errors
+    (above 222/s the surplus waits in the pty and the line runs saturated); CLOCK round trip
+    n=200, median 4.60 ms, p99 10.57 ms, max 15.18 ms
 """
 
 from __future__ import annotations
@@ -32,35 +43,42 @@ from pathlib import Path
 
 import numpy as np
 
-from services import bus
 from services.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
-from services.loopback import free_port, wait_for_port
-from shared import codec, wire
-from shared.keys import ArmKeys
-from shared.messages.joints import JointCommand, JointState
+from shared import wire
 
 ROOT = Path(__file__).resolve().parent.parent
 
-KEYS = ArmKeys("arm0")
-HOME = np.radians([90.0, 90.0, -90.0, 0.0])
 BAUD = 115200
-BYTE_TIME_S = 10 / BAUD
+BYTES_PER_S = BAUD / 10  # 8N1: 10 bit times a byte
+FRAMES_PER_S = 1e6 / wire.FRAME_US
+PULSES = (1500,) * wire.JOINT_COUNT
+
+
+def wire_len(msg: wire.Message) -> int:
+    return len(wire.encode_frame(msg, 1))
 
 
 def frame_sizes() -> None:
-    targets = wire.encode_frame(wire.SetTargets((1500, 1500, 1500, 1500)), 1)
-    worst = wire.encode_frame(wire.SetTargets((0x100, 0x200, 0x300, 0x400)), 0x0100)  # many zero bytes
-    state = wire.encode_frame(wire.State((1500,) * 4, wire.Flags(0), 1, 0, 0, 0, 1), 1)
-    print("frame sizes on the wire (COBS + delimiter):")
-    print(
-        f"  SET_TARGETS  {len(targets)} bytes (also {len(worst)} with zero-rich payload), "
-        f"{len(targets) * BYTE_TIME_S * 1e3:.2f} ms at {BAUD} baud"
-    )
-    print(f"  STATE        {len(state)} bytes, {len(state) * BYTE_TIME_S * 1e3:.2f} ms")
-    print(
-        f"  link bound for SET_TARGETS answered by STATE: {1 / (len(state) * BYTE_TIME_S):.0f} frames/s "
-        "(the 34-byte reply is the bottleneck)"
-    )
+    one = wire_len(wire.QueueTargets(1, (PULSES,)))
+    full = wire_len(wire.QueueTargets(1, (PULSES,) * wire.BATCH_MAX))
+    state = wire_len(wire.State(PULSES, wire.Flags(0), *(0,) * 12))
+    clock_req, clock = wire_len(wire.ClockRequest()), wire_len(wire.Clock(1, 0))
+
+    def ms(n: int) -> str:
+        return f"{n / BYTES_PER_S * 1e3:.2f} ms"
+
+    def share(n: int) -> str:
+        return f"{100 * n * FRAMES_PER_S / BYTES_PER_S:.1f} %"
+
+    print(f"frame sizes on the wire (COBS + delimiter), {BAUD} baud:")
+    print(f"  QUEUE_TARGETS, 1 entry   {one:3d} bytes  {ms(one)}")
+    print(f"  QUEUE_TARGETS, {wire.BATCH_MAX} entries {full:3d} bytes  {ms(full)}")
+    print(f"  STATE                    {state:3d} bytes  {ms(state)}")
+    print(f"  CLOCK_REQ / CLOCK        {clock_req:3d} / {clock} bytes")
+    print(f"link budget per 20 ms frame (share of {BYTES_PER_S:.0f} bytes/s each way):")
+    print(f"  device -> host: STATE every frame          {share(state)}")
+    print(f"  host -> device: one {wire.BATCH_MAX}-entry batch a frame   {share(full)}  (1-entry: {share(one)})")
+    print(f"  line bound for {wire.BATCH_MAX}-entry batches: {BYTES_PER_S / full:.0f}/s")
 
 
 class PortClient:
@@ -72,6 +90,7 @@ class PortClient:
         self.decoder = wire.FrameDecoder()
         self.lock = threading.Condition()
         self.frames: list[tuple[float, wire.Frame]] = []
+        self.latest: wire.State | None = None
         self.closed = threading.Event()
         self.thread = threading.Thread(target=self._read, daemon=True)
         self.thread.start()
@@ -83,21 +102,38 @@ class PortClient:
                     data = os.read(self.fd, 4096)
                 except OSError:
                     return
-                now = time.monotonic()
+                now = time.perf_counter()
                 with self.lock:
-                    self.frames += [(now, f) for f in self.decoder.feed(data)]
+                    for frame in self.decoder.feed(data):
+                        self.frames.append((now, frame))
+                        if isinstance(frame.msg, wire.State):
+                            self.latest = frame.msg
                     self.lock.notify_all()
 
     def write(self, data: bytes) -> None:
         os.write(self.fd, data)
 
-    def take(self, wait: float = 0.0) -> list[tuple[float, wire.Frame]]:
-        """The frames received since the last call, waiting up to `wait` s for the first."""
+    def state(self, timeout: float = 3.0) -> wire.State:
+        """The next STATE the device sends."""
         with self.lock:
-            if not self.frames and wait > 0:
-                self.lock.wait(wait)
-            frames, self.frames = self.frames, []
-        return frames
+            before = self.latest
+            if not self.lock.wait_for(lambda: self.latest is not before, timeout):
+                raise TimeoutError("no STATE from the device")
+            return self.latest
+
+    def wait_for_seq(self, msg_type: type, seq: int, timeout: float) -> float | None:
+        """The arrival time of the first `msg_type` frame with `seq`, or None after `timeout`."""
+        deadline = time.perf_counter() + timeout
+        with self.lock:
+            while True:
+                for at, frame in self.frames:
+                    if isinstance(frame.msg, msg_type) and frame.seq == seq:
+                        self.frames.clear()
+                        return at
+                self.frames.clear()
+                left = deadline - time.perf_counter()
+                if left <= 0 or not self.lock.wait(left):
+                    return None
 
     def close(self) -> None:
         self.closed.set()
@@ -105,238 +141,131 @@ class PortClient:
         os.close(self.fd)
 
 
-def latest_state(client: PortClient, timeout: float = 2.0) -> wire.State:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        states = [f.msg for _, f in client.take() if isinstance(f.msg, wire.State)]
-        if states:
-            return states[-1]
-        time.sleep(0.06)
-    raise TimeoutError("no STATE from the device")
-
-
 Clock = Callable[[], tuple[float, float]]  # (emulated µs, wall µs) of the emulator
 
 
-def sweep(pty: str, rates: list[float], seconds: float, clock: Clock | None) -> None:
-    """Open-loop SET_TARGETS at each rate; a step is sustained when every frame got its STATE and
-    the firmware counted no lost byte. `emu x` is emulated/wall time during the step (below 1 the
-    emulator fell behind on this busy host) and `emu rate` the frame rate the firmware saw in its
-    own time, which is what a real board would see; `late ms` the worst lag of a write behind its schedule
-    (above one period the host sent frames back to back)."""
-    client = PortClient(pty)
-    try:
-        client.write(wire.DELIMITER + wire.encode_frame(wire.SetTargets((1500,) * 4), 1))
-        time.sleep(0.3)
-        latest_state(client)
-        seq = 1
+def absorb(client: PortClient, rates: list[float], seconds: float, clock: Clock | None) -> None:
+    """Open-loop BATCH_MAX-entry QUEUE_TARGETS at each rate; absorbed when every one counted good."""
+    print(
+        f"{'rate/s':>7} {'sent':>6} {'good':>6} {'overruns':>8} {'framing':>7} {'crc':>4} "
+        f"{'emu x':>6} {'device rate':>11} {'late ms':>7}  absorbed"
+    )
+    absorbed = []
+    seq = 0
+    for rate in rates:
+        before = client.state()
+        clock0 = clock() if clock else None
+        n, period = int(rate * seconds), 1.0 / rate
+        late = 0.0
+        start = time.perf_counter()
+        for k in range(n):
+            late = max(late, time.perf_counter() - (start + k * period))
+            seq = seq % 0xFFFF + 1
+            ahead = client.latest.frame + 2
+            client.write(wire.encode_frame(wire.QueueTargets(ahead, (PULSES,) * wire.BATCH_MAX), seq))
+            delay = start + (k + 1) * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        speed = float("nan")
+        if clock0 is not None and clock is not None:
+            (e0, w0), (e1, w1) = clock0, clock()
+            speed = (e1 - e0) / (w1 - w0) if w1 > w0 else float("nan")
+        # what is still on the line (a paced UART behind the pty) arrives: wait until frames_good settles
+        after, stale, deadline = client.state(), 0, time.monotonic() + 5 + 2 * seconds
+        while after.frames_good - before.frames_good < n and stale < 5 and time.monotonic() < deadline:
+            newer = client.state()
+            stale = stale + 1 if newer.frames_good == after.frames_good else 0
+            after = newer
+        good = after.frames_good - before.frames_good
+        overruns = after.overruns - before.overruns
+        framing = after.framing_errors - before.framing_errors
+        crc = after.crc_errors - before.crc_errors
+        ok = good == n and overruns == framing == crc == 0
+        if ok:
+            absorbed.append(rate)
         print(
-            f"{'rate/s':>8} {'sent':>6} {'answered':>8} {'lost %':>7} {'overruns':>8} {'framing':>7} "
-            f"{'crc':>4} {'emu x':>6} {'emu rate':>8} {'late ms':>7}  sustained"
+            f"{rate:7.0f} {n:6d} {good:6d} {overruns:8d} {framing:7d} {crc:4d} "
+            f"{speed:6.2f} {rate / speed:11.0f} {late * 1e3:7.1f}  {'yes' if ok else 'no'}"
         )
-        sustained = []
-        for rate in rates:
-            before = latest_state(client)
-            clock0 = clock() if clock else None
-            sent: set[int] = set()
-            period = 1.0 / rate
-            n = int(rate * seconds)
-            late = 0.0
-            start = time.perf_counter()
-            for k in range(n):
-                late = max(late, time.perf_counter() - (start + k * period))
-                seq = seq % 0xFFFF + 1
-                sent.add(seq)
-                client.write(wire.encode_frame(wire.SetTargets((1400 + k % 200,) * 4), seq))
-                delay = start + (k + 1) * period - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-            speed = float("nan")
-            if clock0 is not None and clock is not None:
-                (e0, w0), (e1, w1) = clock0, clock()
-                speed = (e1 - e0) / (w1 - w0) if w1 > w0 else float("nan")
-            time.sleep(0.5)
-            frames = client.take()
-            answered = {f.seq for _, f in frames if isinstance(f.msg, wire.State) and f.seq in sent}
-            after = [f.msg for _, f in frames if isinstance(f.msg, wire.State)][-1]
-            overruns = after.overruns - before.overruns
-            framing = after.framing_errors - before.framing_errors
-            crc = after.crc_errors - before.crc_errors
-            ok = len(answered) == n and overruns == 0 and framing == 0 and crc == 0
-            if ok:
-                sustained.append(rate)
-            print(
-                f"{rate:8.0f} {n:6d} {len(answered):8d} {100 * (1 - len(answered) / n):7.1f} "
-                f"{overruns:8d} {framing:7d} {crc:4d} {speed:6.2f} {rate / speed:8.0f} {late * 1e3:7.1f}  "
-                f"{'yes' if ok else 'no'}"
-            )
-        print(f"highest sustained SET_TARGETS rate in this sweep: {max(sustained, default=0):.0f} frames/s")
-    finally:
-        client.close()
+    print(f"highest rate absorbed in this sweep: {max(absorbed, default=0):.0f} batches/s")
 
 
-def windowed(pty: str, windows: list[int], seconds: float, clock: Clock | None) -> None:
-    """Closed loop: keep `window` SET_TARGETS in flight, send the next as each STATE answers one.
-    Throughput is counted in the device's own time (emulated time for simavr), so a busy host that
-    slows the emulator down does not lower it, and a bounded window cannot burst the receiver."""
-    client = PortClient(pty)
-    now = (lambda: clock()[0] / 1e6) if clock is not None else time.monotonic
-    try:
-        client.write(wire.DELIMITER)
-        latest_state(client)
-        print(f"{'window':>8} {'answered':>8} {'device s':>8} {'frames/s':>8} {'lost':>5} {'overruns':>8}")
-        seq = 100
-        for window in windows:
-            before = latest_state(client)
-            outstanding: dict[int, float] = {}
-            answered = lost = 0
-            last: wire.State = before
-            t0, deadline = now(), time.monotonic() + 4 * seconds + 5
-            while now() - t0 < seconds and time.monotonic() < deadline:
-                while len(outstanding) < window:
-                    seq = seq % 0xFFFF + 1
-                    outstanding[seq] = time.monotonic()
-                    client.write(wire.encode_frame(wire.SetTargets((1400 + seq % 200,) * 4), seq))
-                for _, frame in client.take(wait=0.1):
-                    if isinstance(frame.msg, wire.State):
-                        last = frame.msg
-                        if outstanding.pop(frame.seq, None) is not None:
-                            answered += 1
-                stuck = [k for k, t in outstanding.items() if time.monotonic() - t > 0.5]
-                for k in stuck:
-                    del outstanding[k]
-                    lost += 1
-            elapsed = now() - t0
-            print(
-                f"{window:8d} {answered:8d} {elapsed:8.2f} {answered / elapsed:8.0f} {lost:5d} "
-                f"{last.overruns - before.overruns:8d}"
-            )
-            time.sleep(0.3)
-            client.take()
-    finally:
-        client.close()
+def clock_round_trip(client: PortClient, count: int) -> None:
+    """CLOCK_REQ -> CLOCK, one at a time, spaced 20-ish ms so they land at every phase of a frame."""
+    rtt = []
+    for seq in range(1, count + 1):
+        sent = time.perf_counter()
+        client.write(wire.encode_frame(wire.ClockRequest(), seq))
+        at = client.wait_for_seq(wire.Clock, seq, 1.0)
+        if at is not None:
+            rtt.append((at - sent) * 1e3)
+        time.sleep(0.013)
+    if not rtt:
+        print("  no CLOCK answered")
+        return
+    values = np.array(rtt)
+    print(
+        f"  n={values.size} of {count}  median {np.median(values):.2f} ms  p99 {np.percentile(values, 99):.2f} ms"
+        f"  max {values.max():.2f} ms"
+    )
 
 
 @contextmanager
-def device(kind: str) -> Iterator[tuple[str, Clock | None]]:
-    """A device pty: the firmware in simavr, or the sim device process."""
+def device(kind: str) -> Iterator[tuple[PortClient, Clock | None]]:
+    """A client on a device pty: the firmware in simavr, or the sim device process."""
     if kind == "avr":
         with AvrSim(FIRMWARE_ELF) as sim:
-            yield sim.pty, lambda: (sim.snapshot().now_us, sim.snapshot().wall_us)
+            client = PortClient(sim.pty)
+            try:
+                client.write(wire.DELIMITER)
+                client.state()
+                yield client, lambda: (sim.snapshot().now_us, sim.snapshot().wall_us)
+            finally:
+                client.close()
         return
     proc = subprocess.Popen([sys.executable, "-m", "services.simdevice"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
-        line = proc.stdout.readline().split()
-        yield line[1], None
+        client = PortClient(proc.stdout.readline().split()[1])
+        try:
+            client.write(wire.DELIMITER)
+            client.state()
+            yield client, None
+        finally:
+            client.close()
     finally:
         proc.terminate()
         proc.wait(5)
 
 
-def round_trip(pty: str, seconds: float) -> None:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-m", "services.router", "--listen", endpoint],
-            cwd=ROOT,
-            env=env,
-            stdout=subprocess.DEVNULL,
-        )
-    ]
-    try:
-        wait_for_port(port)
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, "-m", "services.gateway", "--connect", endpoint, "--port", pty],
-                cwd=ROOT,
-                env=env,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-        )
-        session = bus.open_session([endpoint])
-        sent: dict[int, float] = {}
-        rtt: dict[int, float] = {}
-        lock = threading.Lock()
-
-        def on_state(sample) -> None:
-            now = time.perf_counter()
-            state = JointState.from_message(codec.decode(sample.payload.to_bytes()))
-            with lock:
-                if state.command_seq in sent and state.command_seq not in rtt:
-                    rtt[state.command_seq] = now - sent[state.command_seq]
-
-        sub = session.declare_subscriber(KEYS.joints_state, on_state)
-        pub = session.declare_publisher(KEYS.joints_command)
-        try:
-            n = int(seconds * 50)
-            start = time.perf_counter()
-            for seq in range(1, n + 1):
-                q = HOME + np.radians([20.0 * np.sin(seq / 25.0), 0, 0, 0])
-                with lock:
-                    sent[seq] = time.perf_counter()
-                pub.put(codec.encode(JointCommand(seq, time.time(), q, np.zeros(4)).to_message()))
-                delay = start + seq * 0.02 - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-            time.sleep(0.5)
-        finally:
-            bus.close_all(session, [sub, pub])
-        warm = {k: v for k, v in rtt.items() if k > 50}  # the first second: link up, arming
-        values = np.array(list(warm.values())) * 1e3
-        print(f"round trip joints/command -> joints/state through the gateway, 50 Hz for {seconds:g} s:")
-        if values.size == 0:
-            print("  no state report matched a command (is the link up?)")
-            return
-        print(
-            f"  n={values.size} of {n - 50}  median {np.median(values):.2f} ms  p99 {np.percentile(values, 99):.2f} ms"
-            f"  max {values.max():.2f} ms"
-        )
-    finally:
-        for proc in reversed(procs):
-            proc.terminate()
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+LABELS = {
+    "avr": "the firmware in simavr (UART paced at 115200 baud)",
+    "sim": "the Python sim device (NOT paced at the baud rate, no receive ring: host-side figures only)",
+}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--device", choices=("avr", "sim"), help="default: avr when built, else sim")
-    parser.add_argument("--seconds", type=float, default=20.0, help="round-trip run length")
+    parser.add_argument("--device", choices=("avr", "sim", "both"), help="default: both when simavr is built, else sim")
     parser.add_argument("--sweep-seconds", type=float, default=2.0, help="length of each rate step")
-    parser.add_argument("--rates", default="50,100,200,250,300,330,400,500", help="SET_TARGETS rates to try")
+    parser.add_argument("--rates", default="50,100,150,200,220,250", help="QUEUE_TARGETS batches/s to try")
+    parser.add_argument("--clocks", type=int, default=300, help="CLOCK_REQ round trips to time")
     args = parser.parse_args()
     kind = args.device
     if kind is None:
         try:
             check_available(FIRMWARE_ELF)
-            kind = "avr"
+            kind = "both"
         except AvrSimUnavailable as exc:
-            print(f"simavr not available ({exc}); falling back to the sim device")
+            print(f"simavr not available ({exc}); the sim device only")
             kind = "sim"
     frame_sizes()
-    print()
-    label = (
-        "the firmware in simavr (UART paced at 115200 baud)"
-        if kind == "avr"
-        else ("the Python sim device (NOT paced at the baud rate: host-side figures only)")
-    )
-    print(f"rate sweep against {label}, {args.sweep_seconds:g} s per step:")
-    with device(kind) as (pty, clock):
-        sweep(pty, [float(r) for r in args.rates.split(",")], args.sweep_seconds, clock)
-    print()
-    print(f"closed loop against {label}, {args.sweep_seconds:g} s of device time per window:")
-    with device(kind) as (pty, clock):
-        windowed(pty, [1, 2, 3, 4], args.sweep_seconds, clock)
-    print()
-    print(f"round trip against {label}:")
-    with device(kind) as (pty, _):
-        round_trip(pty, args.seconds)
+    for each in ("sim", "avr") if kind == "both" else (kind,):
+        print()
+        print(f"absorb sweep against {LABELS[each]}, {args.sweep_seconds:g} s per step:")
+        with device(each) as (client, clock):
+            absorb(client, [float(r) for r in args.rates.split(",")], args.sweep_seconds, clock)
+            print(f"round trip CLOCK_REQ -> CLOCK against {LABELS[each]}:")
+            clock_round_trip(client, args.clocks)
     return 0
 
 
