@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bench.soak import RSS_GROWTH_LIMIT_KIB
+from bench.soak import DEVICE_FAILURES, FAILURES, RSS_GROWTH_LIMIT_KIB
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
@@ -41,23 +41,25 @@ is the seed arm with a 250 ms watchdog, a 3 s stale-state timeout and the stream
 SOAK_INTRO = """## Soak
 
 `.venv/bin/python bench/soak.py --minutes M --json bench/results/soak-sim.json` streams at 100 Hz with
-random joint goals (most preempted mid-move) and follows every setpoint from the trajectory's publisher
-to the firmware's acknowledgement. Lost, reordered and duplicated must all be 0 over a clean link.
+random joint goals (most preempted mid-move) and follows every device frame the gateway queues
+(QUEUE_TARGETS on the serial line, protocol v2) to the STATE the device sends for it with the pulses it
+played. No frame may be lost (firmware: its STATE shows other pulses than queued) or missing from the
+stream, and the device may count no underrun, over a clean link. The device's `late` counter is a
+figure: it also counts a re-sent entry for a frame already played from its first copy.
 """
 
 SOAK_ROWS = (
-    ("sent", "setpoints the trajectory numbered (judged window)"),
-    ("received_by_soak", "received by a second subscriber (the soak)"),
-    ("written_by_gateway", "written to the line by the gateway (SET_TARGETS seen on the line)"),
-    ("refused_by_gateway", "refused by the gateway (rejected_commands)"),
-    ("acknowledged", "acknowledged by the firmware (its last_seq, mapped back on joints/state)"),
-    ("written_not_applied", "written but never in a STATE's last_seq"),
-    ("states_without_command_seq", "joints/state reports the gateway could not map to a setpoint"),
-    ("lost", "lost: sent, never acknowledged"),
-    ("reordered", "reordered"),
-    ("duplicated", "duplicated"),
-    ("latency_median_ms", "latency publisher → firmware STATE at the gateway, median (ms)"),
-    ("latency_p99_ms", "latency, p99 (ms)"),
+    ("setpoints_sent", "setpoints the trajectory numbered (judged window)"),
+    ("setpoints_received_by_soak", "received by a second subscriber (the soak)"),
+    ("frames_queued", "device frames queued (distinct frames in QUEUE_TARGETS on the line)"),
+    ("frames_played", "frames played: their STATE shows the pulses queued last"),
+    ("frames_lost", "lost: a STATE for the frame showed other pulses"),
+    ("frames_unseen", "unseen: no STATE for a queued frame on the line"),
+    ("frames_gaps", "gaps: frames inside the stream never queued"),
+    ("device_counters", "device and gateway counters over the run"),
+    ("lead_median_ms", "lead, first write of a frame → its STATE, median (ms)"),
+    ("lead_min_ms", "lead, min (ms)"),
+    ("load_average_1min", "host load average (1 min) at the end, 2 shared cores"),
 )
 
 
@@ -91,31 +93,22 @@ def faults_table(results: dict[str, Any]) -> list[str]:
 
 
 def soak_verdict(soak: dict[str, Any]) -> str:
-    """Whether nothing was lost, reordered or duplicated; if something was, where it went missing."""
-    bad = {k: soak[k] for k in ("lost", "reordered", "duplicated") if soak[k]}
+    """Whether no frame was lost, late or underrun; if one was, what the device and the line saw."""
+    bad = {k: soak[k] for k in FAILURES if soak[k]}
+    bad |= {k: soak["device_counters"][k] for k in DEVICE_FAILURES if soak["device_counters"][k]}
     grown = [n for n, rss in soak["rss_kib"].items() if rss["end"] - rss["start"] > RSS_GROWTH_LIMIT_KIB]
     memory = f"; RSS grew by more than 5 MiB: {', '.join(grown)}" if grown else "; no process grew by 5 MiB"
     if not bad:
-        return "holds: nothing lost, reordered or duplicated" + memory
-    not_written = soak["sent"] - soak["written_by_gateway"] - soak["refused_by_gateway"]
-    not_applied = soak["written_not_applied"]
-    parts = []
-    if not_written:
-        parts.append(f"{not_written} never written by the gateway (a newer setpoint took over before it was written)")
-    if not_applied:
-        parts.append(f"{not_applied} written but never applied by the device (see the link errors)")
-    if soak["lost"] - not_written - not_applied:
-        parts.append(f"{soak['lost'] - not_written - not_applied} applied but not mapped back to a setpoint")
-    return f"**fails**: {text(bad)}; " + ", ".join(parts) + memory
+        return "holds: no frame lost, late or underrun" + memory
+    return f"**fails**: {text(bad)}" + memory
 
 
 def soak_table(soak: dict[str, Any]) -> list[str]:
     title = f"### {soak['minutes']:g} min, {soak['device']} device, {soak['rate_hz']} Hz ({soak['date']})"
     lines = [title, "", soak_verdict(soak), "", "| figure | value |", "| --- | --- |"]
     lines += [f"| {label} | {text(soak[key])} |" for key, label in SOAK_ROWS if key in soak]
-    if soak.get("lost_seqs"):
-        gaps = text(soak.get("lost_next_gap_ms", []))
-        lines.append(f"| lost setpoints (seq) / ms to the next setpoint | {text(soak['lost_seqs'])} / {gaps} |")
+    if soak.get("lost_or_missing_frames"):
+        lines.append(f"| lost, unseen or missing frames (first 20) | {text(soak['lost_or_missing_frames'])} |")
     lines.append(f"| serial link errors | {text(soak['link_errors'])} |")
     lines.append(f"| goals | {text(soak['goals'])} |")
     for name, rss in soak["rss_kib"].items():

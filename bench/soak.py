@@ -4,31 +4,35 @@
 
 Router, kinematics, trajectory (at 100 Hz), gateway and the device (the simulated one, or the
 firmware in simavr) run as separate processes on loopback. A client sends random joint goals at
-random intervals (some finish, most are preempted mid-move). Each setpoint is followed from its
-publisher to the firmware: the trajectory numbers it (`seq`, stamped at the publisher), the gateway
-writes it and maps the firmware's acknowledgement (its STATE's `last_seq`) back to that number on
-joints/state (`command_seq`, `firmware_seq`). So, over the run:
+random intervals (some finish, most are preempted mid-move). The gateway turns the setpoints into
+timed device frames (protocol v2: QUEUE_TARGETS batches, each entry the pulses for one 20 ms device
+frame); a pass-through proxy on the serial line sees every batch written and every STATE the device
+sends once per frame with the pulses it played. The claim is "no frame lost, late or underrun":
 
-- sent          setpoints the trajectory numbered (last seq - first seq + 1)
-- received      setpoints the soak's own subscriber got (a second receiver of the same stream)
-- gateway       setpoints the gateway took: targets written (frames_sent) + refused (rejected_commands)
-- acknowledged  setpoints the firmware applied and reported (distinct command_seq on joints/state)
-- lost          sent but never acknowledged; reordered: acknowledged after a later one;
-                duplicated: one setpoint acknowledged under two firmware sequence numbers
-- latency       publisher stamp -> the gateway's receipt of the firmware's STATE for it (median, p99)
+- setpoints     numbered by the trajectory (last seq - first seq + 1), and received by a second
+                subscriber (the soak), in the judged window
+- queued        distinct device frames written in QUEUE_TARGETS (the last pulses written for each)
+- played        queued frames whose STATE shows exactly those pulses; lost: queued, a STATE for the
+                frame seen, other pulses played (firmware only: the sim device's STATE carries its
+                modelled servo positions, so there only the device counters judge); unseen: queued,
+                no STATE for the frame on the line (the sim device skips a STATE when its loop stalls)
+- gaps          frames inside the stream that were never queued (the gateway had nothing in time)
+- late, early, underruns   the device's own counters over the run; late_setpoints the gateway's
+                (a late entry may be a re-send of a frame already played: underruns and lost judge)
+- lead          first write of a frame on the line -> its STATE (median, min): the margin kept
 - RSS           of every process after warm-up and at the end (growth above 5 MiB fails the run)
 
 Figures are printed and, with --json, written for `python -m bench.reliability_report`. The exit
-status is 1 when anything was lost, reordered or duplicated, or a process grew.
+status is 1 when a frame was lost or never queued, the device counted an underrun, or a process grew.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
-import itertools
 import json
 import math
+import os
 import random
 import signal
 import socket
@@ -47,7 +51,7 @@ from services.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
 from services.serial_mitm import TO_DEVICE, TO_HOST, Mitm, Seen
 from shared import codec, wire
 from shared.keys import ArmKeys
-from shared.messages.joints import DeviceStatus, JointCommand, JointState
+from shared.messages.joints import DeviceStatus, JointCommand
 from shared.messages.trajectory import GoalRequest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -57,6 +61,10 @@ RATE_HZ = 100
 WARMUP_S = 5.0
 TAIL_S = 1.0  # setpoints of the last second are not judged: their acknowledgement may be in flight
 RSS_GROWTH_LIMIT_KIB = 5 * 1024  # "no growth beyond a few MB" over the run
+FAILURES = ("frames_lost", "frames_gaps")  # any of these above 0 fails the run (an unseen STATE loses no frame)
+# the device's "late" also counts a re-sent entry for a frame already played from its first copy, so it
+# is a figure; a frame that missed its entry is an underrun, and with the firmware a lost frame
+DEVICE_FAILURES = ("underruns",)
 
 
 def free_port() -> int:
@@ -105,38 +113,35 @@ class Procs:
 
 
 class Watch:
-    """What the soak sees of the stack: every setpoint, every joint state, the latest device status,
-    and on the serial line (a pass-through Mitm) every target written and every STATE's last_seq."""
+    """What the soak sees of the stack: every setpoint, the latest device status, and on the serial
+    line (a pass-through Mitm) every frame queued and every frame the device played."""
 
     def __init__(self, session) -> None:
         self.lock = threading.Lock()
-        self.written: list[tuple[int, float]] = []  # wire seq of each SET_TARGETS, time on the line
-        self.applied: set[int] = set()  # last_seq of every STATE: the targets the firmware applied
-        self.commands: list[tuple[int, float, float]] = []  # seq, publisher stamp, arrival
-        self.states: list[tuple[int | None, int, float]] = []  # command_seq, firmware_seq, gateway stamp
+        self.queued: dict[int, tuple[tuple[int, ...], float]] = {}  # frame -> last pulses written, first write
+        self.played: dict[int, tuple[tuple[int, ...], float]] = {}  # frame -> pulses in its STATE, arrival
+        self.commands: list[tuple[int, float]] = []  # seq, arrival
         self.status: DeviceStatus | None = None
         self.declared = [
             session.declare_subscriber(KEYS.joints_command, self._on_command),
-            session.declare_subscriber(KEYS.joints_state, self._on_state),
             session.declare_subscriber(KEYS.device_status, self._on_status),
         ]
 
     def on_line(self, direction: str, seen: Seen) -> None:
         msg = seen.frame.msg
-        if direction == TO_DEVICE and isinstance(msg, wire.SetTargets):
-            self.written.append((seen.frame.seq, seen.t))
-        elif direction == TO_HOST and isinstance(msg, wire.State):
-            self.applied.add(msg.last_seq)
+        with self.lock:
+            if direction == TO_DEVICE and isinstance(msg, wire.QueueTargets):
+                for k, pulses in enumerate(msg.pulses_us):
+                    frame = msg.first_frame + k
+                    first = self.queued.get(frame, (None, seen.t))[1]
+                    self.queued[frame] = (tuple(pulses), first)
+            elif direction == TO_HOST and isinstance(msg, wire.State) and msg.frame not in self.played:
+                self.played[msg.frame] = (tuple(msg.pulses_us), seen.t)
 
     def _on_command(self, sample) -> None:
         cmd = JointCommand.from_message(codec.decode(sample.payload.to_bytes()))
         with self.lock:
-            self.commands.append((cmd.seq, cmd.stamp, time.time()))
-
-    def _on_state(self, sample) -> None:
-        state = JointState.from_message(codec.decode(sample.payload.to_bytes()))
-        with self.lock:
-            self.states.append((state.command_seq, state.firmware_seq, state.stamp))
+            self.commands.append((cmd.seq, time.time()))
 
     def _on_status(self, sample) -> None:
         status = DeviceStatus.from_message(codec.decode(sample.payload.to_bytes()))
@@ -181,51 +186,32 @@ def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.array(values), q)) if values else math.nan
 
 
-def analyse(watch: Watch, refused: int, t_start: float, t_end: float) -> dict[str, Any]:
-    """The stream's figures over the setpoints stamped in [t_start, t_end - TAIL_S]."""
+def analyse(watch: Watch, t_start: float, t_end: float, *, pulses_played: bool) -> dict[str, Any]:
+    """The stream's figures over the frames first written in [t_start, t_end - TAIL_S]. With
+    `pulses_played` (the firmware) a STATE's pulses are the widths output in its frame and are
+    compared with the queued ones; the sim device reports its modelled servo positions instead."""
     with watch.lock:
-        commands = [c for c in watch.commands if t_start <= c[1] <= t_end]
-        unmapped = sum(1 for s in watch.states if t_start <= s[2] <= t_end and s[0] is None)
-        states = [s for s in watch.states if s[2] >= t_start and s[0] is not None]
-        written = [w for w, t in watch.written if t_start <= t <= t_end - TAIL_S]
-        applied = set(watch.applied)
-    seqs = [c[0] for c in commands]
-    judged = [c[0] for c in commands if c[1] <= t_end - TAIL_S]
-    if not judged:
-        raise SystemExit("soak: no setpoint in the judged window")
-    stamp = {c[0]: c[1] for c in commands}
-    acked_by: dict[int, set[int]] = {}
-    first_ack: dict[int, float] = {}
-    order: list[int] = []
-    for command_seq, firmware_seq, at in states:
-        if firmware_seq not in acked_by.setdefault(command_seq, set()):
-            acked_by[command_seq].add(firmware_seq)
-            order.append(command_seq)
-        first_ack.setdefault(command_seq, at)
-    window = set(range(min(judged), max(judged) + 1))
-    acked = window & set(acked_by)
-    latency = [(first_ack[s] - stamp[s]) * 1000 for s in acked if s in stamp]
+        seqs = [seq for seq, at in watch.commands if t_start <= at <= t_end - TAIL_S]
+        queued = {f: q for f, q in watch.queued.items() if t_start <= q[1] <= t_end - TAIL_S}
+        played = dict(watch.played)
+    if not seqs or not queued:
+        raise SystemExit("soak: no setpoint or no frame queued in the judged window")
+    window = set(range(min(seqs), max(seqs) + 1))
+    unseen = sorted(f for f in queued if f not in played)
+    lost = sorted(f for f in queued if pulses_played and f in played and played[f][0] != queued[f][0])
+    gaps = sorted(set(range(min(queued), max(queued) + 1)) - set(queued))
+    lead = [(played[f][1] - q[1]) * 1000 for f, q in queued.items() if f in played]
     return {
-        "sent": len(window),
-        "received_by_soak": len(window & set(seqs)),
-        "written_by_gateway": len(written),
-        "refused_by_gateway": refused,
-        "written_not_applied": len(set(written) - applied),
-        "states_without_command_seq": unmapped,
-        "acknowledged": len(acked),
-        "lost": len(window - acked),
-        "lost_seqs": sorted(window - acked)[:20],
-        # ms from a lost setpoint's stamp to the next one's: a short gap means the gateway took the next
-        # before writing it (it writes only the latest setpoint)
-        "lost_next_gap_ms": [
-            round((stamp[s + 1] - stamp[s]) * 1000, 2)
-            for s in sorted(window - acked)[:20]
-            if s in stamp and s + 1 in stamp
-        ],
-        "reordered": sum(1 for a, b in itertools.pairwise(order) if b < a),
-        "duplicated": sum(1 for s in acked if len(acked_by[s]) > 1) + (len(seqs) - len(set(seqs))),
-        "latency_median_ms": round(percentile(latency, 50), 2),
-        "latency_p99_ms": round(percentile(latency, 99), 2),
+        "setpoints_sent": len(window),
+        "setpoints_received_by_soak": len(window & set(seqs)),
+        "frames_queued": len(queued),
+        "frames_played": len(queued) - len(unseen) - len(lost),
+        "frames_lost": len(lost) if pulses_played else None,
+        "frames_unseen": len(unseen),
+        "frames_gaps": len(gaps),
+        "lost_or_missing_frames": (lost + unseen + gaps)[:20],
+        "lead_median_ms": round(percentile(lead, 50), 2),
+        "lead_min_ms": round(min(lead), 2) if lead else math.nan,
     }
 
 
@@ -266,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         procs.start("kinematics", "-m", "services.kinematics", "--connect", endpoint)
         wait(lambda: watch.status is not None and watch.status.link == "up", 30, "the link")
         procs.start("trajectory", "-m", "services.trajectory", "--connect", endpoint, "--rate", str(RATE_HZ))
-        wait(lambda: len(watch.commands) > 50 and watch.states, 30, "the setpoint stream and the arm's state")
+        wait(lambda: len(watch.commands) > 50 and watch.status.armed, 30, "the setpoint stream and an armed device")
         time.sleep(WARMUP_S)
         rss0 = {name: rss_kib(p.pid) for name, p in procs.procs.items()}
         samples = [rss0]  # every 30 s: growth that goes on is a leak, a step at the start is not
@@ -291,7 +277,11 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(TAIL_S + 1.5)  # the last acknowledgements, and a device status after them
         counters1 = dict(watch.status.counters)
         rss1 = {name: rss_kib(p.pid) for name, p in procs.procs.items()}
-        figures = analyse(watch, counters1["rejected_commands"] - counters0["rejected_commands"], t_start, t_end)
+        figures = analyse(watch, t_start, t_end, pulses_played=args.device == "avr")
+        figures["device_counters"] = {
+            k: counters1[k] - counters0[k]
+            for k in ("late", "early", "underruns", "late_setpoints", "rejected_commands")
+        }
         figures["link_errors"] = {
             k: counters1[k] - counters0[k]
             for k in ("crc_errors", "framing_errors", "overruns", "rx_crc_errors", "rx_framing_errors")
@@ -311,13 +301,14 @@ def main(argv: list[str] | None = None) -> int:
         "goals": outcome,
         "rss_kib": {name: {"start": rss0[name], "end": rss1[name]} for name in rss0},
         "rss_samples_kib": {name: [sample[name] for sample in samples] for name in rss0},
+        "load_average_1min": round(os.getloadavg()[0], 2),  # the host is shared: how busy it was at the end
         "date": datetime.date.today().isoformat(),
     }
     print(json.dumps(figures, indent=2))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    clean = figures["lost"] == figures["reordered"] == figures["duplicated"] == 0
+    clean = not any(figures[k] for k in FAILURES) and not any(figures["device_counters"][k] for k in DEVICE_FAILURES)
     grown = [name for name, rss in figures["rss_kib"].items() if rss["end"] - rss["start"] > RSS_GROWTH_LIMIT_KIB]
     if grown:
         print(f"soak: RSS grew by more than {RSS_GROWTH_LIMIT_KIB // 1024} MiB: {', '.join(grown)}")
