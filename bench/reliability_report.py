@@ -36,6 +36,8 @@ trajectory, gateway, the device on a pty behind a man-in-the-middle proxy, `serv
 (`--run-faults` does that). Each test states in its docstring what must hold; the test arm file
 is the seed arm with a 250 ms watchdog, a 3 s stale-state timeout and the stream at 50 Hz (one step =
 20 ms at each joint's speed limit). Times are wall-clock seconds on the test machine (2 shared cores).
+The fault figures dated before 2026-12-15 were measured with serial protocol v1 (SET_TARGETS);
+`python -m bench.reliability_report --run-faults` regenerates them.
 """
 
 SOAK_INTRO = """## Soak
@@ -61,6 +63,10 @@ SOAK_ROWS = (
     ("lead_min_ms", "lead, min (ms)"),
     ("load_average_1min", "host load average (1 min) at the end, 2 shared cores"),
 )
+
+
+UNJUDGED_ON_SIM = ("frames_played", "frames_lost")
+NOT_JUDGED = "not judged: the sim device's STATE carries its modelled servo positions, not the pulses played"
 
 
 def text(value: Any) -> str:
@@ -99,16 +105,20 @@ def soak_verdict(soak: dict[str, Any]) -> str:
     grown = [n for n, rss in soak["rss_kib"].items() if rss["end"] - rss["start"] > RSS_GROWTH_LIMIT_KIB]
     memory = f"; RSS grew by more than 5 MiB: {', '.join(grown)}" if grown else "; no process grew by 5 MiB"
     if not bad:
-        return "holds: no frame lost, late or underrun" + memory
+        return "holds: no frame lost, missing or underrun" + memory
     return f"**fails**: {text(bad)}" + memory
 
 
 def soak_table(soak: dict[str, Any]) -> list[str]:
     title = f"### {soak['minutes']:g} min, {soak['device']} device, {soak['rate_hz']} Hz ({soak['date']})"
     lines = [title, "", soak_verdict(soak), "", "| figure | value |", "| --- | --- |"]
-    lines += [f"| {label} | {text(soak[key])} |" for key, label in SOAK_ROWS if key in soak]
+    judged = soak.get("frames_lost") is not None  # the sim device's STATE carries servo positions
+    for key, label in SOAK_ROWS:
+        if key in soak:
+            value = text(soak[key]) if judged or key not in UNJUDGED_ON_SIM else NOT_JUDGED
+            lines.append(f"| {label} | {value} |")
     if soak.get("lost_or_missing_frames"):
-        lines.append(f"| lost, unseen or missing frames (first 20) | {text(soak['lost_or_missing_frames'])} |")
+        lines.append(f"| lost, unseen or never-queued frames (first 20) | {text(soak['lost_or_missing_frames'])} |")
     lines.append(f"| serial link errors | {text(soak['link_errors'])} |")
     lines.append(f"| goals | {text(soak['goals'])} |")
     for name, rss in soak["rss_kib"].items():
