@@ -7,7 +7,6 @@
 
 #define TICKS_PER_US 2u
 #define FRAME_TICKS ((uint16_t)(SERVO_FRAME_US * TICKS_PER_US))
-#define TICKS_PER_MS (1000u * TICKS_PER_US)
 #define FRAME_MS (SERVO_FRAME_US / 1000u)
 /* Time slot of a channel that is off: long enough for the ISR to finish before the next one. */
 #define IDLE_SLOT_TICKS (50u * TICKS_PER_US)
@@ -75,24 +74,6 @@ void servo_init(const uint8_t pins[SERVO_CHANNELS], servo_latch_fn latch, void *
 
 void servo_clock(uint32_t *frame, uint16_t *tick_us)
 {
-    /* As servo_millis: only the TCNT1 read runs with interrupts off. */
-    uint32_t f;
-    uint16_t start;
-    uint16_t now;
-    do {
-        f = frames;
-        start = frame_start;
-        uint8_t sreg = SREG;
-        cli();
-        now = TCNT1;
-        SREG = sreg;
-    } while (f != frames);
-    *frame = f;
-    *tick_us = (uint16_t)(now - start) / TICKS_PER_US;
-}
-
-uint32_t servo_millis(void)
-{
     /* Only the TCNT1 read runs with interrupts off (its high byte goes through the TEMP register
      * the ISR also uses), so this call, made all the time by the main loop, barely delays the
      * servo interrupt. A frame that starts meanwhile changes frames: read again. */
@@ -107,8 +88,17 @@ uint32_t servo_millis(void)
         now = TCNT1;
         SREG = sreg;
     } while (f != frames);
+    *frame = f;
     /* now - start may exceed one frame while the compare interrupt is pending; still exact. */
-    return f * FRAME_MS + (uint16_t)(now - start) / TICKS_PER_MS;
+    *tick_us = (uint16_t)(now - start) / TICKS_PER_US;
+}
+
+uint32_t servo_millis(void)
+{
+    uint32_t f;
+    uint16_t tick_us;
+    servo_clock(&f, &tick_us);
+    return f * FRAME_MS + tick_us / 1000u;
 }
 
 ISR(TIMER1_COMPA_vect)
