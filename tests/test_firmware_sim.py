@@ -420,9 +420,12 @@ def test_watchdog_trips_clears_the_queue_and_pins_hold(armed: tuple[AvrSim, Link
     assert not play(link, targets).flags & wire.Flags.WATCHDOG
 
 
+STEP_US = 10
+
+
 def test_estop_clears_the_queue_and_holds_within_one_frame(armed: tuple[AvrSim, Link]) -> None:
     sim, link = armed
-    entries = ramp(1100, 10, 32 - LEAD_FRAMES)
+    entries = ramp(1100, STEP_US, 32 - LEAD_FRAMES)
     since_us = sim.now_us
     first = queue(link, entries)
     link.wait_state(lambda s: wire.frame_diff(s.frame, first + 5) >= 0)
@@ -442,10 +445,11 @@ def test_estop_clears_the_queue_and_holds_within_one_frame(armed: tuple[AvrSim, 
         candidates = [entries[k + 1] if stopped.tick_us > latch_us else entries[k]]
     widths = frame_widths(sim, 3, since_us)
     start = next(i for i, w in enumerate(widths) if abs(w - entries[0][0]) < 2)
-    after = widths[start + k + 2 :]
+    after = widths[start + k + 3 :]  # from the frame after the one that may already have been latched
     assert len(after) >= 10
-    assert any(all(abs(w - h[0]) < JITTER_US for w in after) for h in candidates), (candidates, after[:5])
-    held = next(h for h in candidates if abs(after[0] - h[0]) < JITTER_US)
+    apart = STEP_US / 2  # tells two consecutive ramp entries apart (edges are exact to EDGE_US)
+    assert any(all(abs(w - h[0]) < apart for w in after) for h in candidates), (candidates, after[:5])
+    held = next(h for h in candidates if abs(after[0] - h[0]) < apart)
     assert link.state().underruns == stopped.underruns, "an e-stopped device counted underruns"
     state = _answer(link.request(wire.Reset()), wire.State)
     assert not state.flags & wire.Flags.ESTOP and state.queued == 0
