@@ -259,11 +259,13 @@ class Mitm:
             if len(d.held) > MAX_HELD:
                 out += d.held
                 d.held.clear()
-            d.shadow.feed(bytes(out))
             fd = self._device_fd if d.name == TO_DEVICE else self._master
+        written = 0
         if fd is not None and out:
             with contextlib.suppress(BlockingIOError, OSError):  # nobody reading: lost, as on a UART
-                os.write(fd, bytes(out))
+                written = os.write(fd, bytes(out))  # a full pty takes only part of it
+        with self.lock:
+            d.shadow.feed(bytes(out[:written]))  # the shadow receiver gets exactly what the far end got
 
     def _frame(self, d: Direction, body: bytes) -> bytes:
         """One frame's bytes as sent on (with its delimiter), corrupted or not; under the lock."""
