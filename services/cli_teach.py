@@ -118,6 +118,20 @@ def _fail(args: argparse.Namespace, words: str, status: int = 2) -> int:
     return status
 
 
+def _connect(args: argparse.Namespace, verb: str) -> tuple[ArmConfig, ArmKeys, zenoh.Session] | int:
+    """The arm file, keys and a session for `armctl VERB`; or, printed, the exit status why not
+    (2 for a bad arm file, 1 for an unreachable router)."""
+    try:
+        config, keys, connect = bus.resolve(args)
+        return config, keys, open_client(connect)
+    except ConfigError as exc:
+        print(f"armctl {verb}: error: {exc}", file=sys.stderr)
+        return 2
+    except Unreachable as exc:
+        print(f"armctl {verb}: {exc}", file=sys.stderr)
+        return 1
+
+
 def _file(args: argparse.Namespace) -> tuple[Path, str]:
     """The waypoint file and the arm file it belongs to."""
     config, _, _ = bus.resolve(args)
@@ -238,15 +252,10 @@ def cmd_step(args: argparse.Namespace) -> int:
     """A joints goal: where the arm is held (the trajectory stream's latest setpoint: exact, and
     steps add up even while the servo settles; the measured state when nothing streams) with one
     joint moved by the step, stopping at its limit."""
-    try:
-        config, keys, connect = bus.resolve(args)
-        session = open_client(connect)
-    except ConfigError as exc:
-        print(f"armctl step: error: {exc}", file=sys.stderr)
-        return 2
-    except Unreachable as exc:
-        print(f"armctl step: {exc}", file=sys.stderr)
-        return 1
+    connected = _connect(args, "step")
+    if isinstance(connected, int):
+        return connected
+    config, keys, session = connected
     try:
         held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
         state = held or read_state(session, keys, STATE_WAIT_S)
@@ -288,15 +297,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.config is None:
         print("armctl calibrate: error: give --config FILE, the arm file to calibrate", file=sys.stderr)
         return 2
-    try:
-        config, keys, connect = bus.resolve(args)
-        session = open_client(connect)
-    except ConfigError as exc:
-        print(f"armctl calibrate: error: {exc}", file=sys.stderr)
-        return 2
-    except Unreachable as exc:
-        print(f"armctl calibrate: {exc}", file=sys.stderr)
-        return 1
+    connected = _connect(args, "calibrate")
+    if isinstance(connected, int):
+        return connected
+    config, keys, session = connected
     j = args.joint - 1
     joint = config.joints[j]
     references: list[tuple[float, float]] = []
@@ -387,15 +391,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     if path.exists() and not args.force:
         print(f"armctl record: error: {path} exists (--force overwrites it)", file=sys.stderr)
         return 2
-    try:
-        config, keys, connect = bus.resolve(args)
-        session = open_client(connect)
-    except ConfigError as exc:
-        print(f"armctl record: error: {exc}", file=sys.stderr)
-        return 2
-    except Unreachable as exc:
-        print(f"armctl record: {exc}", file=sys.stderr)
-        return 1
+    connected = _connect(args, "record")
+    if isinstance(connected, int):
+        return connected
+    config, keys, session = connected
     arrived: queue.Queue[tuple[str, Any, float]] = queue.Queue()
 
     def listen(kind: str, decode: Callable[[dict[str, Any]], Any]) -> Callable[[zenoh.Sample], None]:
