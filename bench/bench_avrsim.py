@@ -24,8 +24,8 @@ from pathlib import Path
 
 import serial
 
-from services.avrsim import FIRMWARE_ELF, SERVO_PINS, AvrSim, AvrSimUnavailable
-from shared import wire
+from armctl.shared import wire
+from armctl.sim.avrsim import FIRMWARE_ELF, SERVO_PINS, AvrSim, AvrSimUnavailable
 
 PERIOD_US = 20_000.0
 STEP_US = 4

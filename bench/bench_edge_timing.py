@@ -19,11 +19,11 @@ import statistics
 import sys
 import time
 
-from services import bus
-from services.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
-from services.loopback import free_port, wait_for_port
+from armctl.services import bus
+from armctl.sim.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
 from tests.conftest import Processes
 from tests.edge_rig import CUBIC_S, FRAME_US, HOME, JOG_RAD_S, JOG_S, Judgement, Rig, estop_arrival_us
+from tests.instruments.loopback import free_port, wait_for_port
 
 CONDITIONS = {
     "idle": {},
@@ -35,7 +35,7 @@ CONDITIONS = {
 
 def stack(processes: Processes, **kw):
     port = free_port()
-    processes.start("services.router", "--listen", f"tcp/127.0.0.1:{port}")
+    processes.start("armctl.services.router", "--listen", f"tcp/127.0.0.1:{port}")
     wait_for_port(port)
     router = f"tcp/127.0.0.1:{port}"
     session = bus.open_session([router])

@@ -43,8 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
-from shared import wire
+from armctl.shared import wire
+from armctl.sim.avrsim import FIRMWARE_ELF, AvrSim, AvrSimUnavailable, check_available
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -223,7 +223,7 @@ def device(kind: str) -> Iterator[tuple[PortClient, Clock | None]]:
             finally:
                 client.close()
         return
-    proc = subprocess.Popen([sys.executable, "-m", "services.simdevice"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "armctl.sim.simdevice"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         client = PortClient(proc.stdout.readline().split()[1])
         try:

@@ -31,10 +31,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from services import bus, identities, security
-from shared.arm import ArmModel
-from shared.config import load_config
-from shared.keys import ArmKeys
+from armctl.services import bus, identities, security
+from armctl.shared.arm import ArmModel
+from armctl.shared.config import load_config
+from armctl.shared.keys import ArmKeys
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 
 TARGET_BATCH_POSES_S = 2e6
@@ -99,12 +99,12 @@ def through_service(n_queries: int, secure: Path | None = None) -> None:
     roles = security.SecureDir(secure) if secure else None
     try:
         if roles is None:
-            procs.start("services.router", "--listen", endpoint)
+            procs.start("armctl.services.router", "--listen", endpoint)
         else:
-            procs.start("services.cli", "router", "--listen", endpoint, "--secure", str(secure))
+            procs.start("armctl.cli.main", "router", "--listen", endpoint, "--secure", str(secure))
         wait_for_port(port)
         env = {bus.ZENOH_CONFIG_ENV: str(roles.config("kinematics"))} if roles else {}
-        procs.start("services.kinematics", "--connect", endpoint, env=env)
+        procs.start("armctl.services.kinematics", "--connect", endpoint, env=env)
         session = bus.open_session([endpoint], base=roles.config("viewer") if roles else None)
         try:
             alive = lambda: bus.alive_services(session, keys, 0.5)  # noqa: E731

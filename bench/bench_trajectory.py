@@ -26,9 +26,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from services import bus
-from shared.keys import ArmKeys
-from shared.messages.joints import JointCommand
+from armctl.services import bus
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import JointCommand
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.test_trajectory_service import HOME, FakeGateway
 
@@ -68,7 +68,7 @@ class Bench:
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.processes = processes
         extra = {"preexec_fn": realtime} if realtime_peers else {}
-        processes.start("services.router", "--listen", self.endpoint, stdout=subprocess.DEVNULL, **extra)
+        processes.start("armctl.services.router", "--listen", self.endpoint, stdout=subprocess.DEVNULL, **extra)
         wait_for_port(port)
         self.keys = ArmKeys(arm)
         self.session = bus.open_session([self.endpoint])
@@ -77,7 +77,7 @@ class Bench:
 
     def service(self, rate: float):
         proc = self.processes.start(
-            "services.trajectory",
+            "armctl.services.trajectory",
             "--connect",
             self.endpoint,
             "--arm",

@@ -19,8 +19,8 @@ import sys
 import threading
 import time
 
-from services import launcher
-from services.loopback import free_port
+from armctl.services import launcher
+from tests.instruments.loopback import free_port
 
 
 class Watch:

@@ -22,9 +22,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from shared import trajectory as tr
-from shared import waypoints as wp
-from shared.config import load_config
+from armctl.shared import trajectory as tr
+from armctl.shared import waypoints as wp
+from armctl.shared.config import load_config
 
 CONFIG = load_config()
 LIMITS = tr.Limits.from_config(CONFIG)

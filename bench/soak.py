@@ -46,13 +46,13 @@ from typing import Any
 
 import numpy as np
 
-from services import bus
-from services.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
-from services.serial_mitm import TO_DEVICE, TO_HOST, Mitm, Seen
-from shared import codec, wire
-from shared.keys import ArmKeys
-from shared.messages.joints import DeviceStatus, JointCommand
-from shared.messages.trajectory import GoalRequest
+from armctl.services import bus
+from armctl.shared import codec, wire
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import DeviceStatus, JointCommand
+from armctl.shared.messages.trajectory import GoalRequest
+from armctl.sim.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
+from tests.instruments.serial_mitm import TO_DEVICE, TO_HOST, Mitm, Seen
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ArmKeys("arm0")
@@ -235,11 +235,11 @@ def main(argv: list[str] | None = None) -> int:
     watch = None
     mitm = None
     try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
+        procs.start("router", "-m", "armctl.services.router", "--listen", endpoint)
         if args.device == "sim":
-            procs.start("device", "-m", "services.simdevice")
+            procs.start("device", "-m", "armctl.sim.simdevice")
         else:
-            procs.start("device", "-m", "services.avrsim", "--elf", str(FIRMWARE_ELF))
+            procs.start("device", "-m", "armctl.sim.avrsim", "--elf", str(FIRMWARE_ELF))
         line = procs.procs["device"].stdout.readline()
         if not line.startswith("PTY "):
             raise SystemExit(f"soak: the device did not start: {line!r}")
@@ -248,10 +248,10 @@ def main(argv: list[str] | None = None) -> int:
         session = bus.open_session([endpoint])
         watch = Watch(session)
         mitm = Mitm(line.split()[1], logdir / "port", observe=watch.on_line, keep=False).start()
-        procs.start("gateway", "-m", "services.gateway", "--connect", endpoint, "--port", str(mitm.link))
-        procs.start("kinematics", "-m", "services.kinematics", "--connect", endpoint)
+        procs.start("gateway", "-m", "armctl.services.gateway", "--connect", endpoint, "--port", str(mitm.link))
+        procs.start("kinematics", "-m", "armctl.services.kinematics", "--connect", endpoint)
         wait(lambda: watch.status is not None and watch.status.link == "up", 30, "the link")
-        procs.start("trajectory", "-m", "services.trajectory", "--connect", endpoint, "--rate", str(RATE_HZ))
+        procs.start("trajectory", "-m", "armctl.services.trajectory", "--connect", endpoint, "--rate", str(RATE_HZ))
         wait(lambda: len(watch.commands) > 50 and watch.status.armed, 30, "the setpoint stream and an armed device")
         time.sleep(WARMUP_S)
         rss0 = {name: rss_kib(p.pid) for name, p in procs.procs.items()}

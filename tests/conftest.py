@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 
 import pytest
 
-from services.loopback import free_port, wait_for_port
+from tests.instruments.loopback import free_port, wait_for_port
 
 ROOT = Path(__file__).resolve().parent.parent
 T = TypeVar("T")
@@ -61,7 +61,7 @@ def _avr_toolchain_missing() -> bool:
 def avr_built() -> None:
     """Build the firmware and the simavr harness once (make is a no-op when they are up to date).
     Skips, naming the packages, only where the AVR toolchain or libsimavr is missing; CI has them."""
-    from services import avrsim
+    from armctl.sim import avrsim
 
     if _avr_toolchain_missing():
         pytest.skip(f"avr-gcc / libsimavr missing: {avrsim.INSTALL_HINT}")
@@ -81,7 +81,7 @@ def processes() -> Iterator[Processes]:
 def router(processes: Processes) -> str:
     """A zenoh router process on a free loopback port; its endpoint."""
     port = free_port()
-    processes.start("services.router", "--listen", f"tcp/127.0.0.1:{port}")
+    processes.start("armctl.services.router", "--listen", f"tcp/127.0.0.1:{port}")
     wait_for_port(port)
     return f"tcp/127.0.0.1:{port}"
 
@@ -89,7 +89,7 @@ def router(processes: Processes) -> str:
 @pytest.fixture
 def client_session(router: str) -> Iterator:
     """A zenoh client session on the test router, closed after the test."""
-    from services import bus
+    from armctl.services import bus
 
     session = bus.open_session([router])
     yield session
@@ -123,7 +123,7 @@ def wait_routed(endpoint: str, key: str, timeout: float = 10.0) -> None:
     """Wait until the router knows a subscriber on `key` (a publisher in a fresh session of its own
     sees a match): a put on `key` from then on reaches that subscriber. Use it where the test's
     own subscriber is the only one on the key, instead of sleeping for its declaration to travel."""
-    from services import bus
+    from armctl.services import bus
 
     session = bus.open_session([endpoint])
     try:

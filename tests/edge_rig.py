@@ -22,15 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from services import bus
-from services.avrsim import FIRMWARE_ELF, AvrSim, Pulse
-from services.delay_proxy import DelayProxy
-from services.serial_mitm import FaultPlan, Mitm
-from shared import codec, wire
-from shared.keys import ArmKeys
-from shared.messages import trajectory as msg
-from shared.messages.joints import DeviceStatus, JointState
+from armctl.services import bus
+from armctl.shared import codec, wire
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.joints import DeviceStatus, JointState
+from armctl.sim.avrsim import FIRMWARE_ELF, AvrSim, Pulse
 from tests.conftest import ROOT, Processes, wait_until
+from tests.instruments.delay_proxy import DelayProxy
+from tests.instruments.serial_mitm import FaultPlan, Mitm
 
 KEYS = ArmKeys("arm0")
 PIN = 3  # joint 1, the base
@@ -173,13 +173,13 @@ class Rig:
         if self.corrupt is not None:
             self.mitm = Mitm(port, Path(self._tmp.name) / "port").start()
             port = str(self.mitm.link)
-        gateway = self.processes.start("services.gateway", "--connect", self.router, "--port", port)
+        gateway = self.processes.start("armctl.services.gateway", "--connect", self.router, "--port", port)
         self._drain("gateway", gateway)
         connect = self.router
         if self.delay is not None:
             self.proxy = DelayProxy(int(self.router.rsplit(":", 1)[1]), *self.delay)
             connect = self.proxy.endpoint
-        self.trajectory = self.processes.start("services.trajectory", "--connect", connect)
+        self.trajectory = self.processes.start("armctl.services.trajectory", "--connect", connect)
         self._drain("trajectory", self.trajectory)
         if self.busy:
             busy = subprocess.Popen([sys.executable, "-c", "while True: pass"], cwd=ROOT)

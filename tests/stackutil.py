@@ -13,12 +13,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from services import bus
-from shared import codec
-from shared.config import load_config
-from shared.keys import ArmKeys
-from shared.messages.joints import JointCommand
-from shared.messages.trajectory import GoalRequest
+from armctl.services import bus
+from armctl.shared import codec
+from armctl.shared.config import load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import JointCommand
+from armctl.shared.messages.trajectory import GoalRequest
 from tests.conftest import ROOT, Processes, wait_until
 
 HOME_DEG = tuple(float(np.degrees(j.home)) for j in load_config().joints)
@@ -27,7 +27,7 @@ HOME_DEG = tuple(float(np.degrees(j.home)) for j in load_config().joints)
 def armctl(*args: str, env: dict[str, str] | None = None, timeout: float = 30.0, prefix: Sequence[str] = ()):
     """Run `armctl ARGS` (this checkout's, in this interpreter) to completion."""
     return subprocess.run(
-        [*prefix, sys.executable, "-m", "services.cli", *args],
+        [*prefix, sys.executable, "-m", "armctl.cli.main", *args],
         cwd=ROOT,
         env={**os.environ, **(env or {})},
         capture_output=True,
@@ -189,7 +189,7 @@ def running(pid: int) -> bool:
 
 def first_state(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
     """Wait for the arm's first joints/state: from then on its trajectory service takes goals."""
-    from services.cli_launcher import read_state
+    from armctl.cli.launcher import read_state
 
     if read_state(session, ArmKeys(arm), timeout) is None:
         raise TimeoutError(f"{arm}: no joints/state within {timeout} s")
@@ -203,7 +203,7 @@ def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float
 
 def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: float = 20.0, atol: float = 1.0) -> bool:
     """Whether the arm's measured joints come within `atol` degrees of `deg` within `timeout`."""
-    from services.cli_launcher import read_state
+    from armctl.cli.launcher import read_state
 
     def near() -> bool:
         state = read_state(session, ArmKeys(arm), 1.0)

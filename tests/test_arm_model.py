@@ -12,8 +12,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from shared.arm import LIMIT_TOLERANCE, ArmModel
-from shared.config import DHRow, JointConfig, ServoCalibration
+from armctl.shared.arm import LIMIT_TOLERANCE, ArmModel
+from armctl.shared.config import DHRow, JointConfig, ServoCalibration
 
 TAU = 2 * math.pi
 CM = 0.01

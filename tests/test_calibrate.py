@@ -13,21 +13,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services import bus
-from services.cli_launcher import first_sample, read_state
-from shared import codec
-from shared.arm_file import with_servo_calibration
-from shared.calibration import (
+from armctl.cli.launcher import first_sample, read_state
+from armctl.services import bus
+from armctl.shared import codec
+from armctl.shared.arm_file import with_servo_calibration
+from armctl.shared.calibration import (
     angles_to_pulses,
     angles_to_pulses_exact,
     calibrate_servo,
     load_checked_config,
     reachable_range,
 )
-from shared.config import ConfigError, load_config
-from shared.keys import ArmKeys
-from shared.messages.joints import JointCommand, JointState, servo_request
-from shared.messages.trajectory import GoalRequest
+from armctl.shared.config import ConfigError, load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import JointCommand, JointState, servo_request
+from armctl.shared.messages.trajectory import GoalRequest
 from tests.conftest import ROOT, Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Latest, first_state
 
@@ -78,13 +78,13 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
     try:
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
-        procs.start("services.router", "--listen", endpoint)
+        procs.start("armctl.services.router", "--listen", endpoint)
         wait_for_port(port)
-        device = procs.start("services.simdevice", "--link", str(directory / "tty"))
+        device = procs.start("armctl.sim.simdevice", "--link", str(directory / "tty"))
         assert device.stdout.readline().startswith("PTY ")
         for name in ("gateway", "trajectory"):
             extra = ("--port", str(directory / "tty")) if name == "gateway" else ()
-            procs.start(f"services.{name}", "--connect", endpoint, "--config", str(arm_file), *extra)
+            procs.start(f"armctl.services.{name}", "--connect", endpoint, "--config", str(arm_file), *extra)
         session = bus.open_session([endpoint])
         try:
             wait_until(
@@ -136,7 +136,7 @@ def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_
     home_pulse = HOME_PULSE_US
     script = f"at {seen_at(home_pulse):.4f}\n-300\nat {seen_at(home_pulse - 300):.4f}\nwrite\n"
     done = subprocess.run(
-        [sys.executable, "-m", "services.cli", "calibrate", "1", "--config", str(arm_file), "--connect", endpoint],
+        [sys.executable, "-m", "armctl.cli.main", "calibrate", "1", "--config", str(arm_file), "--connect", endpoint],
         cwd=ROOT,
         input=script,
         capture_output=True,

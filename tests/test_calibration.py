@@ -8,8 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from shared import calibration as cal
-from shared.config import load_config
+from armctl.shared import calibration as cal
+from armctl.shared.config import load_config
 
 SEED = load_config()
 JOINTS = SEED.joints

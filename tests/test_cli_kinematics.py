@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.arm import ArmModel
+from armctl.shared.arm import ArmModel
+from armctl.shared.config import SEED_ARM_FILE
 
 ROOT = Path(__file__).resolve().parent.parent
 CONSOLE_SCRIPT = Path(sys.executable).parent / "armctl"
@@ -20,7 +21,7 @@ SEED = ArmModel.seed()
 
 def armctl(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "armctl.cli.main", *args], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
 
 
@@ -134,7 +135,7 @@ def test_a_bad_argument_is_one_line_and_exit_2(args, words):
 
 
 def test_the_arm_file_is_used(tmp_path):
-    text = (ROOT / "config" / "seed-arm.toml").read_text(encoding="utf-8").replace("a_mm = 125.0", "a_mm = 25.0")
+    text = SEED_ARM_FILE.read_text(encoding="utf-8").replace("a_mm = 125.0", "a_mm = 25.0")
     arm = tmp_path / "short-wrist.toml"
     arm.write_text(text, encoding="utf-8")
     done = armctl("fk", "90", "90", "-90", "0", "--config", str(arm))
@@ -143,10 +144,10 @@ def test_the_arm_file_is_used(tmp_path):
 
 
 def test_check_config_passes_the_seed_and_shows_what_the_gateway_would_configure():
-    done = armctl("check-config", "config/seed-arm.toml")
+    done = armctl("check-config", "armctl/config/seed-arm.toml")
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()
-    assert lines[0] == "config/seed-arm.toml: ok — arm arm0, watchdog 500 ms"
+    assert lines[0] == "armctl/config/seed-arm.toml: ok — arm arm0, watchdog 500 ms"
     assert lines[3].split() == ["elbow", "-135.0°..0.0°", "pin", "6", "pulses", "544..1936", "µs"]
 
 
@@ -161,7 +162,7 @@ def test_check_config_passes_the_seed_and_shows_what_the_gateway_would_configure
     ],
 )
 def test_a_file_up_would_refuse_is_refused_by_check_config_and_every_command_alike(tmp_path, change, words):
-    text = (ROOT / "config" / "seed-arm.toml").read_text()
+    text = SEED_ARM_FILE.read_text()
     assert change[0] in text
     bad = tmp_path / "arm.toml"
     bad.write_text(text.replace(change[0], change[1], 1))

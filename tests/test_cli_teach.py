@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services import cli_teach, cli_trajectory
-from services.cli import OneLineParser
-from shared.config import ConfigError
-from shared.recording import goal_line, header_line, outcome_line, parse_recording, state_line
-from shared.teach import Waypoint, format_waypoints, load_waypoints, parse_waypoints, to_command, waypoint_file
+from armctl.cli import teach as cli_teach
+from armctl.cli import trajectory as cli_trajectory
+from armctl.cli.main import OneLineParser
+from armctl.shared.config import ConfigError
+from armctl.shared.recording import goal_line, header_line, outcome_line, parse_recording, state_line
+from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, parse_waypoints, to_command, waypoint_file
 from tests.conftest import wait_until
 from tests.stackutil import Lines
 from tests.test_trajectory_service import CONFIG, HOME, LIMITS, Stack, stack, streaming
@@ -109,7 +110,7 @@ def test_record_until_ctrl_c_then_replay_slower_within_a_degree(running, process
     fake = running.gateways[0]
     file = tmp_path / "session.jsonl"
     recorder = processes.start(
-        "services.cli", "record", str(file), "--connect", running.router, "--arm", running.keys.arm
+        "armctl.cli.main", "record", str(file), "--connect", running.router, "--arm", running.keys.arm
     )
     out = Lines(recorder)
     out.wait("Ctrl-C stops")

@@ -9,8 +9,9 @@ import threading
 import numpy as np
 import pytest
 
-from services import bus, cli_trajectory
-from services.cli import OneLineParser
+from armctl.cli import trajectory as cli_trajectory
+from armctl.cli.main import OneLineParser
+from armctl.services import bus
 from tests.test_trajectory_service import HOME, MODEL, Stack, stack, streaming
 
 __all__ = ["stack"]  # the fixture, shared with the service tests

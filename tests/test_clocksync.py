@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.clocksync import ClockSync
+from armctl.shared.clocksync import ClockSync
 
 FRAME_S = 0.02
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.config import SEED_ARM_FILE, ConfigError, DHRow, load_config, validate_dh
+from armctl.shared.config import SEED_ARM_FILE, ConfigError, DHRow, load_config, validate_dh
 
 SEED_TEXT = SEED_ARM_FILE.read_text(encoding="utf-8")
 

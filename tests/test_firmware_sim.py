@@ -20,9 +20,9 @@ import pytest
 import serial
 from cobs import cobs
 
-from services import avrsim
-from services.avrsim import AvrSim, Pulse, Snapshot
-from shared import wire
+from armctl.shared import wire
+from armctl.sim import avrsim
+from armctl.sim.avrsim import AvrSim, Pulse, Snapshot
 from tests.conftest import Processes, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -525,7 +525,7 @@ def test_missing_builds_say_what_to_build_and_install(tmp_path: Path) -> None:
 
 def test_standalone_serves_the_pty_until_sigterm(avr_built: None, processes: Processes, tmp_path: Path) -> None:
     link_path = tmp_path / "ttyARMCTL"
-    proc = processes.start("services.avrsim", "--elf", str(avrsim.FIRMWARE_ELF), "--fast", "--link", str(link_path))
+    proc = processes.start("armctl.sim.avrsim", "--elf", str(avrsim.FIRMWARE_ELF), "--fast", "--link", str(link_path))
     first = proc.stdout.readline().split()
     assert first[0] == "PTY" and Path(first[1]).exists(), first
     assert link_path.resolve() == Path(first[1])

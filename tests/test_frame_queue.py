@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from shared import wire
-from shared.frame_queue import FrameQueue
+from armctl.shared import wire
+from armctl.shared.frame_queue import FrameQueue
 
 VECTORS = Path(__file__).resolve().parent.parent / "firmware" / "protocol" / "vectors.txt"
 

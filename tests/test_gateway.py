@@ -21,15 +21,15 @@ import msgpack
 import numpy as np
 import pytest
 
-from services import bus
-from services import gateway as gw
-from services import seriallink as sl
-from services.avrsim import FIRMWARE_ELF, AvrSim
-from services.simdevice import DeviceCore
-from shared import codec, wire
-from shared.config import load_config
-from shared.keys import ArmKeys
-from shared.messages.joints import DeviceStatus, JointCommand, JointState
+from armctl.services import bus
+from armctl.services import gateway as gw
+from armctl.services import seriallink as sl
+from armctl.shared import codec, wire
+from armctl.shared.config import load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState
+from armctl.sim.avrsim import FIRMWARE_ELF, AvrSim
+from armctl.sim.simdevice import DeviceCore
 from tests.conftest import Processes, free_port, wait_until
 
 KEYS = ArmKeys("arm0")
@@ -61,7 +61,7 @@ class Device:
 
     def start(self) -> str:
         self.lines = []
-        self.proc = self.processes.start("services.simdevice", "--link", str(self.link), "--trace")
+        self.proc = self.processes.start("armctl.sim.simdevice", "--link", str(self.link), "--trace")
         first = self.proc.stdout.readline().split()
         assert first[0] == "PTY", first
         drain(self.proc, self.lines)
@@ -186,7 +186,7 @@ def gateway_log() -> list[str]:
 
 @pytest.fixture
 def gateway(processes: Processes, router: str, device: Device, gateway_log: list[str]) -> subprocess.Popen:
-    proc = processes.start("services.gateway", "--connect", router, "--port", str(device.link))
+    proc = processes.start("armctl.services.gateway", "--connect", router, "--port", str(device.link))
     drain(proc, gateway_log)
     return proc
 
@@ -377,7 +377,7 @@ def test_same_gateway_drives_the_real_firmware_in_simavr(
 ) -> None:
     with AvrSim(FIRMWARE_ELF) as sim:
         log: list[str] = []
-        drain(processes.start("services.gateway", "--connect", router, "--port", sim.pty), log)
+        drain(processes.start("armctl.services.gateway", "--connect", router, "--port", sim.pty), log)
         status = link_up(watch, timeout=15.0)
         assert status.firmware["protocol"] == 2 and status.firmware["joints"] == 4
         stream.positions = HOME
@@ -418,7 +418,10 @@ def test_an_arm_file_the_firmware_cannot_take_is_refused_at_start(tmp_path: Path
     text = Path(load_config().source).read_text().replace("watchdog_ms = 500", "watchdog_ms = 20000")
     (tmp_path / "arm.toml").write_text(text)
     done = subprocess.run(
-        [sys.executable, "-m", "services.gateway", "--config", str(tmp_path / "arm.toml"), "--port", "/nonexistent"],
+        [
+            sys.executable, "-m", "armctl.services.gateway",
+            "--config", str(tmp_path / "arm.toml"), "--port", "/nonexistent",
+        ],
         capture_output=True,
         text=True,
         timeout=30,
@@ -449,7 +452,7 @@ def test_socket_url_port(processes: Processes, router: str, watch: Watch, stream
     with socket.create_server(("127.0.0.1", port)) as server:
         thread = threading.Thread(target=serve_socket, args=(server, stop), daemon=True)
         thread.start()
-        proc = processes.start("services.gateway", "--connect", router, "--port", f"socket://127.0.0.1:{port}")
+        proc = processes.start("armctl.services.gateway", "--connect", router, "--port", f"socket://127.0.0.1:{port}")
         drain(proc, [])
         try:
             assert link_up(watch).port == f"socket://127.0.0.1:{port}"

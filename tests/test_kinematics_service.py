@@ -13,13 +13,13 @@ import msgpack
 import numpy as np
 import pytest
 
-from services import bus
-from shared import codec
-from shared.arm import ArmModel
-from shared.config import load_config
-from shared.keys import ArmKeys
-from shared.messages.joints import JointState
-from shared.messages.kinematics import Pose
+from armctl.services import bus
+from armctl.shared import codec
+from armctl.shared.arm import ArmModel
+from armctl.shared.config import load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import JointState
+from armctl.shared.messages.kinematics import Pose
 from tests.conftest import Processes, wait_routed, wait_until
 
 KEYS = ArmKeys("arm0")
@@ -30,7 +30,7 @@ SEED = ArmModel.from_config(CONFIG)
 @pytest.fixture
 def kinematics(processes: Processes, router: str, client_session) -> Any:
     """The service process, up once its liveliness token is seen."""
-    proc = processes.start("services.kinematics", "--connect", router)
+    proc = processes.start("armctl.services.kinematics", "--connect", router)
     wait_until(
         "the kinematics token",
         lambda: bus.alive_services(client_session, KEYS, 0.5),
@@ -240,7 +240,7 @@ def test_a_new_dh_table_is_served_used_and_announced(kinematics, router, client_
 def test_the_service_announces_its_table_when_it_starts(processes, router, client_session, subscribe):
     announcements = subscribe(KEYS.config_dh)
     wait_routed(router, KEYS.config_dh)
-    processes.start("services.kinematics", "--connect", router)
+    processes.start("armctl.services.kinematics", "--connect", router)
     announced = {"dh": dh_table(CONFIG.dh), "version": 1}
     wait_until("the table announced at start", announcements.snapshot, 30, until=lambda seen: announced in seen)
 
@@ -289,7 +289,7 @@ def test_sigterm_removes_the_token_and_exits_cleanly(kinematics, client_session)
 def test_a_bad_arm_file_stops_the_service_with_a_one_line_error(processes, tmp_path):
     bad = tmp_path / "arm.toml"
     bad.write_text('arm_id = "arm0"\n', encoding="utf-8")
-    proc = processes.start("services.kinematics", "--config", str(bad), "--connect", "tcp/127.0.0.1:1")
+    proc = processes.start("armctl.services.kinematics", "--config", str(bad), "--connect", "tcp/127.0.0.1:1")
     out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 2
     assert out.strip() == f"kinematics: {bad}: joint: needs exactly 4 [[joint]] tables, got 0"

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services import bus, launcher
-from services.cli_launcher import choose_device
-from shared.arm import ArmModel
+from armctl.cli.launcher import choose_device
+from armctl.services import bus, launcher
+from armctl.shared.arm import ArmModel
 from tests.conftest import ROOT, Processes, free_port, wait_until
 from tests.stackutil import Lines, armctl, children, first_state, move, reaches, read_until, running
 
@@ -119,7 +119,7 @@ def test_up_prints_one_ready_line_supervises_and_stops_cleanly(up: tuple[subproc
 
     # So is the router; the services reconnect to the new one by themselves.
     mark = len(lines.lines)
-    os.killpg(pid_of(proc, "cli router"), signal.SIGKILL)
+    os.killpg(pid_of(proc, "cli.main router"), signal.SIGKILL)
     lines.wait("router restarted", 10, mark)
     for name in ("kinematics", "trajectory", "gateway"):
         lines.wait(f"{name} is back", 20, mark)
@@ -291,7 +291,8 @@ def test_up_with_the_firmware_in_simavr_moves_the_arm() -> None:
     try:
         lines.wait("ready —", 60)
         pids = children(proc.pid)
-        assert any("services.avrsim" in cmd for cmd in pids.values()) and any("armctl_sim" in c for c in pids.values())
+        assert any("armctl.sim.avrsim" in cmd for cmd in pids.values())
+        assert any("armctl_sim" in c for c in pids.values())
         session = bus.open_session([endpoint])
         try:
             first_state(session, "arm0")
@@ -307,7 +308,7 @@ def test_up_with_the_firmware_in_simavr_moves_the_arm() -> None:
 def test_up_with_a_port_drives_that_device_and_starts_no_simulator(processes: Processes, tmp_path: Path) -> None:
     """`armctl up --port PORT` (a pty here, as a board's /dev/ttyACM0 would be)."""
     tty = tmp_path / "tty"
-    read_until(processes.start("services.simdevice", "--link", str(tty)), "PTY ")
+    read_until(processes.start("armctl.sim.simdevice", "--link", str(tty)), "PTY ")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = start_up("--port", str(tty), "--listen", endpoint)
     lines = Lines(proc)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from services import logs
+from armctl.services import logs
 
 
 class FakeTime:

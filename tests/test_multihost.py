@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services import bus
+from armctl.services import bus
 from tests.conftest import ROOT, wait_until
 from tests.stackutil import Lines
 
@@ -65,7 +65,7 @@ class Hosts:
 
     def start(self, host: int, args: list[str], env: dict[str, str]) -> Lines:
         """`armctl ARGS` (or `python -m MODULE` when args[0] is `-m`) in namespace `host` (1-3)."""
-        argv = [sys.executable, *args] if args[0] == "-m" else [sys.executable, "-m", "services.cli", *args]
+        argv = [sys.executable, *args] if args[0] == "-m" else [sys.executable, "-m", "armctl.cli.main", *args]
         proc = subprocess.Popen(
             ["ip", "netns", "exec", self.ns[host - 1], *argv],
             cwd=ROOT,
@@ -79,7 +79,7 @@ class Hosts:
 
     def run(self, host: int, args: list[str], env: dict[str, str], timeout: float = 30) -> subprocess.CompletedProcess:
         return subprocess.run(
-            ["ip", "netns", "exec", self.ns[host - 1], sys.executable, "-m", "services.cli", *args],
+            ["ip", "netns", "exec", self.ns[host - 1], sys.executable, "-m", "armctl.cli.main", *args],
             cwd=ROOT,
             env={**os.environ, **env},
             capture_output=True,
@@ -131,7 +131,7 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hosts, dic
         router = h.start(1, ["router", "--listen", f"tcp/0.0.0.0:{PORT}", "--insecure"], env)
         router.wait("router: listening", 20)
         assert "anyone who reaches it can read and move the arm" in router.wait("WARNING: --insecure", 1)
-        h.start(1, ["-m", "services.simdevice", "--link", str(tty)], env).wait("PTY ", 20)
+        h.start(1, ["-m", "armctl.sim.simdevice", "--link", str(tty)], env).wait("PTY ", 20)
         h.start(1, ["service", "gateway", "--connect", f"tcp/127.0.0.1:{PORT}", "--port", str(tty)], env)
         kinematics = h.start(2, ["service", "kinematics"], env)
         h.start(2, ["service", "trajectory", "--connect", f"tcp/10.77.0.1:{PORT}"], env)
@@ -211,7 +211,7 @@ def secure_hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hos
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "armctl.cli.main",
             "secure",
             "init",
             str(secure),
@@ -234,7 +234,7 @@ def secure_hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hos
         h.start(1, ["router", "--listen", f"tcp/0.0.0.0:{PORT}", "--secure", str(secure)], {}).wait(
             "router: listening", 20
         )
-        h.start(1, ["-m", "services.simdevice", "--link", str(tty)], {}).wait("PTY ", 20)
+        h.start(1, ["-m", "armctl.sim.simdevice", "--link", str(tty)], {}).wait("PTY ", 20)
         gateway = ["service", "gateway", "--connect", f"tcp/127.0.0.1:{PORT}", "--port", str(tty)]
         h.start(1, gateway, role("gateway"))
         kinematics = h.start(2, ["service", "kinematics"], role("kinematics"))

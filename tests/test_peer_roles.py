@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared import codec
-from shared.config import load_config
-from shared.keys import ArmKeys
-from shared.messages import kinematics as msg
-from shared.messages.joints import DeviceStatus, JointState
+from armctl.shared import codec
+from armctl.shared.config import load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages import kinematics as msg
+from armctl.shared.messages.joints import DeviceStatus, JointState
 from tests.conftest import Processes, wait_until
 from tests.stackutil import HOME_DEG, Latest, Lines, first_state, move, reaches, stream_joint_command
 
@@ -32,11 +32,11 @@ FAKE_DEG = (170.0, 30.0, -10.0, 80.0)  # the issue's jump: far from home, inside
 @pytest.fixture
 def stack(processes: Processes, router: str, client_session: zenoh.Session, tmp_path: Path) -> Iterator[dict]:
     tty = tmp_path / "tty"
-    Lines(processes.start("services.simdevice", "--link", str(tty))).wait("PTY ", 20)
-    gateway = Lines(processes.start("services.gateway", "--connect", router, "--port", str(tty)))
-    trajectory = Lines(processes.start("services.trajectory", "--connect", router))
+    Lines(processes.start("armctl.sim.simdevice", "--link", str(tty))).wait("PTY ", 20)
+    gateway = Lines(processes.start("armctl.services.gateway", "--connect", router, "--port", str(tty)))
+    trajectory = Lines(processes.start("armctl.services.trajectory", "--connect", router))
     trajectory.wait("serving arm arm0", 20)
-    processes.start("services.kinematics", "--connect", router)  # its first announcement, heard
+    processes.start("armctl.services.kinematics", "--connect", router)  # its first announcement, heard
     first_state(client_session, "arm0", 20)
     wait_until("the kinematics' DH table taken", lambda: trajectory.text(), 20, until=lambda t: "new DH table" in t)
     yield {"gateway": gateway, "trajectory": trajectory}

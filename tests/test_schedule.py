@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.clocksync import Fit
-from shared.schedule import RESEND_S, SLEW, Batch, FrameScheduler, earliest_frame
+from armctl.shared.clocksync import Fit
+from armctl.shared.schedule import RESEND_S, SLEW, Batch, FrameScheduler, earliest_frame
 
 FRAME_S = 0.02
 BATCH_MAX = 5

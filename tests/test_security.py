@@ -23,16 +23,16 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from services import bus, launcher, security
-from shared import codec
-from shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
-from shared.messages.trajectory import GoalRequest
+from armctl.services import bus, launcher, security
+from armctl.shared import codec
+from armctl.shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
+from armctl.shared.messages.trajectory import GoalRequest
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import HOME_DEG, Latest, Lines, armctl, drain, first_state, reaches, read_until, start_argv
 
 KEYS = ArmKeys("arm0")
 TARGET_DEG = (110.0, 75.0, -70.0, 15.0)  # inside every limit, far from home (90, 90, -90, 0)
-# Who alone may publish on each key (docs/security.md, config/security/acl.json5).
+# Who alone may publish on each key (docs/security.md, armctl/config/security/acl.json5).
 OWNERS = {
     KEYS.joints_state: security.GATEWAY,
     KEYS.device_status: security.GATEWAY,
@@ -90,7 +90,7 @@ def stack(secure: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[st
         wait_for_port(port)
         endpoint = f"tls/127.0.0.1:{port}"
         tty = tmp_path_factory.mktemp("dev") / "tty"
-        read_until(procs.start("services.simdevice", "--link", str(tty)), "PTY ")
+        read_until(procs.start("armctl.sim.simdevice", "--link", str(tty)), "PTY ")
         for name in SERVICES:
             extra = ("--port", str(tty)) if name == "gateway" else ()
             argv = launcher.armctl_argv("service", name, "--connect", endpoint, *extra)
@@ -360,7 +360,7 @@ def test_a_proxy_in_the_path_reads_nothing_of_a_goal(proxy: TcpProxy, secure: Pa
 def test_the_same_proxy_reads_a_plain_session(processes: Processes) -> None:
     """What the proxy would see without TLS: the key expressions, in clear (so the test above can fail)."""
     port = free_port()
-    processes.start("services.router", "--listen", f"tcp/127.0.0.1:{port}")
+    processes.start("armctl.services.router", "--listen", f"tcp/127.0.0.1:{port}")
     wait_for_port(port)
     plain = TcpProxy(port)
     session = bus.open_session([f"tcp/127.0.0.1:{plain.port}"])
@@ -458,7 +458,7 @@ def test_a_viewers_flood_of_huge_requests_logs_a_few_bounded_lines_with_a_count(
 def test_a_role_key_cannot_pose_as_the_router(secure: Path, tmp_path: Path) -> None:
     """An on-path attacker holding the viewer's key ends TLS itself, presenting the viewer's
     certificate (signed by the right CA) as a router's: the operator's client refuses to talk to it."""
-    from services import identities
+    from armctl.services import identities
 
     read = lambda name: (secure / name).read_bytes()  # noqa: E731
     impostor = tmp_path / "impostor.json5"

@@ -10,10 +10,10 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from services import seriallink as sl
-from shared import wire
-from shared.calibration import check_config
-from shared.config import load_config
+from armctl.services import seriallink as sl
+from armctl.shared import wire
+from armctl.shared.calibration import check_config
+from armctl.shared.config import load_config
 from tests.conftest import wait_until
 
 CONFIGURE = check_config(load_config())

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.config import load_config
-from shared.messages.joints import JointCommand
-from shared.setpoints import MAX_AHEAD_S, STALE_S, SetpointPolicy
+from armctl.shared.config import load_config
+from armctl.shared.messages.joints import JointCommand
+from armctl.shared.setpoints import MAX_AHEAD_S, STALE_S, SetpointPolicy
 
 HOME = np.radians([90.0, 90.0, -90.0, 0.0])
 NOW = 1_000_000.0  # wall clock s, made up

@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from services.simdevice import SERVO_SPEED_DEG_S, DeviceCore
-from shared import wire
-from shared.config import load_config
+from armctl.shared import wire
+from armctl.shared.config import load_config
+from armctl.sim.simdevice import SERVO_SPEED_DEG_S, DeviceCore
 from tests.conftest import Processes, wait_until
 
 SEED = load_config()
@@ -188,7 +188,7 @@ def test_counters_and_protocol_errors(core: DeviceCore) -> None:
 
 def test_process_on_a_pty_with_link(processes: Processes, tmp_path) -> None:
     link = tmp_path / "arm"
-    proc = processes.start("services.simdevice", "--link", str(link), "--trace")
+    proc = processes.start("armctl.sim.simdevice", "--link", str(link), "--trace")
     first = proc.stdout.readline().split()
     assert first[0] == "PTY" and first[1].startswith("/dev/pts/")
     wait_until("the link back", link.is_symlink, 10.0)

@@ -7,8 +7,8 @@ from typing import Any
 
 import pytest
 
-from services import bus
-from shared import codec
+from armctl.services import bus
+from armctl.shared import codec
 
 
 class Sample:

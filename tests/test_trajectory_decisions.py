@@ -15,14 +15,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services import trajectory as ts
-from shared import codec
-from shared import trajectory as tr
-from shared.arm import ArmModel
-from shared.config import DHRow, load_config
-from shared.keys import ArmKeys
-from shared.messages import trajectory as msg
-from shared.messages.joints import DeviceStatus, JointCommand, JointState
+from armctl.services import trajectory as ts
+from armctl.shared import codec
+from armctl.shared import trajectory as tr
+from armctl.shared.arm import ArmModel
+from armctl.shared.config import DHRow, load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState
 
 CONFIG = load_config()
 LIMITS = tr.Limits.from_config(CONFIG)

@@ -1,4 +1,4 @@
-"""Property tests of shared/trajectory.py: limits never exceeded, boundary conditions, continuity."""
+"""Property tests of armctl/shared/trajectory.py: limits never exceeded, boundary conditions, continuity."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pytest
 from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
-from shared import trajectory as tr
-from shared.arm import ArmModel
-from shared.config import load_config
+from armctl.shared import trajectory as tr
+from armctl.shared.arm import ArmModel
+from armctl.shared.config import load_config
 
 CONFIG = load_config()
 LIMITS = tr.Limits.from_config(CONFIG)

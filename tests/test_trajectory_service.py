@@ -21,14 +21,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from services import bus
-from shared import codec
-from shared import trajectory as tr
-from shared.arm import ArmModel
-from shared.config import DHRow, load_config
-from shared.keys import ArmKeys
-from shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
-from shared.messages.trajectory import TrajectoryStatus
+from armctl.services import bus
+from armctl.shared import codec
+from armctl.shared import trajectory as tr
+from armctl.shared.arm import ArmModel
+from armctl.shared.config import DHRow, load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
+from armctl.shared.messages.trajectory import TrajectoryStatus
 from tests.conftest import Processes, wait_until
 from tests.stackutil import Lines
 
@@ -169,7 +169,7 @@ class Stack:
 
     def start_service(self, *extra: str) -> None:
         self.service = self.processes.start(
-            "services.trajectory", "--connect", self.router, "--arm", self.keys.arm, *extra
+            "armctl.services.trajectory", "--connect", self.router, "--arm", self.keys.arm, *extra
         )
         self.log = Lines(self.service)
         alive = lambda: bus.alive_services(self.session, self.keys, 0.3)  # noqa: E731
@@ -240,7 +240,7 @@ def test_a_goal_over_zenoh_streams_setpoints_in_order_and_succeeds_on_the_measur
 
 
 def test_a_bad_rate_is_refused_at_start() -> None:
-    from services import trajectory
+    from armctl.services import trajectory
 
     with pytest.raises(SystemExit) as exited:
         trajectory.main(["--rate", "500"])

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared import waypoints as wp
-from shared.messages.joints import JointCommand
+from armctl.shared import waypoints as wp
+from armctl.shared.messages.joints import JointCommand
 from tests.test_trajectory_decisions import HOME, LEAD, LIMITS, MODEL, PERIOD, Rig, rig, steps_within_limits
 
 __all__ = ["rig"]  # the fixture, shared

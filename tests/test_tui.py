@@ -16,23 +16,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services import bus
-from shared import codec
-from shared.arm import ArmModel
-from shared.calibration import load_checked_config
-from shared.config import load_config
-from shared.keys import ArmKeys
-from shared.messages import trajectory as msg
-from shared.messages.kinematics import ik_reply
-from shared.teach import load_waypoints
+from armctl.services import bus
+from armctl.shared import codec
+from armctl.shared.arm import ArmModel
+from armctl.shared.calibration import load_checked_config
+from armctl.shared.config import load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.kinematics import ik_reply
+from armctl.shared.teach import load_waypoints
+from armctl.tui import client as ev
+from armctl.tui.app import ArmApp
+from armctl.tui.client import ArmClient
+from armctl.tui.jog import Jog, JogHold
+from armctl.tui.widgets import Readout
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Lines, first_state
 from tests.test_tui_snapshots import RecordingClient, state
-from tui import client as ev
-from tui.app import ArmApp
-from tui.client import ArmClient
-from tui.jog import Jog, JogHold
-from tui.widgets import Readout
 
 KEYS = ArmKeys("arm0")
 SERVICES = ("kinematics", "trajectory", "gateway")
@@ -46,7 +46,7 @@ class Stack:
     logs: dict[str, Lines]
 
     def start_service(self, name: str) -> None:
-        proc = self.procs.start(f"services.{name}", "--connect", self.endpoint)
+        proc = self.procs.start(f"armctl.services.{name}", "--connect", self.endpoint)
         self.parts[name] = proc
         self.logs[name] = Lines(proc)
 
@@ -76,13 +76,13 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     try:
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
-        procs.start("services.router", "--listen", endpoint)
+        procs.start("armctl.services.router", "--listen", endpoint)
         wait_for_port(port)
         link = Path(tmp_path_factory.mktemp("tui")) / "tty"
-        device = procs.start("services.simdevice", "--link", str(link))
+        device = procs.start("armctl.sim.simdevice", "--link", str(link))
         assert device.stdout.readline().startswith("PTY "), "the simulated device did not start"
         logs = {"simdevice": Lines(device)}
-        gateway = procs.start("services.gateway", "--connect", endpoint, "--port", str(link))
+        gateway = procs.start("armctl.services.gateway", "--connect", endpoint, "--port", str(link))
         logs["gateway"] = Lines(gateway)
         result = Stack(endpoint, procs, {"gateway": gateway}, logs)
         for name in ("kinematics", "trajectory"):
@@ -345,12 +345,12 @@ async def test_a_lost_router_shows_disconnected_and_the_app_reconnects(processes
     app = make_app(endpoint)
     async with app.run_test(size=(100, 30)) as pilot:
         await until(pilot, lambda: "disconnected" in text(app, "#st-router"), "no router yet")
-        router = processes.start("services.router", "--listen", endpoint)
+        router = processes.start("armctl.services.router", "--listen", endpoint)
         wait_for_port(port)
         await until(pilot, lambda: app.client.connected and "●" in text(app, "#st-router"), "connected")
         processes.stop(router)
         await until(pilot, lambda: "disconnected" in text(app, "#st-router"), "the router lost")
-        processes.start("services.router", "--listen", endpoint)
+        processes.start("armctl.services.router", "--listen", endpoint)
         await until(pilot, lambda: "●" in text(app, "#st-router"), "reconnected by itself", timeout=15)
 
 

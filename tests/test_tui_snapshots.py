@@ -11,12 +11,12 @@ from typing import Any
 
 import numpy as np
 
-from shared.config import load_config
-from shared.keys import ArmKeys
-from shared.messages.joints import DeviceStatus, JointState
-from shared.messages.trajectory import GoalRequest, LastOutcome, TrajectoryStatus
-from tui import client as ev
-from tui.app import ArmApp
+from armctl.shared.config import load_config
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import DeviceStatus, JointState
+from armctl.shared.messages.trajectory import GoalRequest, LastOutcome, TrajectoryStatus
+from armctl.tui import client as ev
+from armctl.tui.app import ArmApp
 
 ENDPOINT = "tcp/127.0.0.1:7447"
 FIRMWARE = {"protocol": 1, "build": "sim", "joints": 4}

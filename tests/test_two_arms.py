@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from services import bus, launcher
-from services.cli_launcher import read_state
-from shared.keys import ArmKeys
+from armctl.cli.launcher import read_state
+from armctl.services import bus, launcher
+from armctl.shared.keys import ArmKeys
 from tests.conftest import Processes, free_port, wait_until
 from tests.stackutil import (
     HOME_DEG,
@@ -42,7 +42,7 @@ def network(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, zen
     try:
         lines.wait("ready —", 60)
         tty = tmp_path_factory.mktemp("arm1") / "tty"
-        read_until(procs.start("services.simdevice", "--link", str(tty)), "PTY ")
+        read_until(procs.start("armctl.sim.simdevice", "--link", str(tty)), "PTY ")
         for name in ("kinematics", "trajectory", "gateway"):
             args = ["service", name, "--arm", "arm1", "--connect", endpoint]
             drain(start_argv(procs, launcher.armctl_argv(*args, *(["--port", str(tty)] if name == "gateway" else []))))

@@ -1,4 +1,4 @@
-"""Property tests of shared/waypoints.py: through every point, C2 between rests, limits never exceeded."""
+"""Property tests of armctl/shared/waypoints.py: through every point, C2 between rests, limits never exceeded."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from shared import trajectory as tr
-from shared import waypoints as wp
-from shared.arm import ArmModel
-from shared.config import load_config
+from armctl.shared import trajectory as tr
+from armctl.shared import waypoints as wp
+from armctl.shared.arm import ArmModel
+from armctl.shared.config import load_config
 
 CONFIG = load_config()
 LIMITS = tr.Limits.from_config(CONFIG)

@@ -11,7 +11,7 @@ from cobs import cobs
 from hypothesis import given
 from hypothesis import strategies as st
 
-from shared import wire
+from armctl.shared import wire
 
 VECTORS = Path(__file__).resolve().parent.parent / "firmware" / "protocol" / "vectors.txt"
 

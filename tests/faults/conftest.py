@@ -29,17 +29,16 @@ import numpy as np
 import pytest
 import zenoh
 
-from services import bus, launcher
-from services.serial_mitm import TO_DEVICE, TO_HOST, Mitm
-from shared import codec, wire
-from shared.calibration import pulses_to_angles
-from shared.config import ArmConfig, load_config
-from shared.keys import SERVICES, ArmKeys, parse_alive
-from shared.messages.joints import DeviceStatus, JointCommand, JointState
-from shared.messages.trajectory import GoalRequest, TrajectoryStatus
+from armctl.services import bus, launcher
+from armctl.shared import codec, wire
+from armctl.shared.calibration import pulses_to_angles
+from armctl.shared.config import SEED_ARM_FILE, ArmConfig, load_config
+from armctl.shared.keys import SERVICES, ArmKeys, parse_alive
+from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState
+from armctl.shared.messages.trajectory import GoalRequest, TrajectoryStatus
 from tests.conftest import ROOT, free_port, wait_for_port, wait_until
+from tests.instruments.serial_mitm import TO_DEVICE, TO_HOST, Mitm
 
-SEED_ARM = ROOT / "config" / "seed-arm.toml"
 WATCHDOG_MS = 250  # short, so a held arm is seen quickly; the seed arm's is 500
 # Long, where the seed arm's is 500 ms: here every state crosses this test process's proxy thread,
 # which a busy machine can starve for half a second; a stale-state abort would then fail a test
@@ -56,12 +55,12 @@ LOADED_BOUND_S = 3.0
 RESULTS_ENV = "ARMCTL_FAULT_RESULTS"  # set (by bench/reliability_report.py) to keep the figures
 KEYS = ArmKeys("arm0")
 HOME_DEG = (90.0, 90.0, -90.0, 0.0)
-HAVE_KINEMATICS = importlib.util.find_spec("services.kinematics") is not None
+HAVE_KINEMATICS = importlib.util.find_spec("armctl.services.kinematics") is not None
 
 
 def write_arm_file(directory: Path) -> Path:
     """The seed arm with a short watchdog and a long stale-state timeout: the test arm file."""
-    text = SEED_ARM.read_text(encoding="utf-8")
+    text = SEED_ARM_FILE.read_text(encoding="utf-8")
     text, n = re.subn(r"(?m)^watchdog_ms = \d+", f"watchdog_ms = {WATCHDOG_MS}", text)
     assert n == 1, "the seed arm file has no watchdog_ms line"
     text, n = re.subn(r"(?m)^state_timeout_ms = \d+", f"state_timeout_ms = {STATE_TIMEOUT_MS}", text)
@@ -254,7 +253,7 @@ class Device:
 
     def __init__(self, arm: Path, link: Path) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.simdevice", "--config", str(arm), "--trace", "--link", str(link)],
+            [sys.executable, "-m", "armctl.sim.simdevice", "--config", str(arm), "--trace", "--link", str(link)],
             cwd=ROOT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
             stdout=subprocess.PIPE,
@@ -308,10 +307,11 @@ class Stack:
         try:
             self.device = Device(self.arm, directory / "device")
             self.mitm = Mitm(self.device.pty, directory / "port").start()
-            router = (sys.executable, "-m", "services.router", "--listen", self.endpoint)
+            router = (sys.executable, "-m", "armctl.services.router", "--listen", self.endpoint)
             specs = [launcher.PartSpec("router", router, launcher.ROUTER_MARKER)]
             for name in self.services:
-                argv = [sys.executable, "-m", f"services.{name}", "--config", str(self.arm), "--connect", self.endpoint]
+                module = f"armctl.services.{name}"
+                argv = [sys.executable, "-m", module, "--config", str(self.arm), "--connect", self.endpoint]
                 argv += ["--port", str(self.mitm.link)] if name == "gateway" else []
                 specs.append(launcher.PartSpec(name, tuple(argv)))
             self.parts = SupervisedParts(specs, self.log)

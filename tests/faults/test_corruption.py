@@ -17,14 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.avrsim import FIRMWARE_ELF, SERVO_PINS, AvrSim
-from services.serial_mitm import KINDS, TO_DEVICE, TO_HOST, FaultPlan, Mitm
-from shared import codec, wire
-from shared.calibration import angles_to_pulses
-from shared.config import load_config
-from shared.messages.joints import JointCommand
+from armctl.shared import codec, wire
+from armctl.shared.calibration import angles_to_pulses
+from armctl.shared.config import load_config
+from armctl.shared.messages.joints import JointCommand
+from armctl.sim.avrsim import FIRMWARE_ELF, SERVO_PINS, AvrSim
 from tests.conftest import Processes, wait_until
 from tests.faults.conftest import KEYS, Device, Recorder, record, write_arm_file
+from tests.instruments.serial_mitm import KINDS, TO_DEVICE, TO_HOST, FaultPlan, Mitm
 
 RATE = 0.08
 SEED = 20261212
@@ -114,7 +114,9 @@ def run_corruption(processes: Processes, router: str, session, arm: Path, device
     recorder = Recorder(session)
     log: list[str] = []
     with Mitm(device_pty, link) as mitm:
-        gateway = processes.start("services.gateway", "--config", str(arm), "--connect", router, "--port", str(link))
+        gateway = processes.start(
+            "armctl.services.gateway", "--config", str(arm), "--connect", router, "--port", str(link)
+        )
         threading.Thread(target=lambda: log.extend(line.rstrip() for line in gateway.stdout), daemon=True).start()
         wait_until("link up", lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0)
         stream = Streamer(session)

@@ -9,11 +9,11 @@ import time
 
 import numpy as np
 
-from services import bus
-from shared import codec, wire
-from shared.calibration import angles_to_pulses
-from shared.messages.joints import JointCommand
-from shared.messages.trajectory import OUTCOMES
+from armctl.services import bus
+from armctl.shared import codec, wire
+from armctl.shared.calibration import angles_to_pulses
+from armctl.shared.messages.joints import JointCommand
+from armctl.shared.messages.trajectory import OUTCOMES
 from tests.conftest import wait_until
 from tests.faults.conftest import HOME_DEG, KEYS, LOADED_BOUND_S, Stack, record
 from tests.faults.test_kill import TARGET_DEG, max_step

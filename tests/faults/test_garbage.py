@@ -13,13 +13,19 @@ import msgpack
 import numpy as np
 import zenoh
 
-from services.gateway import STALE_S
-from shared import codec
-from shared.calibration import limit_violations
-from shared.config import ConfigError
-from shared.messages import kinematics as kin
-from shared.messages import trajectory as traj
-from shared.messages.joints import JointCommand, JointState, decode_estop_request, decode_servo_request, servo_request
+from armctl.services.gateway import STALE_S
+from armctl.shared import codec
+from armctl.shared.calibration import limit_violations
+from armctl.shared.config import ConfigError
+from armctl.shared.messages import kinematics as kin
+from armctl.shared.messages import trajectory as traj
+from armctl.shared.messages.joints import (
+    JointCommand,
+    JointState,
+    decode_estop_request,
+    decode_servo_request,
+    servo_request,
+)
 from tests.conftest import wait_until
 from tests.faults.conftest import HAVE_KINEMATICS, HOME_DEG, KEYS, Stack, record
 

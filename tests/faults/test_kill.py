@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from shared import wire
+from armctl.shared import wire
 from tests.conftest import wait_until
 from tests.faults.conftest import (
     HAVE_KINEMATICS,
@@ -57,7 +57,7 @@ def test_sigkill_mid_move_holds_reports_and_resumes_without_a_jump(stack: Stack,
       state, every target step of which stays within one step, and which succeeds.
     (Kinematics is not in the command path: there the move goes on and succeeds.)"""
     if name == "kinematics" and not HAVE_KINEMATICS:
-        pytest.skip("services/kinematics.py has not landed: nothing to kill")
+        pytest.skip("armctl/services/kinematics.py has not landed: nothing to kill")
     stack.wait_healthy()
     config = stack.config
     part = stack.parts.part(name)

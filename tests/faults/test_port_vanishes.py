@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from shared import wire
+from armctl.shared import wire
 from tests.conftest import wait_until
 from tests.faults.conftest import HOME_DEG, LOADED_BOUND_S, WATCHDOG_STATES, Stack, record
 from tests.faults.test_kill import TARGET_DEG, max_step
@@ -77,7 +77,7 @@ def test_port_vanishes_mid_move_then_returns_and_resyncs_from_the_measured_state
     if steps > 1.0:
         problem = (
             f"the first target after the return is {steps:.1f} steps from the measured state: "
-            "services/trajectory.py goes on streaming its own plan while the gateway's state is stale"
+            "armctl/services/trajectory.py goes on streaming its own plan while the gateway's state is stale"
         )
     record(
         "serial port gone for 1 s mid-move",

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-from services.serial_mitm import TO_DEVICE, Mitm
-from shared import codec, wire
-from shared.calibration import angles_to_pulses
-from shared.config import load_config
-from shared.messages.joints import JointCommand
+from armctl.shared import codec, wire
+from armctl.shared.calibration import angles_to_pulses
+from armctl.shared.config import load_config
+from armctl.shared.messages.joints import JointCommand
 from tests.conftest import Processes, wait_until
 from tests.faults.conftest import HOME_DEG, KEYS, Device, Recorder, record, write_arm_file
+from tests.instruments.serial_mitm import TO_DEVICE, Mitm
 
 BURSTS = 20
 PER_BURST = 3
@@ -37,7 +37,7 @@ def test_back_to_back_setpoints_each_reach_their_frames(
     try:
         with Mitm(device.pty, tmp_path / "port") as mitm:
             args = ("--config", str(arm), "--connect", router, "--port", str(mitm.link))
-            processes.start("services.gateway", *args)
+            processes.start("armctl.services.gateway", *args)
             wait_until("link up", lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0)
             start = time.time() + LEAD_S
             published = []

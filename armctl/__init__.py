@@ -1,0 +1,1 @@
+"""armctl: a distributed control stack for small servo robot arms over Eclipse Zenoh."""

@@ -1,0 +1,421 @@
+"""`armctl up | router | service | status | state | secure init`: run the stack, or any part of it
+on any machine, and see what is on the network."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zenoh
+
+from armctl.services import bus, launcher, router, security
+from armctl.shared import codec
+from armctl.shared.arm import ArmModel
+from armctl.shared.calibration import load_checked_config
+from armctl.shared.config import ConfigError
+from armctl.shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
+from armctl.shared.messages.joints import DeviceStatus, JointState
+from armctl.shared.messages.kinematics import Pose
+from armctl.shared.messages.trajectory import TrajectoryStatus
+
+SCOUT_TIMEOUT_S = 3.0
+STATUS_WAIT_S = 1.5  # the gateway publishes device/status at least once a second
+POSE_WAIT_S = 0.5  # kinematics publishes a pose for every joints/state sample
+T = TypeVar("T")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    up = sub.add_parser("up", help="start a router, the services and a device; supervise them until Ctrl-C")
+    up.add_argument("--config", metavar="FILE", help="arm file (TOML); the seed arm when omitted")
+    up.add_argument("--arm", metavar="ID", help="arm id (default: the arm file's arm_id)")
+    device = up.add_mutually_exclusive_group()
+    device.add_argument(
+        "--sim",
+        nargs="?",
+        const="python",
+        choices=("python", "avr"),
+        help="simulated device: the Python one (default) or `avr`, the real firmware in simavr",
+    )
+    device.add_argument("--port", metavar="PORT", help="serial port of a real board (a path, socket://…, or auto)")
+    up.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="router endpoint (repeatable; default: the arm file's, tcp/127.0.0.1:7447). "
+        "Listening on the network is explicit and needs --secure DIR (or --insecure): --listen tcp/0.0.0.0:7447",
+    )
+    up.add_argument("--tui", action="store_true", help="run the TUI on top; the services' logs then go to a file")
+    up.add_argument(
+        "--log", metavar="FILE", type=Path, help=f"log file with --tui (default {launcher.default_log_file()})"
+    )
+    add_security_args(up)
+    up.add_argument(
+        "--timeout", type=float, metavar="S", default=launcher.READY_TIMEOUT_S, help="seconds to wait for the services"
+    )
+    up.set_defaults(func=cmd_up)
+
+    rt = sub.add_parser("router", help="run a zenoh router alone (loopback only unless told)")
+    rt.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"default {router.DEFAULT_LISTEN}")
+    add_security_args(rt)
+    rt.set_defaults(func=cmd_router)
+
+    svc = sub.add_parser("service", help="run one service alone, joining a router (--connect, or found by scouting)")
+    svc.add_argument("name", choices=SERVICES)
+    svc.add_argument("args", nargs=argparse.REMAINDER, help="the service's own options (--config, --arm, --connect, …)")
+    svc.set_defaults(func=cmd_service)
+
+    st = sub.add_parser("status", help="every arm on the network: services, device link, e-stop")
+    st.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint (default: the arm file's)")
+    st.add_argument("--config", metavar="FILE", help="arm file whose zenoh endpoints to use")
+    st.add_argument("--json", action="store_true", help="one JSON document")
+    st.set_defaults(func=cmd_status)
+
+    sa = sub.add_parser("state", help="the measured joints (deg) and pose (mm, deg) of an arm")
+    bus.add_common_args(sa)
+    sa.add_argument("--json", action="store_true", help="one JSON document")
+    sa.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the gateway's state")
+    sa.set_defaults(func=cmd_state)
+
+    sec = sub.add_parser("secure", help="security set-up (docs/security.md)")
+    sec_sub = sec.add_subparsers(dest="secure_command", required=True)
+    init = sec_sub.add_parser("init", help="write a CA, one key pair and zenoh config per role, and the ACL to DIR")
+    init.add_argument("dir", type=Path)
+    init.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a name or address clients reach the router by (repeatable; loopback is always included)",
+    )
+    init.set_defaults(func=cmd_secure_init)
+
+
+def add_security_args(parser: argparse.ArgumentParser) -> None:
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument(
+        "--secure", metavar="DIR", type=Path, help="TLS with each role's certificate + access control (secure init)"
+    )
+    mode.add_argument(
+        "--insecure", action="store_true", help="listen beyond loopback with no security anyway (warns on every start)"
+    )
+
+
+def refuse_open(command: str, args: argparse.Namespace, listen: list[str]) -> bool:
+    """Print why and return True when `command` would listen beyond loopback with no security."""
+    if args.secure or args.insecure:
+        return False
+    refusal = security.insecure_refusal(command, listen)
+    if refusal is not None:
+        print(refusal, file=sys.stderr)
+    return refusal is not None
+
+
+def choose_device(sim: str | None, port: str | None, file_port: str) -> tuple[str, str | None]:
+    """(device kind, port): --sim wins, then --port, then the arm file's port unless that is
+    "auto" or "sim" (with no port given, `armctl up` runs the simulated arm; `--port auto` finds a board)."""
+    if sim == "avr":
+        return "avr", None
+    if sim or (port is None and file_port in ("auto", "sim")):
+        return "sim", None
+    return "port", port or file_port
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    try:
+        config = load_checked_config(args.config)
+    except ConfigError as exc:
+        print(f"armctl up: error: {exc}", file=sys.stderr)
+        return 2
+    listen = list(args.listen or config.zenoh.listen)
+    if refuse_open("armctl up", args, listen):
+        return 2
+    device, port = choose_device(args.sim, args.port, config.serial.port)
+    opts = launcher.StackOptions(
+        arm=args.arm or config.arm_id,
+        config=args.config,
+        device=device,
+        port=port,
+        listen=tuple(listen),
+        tui=args.tui,
+        secure=args.secure,
+        insecure=args.insecure,
+        log_file=args.log,
+        ready_timeout=args.timeout,
+    )
+    return launcher.run_up(opts)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    listen = args.listen or [router.DEFAULT_LISTEN]
+    if refuse_open("armctl router", args, listen):
+        return 2
+    extra: dict[str, Any] = {}
+    base = None
+    if args.secure:
+        try:
+            secure = security.SecureDir(args.secure).check()
+            extra["access_control"] = security.load_acl(secure.acl)
+        except security.SecurityError as exc:
+            print(f"armctl router: error: {exc}", file=sys.stderr)
+            return 2
+        base, listen = secure.config(security.ROUTER), security.tls_endpoints(listen)
+    if security.beyond_loopback(listen):
+        extra["scouting/multicast/enabled"] = True  # answer `armctl service`'s scouting on the network
+    if args.insecure and security.beyond_loopback(listen):
+        print(f"router: {security.insecure_warning(listen)}", file=sys.stderr, flush=True)
+    router.run(listen, extra, base)
+    return 0
+
+
+def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
+    """The endpoints of the first zenoh router that answers multicast scouting (empty: none).
+    Its loopback endpoints are left out when it has others: on another host they would name
+    whatever listens on this host's loopback."""
+    found: list[str] = []
+    done = threading.Event()
+
+    def hello(h: zenoh.Hello) -> None:
+        if not done.is_set():
+            found.extend(h.locators)
+            done.set()
+
+    scout = zenoh.scout(hello, what="router", config=bus.zenoh_config(mode="client"))
+    done.wait(timeout)
+    scout.stop()
+    reachable = security.beyond_loopback(found)
+    return reachable or found
+
+
+def cmd_service(args: argparse.Namespace) -> int:
+    rest = list(args.args)
+    asks_help = any(a in ("-h", "--help") for a in rest)
+    if not asks_help and "--connect" not in rest and not any(a.startswith("--connect=") for a in rest):
+        endpoints = scout_router()
+        if endpoints:
+            print(f"{args.name}: router found by scouting at {', '.join(endpoints)}", file=sys.stderr, flush=True)
+            for endpoint in endpoints:
+                rest += ["--connect", endpoint]
+        else:
+            print(f"{args.name}: no router answered scouting; using the arm file's endpoints", file=sys.stderr)
+    return int(importlib.import_module(f"armctl.services.{args.name}").main(rest) or 0)
+
+
+class _LatestPerArm:
+    """The latest valid message per arm on a wildcard key (`armctl/*/...`)."""
+
+    def __init__(self, session: zenoh.Session, key: str, decode: Callable[[dict[str, Any]], Any]) -> None:
+        self.latest: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self._decode = decode
+        self.subscriber = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        try:
+            value = self._decode(codec.decode(sample.payload.to_bytes()))
+        except codec.MessageError:
+            return
+        with self._lock:
+            self.latest[str(sample.key_expr).split("/")[1]] = value
+
+    def has(self, arms: set[str]) -> bool:
+        with self._lock:
+            return arms <= self.latest.keys()
+
+    def get(self, arm: str) -> Any:
+        with self._lock:
+            return self.latest.get(arm)
+
+
+def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[dict[str, Any]]:
+    """Every arm with a liveliness token up: its services, its gateway's latest device status and
+    its trajectory service's latest status (None when none came within `wait`)."""
+    arms: dict[str, set[str]] = {}
+    for reply in session.liveliness().get(ALL_ARMS_ALIVE, timeout=1.0):
+        if reply.ok is not None and (parsed := parse_alive(str(reply.ok.key_expr))):
+            arms.setdefault(parsed[0], set()).add(parsed[1])
+    every = ArmKeys("*")
+    devices = _LatestPerArm(session, every.device_status, DeviceStatus.from_message)
+    trajectories = _LatestPerArm(session, every.trajectory_status, TrajectoryStatus.from_message)
+    try:
+        with_gateway = {arm for arm, services in arms.items() if "gateway" in services}
+        with_trajectory = {arm for arm, services in arms.items() if "trajectory" in services}
+        deadline = time.monotonic() + wait
+        while time.monotonic() < deadline and not (devices.has(with_gateway) and trajectories.has(with_trajectory)):
+            time.sleep(0.02)
+    finally:
+        devices.subscriber.undeclare()
+        trajectories.subscriber.undeclare()
+    return [
+        arm_status(arm, arms.get(arm, set()), devices.get(arm), trajectories.get(arm))
+        for arm in sorted(arms.keys() | devices.latest.keys())
+    ]
+
+
+def arm_status(
+    arm: str, services: set[str], device: DeviceStatus | None, trajectory: TrajectoryStatus | None
+) -> dict[str, Any]:
+    """One arm's status as a map (the `--json` form); e-stop is engaged when the firmware latched
+    it or the trajectory service holds on it, None when neither is known."""
+    estops = [s for s in (device and device.estop, trajectory and trajectory.state == "estop") if s is not None]
+    return {
+        "arm": arm,
+        "services": [s for s in SERVICES if s in services],
+        "missing": [s for s in SERVICES if s not in services],
+        "device": None if device is None else device.to_message(),
+        "trajectory": None if trajectory is None else trajectory.to_message(),
+        "estop": any(estops) if estops else None,
+    }
+
+
+def format_status(arms: list[dict[str, Any]]) -> str:
+    if not arms:
+        return "no arm on the network (no armctl liveliness token seen)"
+    lines = []
+    for a in arms:
+        missing = f" (missing: {', '.join(a['missing'])})" if a["missing"] else ""
+        lines.append(f"{a['arm']}: services {', '.join(a['services']) or 'none'}{missing}")
+        d = a["device"]
+        if d is None:
+            lines.append("  device: unknown (no device status from a gateway)")
+        else:
+            parts = [f"link {d['link']} on {d['port']}"]
+            if fw := d["firmware"]:
+                parts.append(f"firmware {fw.get('build', '?')} (protocol {fw.get('protocol', '?')})")
+            if d["watchdog"]:
+                parts.append("watchdog tripped")
+            if not d["armed"]:
+                parts.append("not armed")
+            lines.append("  device: " + ", ".join(parts))
+            if d["message"]:
+                lines.append(f"  gateway: {d['message']}")
+        t = a["trajectory"]
+        if t is not None:
+            goal = f", goal {t['goal']} {t['progress']:.0%}" if t["goal"] else ""
+            last = f", last goal {t['last']['outcome']}" if t["last"] else ""
+            lines.append(f"  trajectory: {t['state']}{goal}{last}")
+        estop = {None: "unknown", True: "ENGAGED", False: "released"}[a["estop"]]
+        lines.append(f"  e-stop: {estop}")
+    return "\n".join(lines)
+
+
+class Unreachable(Exception):
+    """No session to the router: the message says where and what to check."""
+
+
+def open_client(endpoints: list[str]) -> zenoh.Session:
+    try:
+        return bus.open_session(endpoints)
+    except zenoh.ZError as exc:
+        login = (
+            f"; a secured router (--secure) needs a role's identity in ${bus.ZENOH_CONFIG_ENV} and an address its "
+            "certificate names (`armctl secure init --host`; docs/security.md)"
+        )
+        raise Unreachable(f"no zenoh router reachable at {', '.join(endpoints)} ({exc}){login}") from None
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    try:
+        session = open_client(args.connect or list(load_checked_config(args.config).zenoh.connect))
+    except ConfigError as exc:
+        print(f"armctl status: error: {exc}", file=sys.stderr)
+        return 2
+    except Unreachable as exc:
+        print(f"armctl status: {exc}", file=sys.stderr)
+        return 1
+    try:
+        arms = gather_status(session)
+    finally:
+        session.close()
+    print(json.dumps({"arms": arms}, indent=2) if args.json else format_status(arms))
+    return 0 if arms else 1
+
+
+def first_sample(session: zenoh.Session, key: str, decode: Callable[[dict[str, Any]], T], timeout: float) -> T | None:
+    """The next valid sample on `key`, decoded, or None within `timeout`."""
+    box: list[T] = []
+    got = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if got.is_set():
+            return
+        try:
+            box.append(decode(codec.decode(sample.payload.to_bytes())))
+            got.set()
+        except codec.MessageError:
+            pass
+
+    subscriber = session.declare_subscriber(key, on_sample)
+    try:
+        got.wait(timeout)
+    finally:
+        subscriber.undeclare()
+    return box[0] if box else None
+
+
+def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointState | None:
+    """The next joints/state sample of the arm, or None within `timeout`."""
+    return first_sample(session, keys.joints_state, JointState.from_message, timeout)
+
+
+def cmd_state(args: argparse.Namespace) -> int:
+    """The measured joints and the pose: the kinematics service's (its DH table may have been
+    changed at run time), or, when it does not publish, the arm file's forward kinematics."""
+    try:
+        config, keys, connect = bus.resolve(args)
+    except ConfigError as exc:
+        print(f"armctl state: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        session = open_client(connect)
+    except Unreachable as exc:
+        print(f"armctl state: {exc}", file=sys.stderr)
+        return 1
+    try:
+        state = read_state(session, keys, args.timeout)
+        published = None if state is None else first_sample(session, keys.pose, Pose.from_message, POSE_WAIT_S)
+    finally:
+        session.close()
+    if state is None:
+        print(
+            f"armctl state: no joints/state from {keys.arm} within {args.timeout:g} s (is its gateway up?)",
+            file=sys.stderr,
+        )
+        return 1
+    model = ArmModel.from_config(config)
+    if published is not None:
+        q, (x, y, z), phi, source = published.q, published.position, published.phi, "kinematics"
+    else:
+        q, (x, y, z, phi), source = state.positions, model.pose(state.positions), "arm file"
+    joints = {name: math.degrees(float(v)) for name, v in zip(model.names, q, strict=True)}
+    pose = {"x_mm": float(x) * 1e3, "y_mm": float(y) * 1e3, "z_mm": float(z) * 1e3, "phi_deg": math.degrees(phi)}
+    if args.json:
+        report = {"arm": keys.arm, "stamp": state.stamp, "joints_deg": joints, "pose": pose, "pose_from": source}
+        print(json.dumps(report))
+    else:
+        print(f"{keys.arm} joints (deg): " + "  ".join(f"{n} {v:7.2f}" for n, v in joints.items()))
+        print(
+            f"{keys.arm} pose: x {pose['x_mm']:.1f} mm  y {pose['y_mm']:.1f} mm  z {pose['z_mm']:.1f} mm"
+            f"  phi {pose['phi_deg']:.2f} deg  (from the {source})"
+        )
+    return 0
+
+
+def cmd_secure_init(args: argparse.Namespace) -> int:
+    from armctl.services import identities  # the only command that needs the cryptography package
+
+    try:
+        written = identities.secure_init(args.dir, args.host)
+    except (security.SecurityError, OSError) as exc:
+        print(f"armctl secure init: error: {exc}", file=sys.stderr)
+        return 1
+    for path in written:
+        print(path)
+    return 0

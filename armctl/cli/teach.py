@@ -1,0 +1,492 @@
+"""`armctl waypoints play | add | list | remove | move`, `armctl step`, `armctl record` and
+`armctl replay`: teach-in, recording and replaying through waypoint trajectories.
+
+Waypoints live in a file beside the arm file (`my-arm.toml` → `my-arm.waypoints.toml`, format in
+armctl/shared/teach.py; `--file` picks another). `add` stores where the arm is now (its measured joints),
+`play` runs them as one waypoints goal through the trajectory service, once or looped until Ctrl-C.
+`record` writes measured states and goals as JSON lines (armctl/shared/recording.py) until Ctrl-C; `replay`
+moves to the recording's start, then plays it as one waypoints goal within REPLAY_TOLERANCE_DEG.
+Exit status as for `armctl move`: 0 succeeded, 1 did not, 2 a bad argument or file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import queue
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import zenoh
+
+from armctl.cli.launcher import Unreachable, first_sample, open_client, read_state
+from armctl.cli.main import OneLineParser, finite_number, positive_number
+from armctl.cli.trajectory import Interrupt, send_goal
+from armctl.services import bus
+from armctl.shared import codec
+from armctl.shared import recording as rec
+from armctl.shared import waypoints as wp
+from armctl.shared.calibration import pulses_to_angles
+from armctl.shared.config import ArmConfig, ConfigError
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.joints import JointCommand, JointState
+from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
+from armctl.shared.trajectory import Limits, PlanError
+
+if TYPE_CHECKING:
+    from armctl.shared.arm_file import Calibration
+
+STATE_WAIT_S = 2.0
+REPLAY_TOLERANCE_DEG = 1.0  # the replayed path stays this close to every recorded state
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    waypoints = sub.add_parser("waypoints", help="teach, list and play named waypoints (a file beside the arm file)")
+    actions = waypoints.add_subparsers(dest="action", required=True, parser_class=OneLineParser)
+
+    play = actions.add_parser("play", help="move through every waypoint in order, smoothly (a waypoints goal)")
+    play.add_argument("--loop", action="store_true", help="play again and again until Ctrl-C")
+    play.add_argument(
+        "--speed", type=positive_number, default=1.0, metavar="S", help="scale the file's time_s by 1/S (default 1)"
+    )
+
+    add = actions.add_parser("add", help="store where the arm is now as a named waypoint")
+    add.add_argument("name")
+    add.add_argument("--stop", action="store_true", help="come to rest at this waypoint when played")
+    add.add_argument("--at", type=int, metavar="INDEX", help="insert at this position (0 = first; default: last)")
+
+    actions.add_parser("list", help="the waypoints in the order they play")
+
+    remove = actions.add_parser("remove", help="delete a waypoint")
+    remove.add_argument("name")
+
+    move = actions.add_parser("move", help="move a waypoint to another position in the order")
+    move.add_argument("name")
+    move.add_argument("index", type=int, metavar="INDEX", help="its new position, 0 = first")
+
+    for parser in (play, add, actions.choices["list"], remove, move):
+        parser.add_argument("--file", metavar="FILE", help="the waypoint file (default: beside the arm file)")
+        bus.add_common_args(parser)
+    for name, func in (("play", cmd_play), ("add", cmd_add), ("list", cmd_list), ("remove", cmd_remove)):
+        actions.choices[name].set_defaults(func=func)
+    move.set_defaults(func=cmd_move)
+
+    step = sub.add_parser(
+        "step", help="move one joint by DEGREES from where it is measured (fine placing for teach-in)"
+    )
+    step.add_argument("joint", type=int, choices=range(1, 5), metavar="JOINT", help="1-4")
+    step.add_argument("degrees", type=finite_number, metavar="DEGREES", help="e.g. 0.2 or -0.5")
+    bus.add_common_args(step)
+    step.set_defaults(func=cmd_step)
+
+    calibrate = sub.add_parser(
+        "calibrate", help="calibrate a joint's servo from two reference angles you can see, into the arm file"
+    )
+    calibrate.add_argument("joint", type=int, choices=range(1, 5), metavar="JOINT", help="1-4")
+    bus.add_common_args(calibrate)
+    calibrate.set_defaults(func=cmd_calibrate)
+
+    record = sub.add_parser("record", help="record measured joint states and goals (JSON lines) until Ctrl-C")
+    record.add_argument("file", metavar="FILE")
+    record.add_argument("--for", dest="seconds", type=positive_number, metavar="S", help="stop after S seconds")
+    record.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
+    bus.add_common_args(record)
+    record.set_defaults(func=cmd_record)
+
+    replay = sub.add_parser("replay", help="move to a recording's start, then replay it as a waypoint trajectory")
+    replay.add_argument("file", metavar="FILE")
+    replay.add_argument(
+        "--speed",
+        type=positive_number,
+        default=1.0,
+        metavar="S",
+        help="at the recorded timing divided by S (default 1)",
+    )
+    replay.add_argument("--csv", metavar="OUT", help="instead: write the recording as CSV (t_s, joints in °) to OUT")
+    bus.add_common_args(replay)
+    replay.set_defaults(func=cmd_replay)
+
+
+def _fail(args: argparse.Namespace, words: str, status: int = 2) -> int:
+    print(f"armctl waypoints {args.action}: error: {words}", file=sys.stderr)
+    return status
+
+
+def _connect(args: argparse.Namespace, verb: str) -> tuple[ArmConfig, ArmKeys, zenoh.Session] | int:
+    """The arm file, keys and a session for `armctl VERB`; or, printed, the exit status why not
+    (2 for a bad arm file, 1 for an unreachable router)."""
+    try:
+        config, keys, connect = bus.resolve(args)
+        return config, keys, open_client(connect)
+    except ConfigError as exc:
+        print(f"armctl {verb}: error: {exc}", file=sys.stderr)
+        return 2
+    except Unreachable as exc:
+        print(f"armctl {verb}: {exc}", file=sys.stderr)
+        return 1
+
+
+def _file(args: argparse.Namespace) -> tuple[Path, str]:
+    """The waypoint file and the arm file it belongs to."""
+    config, _, _ = bus.resolve(args)
+    return (Path(args.file) if args.file else waypoint_file(config.source)), config.source
+
+
+def _load(path: Path, missing_ok: bool) -> list[Waypoint]:
+    if missing_ok and not path.exists():
+        return []
+    return load_waypoints(path)
+
+
+def _edit(args: argparse.Namespace, change: Callable[[list[Waypoint]], str]) -> int:
+    """Load the file, apply `change` (it returns what it did, in words), write the file back."""
+    try:
+        path, arm_file = _file(args)
+        waypoints = _load(path, missing_ok=True)
+        done = change(waypoints)
+    except (ConfigError, ValueError) as exc:
+        return _fail(args, str(exc))
+    path.write_text(format_waypoints(waypoints, arm_file), encoding="utf-8")
+    print(f"{path}: {done}")
+    return 0
+
+
+def _index(waypoints: list[Waypoint], name: str) -> int:
+    for i, w in enumerate(waypoints):
+        if w.name == name:
+            return i
+    raise ValueError(f"no waypoint named {name!r} (armctl waypoints list)")
+
+
+def cmd_add(args: argparse.Namespace) -> int:
+    def measured(session: zenoh.Session, keys: ArmKeys) -> tuple[float, ...] | None:
+        state = read_state(session, keys, STATE_WAIT_S)
+        return None if state is None else tuple(float(q) for q in state.positions)
+
+    try:
+        _, keys, connect = bus.resolve(args)
+        session = open_client(connect)
+    except (ConfigError, Unreachable) as exc:
+        return _fail(args, str(exc), 2 if isinstance(exc, ConfigError) else 1)
+    try:
+        joints = measured(session, keys)
+    finally:
+        session.close()
+    if joints is None:
+        return _fail(args, f"no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", 1)
+
+    def add(waypoints: list[Waypoint]) -> str:
+        if any(w.name == args.name for w in waypoints):
+            raise ValueError(f"a waypoint named {args.name!r} exists already (remove it first)")
+        if waypoints and waypoints[0].joints is None:
+            raise ValueError("this file holds pose waypoints; a taught waypoint is joint angles")
+        at = len(waypoints) if args.at is None else args.at
+        if not 0 <= at <= len(waypoints):
+            raise ValueError(f"--at must be 0..{len(waypoints)}, got {at}")
+        waypoints.insert(at, Waypoint(args.name, joints, stop=args.stop))
+        return f"added {args.name!r} at {at}: {' '.join(f'{math.degrees(q):.1f}' for q in joints)} °"
+
+    return _edit(args, add)
+
+
+def cmd_remove(args: argparse.Namespace) -> int:
+    def remove(waypoints: list[Waypoint]) -> str:
+        del waypoints[_index(waypoints, args.name)]
+        return f"removed {args.name!r}, {len(waypoints)} left"
+
+    return _edit(args, remove)
+
+
+def cmd_move(args: argparse.Namespace) -> int:
+    def move(waypoints: list[Waypoint]) -> str:
+        if not 0 <= args.index < len(waypoints):
+            raise ValueError(f"INDEX must be 0..{len(waypoints) - 1}, got {args.index}")
+        waypoints.insert(args.index, waypoints.pop(_index(waypoints, args.name)))
+        return f"moved {args.name!r} to {args.index}"
+
+    return _edit(args, move)
+
+
+def describe(w: Waypoint) -> str:
+    if w.joints is not None:
+        where = "joints " + " ".join(f"{math.degrees(q):7.1f}" for q in w.joints) + " °"
+    else:
+        assert w.pose is not None
+        x, y, z, phi = w.pose
+        where = f"pose x {x * 1000:.1f} y {y * 1000:.1f} z {z * 1000:.1f} mm φ {math.degrees(phi):.1f}°"
+    extra = "".join([" · stop" if w.stop else "", f" · at {w.time:g} s" if w.time is not None else ""])
+    return f"{w.name:<16} {where}{extra}"
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    try:
+        path, _ = _file(args)
+        waypoints = _load(path, missing_ok=True)
+    except ConfigError as exc:
+        return _fail(args, str(exc))
+    print(f"{path}: {len(waypoints)} waypoint{'' if len(waypoints) == 1 else 's'}")
+    for i, w in enumerate(waypoints):
+        print(f"{i:3}  {describe(w)}")
+    return 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    try:
+        path, _ = _file(args)
+        request = msg.GoalRequest("waypoints", waypoints=to_command(_load(path, missing_ok=False), args.speed))
+    except (ConfigError, ValueError) as exc:
+        return _fail(args, str(exc))
+    while True:
+        status = send_goal(args, request)
+        if status != 0 or not args.loop:
+            return status
+
+
+def cmd_step(args: argparse.Namespace) -> int:
+    """A joints goal: where the arm is held (the trajectory stream's latest setpoint: exact, and
+    steps add up even while the servo settles; the measured state when nothing streams) with one
+    joint moved by the step, stopping at its limit."""
+    connected = _connect(args, "step")
+    if isinstance(connected, int):
+        return connected
+    config, keys, session = connected
+    try:
+        held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
+        state = held or read_state(session, keys, STATE_WAIT_S)
+    finally:
+        session.close()
+    if state is None:
+        print(f"armctl step: no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", file=sys.stderr)
+        return 1
+    target = np.array(state.positions, dtype=float)
+    joint = config.joints[args.joint - 1]
+    target[args.joint - 1] = min(max(target[args.joint - 1] + math.radians(args.degrees), joint.min), joint.max)
+    return send_goal(args, msg.GoalRequest("joints", positions=target))
+
+
+CALIBRATE_HELP = """\
+Step the servo until the link sits at an angle you can see, then say which:
+  + / -      step the pulse by 5 µs (++ / -- by 20 µs, +N / -N by N µs)
+  at DEG     the link is at DEG° now, in the joint's own angle (e.g. at 0 for level, at 90 for straight up)
+  write      write the calibration to the arm file (after two references at least 10° apart) and
+             apply it to the running gateway
+  quit       leave without writing"""
+
+
+def _pulse_step(line: str) -> int | None:
+    """The µs of a step command (+, -, ++, --, +N, -N), or None when the line is none."""
+    steps = {"+": 5, "-": -5, "++": 20, "--": -20}
+    if line in steps:
+        return steps[line]
+    if line[:1] in "+-" and line[1:].isdigit():
+        return int(line)
+    return None
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Line by line from stdin (a terminal or a script): step the servo live through the trajectory
+    service, take two references, derive the servo calibration (armctl/shared/calibration.py) and write it
+    into the arm file, comments kept (armctl/shared/arm_file.py), then apply it to the running gateway
+    (config/servo)."""
+    if args.config is None:
+        print("armctl calibrate: error: give --config FILE, the arm file to calibrate", file=sys.stderr)
+        return 2
+    connected = _connect(args, "calibrate")
+    if isinstance(connected, int):
+        return connected
+    config, keys, session = connected
+    j = args.joint - 1
+    joint = config.joints[j]
+    references: list[tuple[float, float]] = []
+    found: Calibration | None = None
+    commanded: int | None = None  # the pulse of the latest step, which the servo reports once there
+    print(f"joint {args.joint} ({joint.name}), arm file {config.source}\n{CALIBRATE_HELP}", flush=True)
+    try:
+        for raw in sys.stdin:
+            line = raw.strip()
+            state = read_state(session, keys, STATE_WAIT_S)
+            if state is None:
+                print(f"no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", file=sys.stderr)
+                return 1
+            deadline = time.monotonic() + STATE_WAIT_S
+            while commanded is not None and state.pulses_us[j] != commanded and time.monotonic() < deadline:
+                state = read_state(session, keys, STATE_WAIT_S) or state  # the servo is still on its way
+            pulse = state.pulses_us[j]
+            step = _pulse_step(line)
+            if step is not None:
+                pulses = np.array(state.pulses_us, dtype=float)
+                pulses[j] += step
+                angle = float(pulses_to_angles(config.joints, pulses)[j])
+                if not joint.min <= angle <= joint.max:
+                    print(f"{pulse + step} µs lies beyond the joint's limits in the present calibration")
+                    continue
+                held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
+                target = np.array((held or state).positions, dtype=float)  # the other joints stay put
+                target[j] = angle
+                if send_goal(args, msg.GoalRequest("joints", positions=target)) != 0:
+                    return 1
+                commanded = pulse + step
+                print(f"servo to {commanded} µs", flush=True)
+            elif line.startswith("at "):
+                try:
+                    seen = math.radians(finite_number(line[3:]))
+                except argparse.ArgumentTypeError as exc:
+                    print(f"the angle the link is at, in degrees: {exc}")
+                    continue
+                references = [*references[-1:], (seen, float(pulse))]
+                print(f"reference {len(references)}: {math.degrees(seen):g}° at {pulse} µs", flush=True)
+                if len(references) == 2:
+                    found = _calibration(config, j, references)
+            elif line == "write":
+                if found is None:
+                    print("take two references first (at DEG, twice)")
+                    continue
+                Path(config.source).write_text(found.text, encoding="utf-8")
+                print(_apply(session, keys, found, config.source))
+                return 0
+            elif line in ("quit", "q"):
+                break
+            elif line:
+                print(f"unknown: {line!r}\n{CALIBRATE_HELP}")
+    finally:
+        session.close()
+    print("nothing written")
+    return 1
+
+
+def _apply(session: zenoh.Session, keys: ArmKeys, found: Calibration, source: str) -> str:
+    """Send a written calibration to the running gateway; the words saying whether it took it."""
+    from armctl.shared.arm_file import applied_words  # tomlkit: only this command needs it
+
+    try:
+        bus.call(session, keys.config_servo, found.request())
+    except bus.RemoteError as exc:
+        return applied_words(source, (exc.code, exc.message))
+    return applied_words(source, None)
+
+
+def _calibration(config: ArmConfig, j: int, references: list[tuple[float, float]]) -> Calibration | None:
+    """The calibration of two references, said in words; None, with the reason, when they make none."""
+    from armctl.shared.arm_file import calibrate_joint  # tomlkit: only this command needs it
+
+    try:
+        found = calibrate_joint(config, Path(config.source).read_text(encoding="utf-8"), j, *references)
+    except ValueError as exc:  # a ConfigError too
+        print(f"no calibration: {exc}")
+        return None
+    print("\n".join([*found.words(config), "write saves it"]), flush=True)
+    return found
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """Zenoh's callbacks only queue what arrives; this thread writes the lines, and on Ctrl-C (or
+    --for) undeclares, writes what is left and closes the file."""
+    path = Path(args.file)
+    if path.exists() and not args.force:
+        print(f"armctl record: error: {path} exists (--force overwrites it)", file=sys.stderr)
+        return 2
+    connected = _connect(args, "record")
+    if isinstance(connected, int):
+        return connected
+    config, keys, session = connected
+    arrived: queue.Queue[tuple[str, Any, float]] = queue.Queue()
+
+    def listen(kind: str, decode: Callable[[dict[str, Any]], Any]) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            with contextlib.suppress(codec.MessageError):  # a bad message is no part of the recording
+                arrived.put((kind, decode(codec.decode(sample.payload.to_bytes())), time.monotonic()))
+
+        return on_sample
+
+    start = time.monotonic()
+    counts = {"state": 0, "goal": 0}
+    seen: dict[str, Any] = {"goal": None, "last": None}
+    with path.open("w", encoding="utf-8") as out:
+        out.write(rec.header_line(keys.arm, [j.name for j in config.joints], time.time()) + "\n")
+        subscribers = [
+            session.declare_subscriber(keys.joints_state, listen("state", JointState.from_message)),
+            session.declare_subscriber(keys.trajectory_status, listen("status", msg.TrajectoryStatus.from_message)),
+        ]
+        print(f"recording arm {keys.arm} to {path}; Ctrl-C stops", flush=True)
+        end = math.inf if args.seconds is None else start + args.seconds
+        try:
+            with Interrupt() as interrupted:
+                while not interrupted.is_set() and time.monotonic() < end:
+                    try:
+                        item = arrived.get(timeout=0.1)
+                    except queue.Empty:
+                        continue
+                    _write(out, item, start, counts, seen)
+        finally:
+            for subscriber in subscribers:
+                subscriber.undeclare()
+            while not arrived.empty():
+                _write(out, arrived.get_nowait(), start, counts, seen)
+            session.close()
+    elapsed = time.monotonic() - start
+    print(f"{path}: {counts['state']} states and {counts['goal']} goals over {elapsed:.1f} s")
+    return 0
+
+
+def _write(out: Any, item: tuple[str, Any, float], start: float, counts: dict[str, int], seen: dict[str, Any]) -> None:
+    """One arrival as its line(s): a state, or what changed in the status (a new goal, an outcome)."""
+    kind, value, at = item
+    t = at - start
+    if kind == "state":
+        out.write(rec.state_line(t, value.stamp, value.positions) + "\n")
+        counts["state"] += 1
+        return
+    if value.goal is not None and value.goal != seen["goal"]:
+        out.write(rec.goal_line(t, value.goal, value.kind) + "\n")
+        counts["goal"] += 1
+    seen["goal"] = value.goal
+    if value.last is not None and value.last != seen["last"]:
+        last = value.last
+        out.write(rec.outcome_line(t, last.goal, last.outcome, last.message) + "\n")
+    seen["last"] = value.last
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    try:
+        config, keys, _ = bus.resolve(args)
+        with Path(args.file).open(encoding="utf-8") as lines:
+            recording = rec.parse_recording(lines, args.file)
+    except OSError as exc:
+        print(f"armctl replay: error: {args.file}: cannot be read: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except ConfigError as exc:
+        print(f"armctl replay: error: {exc}", file=sys.stderr)
+        return 2
+    if args.csv:
+        Path(args.csv).write_text(rec.to_csv(recording), encoding="utf-8")
+        print(f"{args.csv}: {len(recording.times)} states of {args.file}")
+        return 0
+    try:
+        points, times, stops, path = wp.fit(
+            recording.times,
+            recording.positions,
+            Limits.from_config(config),
+            math.radians(REPLAY_TOLERANCE_DEG),
+            args.speed,
+        )
+    except (ValueError, PlanError) as exc:
+        print(f"armctl replay: error: {args.file}: {exc}", file=sys.stderr)
+        return 1
+    if recording.arm and recording.arm != keys.arm:
+        print(f"note: recorded on arm {recording.arm}, replayed on {keys.arm}")
+    print(
+        f"replaying {len(recording.times)} states as {len(points)} waypoints over {path.duration:.1f} s "
+        f"(within {REPLAY_TOLERANCE_DEG:g}°), first to the recording's start",
+        flush=True,
+    )
+    status = send_goal(args, msg.GoalRequest("joints", positions=recording.positions[0].copy()))
+    if status != 0:
+        return status
+    command = msg.WaypointsCommand(points=points, times=tuple(float(t) for t in times), stops=tuple(stops))
+    return send_goal(args, msg.GoalRequest("waypoints", waypoints=command))

@@ -1,0 +1,32 @@
+"""`armctl tui`: the terminal UI, a zenoh client of the running services (from any machine)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from armctl.services import bus
+from armctl.shared.config import ConfigError
+
+
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "tui",
+        help="the terminal UI: jog joints, enter poses, see the arm",
+        description="The armctl terminal UI. F12 is the e-stop on every screen; ctrl+p lists every action.",
+    )
+    bus.add_common_args(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from armctl.tui.app import ArmApp
+    from armctl.tui.client import ArmClient
+
+    try:
+        config, keys, connect = bus.resolve(args)
+    except ConfigError as exc:
+        print(f"armctl tui: error: {exc}", file=sys.stderr)
+        return 2
+    ArmApp(config, ArmClient(keys, connect)).run()
+    return 0

@@ -1,0 +1,545 @@
+"""The serial gateway: timed setpoints in, one pulse set per servo frame out, played by the device's clock.
+
+`python -m armctl.services.gateway [--config F] [--arm ID] [--connect EP] [--port PORT]`
+
+Motion is timed at the edge (docs/serial-protocol.md, "Host policy"): each joints/command is
+stamped with the arm-clock time it is for (this host's wall clock, a lead ahead), the clock sync
+predicts when each device frame starts, the scheduler interpolates the setpoints to one pulse set
+per frame and sends the frames ahead in QUEUE_TARGETS; the firmware plays its queue on its own
+timer. So the phase, jitter and stalls of the stream, the network and this host never reach the
+servos; only a stall longer than the lead does, as an underrun (the servos hold, counted).
+
+Safety is layered: the policy (armctl/shared/setpoints.py) refuses every setpoint outside the joint
+limits, stale, far ahead, out of order, during an e-stop or from a trajectory service that is gone;
+the firmware clamps to the same limits as pulse ranges, holds when its queue runs dry and trips its
+watchdog when the stream stops. The link survives the port vanishing: it reports down, retries with
+back-off, and on return says hello, configures and syncs the clock again, then waits for setpoints
+stamped after the re-sync, so an old setpoint is never replayed.
+
+Parts: armctl/services/seriallink.py (port, framing, reader, handshake), armctl/shared/clocksync.py (device
+frames <-> host time), armctl/shared/setpoints.py (policy), armctl/shared/schedule.py (frames and batches);
+`Gateway` holds them together without zenoh, `run` is the zenoh shell. Threads: the link thread
+opens and hand-shakes; the link's reader delivers each STATE (clock sync, acknowledgement,
+joints/state); the sender writes the batches and publishes device/status; zenoh callbacks decide
+under the one lock and wake the sender (a port write can block, a callback must not), except the
+e-stop, written at once from its query (a batch written after it is refused by the latched device).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import serial
+import zenoh
+
+from armctl.services import bus, logs
+from armctl.services.seriallink import LinkError, SerialLink, error_name, open_port
+from armctl.shared import codec, wire
+from armctl.shared.calibration import angles_to_pulses, check_config, pulses_to_angles
+from armctl.shared.clocksync import ClockSync, Fit
+from armctl.shared.config import ArmConfig, ConfigError
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.joints import (
+    DeviceStatus,
+    JointCommand,
+    JointState,
+    decode_estop_request,
+    decode_servo_request,
+    estop_reply,
+    servo_message,
+)
+from armctl.shared.schedule import FrameScheduler, earliest_frame
+from armctl.shared.setpoints import STALE_S, SetpointPolicy
+
+SERVICE = "gateway"
+FRAME_S = wire.FRAME_US / 1e6
+# The clock sync fits the device's rate over this much device time (20 frames) and its offset over
+# the last 0.1 s: the firmware in simavr runs as fast as its core lets it (0.5-1.5x real time,
+# changing within a second), and a prediction 100 ms ahead must follow that; a crystal would allow
+# far longer windows.
+CLOCK_WINDOW_S = 0.4
+CLOCK_OFFSET_WINDOW_S = 0.1
+REPORT_TIMEOUT_S = 1.0  # the device sends STATE every frame; silence this long = gone
+BACKOFF_MIN_S = 0.1
+BACKOFF_MAX_S = 1.0
+STATUS_PERIOD_S = 1.0
+SENDER_TICK_S = 0.01  # the sender looks for a due resend at least this often
+
+
+def wire_seconds(msg: wire.Message, baud: int) -> float:
+    """How long the device's UART takes to send `msg` (COBS adds 1 byte, then the delimiter): a
+    sample's arrival is matched with the device time its last byte left, not its packing."""
+    return (len(msg.payload()) + wire.MIN_FRAME + 2) * 10 / baud
+
+
+class Gateway:
+    """One serial link, its policy, clock sync and scheduler; `start()` runs, `stop()` ends.
+
+    `publish_state` and `publish_status` are called with what goes on joints/state and device/status."""
+
+    def __init__(
+        self,
+        config: ArmConfig,
+        port_spec: str,
+        log: Callable[[str], None],
+        publish_state: Callable[[JointState], None],
+        publish_status: Callable[[DeviceStatus], None],
+    ) -> None:
+        self.config = config
+        self.joints = config.joints
+        self.port_spec = port_spec
+        self.log = log
+        self.publish_state = publish_state
+        self.publish_status = publish_status
+        self.configure_frame = check_config(config)
+        self.pulse_lo = np.array(self.configure_frame.min_us)
+        self.pulse_hi = np.array(self.configure_frame.max_us)
+        self.policy = SetpointPolicy(config.joints)
+        self.clock = ClockSync(CLOCK_WINDOW_S, offset_window_s=CLOCK_OFFSET_WINDOW_S)
+        self.scheduler = FrameScheduler(FRAME_S, wire.BATCH_MAX, wire.QUEUE_LEN)
+        self._stop = threading.Event()
+        self._lock = threading.Condition()  # guards everything below; the link has its own write lock
+        self._wake = False  # something for the sender since it last looked
+        self._link: SerialLink | None = None
+        self._up = False
+        self._configured = False
+        self._frame: int | None = None  # the device's latest frame, unwrapped
+        self._flags: wire.Flags | None = None
+        self._fw_counters = dict.fromkeys(
+            ("frames_good", "crc_errors", "framing_errors", "overruns", "late", "early", "underruns"), 0
+        )
+        self._counters = dict.fromkeys(("rx_crc_errors", "rx_framing_errors", "rejected_commands"), 0)
+        self._frames_sent_before = 0  # frames written by the links before the current one
+        self._last_state_at = 0.0
+        self._last_command_at: float | None = None  # monotonic, while the stream is live
+        self._state_seq = 0
+        self._device = port_spec
+        self._firmware: dict[str, Any] | None = None
+        self._message = "starting"
+        self._limited = logs.RateLimitedLog(log)  # a bad stream runs at 50 Hz: one line and a count
+        self._threads: list[threading.Thread] = []
+        self._calibrating = threading.Lock()  # one calibration change at a time, CONFIGURE included
+
+    # ---- running -------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        for target in (self._link_loop, self._send_loop):
+            thread = threading.Thread(target=target, name=target.__name__, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._lock:
+            self._lock.notify_all()
+        for thread in self._threads:
+            thread.join(5.0)
+
+    def _notify(self) -> None:
+        """Wake the sender (under _lock)."""
+        self._wake = True
+        self._lock.notify_all()
+
+    # ---- setpoints, e-stop, liveliness (zenoh callbacks) ----------------------------------------
+
+    def on_command(self, payload: bytes) -> None:
+        try:
+            cmd = JointCommand.from_message(codec.decode(payload))
+        except codec.MessageError as exc:
+            self.reject(None, f"malformed: {exc.message}")
+            return
+        wall, mono = time.time(), time.monotonic()
+        with self._lock:
+            reason = self.policy.refusal(cmd, wall)
+            if reason is None and self._flags is not None and wire.Flags.ESTOP in self._flags:
+                reason = "e-stop latched in the firmware"
+            if reason is None and not (self._up and self.clock.ready):
+                return  # no link: nothing to refuse, the stream goes on without us
+            if reason is None:
+                at = angles_to_pulses(self.joints, cmd.positions)
+                rate = angles_to_pulses(self.joints, cmd.positions + cmd.velocities) - at  # µs/s (affine map)
+                pulses = np.clip(at, self.pulse_lo, self.pulse_hi)
+                fit = self.clock.fit
+                assert fit is not None
+                stamp = cmd.stamp - wall + mono  # the arm clock is this host's: its monotonic time
+                late = self.scheduler.add(
+                    stamp,
+                    tuple(int(p) for p in pulses),
+                    cmd.seq,
+                    fit,
+                    earliest_frame(fit, mono, FRAME_S),
+                    tuple(float(r) for r in rate),
+                )
+                if late:
+                    self._message = f"setpoint seq {cmd.seq} came too late for its frame: dropped"
+                    self._limited("late setpoint", self._message)
+                elif self._last_command_at is None:
+                    self._message = "command stream started"
+                self._last_command_at = mono
+                self._notify()
+        if reason:
+            self.reject(cmd.seq, reason)
+
+    def reject(self, seq: int | None, reason: str) -> None:
+        """Count and name a refused setpoint (the zenoh shell refuses one from another sender)."""
+        text = logs.bounded(f"refused command{'' if seq is None else f' seq {seq}'}: {reason}")  # also on device/status
+        with self._lock:
+            self._counters["rejected_commands"] += 1
+            self._message = text
+        self._limited("refused command", text)
+
+    def on_trajectory(self, alive: bool) -> None:
+        with self._lock:
+            self.policy.trajectory(alive, time.time())
+            if not alive:
+                self.scheduler.clear()
+                self._last_command_at = None
+                self._message = "command stream stale: the trajectory service is gone; holding"
+            self._notify()
+        self.log("trajectory service " + ("is alive" if alive else "is gone: not sending targets"))
+
+    def on_estop(self, request: dict[str, Any]) -> dict[str, Any]:
+        if decode_estop_request(request) == "engage":
+            with self._lock:
+                self.policy.engage()
+                self.scheduler.clear()
+                self._message = "e-stop engaged"
+                link = self._link if self._up else None  # else it is sent at link up
+                self._notify()
+            if link is not None:
+                with contextlib.suppress(LinkError):  # the link thread reports it; link up re-sends
+                    link.write(wire.Estop())
+            self.log("e-stop engaged")
+            return estop_reply(SERVICE, True)
+        with self._lock:
+            link = self._link if self._up else None
+            configured = self._configured
+        if link is None:
+            raise bus.RemoteError("link_down", "the device is not connected; the e-stop stays engaged")
+        try:
+            link.write(wire.Reset())
+            refused = None if configured else link.configure(self.configure_frame)
+        except LinkError as exc:
+            raise bus.RemoteError("link_down", f"{exc}; the e-stop stays engaged") from None
+        if refused is not None:
+            raise bus.RemoteError("device", f"the firmware refused CONFIGURE after the reset ({error_name(refused)})")
+        with self._lock:
+            self.policy.reset(time.time())
+            self.scheduler.clear()
+            self._configured = True
+            self._message = "e-stop reset"
+            self._notify()
+        self.log("e-stop reset")
+        return estop_reply(SERVICE, False)
+
+    def on_servo(self, request: dict[str, Any]) -> dict[str, Any]:
+        """config/servo: a get answers the calibration in use; a set, validated as `armctl up`
+        validates an arm file, is CONFIGUREd first (the firmware then clamps everything it plays,
+        queued frames too, to the new limits' pulses), then converts every frame planned from now
+        on. Frames already planned or in the device's queue (at most the lead) keep their pulses.
+        A refusal (bad calibration, no link, latched e-stop, the firmware's no) changes nothing."""
+        with self._calibrating:
+            with self._lock:
+                changed = decode_servo_request(request, self.config)
+                if changed is None:
+                    return servo_message(self.config)
+                link, configured = (self._link, self._configured) if self._up else (None, False)
+            if link is None:
+                raise bus.RemoteError("link_down", "the device is not connected; nothing changed")
+            if not configured:
+                raise bus.RemoteError("estop", "the firmware's e-stop is latched: reset it first; nothing changed")
+            frame = check_config(changed)
+            try:
+                refused = link.configure(frame)
+            except LinkError as exc:
+                raise bus.RemoteError("link_down", f"{exc}; nothing changed") from None
+            if refused is not None:
+                why = f"the firmware refused CONFIGURE ({error_name(refused)}); nothing changed"
+                raise bus.RemoteError("device", why)
+            with self._lock:
+                if self._link is not link:  # it went down and up meanwhile: the handshake CONFIGUREd the old
+                    raise bus.RemoteError("link_down", "the link restarted meanwhile; nothing changed")
+                self.config, self.joints, self.configure_frame = changed, changed.joints, frame
+                self.pulse_lo, self.pulse_hi = np.array(frame.min_us), np.array(frame.max_us)
+                self.policy.joints = changed.joints
+                self._message = "servo calibration changed"
+                self._notify()
+        self.log(f"servo calibration in use: pulse ranges {list(zip(frame.min_us, frame.max_us, strict=True))} µs")
+        return servo_message(changed)
+
+    # ---- the device (the link's reader thread) -------------------------------------------------
+
+    def _unwrap(self, frame: int) -> int:
+        """A u32 frame number as an ever-growing one (it wraps after 2.7 years)."""
+        if self._frame is None:
+            return frame
+        return self._frame + wire.frame_diff(frame, self._frame % wire.FRAME_MODULUS)
+
+    def _device_time(self, frame: int, tick_us: int) -> float:
+        return (frame * wire.FRAME_US + tick_us) / 1e6
+
+    def _on_clock(self, clock: wire.Clock, at: float) -> None:
+        with self._lock:
+            self._frame = frame = self._unwrap(clock.frame)
+            self.clock.add(self._device_time(frame, clock.tick_us) + wire_seconds(clock, self.config.serial.baud), at)
+
+    def _on_state(self, state: wire.State, at: float) -> None:
+        assert state.frame is not None and state.tick_us is not None
+        with self._lock:
+            frame = self._unwrap(state.frame)
+            if self._frame is not None and frame < self._frame:
+                self.scheduler.clear()  # the device restarted: its frames count from 0 again
+            self._frame = frame
+            self.clock.add(self._device_time(frame, state.tick_us) + wire_seconds(state, self.config.serial.baud), at)
+            self.scheduler.ack(frame, state.ahead or 0, state.queued or 0)
+            self._flags = state.flags
+            for name in self._fw_counters:
+                self._fw_counters[name] = getattr(state, name) or 0
+            self._last_state_at = at
+            self._state_seq += 1
+            planned = self.scheduler.planned(frame)
+            report = None
+            if self._up and wire.Flags.UNARMED not in state.flags and self.clock.fit is not None:
+                report = JointState(
+                    seq=self._state_seq,
+                    stamp=self.clock.local(frame * FRAME_S) + time.time() - time.monotonic(),
+                    frame=frame,
+                    positions=pulses_to_angles(self.joints, np.array(state.pulses_us)),
+                    pulses_us=state.pulses_us,
+                    command_seq=None if planned is None else planned.command_seq,
+                    firmware_seq=state.last_seq,
+                )
+            self._notify()
+        if report is not None:
+            self.publish_state(report)
+
+    def _on_rx_error(self, err: wire.FrameError) -> None:
+        with self._lock:
+            self._counters["rx_crc_errors" if err.kind is wire.ErrorKind.CRC else "rx_framing_errors"] += 1
+
+    def _on_device_error(self, err: wire.Error) -> None:
+        self._limited("device refused frame", f"device refused frame seq {err.seq}: {error_name(err.code)}")
+
+    # ---- sending -------------------------------------------------------------------------------
+
+    def _send_loop(self) -> None:
+        last_signature: tuple[Any, ...] | None = None
+        next_status = 0.0
+        while not self._stop.is_set():
+            with self._lock:
+                if not self._wake:
+                    self._lock.wait(SENDER_TICK_S)
+                self._wake = False
+                now = time.monotonic()
+                link, batch = self._link if self._up else None, None
+                fit = self.clock.fit
+                if link is not None and fit is not None and not self.policy.estop:
+                    earliest = earliest_frame(fit, now, FRAME_S)
+                    self.scheduler.extend(fit, earliest, self.pulse_lo, self.pulse_hi)
+                    batch = self.scheduler.batch(now, earliest)
+                if self._last_command_at is not None and now - self._last_command_at > STALE_S:
+                    self._last_command_at = None
+                    self._message = f"command stream stale: silent for {STALE_S:g} s; holding"
+                status = self._status()
+            if link is not None and batch is not None:
+                with contextlib.suppress(LinkError):  # the link thread reports it and reconnects
+                    queued = wire.QueueTargets(batch.first_frame % wire.FRAME_MODULUS, batch.pulses)
+                    link.write(queued, unless=lambda: self.policy.estop)  # an ESTOP since is not overtaken
+            c = status.counters
+            signature = (status.link, status.firmware, status.estop, status.watchdog, status.armed, status.message)
+            signature += (c["rejected_commands"], c["late_setpoints"])
+            if signature != last_signature or now >= next_status:
+                self.publish_status(status)
+                last_signature, next_status = signature, now + STATUS_PERIOD_S
+        self.publish_status(self._status())
+
+    def _status(self) -> DeviceStatus:
+        """What device/status says now (under _lock)."""
+        flags = self._flags
+        fit = self.clock.fit
+        sent = self._frames_sent_before + (0 if self._link is None else self._link.frames_sent)
+        return DeviceStatus(
+            stamp=time.time(),
+            link="up" if self._up else "down",
+            port=self._device,
+            firmware=self._firmware,
+            estop=self.policy.estop or (flags is not None and wire.Flags.ESTOP in flags),
+            watchdog=flags is not None and wire.Flags.WATCHDOG in flags,
+            armed=flags is not None and wire.Flags.UNARMED not in flags,
+            counters={
+                **self._fw_counters,
+                **self._counters,
+                "frames_sent": sent,
+                "late_setpoints": self.scheduler.late_setpoints,
+                "extrapolated_frames": self.scheduler.extrapolated,
+            },
+            message=self._message,
+            clock=None if fit is None or not self._up or self._frame is None else self._clock_report(fit),
+        )
+
+    def _clock_report(self, fit: Fit) -> dict[str, float]:
+        """The clock sync for device/status: host minus device time at the device's latest frame (it
+        moves as the device lags or gains), the device's rate against the host's, the samples taken."""
+        assert self._frame is not None
+        now = self._frame * FRAME_S
+        return {
+            "offset_s": fit.local(now) - now,
+            "drift_ppm": (1.0 / fit.rate - 1.0) * 1e6,
+            "samples": self.clock.count,
+        }
+
+    # ---- the link -----------------------------------------------------------------------------
+
+    def _link_loop(self) -> None:
+        backoff = BACKOFF_MIN_S
+        while not self._stop.is_set():
+            came_up = False
+            try:
+                port, device = open_port(self.port_spec, self.config.serial.baud)
+                link = SerialLink(port, self._on_state, self._on_rx_error, self._on_device_error)
+                with self._lock:
+                    self._device = device if device == self.port_spec else f"{self.port_spec} -> {device}"
+                    self._link, self._frame = link, None
+                    self.clock.reset()
+                    self.scheduler.clear()
+                try:
+                    hello, refused = link.handshake(self.configure_frame, len(self.joints), self._on_clock)
+                    self._link_up(link, hello, refused)
+                    came_up = True
+                    self._watch(link)
+                finally:
+                    with self._lock:
+                        self._frames_sent_before += link.frames_sent
+                        self._link, self._up, self._flags = None, False, None
+                    link.close()
+            except (LinkError, serial.SerialException, OSError) as exc:
+                self._link_down(str(exc))
+            except Exception as exc:  # a bug must not end the link for good: report, back off, retry
+                self._link_down(f"internal error: {type(exc).__name__}: {exc}")
+            if self._stop.is_set():
+                break
+            backoff = BACKOFF_MIN_S if came_up else min(2 * backoff, BACKOFF_MAX_S)
+            self._stop.wait(backoff)
+        self._link_down("gateway stopped")
+
+    def _link_up(self, link: SerialLink, hello: wire.Hello, refused: int | None) -> None:
+        if refused is not None and refused != wire.ErrorCode.ESTOP_LATCHED:
+            raise LinkError(f"the firmware refused CONFIGURE ({error_name(refused)})")
+        queue_len = hello.queue_len or wire.QUEUE_LEN
+        with self._lock:
+            self._firmware = {
+                "protocol": hello.protocol_version,
+                "build": hello.build_id,
+                "joints": hello.joint_count,
+                "queue": queue_len,
+            }
+            self.scheduler = FrameScheduler(FRAME_S, wire.BATCH_MAX, queue_len)
+            self.policy.restart(time.time())
+            self._configured = refused is None
+            self._last_command_at = None
+            self._message = (
+                "link up: waiting for a fresh command stream"
+                if refused is None
+                else "the firmware's e-stop is latched: reset it to configure and move"
+            )
+            self._up = True
+            latched = self.policy.estop
+            self._notify()
+        if latched:
+            link.write(wire.Estop())
+        self.log(f"link up on {self._device}: firmware {self._firmware}" + (" (e-stop re-sent)" if latched else ""))
+
+    def _watch(self, link: SerialLink) -> None:
+        """Until the link fails, goes silent or the gateway stops."""
+        while not self._stop.is_set():
+            if link.closed.wait(0.1):
+                raise LinkError(link.failure or "the link closed")
+            with self._lock:
+                silent = time.monotonic() - self._last_state_at
+            if silent > REPORT_TIMEOUT_S:
+                raise LinkError(f"no state report from the device for {REPORT_TIMEOUT_S:g} s")
+
+    def _link_down(self, why: str) -> None:
+        with self._lock:
+            changed = self._message != why
+            self._up = False
+            self._flags = None
+            self._last_command_at = None  # the link's reason, not a stale stream, is the news now
+            self._message = why
+            self._notify()
+        if changed:
+            self._limited(f"link down: {why}", f"link down: {why}")
+
+
+def _log(text: str) -> None:
+    print(f"gateway: {text}", file=sys.stderr, flush=True)
+
+
+def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str) -> None:
+    """The zenoh shell: declare, wire the callbacks to a Gateway, serve until a signal."""
+    bus.realtime(_log)
+    session = bus.open_session(connect)
+    states = bus.SourcedPublisher(session, keys.joints_state)
+    statuses = bus.SourcedPublisher(session, keys.device_status)
+    trajectory = bus.PeerFilter(session, keys, "trajectory")  # joints/command: from it only
+    gateway = Gateway(
+        config,
+        port_spec,
+        _log,
+        lambda s: states.put(codec.encode(s.to_message())),
+        lambda s: statuses.put(codec.encode(s.to_message())),
+    )
+
+    def on_command(sample: zenoh.Sample) -> None:
+        why = trajectory.refusal(sample)
+        if why:
+            gateway.reject(None, why)
+        else:
+            gateway.on_command(sample.payload.to_bytes())
+
+    declared: list[Any] = [
+        trajectory.subscriber,
+        session.declare_subscriber(keys.joints_command, on_command),
+        session.liveliness().declare_subscriber(
+            keys.alive("trajectory"), lambda s: gateway.on_trajectory(s.kind == zenoh.SampleKind.PUT), history=True
+        ),
+        session.declare_queryable(keys.estop, bus.serve(gateway.on_estop, "estop", _log)),
+        session.declare_queryable(keys.config_servo, bus.serve(gateway.on_servo, "config/servo", _log)),
+        states,
+        statuses,
+    ]
+    gateway.start()
+    declared += bus.declare_alive(session, keys, SERVICE)
+    print(f"gateway: serving {keys.arm} on {port_spec}", flush=True)
+    try:
+        bus.wait_for_signal()
+    finally:
+        gateway.stop()
+        bus.close_all(session, reversed(declared))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m armctl.services.gateway", description=__doc__.split("\n\n")[0])
+    bus.add_common_args(parser)
+    parser.add_argument(
+        "--port", help="device path, pty, socket://HOST:PORT or auto (Uno / CH340 by USB id); default: the arm file's"
+    )
+    args = parser.parse_args(argv)
+    try:
+        config, keys, connect = bus.resolve(args)
+    except (ConfigError, ValueError) as exc:
+        print(f"gateway: {exc}", file=sys.stderr)
+        return 2
+    run(config, keys, connect, args.port or config.serial.port)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

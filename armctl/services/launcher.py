@@ -1,0 +1,497 @@
+"""`armctl up`: start a router, the three services and a device, supervise them, stop them all.
+
+Each part is its own OS process in its own process group (so a Ctrl-C at the terminal reaches only
+the launcher, which then stops every part, and a part's own children go with it), with
+its stdout and stderr read line by line and prefixed with its name. A part that dies after the
+stack was ready is restarted with exponential back-off; one that dies before is reported and the
+launch fails, since that is a configuration error a restart will not fix. Every part is killed by
+its PID's process group: SIGTERM, then SIGKILL after a grace period. On Linux each part also asks
+the kernel for SIGTERM should the launcher itself die, so not even `kill -9` leaves a part behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import zenoh
+
+from armctl.services import bus
+from armctl.services.security import (
+    LAUNCHER_ROLE,
+    TUI_ROLE,
+    SecureDir,
+    SecurityError,
+    beyond_loopback,
+    insecure_warning,
+    tls_endpoints,
+)
+from armctl.shared.keys import SERVICES, ArmKeys, parse_alive
+
+BACKOFF_START_S = 0.5
+BACKOFF_MAX_S = 30.0
+STABLE_S = 10.0  # a part that ran this long before dying starts its back-off afresh
+GRACE_S = 5.0
+MARKER_TIMEOUT_S = 20.0
+READY_TIMEOUT_S = 30.0
+TAIL_LINES = 20
+ROUTER_MARKER = "router: listening"
+PTY_MARKER = "PTY "
+FIRMWARE_ELF = Path(__file__).resolve().parents[2] / "firmware" / "build" / "armctl_firmware.elf"
+_PR_SET_PDEATHSIG = 1
+
+
+class LaunchError(RuntimeError):
+    """The stack could not be brought up; the message says which part and why."""
+
+
+class Interrupted(LaunchError):
+    """Ctrl-C or SIGTERM came while the stack was coming up: not an error, just the way down."""
+
+    def __init__(self) -> None:
+        super().__init__("interrupted")
+
+
+@dataclass(frozen=True)
+class PartSpec:
+    """How to run one part: its name (the log prefix), its command line, the stdout line that
+    says it is serving (None: being started is enough), whether it shares the terminal and its own
+    environment variables."""
+
+    name: str
+    argv: tuple[str, ...]
+    marker: str | None = None
+    foreground: bool = False
+    env: tuple[tuple[str, str], ...] = ()  # on top of the supervisor's: a role's own zenoh config
+
+
+def armctl_argv(*args: str) -> tuple[str, ...]:
+    """The command line of an `armctl ...` subcommand in this interpreter (works un-installed)."""
+    return (sys.executable, "-m", "armctl.cli.main", *args)
+
+
+def connect_endpoint(listen: str) -> str:
+    """Where a process on this host reaches a router listening on `listen` (wildcards -> loopback)."""
+    proto, _, rest = listen.partition("/")
+    host, sep, port = rest.rpartition(":")
+    if not sep:
+        return listen
+    if host == "0.0.0.0":
+        host = "127.0.0.1"
+    elif host in ("[::]", "::"):
+        host = "[::1]"
+    return f"{proto}/{host}:{port}"
+
+
+_LIBC = ctypes.CDLL(None, use_errno=True)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the launcher's (spawning) thread dies (Linux)."""
+    with contextlib.suppress(AttributeError):
+        _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+class LogSink:
+    """One writer for every part's lines, so lines never interleave mid-line."""
+
+    def __init__(self, stream: TextIO, width: int) -> None:
+        self.stream = stream
+        self.width = width
+        self._lock = threading.Lock()
+
+    def line(self, name: str, text: str) -> None:
+        with self._lock:
+            self.stream.write(f"{name:<{self.width}} | {text}\n")
+            self.stream.flush()
+
+    def say(self, text: str) -> None:
+        self.line("armctl", text)
+
+
+@dataclass
+class Part:
+    """A running (or waiting to restart) part and its supervision state."""
+
+    spec: PartSpec
+    proc: subprocess.Popen[str] | None = None
+    started: float = 0.0
+    restarts: int = 0
+    backoff: float = BACKOFF_START_S
+    restart_at: float | None = None
+    marker_seen: threading.Event = field(default_factory=threading.Event)
+    tail: deque[str] = field(default_factory=lambda: deque(maxlen=TAIL_LINES))
+    marker_line: str = ""
+    reader: threading.Thread | None = None
+
+
+class Supervisor:
+    """Start, watch, restart and stop parts. Call every method from one thread (the main one):
+    the death signal the kernel sends the parts is tied to the thread that forked them."""
+
+    def __init__(
+        self,
+        log: LogSink,
+        env: dict[str, str] | None = None,
+        *,
+        grace: float = GRACE_S,
+        backoff_start: float = BACKOFF_START_S,
+    ) -> None:
+        self.log = log
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.grace = grace
+        self.backoff_start = backoff_start
+        self.parts: list[Part] = []
+
+    def add(self, spec: PartSpec) -> Part:
+        part = Part(spec, backoff=self.backoff_start)
+        self.parts.append(part)
+        self._spawn(part)
+        return part
+
+    def _spawn(self, part: Part) -> None:
+        part.marker_seen.clear()
+        part.restart_at = None
+        part.started = time.monotonic()
+        env = {**self.env, **dict(part.spec.env)}
+        if part.spec.foreground:
+            part.proc = subprocess.Popen(part.spec.argv, env=env, text=True)
+            return
+        part.proc = subprocess.Popen(
+            part.spec.argv,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+        part.reader = threading.Thread(target=self._read, args=(part, part.proc), daemon=True, name=part.spec.name)
+        part.reader.start()
+
+    def _read(self, part: Part, proc: subprocess.Popen[str]) -> None:
+        assert proc.stdout is not None
+        for raw in proc.stdout:
+            text = raw.rstrip("\n")
+            part.tail.append(text)
+            if part.spec.marker and not part.marker_seen.is_set() and text.startswith(part.spec.marker):
+                part.marker_line = text
+                part.marker_seen.set()
+            self.log.line(part.spec.name, text)
+
+    def wait_marker(self, part: Part, stop: threading.Event, timeout: float = MARKER_TIMEOUT_S) -> str:
+        """Block until the part prints its marker line; LaunchError if it exits or takes too long."""
+        deadline = time.monotonic() + timeout
+        while not part.marker_seen.wait(0.05):
+            assert part.proc is not None
+            if part.proc.poll() is not None:
+                time.sleep(0.1)  # let the reader drain its last words
+                raise LaunchError(self.died(part))
+            if stop.is_set():
+                raise Interrupted
+            if time.monotonic() > deadline:
+                raise LaunchError(f"{part.spec.name} printed no '{part.spec.marker}' line within {timeout:g} s")
+        return part.marker_line
+
+    def died(self, part: Part) -> str:
+        assert part.proc is not None
+        last = " / ".join(list(part.tail)[-3:]) or "no output"
+        return f"{part.spec.name} exited with status {part.proc.returncode}: {last}"
+
+    def first_dead(self) -> Part | None:
+        return next((p for p in self.parts if p.proc is not None and p.proc.poll() is not None), None)
+
+    def supervise(self) -> None:
+        """Schedule a restart for every part that died, and restart those whose back-off is over."""
+        now = time.monotonic()
+        for part in self.parts:
+            assert part.proc is not None
+            if part.restart_at is None and part.proc.poll() is not None and not part.spec.foreground:
+                if now - part.started >= STABLE_S:
+                    part.backoff = self.backoff_start
+                part.restart_at = now + part.backoff
+                self.log.say(
+                    f"{part.spec.name} exited with status {part.proc.returncode}; "
+                    f"restarting in {part.backoff:.1f} s (restart {part.restarts + 1})"
+                )
+                part.backoff = min(part.backoff * 2, BACKOFF_MAX_S)
+            elif part.restart_at is not None and now >= part.restart_at:
+                part.restarts += 1
+                self._spawn(part)
+                self.log.say(f"{part.spec.name} restarted (pid {part.proc.pid})")
+
+    def stop_all(self) -> None:
+        """SIGTERM every part, last started first in one sweep; SIGKILL what outlives the grace."""
+        live = [p for p in reversed(self.parts) if p.proc is not None and p.proc.poll() is None]
+        for part in live:
+            self._signal(part, signal.SIGTERM)
+        deadline = time.monotonic() + self.grace
+        for part in live:
+            assert part.proc is not None
+            try:
+                part.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.log.say(f"{part.spec.name} (pid {part.proc.pid}) ignored SIGTERM for {self.grace:g} s; killing it")
+                self._signal(part, signal.SIGKILL)
+                part.proc.wait()
+        for part in self.parts:  # a group outlives its leader when a grandchild lingers
+            if not part.spec.foreground:
+                self._signal(part, signal.SIGKILL)
+        for part in self.parts:  # their last lines, before the log closes
+            if part.reader is not None:
+                part.reader.join(1.0)
+
+    @staticmethod
+    def _signal(part: Part, sig: int) -> None:
+        """Signal the part's process group (its PID: it leads its own), or the PID alone for the
+        foreground part, which shares the launcher's group and terminal."""
+        assert part.proc is not None
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            if part.spec.foreground:
+                os.kill(part.proc.pid, sig)
+            else:
+                os.killpg(part.proc.pid, sig)
+
+
+@dataclass(frozen=True)
+class StackOptions:
+    """What `armctl up` was asked for."""
+
+    arm: str
+    config: str | None = None
+    device: str = "sim"  # "sim" (the Python device), "avr" (the firmware in simavr) or "port"
+    port: str | None = None
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    tui: bool = False
+    secure: Path | None = None
+    insecure: bool = False  # listening beyond loopback with no --secure was asked for explicitly
+    log_file: Path | None = None
+    ready_timeout: float = READY_TIMEOUT_S
+
+
+def service_argv(name: str, opts: StackOptions, connect: str, port: str | None) -> tuple[str, ...]:
+    args = ["service", name, "--arm", opts.arm, "--connect", connect]
+    if opts.config:
+        args += ["--config", opts.config]
+    if name == "gateway" and port:
+        args += ["--port", port]
+    return armctl_argv(*args)
+
+
+def device_spec(opts: StackOptions, link: Path) -> PartSpec | None:
+    """The simulated device part (None for a real port), behind a stable symlink to its pty so a
+    restarted device is found at the same path by the gateway."""
+    if opts.device == "sim":
+        argv = [sys.executable, "-m", "armctl.sim.simdevice", "--link", str(link)]
+        if opts.config:
+            argv += ["--config", opts.config]
+        return PartSpec("simdevice", tuple(argv), PTY_MARKER)
+    if opts.device == "avr":
+        from armctl.sim import avrsim
+
+        try:
+            avrsim.check_available(FIRMWARE_ELF)
+        except avrsim.AvrSimUnavailable as exc:
+            raise LaunchError(f"--sim avr: {exc}") from None
+        argv = (sys.executable, "-m", "armctl.sim.avrsim", "--elf", str(FIRMWARE_ELF), "--link", str(link))
+        return PartSpec("avrsim", argv, PTY_MARKER)
+    return None
+
+
+def router_argv(listen: Sequence[str], secure: SecureDir | None, insecure: bool) -> tuple[str, ...]:
+    args = ["router"]
+    for endpoint in listen:
+        args += ["--listen", endpoint]
+    if secure:
+        args += ["--secure", str(secure.directory)]
+    if insecure:
+        args.append("--insecure")
+    return armctl_argv(*args)
+
+
+def role_env(secure: SecureDir | None, role: str) -> tuple[tuple[str, str], ...]:
+    """The environment that gives a part its role's identity (nothing without --secure)."""
+    return ((bus.ZENOH_CONFIG_ENV, str(secure.config(role))),) if secure else ()
+
+
+class AliveWatch:
+    """The set of this arm's services whose liveliness token is up, kept by a liveliness
+    subscriber (with history, so tokens declared before it count too)."""
+
+    def __init__(self, session: zenoh.Session, keys: ArmKeys, on_change: Callable[[str, bool], None]) -> None:
+        self.alive: set[str] = set()
+        self._lock = threading.Lock()
+        self._on_change = on_change
+        self.subscriber = session.liveliness().declare_subscriber(keys.alive_any, self._sample, history=True)
+
+    def _sample(self, sample: zenoh.Sample) -> None:
+        parsed = parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            changed = (parsed[1] in self.alive) != up
+            (self.alive.add if up else self.alive.discard)(parsed[1])
+        if changed:
+            self._on_change(parsed[1], up)
+
+    def all_up(self) -> bool:
+        with self._lock:
+            return set(SERVICES) <= self.alive
+
+
+def ready_line(router: str, arm: str, seconds: float) -> str:
+    return f"ready — router {router}, arm {arm} ({', '.join(SERVICES)}) in {seconds:.1f} s"
+
+
+def default_log_file() -> Path:
+    state = Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state")
+    return state / "armctl" / "up.log"
+
+
+def _install_stop_handlers(stop: threading.Event) -> dict[int, Any]:
+    return {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+class Stack:
+    """One `armctl up`: the parts, the launcher's own zenoh session and the way down."""
+
+    def __init__(self, opts: StackOptions, log: LogSink, stop: threading.Event) -> None:
+        self.opts = opts
+        self.log = log
+        self.stop = stop
+        try:
+            self.secure = SecureDir(opts.secure).check() if opts.secure else None
+        except SecurityError as exc:
+            raise LaunchError(str(exc)) from None
+        listen = tls_endpoints(opts.listen) if self.secure else list(opts.listen)
+        self.router = connect_endpoint(listen[0])
+        self.workdir = Path(tempfile.mkdtemp(prefix="armctl-up-"))
+        self.sup = Supervisor(log)
+        self.session: zenoh.Session | None = None
+        self.watch: AliveWatch | None = None
+        self.ready = threading.Event()
+
+    def up(self) -> str:
+        """Start every part in order and wait for every liveliness token; the ready line."""
+        t0 = time.monotonic()
+        opts = self.opts
+        device = device_spec(opts, self.workdir / "tty")
+        self.sup.wait_marker(
+            self.sup.add(PartSpec("router", router_argv(opts.listen, self.secure, opts.insecure), ROUTER_MARKER)),
+            self.stop,
+        )
+        port = opts.port
+        if device is not None:
+            self.sup.wait_marker(self.sup.add(device), self.stop)
+            port = str(self.workdir / "tty")
+        try:
+            base = self.secure.config(LAUNCHER_ROLE) if self.secure else None
+            self.session = bus.open_session([self.router], base=base)
+        except zenoh.ZError as exc:
+            raise LaunchError(f"the launcher cannot join its own router at {self.router}: {exc}") from None
+        self.watch = AliveWatch(self.session, ArmKeys(opts.arm), self._on_change)
+        for name in SERVICES:
+            self.sup.add(PartSpec(name, service_argv(name, opts, self.router, port), env=role_env(self.secure, name)))
+        deadline = time.monotonic() + opts.ready_timeout
+        while not self.watch.all_up():
+            dead = self.sup.first_dead()
+            if dead is not None:
+                time.sleep(0.1)
+                raise LaunchError(self.sup.died(dead))
+            if self.stop.is_set():
+                raise Interrupted
+            if time.monotonic() > deadline:
+                missing = ", ".join(sorted(set(SERVICES) - self.watch.alive))
+                raise LaunchError(f"no liveliness token from {missing} within {opts.ready_timeout:g} s")
+            time.sleep(0.05)
+        self.ready.set()
+        return ready_line(self.router, opts.arm, time.monotonic() - t0)
+
+    def _on_change(self, service: str, up: bool) -> None:
+        if self.ready.is_set():
+            self.log.say(f"{service} {'is back (liveliness token up)' if up else 'is gone (liveliness token lost)'}")
+
+    def start_tui(self) -> Part:
+        args = ["tui", "--arm", self.opts.arm, "--connect", self.router]
+        if self.opts.config:
+            args += ["--config", self.opts.config]
+        return self.sup.add(PartSpec("tui", armctl_argv(*args), foreground=True, env=role_env(self.secure, TUI_ROLE)))
+
+    def supervise(self, foreground: Part | None) -> None:
+        """Restart crashed parts until a stop signal (or the foreground part's exit)."""
+        while not self.stop.is_set():
+            if foreground is not None and foreground.proc is not None and foreground.proc.poll() is not None:
+                return
+            self.sup.supervise()
+            self.stop.wait(0.1)
+
+    def down(self) -> None:
+        if self.watch is not None:
+            self.watch.subscriber.undeclare()
+        if self.session is not None:
+            self.session.close()
+        self.sup.stop_all()
+        with contextlib.suppress(OSError):
+            (self.workdir / "tty").unlink(missing_ok=True)
+            self.workdir.rmdir()
+
+
+def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
+    """Bring the stack up, keep it up until Ctrl-C / SIGTERM (or the TUI exits), bring it down."""
+    log_path = (opts.log_file or default_log_file()) if opts.tui else None
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        print(f"armctl: the services' logs go to {log_path}", file=out, flush=True)
+        if opts.insecure and beyond_loopback(opts.listen):  # the router says it in the log file; here too
+            print(f"armctl: {insecure_warning(opts.listen)}", file=out, flush=True)
+    names = ("armctl", "router", "simdevice", "avrsim", *SERVICES, "tui")
+    with contextlib.ExitStack() as files:
+        stream = files.enter_context(log_path.open("a", encoding="utf-8")) if log_path else out
+        log = LogSink(stream, max(map(len, names)))
+        stop = threading.Event()
+        previous = _install_stop_handlers(stop)
+        status = 0
+        stack: Stack | None = None
+        try:
+            stack = Stack(opts, log, stop)
+            text = stack.up()
+            log.say(text)
+            if log_path is not None:
+                print(f"armctl: {text}", file=out, flush=True)
+            tui = stack.start_tui() if opts.tui else None
+            stack.supervise(tui)
+            if tui is not None and tui.proc is not None and (tui.proc.returncode or 0) > 0:
+                log.say(f"the TUI exited with status {tui.proc.returncode}")
+                status = 1
+        except Interrupted:
+            pass
+        except LaunchError as exc:
+            log.say(f"error: {exc}")
+            if log_path is not None:
+                print(f"armctl: error: {exc}", file=out, flush=True)
+            status = 1
+        finally:
+            log.say("stopping")
+            if stack is not None:
+                stack.down()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            log.say("stopped")
+    if log_path is not None:
+        print(f"armctl: stopped; the logs are in {log_path}", file=out, flush=True)
+    return status

@@ -1,0 +1,106 @@
+"""`armctl secure init` and what `--secure` / `--insecure` mean (docs/security.md).
+
+One identity per role: a small certificate authority signs one key pair per role (common name =
+the role), and the router's access control grants each common name exactly what its role needs
+(armctl/config/security/acl.json5). Every link is zenoh's TLS with mutual certificates, so what crosses
+the network is neither readable nor alterable, and nobody without a role's key gets a session.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+ROUTER = "router"
+GATEWAY, KINEMATICS, TRAJECTORY = "gateway", "kinematics", "trajectory"
+OPERATOR, VIEWER = "operator", "viewer"
+CLIENT_ROLES = (GATEWAY, KINEMATICS, TRAJECTORY, OPERATOR, VIEWER)
+ROLES = (ROUTER, *CLIENT_ROLES)
+LAUNCHER_ROLE = VIEWER  # `armctl up` itself only watches liveliness tokens
+TUI_ROLE = OPERATOR
+TLS = "transport/link/tls"
+
+
+class SecurityError(RuntimeError):
+    """A security set-up that cannot be made or used; the message says which file and why."""
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True when a zenoh endpoint (`proto/host:port`) names this host's loopback only."""
+    host = endpoint.partition("/")[2].rpartition(":")[0]
+    return host.startswith("127.") or host in ("localhost", "[::1]")
+
+
+def beyond_loopback(endpoints: Sequence[str]) -> list[str]:
+    """The endpoints that other hosts can reach."""
+    return [e for e in endpoints if not is_loopback(e)]
+
+
+def insecure_refusal(command: str, endpoints: Sequence[str]) -> str | None:
+    """Why `command` must not listen on `endpoints` without --secure (None: loopback only)."""
+    open_ = beyond_loopback(endpoints)
+    if not open_:
+        return None
+    return (
+        f"{command}: refusing to listen on {', '.join(open_)} without --secure: anyone on that network could "
+        f"move the arm. Make identities with `armctl secure init DIR` and add `--secure DIR` "
+        f"(or add --insecure to run open anyway)"
+    )
+
+
+def insecure_warning(endpoints: Sequence[str]) -> str:
+    open_ = ", ".join(beyond_loopback(endpoints))
+    return (
+        f"WARNING: --insecure: listening on {open_} with no authentication, access control or encryption; "
+        "anyone who reaches it can read and move the arm (docs/security.md)"
+    )
+
+
+def tls_endpoints(endpoints: Sequence[str]) -> list[str]:
+    """`tcp/HOST:PORT` becomes `tls/HOST:PORT`: a secured process speaks TLS only."""
+    return [f"tls/{e.removeprefix('tcp/')}" if e.startswith("tcp/") else e for e in endpoints]
+
+
+@dataclass(frozen=True)
+class SecureDir:
+    """The files of a set-up written by `armctl secure init DIR`."""
+
+    directory: Path
+
+    def config(self, role: str) -> Path:
+        """The zenoh config of a role (`router.json5` for the router): TLS identity included."""
+        return self.directory / f"{role}.json5"
+
+    @property
+    def acl(self) -> Path:
+        return self.directory / "acl.json5"
+
+    def check(self) -> SecureDir:
+        for path in (self.acl, *(self.config(role) for role in ROLES)):
+            if not path.is_file():
+                raise SecurityError(f"{path} is missing: create the set-up with `armctl secure init {self.directory}`")
+        return self
+
+
+def load_acl(path: Path) -> dict[str, Any]:
+    """The `access_control` object of an ACL file (JSON5), checked by zenoh's own config parser."""
+    try:
+        text = path.read_text(encoding="utf-8")
+        config = zenoh.Config.from_json5(f"{{access_control: {text}}}")
+    except (OSError, zenoh.ZError) as exc:
+        raise SecurityError(f"{path}: not a usable zenoh access_control file: {exc}") from None
+    return json.loads(config.get_json("access_control"))
+
+
+def has_tls_identity(config: zenoh.Config) -> bool:
+    """True when a zenoh config carries a TLS certificate of its own (a role's or the router's)."""
+    for side in ("connect", "listen"):
+        for suffix in ("certificate", "certificate_base64"):
+            if json.loads(config.get_json(f"{TLS}/{side}_{suffix}")) is not None:
+                return True
+    return False

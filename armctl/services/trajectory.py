@@ -1,0 +1,612 @@
+"""`python -m armctl.services.trajectory`: goals in, a smooth, limit-safe, fixed-rate setpoint stream out.
+
+Like ros2_control's joint_trajectory_controller, sized for a servo arm: one active goal, a new one
+preempts it (continuing from the commanded position and velocity), the stream holds between goals,
+a goal succeeds on the *measured* joint state and aborts on a tracking error or a stale state.
+
+Why the stream starts from the measured state: after this service (re)starts, after an e-stop reset
+or when the gateway comes back, the arm may be anywhere; a stream resumed from an old plan would
+jump it there (the jump ros2_control users complain of). So the stream only runs while a gateway is
+alive, its link to the device is up and its state is fresh, and it is (re)seeded from that state: a
+state gone stale or a link gone down aborts the goal and stops the stream (no brake ramp: a plan the
+gateway cannot deliver is a stale plan; the firmware's watchdog holds the arm), and the first fresh
+state afterwards seeds a hold there. Motion resumes only on a new goal.
+
+Every setpoint is stamped with the time it is *for*: the arm clock (the gateway host's, learnt
+from the stamps of joints/state and device/status along their lower envelope, so a skew between
+the hosts' clocks never matters) a lead (`[trajectory] lead_ms`) ahead of now. The gateway and the
+firmware play it then, on the device's own clock; so the plan runs `lead` ahead of the arm: a goal
+starts at the first setpoint not yet sent, continuous with what was, and succeeds or aborts on the
+measured state once the arm (not the plan) has had its time.
+
+Threads: zenoh callbacks (queries, joint state, liveliness, DH changes) and the stream thread share
+one lock; the maths lives in armctl/shared/trajectory.py, this file only decides and publishes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from armctl.services import bus
+from armctl.shared import codec
+from armctl.shared import trajectory as tr
+from armctl.shared import waypoints as wp
+from armctl.shared.arm import ArmModel
+from armctl.shared.clocksync import ClockSync
+from armctl.shared.config import MAX_RATE_HZ, ArmConfig, ConfigError
+from armctl.shared.keys import ArmKeys
+from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
+
+SERVICE = "trajectory"
+FROM_REST = ("line", "waypoints")  # goal kinds planned from rest (a goal arriving in motion brakes first)
+SETTLE_TIMEOUT_S = 1.0  # after the plan ends, the measured state has this long to come within tolerance
+COMMAND_HISTORY = 512  # recent setpoints kept to compare the measured state with what it answers
+MAX_CATCH_UP_PERIODS = 2  # a late tick integrates at most this many periods of a jog (or the lead)
+ARM_CLOCK_WINDOW_S = 10.0  # the arm clock's offset is the lower envelope of this long of stamps
+
+
+def log(text: str) -> None:
+    print(f"trajectory: {text}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class Goal:
+    """The active goal: a planned motion, or a jog integrated tick by tick."""
+
+    id: str
+    kind: str
+    start: float  # monotonic s at which the arm starts it (a lead after the goal was accepted)
+    duration: float  # s of the plan (a jog: its refresh window)
+    motion: tr.Motion | None
+    target: np.ndarray | None  # where a planned goal ends, rad
+    jog: tr.Jog | None = None
+
+
+class TrajectoryService:
+    """All decisions of the service; `tick(now)` runs on the stream thread, the handlers on zenoh's."""
+
+    def __init__(
+        self,
+        config: ArmConfig,
+        keys: ArmKeys,
+        rate_hz: float,
+        publish_command: Callable[[JointCommand], None],
+        publish_status: Callable[[msg.TrajectoryStatus], None],
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.clock = clock  # monotonic s for the handlers' decisions (tests pass a fake one)
+        self.config = config
+        self.model = ArmModel.from_config(config)
+        self.limits = tr.Limits.from_config(config)
+        self.keys = keys
+        self.period = 1.0 / rate_hz
+        self.tolerances = config.trajectory
+        self.lead = config.trajectory.lead
+        self.arm_clock = ClockSync(ARM_CLOCK_WINDOW_S, fit_rate=False)  # gateway wall s -> our monotonic s
+        self.wall_offset = time.time() - clock()  # the arm clock until a stamp arrived (one host)
+        self.publish_command = publish_command
+        self.publish_status = publish_status
+        self.lock = threading.RLock()
+        self.estop = False
+        self.gateway_alive = False
+        self.measured: JointState | None = None
+        self.measured_at = -math.inf  # monotonic s
+        self.device: DeviceStatus | None = None  # the gateway's latest device/status
+        self.streaming = False
+        self.q = np.zeros(4)  # last commanded position, rad
+        self.v = np.zeros(4)  # and velocity, rad/s
+        self.seq = 0
+        self.last_tick = -math.inf
+        self.goal: Goal | None = None
+        self.version = 0  # +1 on every change of what the stream plays (goal, seed, stop)
+        self.ramp: tuple[tr.Motion, float] | None = None  # a brake to rest outside any goal, and its start
+        self.last: msg.LastOutcome | None = None
+        self.history: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.status_at = -math.inf
+        self.status_key: tuple[Any, ...] | None = None
+
+    # ---------------------------------------------------------------- state
+
+    def fresh(self, now: float) -> bool:
+        return self.measured is not None and now - self.measured_at <= self.tolerances.state_timeout
+
+    def state_name(self) -> str:
+        if self.estop:
+            return "estop"
+        if not self.streaming:
+            return "idle"
+        return "moving" if self.goal is not None or self.ramp is not None else "holding"
+
+    def _finish(self, outcome: str, message: str, now: float) -> None:
+        """End the active goal with an outcome; aborts and cancels brake to rest from the command."""
+        goal = self.goal
+        if goal is None:
+            return
+        plan = now + self.lead  # the first setpoint not yet sent is for then
+        q, v = self._state_at(plan)
+        self.goal = None
+        self.version += 1
+        self.last = msg.LastOutcome(goal.id, outcome, message)
+        log(f"goal {goal.id} {outcome}: {message}")
+        if outcome in ("cancelled", "aborted") and self.streaming and np.any(v != 0.0):
+            self.ramp = (tr.brake(q, v, self.limits), plan)
+        self._status(now, force=True)
+
+    def _stop_stream(self, outcome_message: str, now: float) -> None:
+        self._finish("aborted", outcome_message, now)
+        self.streaming = False
+        self.ramp = None
+        self.v = np.zeros(4)
+        self.version += 1
+
+    def _status(self, now: float, force: bool = False) -> None:
+        goal = self.goal
+        progress, left = 0.0, 0.0
+        if goal is not None and goal.motion is not None and goal.duration > 0:
+            elapsed = now - goal.start
+            progress = min(1.0, max(0.0, elapsed / goal.duration))
+            left = max(0.0, goal.duration - elapsed)
+        key = (self.state_name(), None if goal is None else goal.id, self.last)
+        if not force and key == self.status_key and now - self.status_at < 1.0 / msg.STATUS_RATE_HZ:
+            return
+        self.status_key = key
+        self.status_at = now
+        self.publish_status(
+            msg.TrajectoryStatus(
+                stamp=time.time(),
+                state=key[0],
+                goal=key[1],
+                kind=None if goal is None else goal.kind,
+                progress=progress,
+                time_left=left,
+                last=self.last,
+            )
+        )
+
+    # ---------------------------------------------------------------- inputs
+
+    def on_joint_state(self, state: JointState, now: float) -> None:
+        with self.lock:
+            self.measured = state
+            self.measured_at = now
+            self.arm_clock.add(state.stamp, now)
+
+    def on_device(self, status: DeviceStatus, now: float) -> None:
+        with self.lock:
+            self.device = status
+            self.arm_clock.add(status.stamp, now)
+            if status.link != "up":
+                self.measured = None  # the stream restarts from a state the device sends once back
+                if self.streaming:
+                    self._stop_stream("the gateway's link to the device is down", now)
+                    log("stream stopped: the gateway's link to the device is down")
+
+    def on_gateway(self, alive: bool, now: float) -> None:
+        with self.lock:
+            if alive == self.gateway_alive:
+                return
+            self.gateway_alive = alive
+            log(f"gateway {'up' if alive else 'gone'}")
+            self.measured = None  # the stream (re)starts from a state the gateway sends from now on
+            self.device = None
+            if not alive:
+                self._stop_stream("the gateway went away", now)
+                self._status(now, force=True)
+
+    def on_dh(self, rows: Sequence[Any]) -> None:
+        config = self.config.with_dh(rows, source=self.keys.config_dh)
+        with self.lock:
+            self.config = config
+            self.model = ArmModel.from_config(config)
+        log("switched to the new DH table")
+
+    def on_estop(self, request: dict[str, Any]) -> dict[str, Any]:
+        action = decode_estop_request(request)
+        now = self.clock()
+        with self.lock:
+            if action == "engage":
+                if not self.estop:
+                    self.estop = True
+                    self._stop_stream("e-stop engaged", now)
+                    log("e-stop engaged: streaming stopped")
+            elif self.estop:
+                self.estop = False
+                log("e-stop reset: the stream restarts from the measured state")
+            self._status(now, force=True)
+            return estop_reply(SERVICE, self.estop)
+
+    def on_cancel(self, request: dict[str, Any]) -> dict[str, Any]:
+        wanted = msg.decode_cancel_request(request)
+        now = self.clock()
+        with self.lock:
+            goal = self.goal
+            if goal is None or (wanted is not None and wanted != goal.id):
+                return msg.cancel_reply(None)
+            self._finish("cancelled", "cancelled by request", now)
+            return msg.cancel_reply(goal.id)
+
+    def on_goal(self, request: dict[str, Any]) -> dict[str, Any]:
+        request_goal = msg.GoalRequest.from_message(request)
+        try:
+            reply = self._plan_from_rest(request_goal) if request_goal.kind in FROM_REST else None
+            if reply is None:
+                with self.lock:
+                    reply = self._accept(request_goal, self.clock())
+        except codec.MessageError as exc:  # a PlanError too
+            with self.lock:
+                self.last = msg.LastOutcome(uuid.uuid4().hex[:12], "rejected", f"{exc.code}: {exc.message}")
+                self._status(self.clock(), force=True)
+            raise
+        return reply
+
+    # ---------------------------------------------------------------- goals
+
+    def _plan_from_rest(self, request: msg.GoalRequest) -> dict[str, Any] | None:
+        """A line or waypoints from an arm at rest, planned outside the lock (a slow line or a long
+        spline takes tens of ms, which must not stall the stream). None when the arm moves, or
+        anything changed while planning: then the goal is planned under the lock."""
+        with self.lock:
+            self._ready(self.clock())
+            if self.goal is not None or self.ramp is not None or np.any(self.v != 0.0):
+                return None
+            q0, version, model = self.q.copy(), self.version, self.model
+        path, target = self._plan_at_rest(request, q0, model)
+        with self.lock:
+            if self.version != version:
+                return None
+            now = self.clock()
+            goal = Goal(uuid.uuid4().hex[:12], request.kind, now + self.lead, path.duration, path, target)
+            self._take_over(goal, now)
+            return msg.goal_reply(goal.id, path.duration)
+
+    def _plan_at_rest(
+        self, request: msg.GoalRequest, start: np.ndarray, model: ArmModel
+    ) -> tuple[tr.Motion, np.ndarray]:
+        """A line or waypoints from `start` at rest, every point checked before anything moves."""
+        if request.kind == "line":
+            path = tr.line(model, start, request.pose, request.speed, self.limits, request.profile, request.duration)
+            return path, path.q[-1]
+        command = request.waypoints
+        assert command is not None
+        points = command.points if command.points is not None else wp.solve_poses(model, command.poses, start)
+        spline, stretched = wp.plan(start, points, self.limits, command.times, command.stops)
+        if stretched:
+            log(f"waypoints: the times are too short for the limits, stretched to {spline.duration:.3f} s")
+        return spline, points[-1]
+
+    def _ready(self, now: float) -> None:
+        """Refuse a goal while nothing may move; start the stream if it waits for a first goal."""
+        if self.estop:
+            raise codec.MessageError("estop", "the e-stop is engaged: reset it first (armctl reset)")
+        if not self.gateway_alive or self.measured is None:
+            raise codec.MessageError(
+                "no_gateway", "no gateway is alive with a joint state from its device: nothing to move"
+            )
+        if not self.fresh(now):
+            age, timeout = now - self.measured_at, self.tolerances.state_timeout
+            raise codec.MessageError(
+                "stale_state", f"the gateway's joint state is {age * 1000:.0f} ms old (timeout {timeout * 1000:.0f} ms)"
+            )
+        if not self.streaming:
+            self._seed()
+
+    def _accept(self, request: msg.GoalRequest, now: float) -> dict[str, Any]:
+        self._ready(now)
+        plan = now + self.lead  # a new goal starts at the first setpoint not yet sent
+        q0, v0 = self._state_at(plan)
+        if request.kind == "jog":
+            return self._accept_jog(request.jog, q0, v0, plan)
+        goal_id = uuid.uuid4().hex[:12]
+        if request.kind in FROM_REST:
+            motion, target = self._from_rest(request, q0, v0)
+        else:
+            target = request.positions if request.kind == "joints" else self._solve(request.pose, q0)
+            motion, stretched = tr.move(q0, target, self.limits, request.profile, request.duration, v0)
+            if stretched:
+                log(
+                    f"goal {goal_id}: {request.duration:g} s is too short for the limits, stretched to "
+                    f"{motion.duration:.3f} s"
+                )
+        self._take_over(Goal(goal_id, request.kind, plan, motion.duration, motion, np.asarray(target)), now)
+        return msg.goal_reply(goal_id, motion.duration)
+
+    def _solve(self, pose: tuple[float, float, float, float] | None, current: np.ndarray) -> np.ndarray:
+        assert pose is not None
+        result = self.model.ik(*pose, current=current)
+        if result.q is None:
+            code = "limit" if any(b.reachable for b in result.branches) else "unreachable"
+            raise codec.MessageError(code, result.reason or "no IK solution")
+        return np.asarray(result.q)
+
+    def _from_rest(self, request: msg.GoalRequest, q0: np.ndarray, v0: np.ndarray) -> tuple[tr.Motion, np.ndarray]:
+        """A line or waypoints start at rest: a goal arriving in motion brakes first, and the path is
+        checked from where the brake ends."""
+        pieces: list[tr.Motion] = []
+        start = q0
+        if np.any(v0 != 0.0):
+            stop = tr.brake(q0, v0, self.limits)
+            pieces.append(stop)
+            start = stop.end()
+        path, target = self._plan_at_rest(request, start, self.model)
+        pieces.append(path)
+        motion: tr.Motion = pieces[0] if len(pieces) == 1 else tr.Plan(tuple(pieces))
+        return motion, target
+
+    def _accept_jog(
+        self, command: msg.JogCommand | None, q0: np.ndarray, v0: np.ndarray, plan: float
+    ) -> dict[str, Any]:
+        """A jog runs on plan time (now + lead), its refreshes too."""
+        assert command is not None
+        goal = self.goal
+        if goal is not None and goal.jog is not None and goal.jog.same_target(command.joint, command.axis):
+            goal.jog.refresh(command.velocity, plan)
+            return msg.goal_reply(goal.id, tr.JOG_REFRESH_S)
+        jog = tr.Jog(command.joint, command.axis, command.velocity, plan)
+        new = Goal(uuid.uuid4().hex[:12], "jog", plan, tr.JOG_REFRESH_S, None, None, jog)
+        self._take_over(new, plan - self.lead)
+        self.q, self.v = q0, v0
+        return msg.goal_reply(new.id, tr.JOG_REFRESH_S)
+
+    def _take_over(self, goal: Goal, now: float) -> None:
+        if self.goal is not None:
+            self._finish("preempted", f"preempted by goal {goal.id}", now)
+        self.ramp = None
+        self.goal = goal
+        self.version += 1
+        log(f"goal {goal.id} accepted: {goal.kind}, {goal.duration:.3f} s")
+        self._status(now, force=True)
+
+    def _seed(self) -> None:
+        """Start the stream where the arm is (measured), at rest."""
+        assert self.measured is not None
+        self.q = self.limits.clip(np.asarray(self.measured.positions, dtype=float))
+        self.v = np.zeros(4)
+        self.streaming = True
+        self.version += 1
+        self.history.clear()
+        log("stream starts from the measured state")
+
+    def _unarmed(self) -> bool:
+        """The device is up but has never had a target: it reports no joint state until it has one."""
+        d = self.device
+        return d is not None and d.link == "up" and not d.armed and not d.estop
+
+    def _seed_home(self) -> None:
+        """An unarmed arm has no measured state to start from: hobby servos have no position
+        feedback and go to their first pulse whatever is sent, so the first target is the arm
+        file's home (where IK and the seed expect the arm). Goals wait for the state that follows."""
+        self.q = self.model.home.copy()
+        self.v = np.zeros(4)
+        self.streaming = True
+        self.version += 1
+        self.history.clear()
+        log("device unarmed: the stream starts at the arm file's home")
+
+    def _state_at(self, plan: float) -> tuple[np.ndarray, np.ndarray]:
+        """What the stream commands for plan time `plan`: the running motion's sample, else the last
+        command."""
+        motion, start = self._current_motion()
+        if motion is None:
+            return self.q.copy(), self.v.copy()
+        q, v, _ = motion.sample(plan - start)
+        return q[0], v[0]
+
+    def _current_motion(self) -> tuple[tr.Motion | None, float]:
+        if self.goal is not None and self.goal.motion is not None:
+            return self.goal.motion, self.goal.start
+        if self.ramp is not None:
+            return self.ramp
+        return None, 0.0
+
+    # ---------------------------------------------------------------- the stream
+
+    def tick(self, now: float) -> None:
+        """One stream period: advance, check, publish a setpoint (when streaming) and the status."""
+        with self.lock:
+            # a late tick (a stalled process) integrates a jog over the time it missed, up to the lead:
+            # the setpoints on either side of the gap stay on the curve and the gateway fills it
+            dt = min(max(now - self.last_tick, 0.0), max(MAX_CATCH_UP_PERIODS * self.period, self.lead))
+            self.last_tick = now
+            if not self.estop and not self.streaming and self.gateway_alive:
+                if self.fresh(now):
+                    self._seed()
+                elif self._unarmed():
+                    self._seed_home()
+            if self.streaming and not self.fresh(now) and (self.goal is not None or not self._unarmed()):
+                self._stop_stale(now)  # (the stream of an unarmed device's home waits for its first state)
+            if self.streaming and not self.estop:
+                self._advance(now + self.lead, dt or self.period)
+                self._check(now)
+                self._publish(now + self.lead)
+            self._status(now)
+
+    def _stop_stale(self, now: float) -> None:
+        """The measured state went stale: abort and stop, so nothing is streamed from a plan the arm
+        may not have followed; the next fresh state re-seeds the stream there."""
+        if self.measured is None:
+            why = "no joint state from the gateway"
+        else:
+            why = f"the gateway's joint state went stale ({(now - self.measured_at) * 1000:.0f} ms old)"
+        self._stop_stream(why, now)
+        log(f"stream stopped: {why}; it restarts from the next measured state")
+
+    def _advance(self, plan: float, dt: float) -> None:
+        """The commanded state for plan time `plan` (now + lead)."""
+        goal = self.goal
+        if goal is not None and goal.jog is not None:
+            self.q, self.v, done = goal.jog.step(self.q, self.v, plan, dt, self.limits, self.model)
+            if done:
+                self._finish("succeeded", goal.jog.blocked or "jog released and at rest", plan - self.lead)
+            return
+        motion, start = self._current_motion()
+        if motion is None:
+            return
+        q, v, _ = motion.sample(plan - start)
+        self.q, self.v = q[0], v[0]
+        if self.goal is None and plan - start >= motion.duration:
+            self.ramp = None
+            self.v = np.zeros(4)
+
+    def _check(self, now: float) -> None:
+        """Succeed, or abort, on the measured state; the arm runs a lead behind the plan, so a goal's
+        time is up at its start (plan time, when the arm starts it) + duration, in real time."""
+        goal = self.goal
+        if goal is None:
+            return
+        assert self.measured is not None  # a stale state stopped the stream before this tick's check
+        measured = np.asarray(self.measured.positions, dtype=float)
+        reference = self.history.get(self.measured.command_seq) if self.measured.command_seq is not None else None
+        error = np.abs(measured - (self.q if reference is None else reference))
+        if error.max() > self.tolerances.path_tolerance:
+            j = int(np.argmax(error))
+            self._finish(
+                "aborted",
+                f"tracking error of {self.model.names[j]} (joint {j + 1}) is {math.degrees(error[j]):.1f}°, "
+                f"beyond the path tolerance of {math.degrees(self.tolerances.path_tolerance):.1f}°",
+                now,
+            )
+            return
+        if goal.target is None or now - goal.start < goal.duration:
+            return
+        off = np.abs(measured - goal.target)
+        if off.max() <= self.tolerances.goal_tolerance:
+            self._finish("succeeded", f"within {math.degrees(off.max()):.2f}° of the target", now)
+        elif now - goal.start > goal.duration + SETTLE_TIMEOUT_S:
+            j = int(np.argmax(off))
+            self._finish(
+                "aborted",
+                f"{self.model.names[j]} (joint {j + 1}) stayed {math.degrees(off[j]):.1f}° from the target, "
+                f"beyond the goal tolerance of {math.degrees(self.tolerances.goal_tolerance):.1f}°",
+                now,
+            )
+
+    def arm_time(self, local: float) -> float:
+        """The arm-clock time (the gateway host's wall clock, s) of an instant on our monotonic clock."""
+        if self.arm_clock.ready:
+            return self.arm_clock.remote(local)
+        return local + self.wall_offset
+
+    def _publish(self, plan: float) -> None:
+        self.seq += 1
+        positions = self.limits.clip(self.q)  # the last guard: nothing outside the limits leaves
+        self.history[self.seq] = positions
+        if len(self.history) > COMMAND_HISTORY:
+            self.history.popitem(last=False)
+        goal = None if self.goal is None else self.goal.id
+        self.publish_command(JointCommand(self.seq, self.arm_time(plan), positions, self.v.copy(), goal))
+
+
+def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
+    """The fixed-rate loop: tick k at anchor + k·period on the monotonic clock (no drift). A goal
+    never adds a tick: its first setpoint leaves with the next one (within a period, and for a time a
+    lead ahead, so the pins see it on time), so however many goals arrive, joints/command keeps the
+    stream's rate and the gateway's queue never floods."""
+    anchor = service.clock()
+    k = 0
+    while not stop.is_set():
+        now = service.clock()
+        due = anchor + k * service.period
+        if due > now and stop.wait(due - now):
+            break
+        try:
+            service.tick(service.clock())
+        except Exception as exc:  # a bug must not stop the stream thread silently
+            log(f"internal error in the stream: {type(exc).__name__}: {exc}")
+        k += 1
+        behind = service.clock() - (anchor + k * service.period)
+        if behind > service.period:
+            k += int(behind / service.period)
+
+
+def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float) -> None:
+    bus.realtime(log)
+    session = bus.open_session(connect)
+    commands = bus.SourcedPublisher(
+        session,
+        keys.joints_command,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+        congestion_control=zenoh.CongestionControl.BLOCK,  # a setpoint is never dropped on the way out
+    )
+    statuses = bus.SourcedPublisher(session, keys.trajectory_status)
+    gateway = bus.PeerFilter(session, keys, "gateway")  # joints/state and device/status: from it only
+    kinematics = bus.PeerFilter(session, keys, "kinematics")  # config/dh announcements: from it only
+    service = TrajectoryService(
+        config,
+        keys,
+        rate_hz,
+        lambda c: commands.put(codec.encode(c.to_message())),
+        lambda s: statuses.put(codec.encode(s.to_message())),
+    )
+
+    def on_state(m: dict[str, Any]) -> None:
+        service.on_joint_state(JointState.from_message(m), time.monotonic())
+
+    def on_device(m: dict[str, Any]) -> None:
+        service.on_device(DeviceStatus.from_message(m), time.monotonic())
+
+    def on_dh(m: dict[str, Any]) -> None:
+        service.on_dh(msg.decode_dh_change(m)[0])
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        service.on_gateway(sample.kind == zenoh.SampleKind.PUT, time.monotonic())
+
+    declared: list[Any] = [
+        gateway.subscriber,
+        kinematics.subscriber,
+        session.declare_subscriber(keys.joints_state, bus.subscriber_callback("joints/state", on_state, log, gateway)),
+        session.declare_subscriber(keys.config_dh, bus.subscriber_callback("config/dh", on_dh, log, kinematics)),
+        session.declare_subscriber(
+            keys.device_status, bus.subscriber_callback("device/status", on_device, log, gateway)
+        ),
+        session.liveliness().declare_subscriber(keys.alive("gateway"), on_alive, history=True),
+        session.declare_queryable(keys.trajectory_goal, bus.serve(service.on_goal, "goal", log)),
+        session.declare_queryable(keys.trajectory_cancel, bus.serve(service.on_cancel, "cancel", log)),
+        session.declare_queryable(keys.estop, bus.serve(service.on_estop, "estop", log)),
+        commands,
+        statuses,
+    ]
+    stop = threading.Event()
+    stream = threading.Thread(target=run_stream, args=(service, stop), name="stream", daemon=True)
+    stream.start()
+    declared += bus.declare_alive(session, keys, SERVICE)
+    log(f"serving arm {keys.arm} at {rate_hz:g} Hz")
+    try:
+        bus.wait_for_signal()
+    finally:
+        stop.set()
+        stream.join(timeout=2.0)
+        bus.close_all(session, reversed(declared))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m armctl.services.trajectory", description=__doc__.splitlines()[0])
+    bus.add_common_args(parser)
+    parser.add_argument("--rate", type=float, metavar="HZ", help="setpoint stream rate (default: the arm file's)")
+    args = parser.parse_args(argv)
+    try:
+        config, keys, connect = bus.resolve(args)
+    except ConfigError as exc:
+        parser.exit(2, f"trajectory: {exc}\n")
+    rate = args.rate if args.rate is not None else config.trajectory.rate_hz
+    if not 0.0 < rate <= MAX_RATE_HZ:
+        parser.exit(2, f"trajectory: --rate must be in (0, {MAX_RATE_HZ:g}] Hz, got {rate:g}\n")
+    run(config, keys, connect, rate)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""Setpoints stamped in time -> one pulse set per device servo frame, and what to send for them (pure).
+
+A setpoint is stamped with the host time it is *for*, a lead ahead of now. Each device frame gets
+its own pulses, interpolated between the setpoints around the frame's predicted start (the clock
+sync's fit maps device frames to host time), so the servos step once per frame on the planned
+curve whatever the phase, jitter or stalls of the stream. The frames' times advance smoothly (a
+refit is slewed in, SLEW). A frame is fixed once the newest setpoint reaches past its time; one
+whose latch point has already passed is never sent (the setpoint that came too late for it is
+counted), so nothing is ever applied late.
+
+Sending is ack-by-state and resend: the device's STATE says how far its queue reaches (frame +
+ahead); every batch carries the fixed frames beyond that, oldest first, up to the batch size, so a
+lost or corrupted message is simply sent again by the next one, long before its frame is latched.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from armctl.shared.clocksync import Fit
+
+# A batch reaches the device this long after it was decided at most (the port's transmit time, a
+# pty's or the emulator's latency); frame n's widths are latched this far into frame n - 1 at the
+# latest (after the last channel's pulse, docs/serial-protocol.md): later frames are not sent.
+SEND_AHEAD_S = 0.012
+LATCH_S = 0.011
+# A setpoint this long after the previous one starts a new stream: no interpolation across the gap.
+MAX_GAP_S = 0.25
+# With nothing new to send, frames the device has not acknowledged are sent again after this long.
+RESEND_S = 0.03
+# A frame about to become unreachable before any setpoint reached its time is filled from the newest
+# setpoint's velocity, up to this long past its stamp (a little over one period of a 50 Hz stream):
+# a setpoint held up on the network then costs no frame, only a prediction of its plan's next step.
+EXTRAPOLATE_S = 0.03
+# Frames kept after they were played, to name the setpoint each reported frame came from.
+HISTORY_FRAMES = 64
+# A frame's time follows the clock sync, but one frame's duration never differs from the fitted
+# frame period by more than this fraction: a refit (a jump of the emulator, a burst of late samples)
+# is slewed in over several frames instead of showing as one short or long step at the servo.
+SLEW = 0.2
+
+
+@dataclass(frozen=True)
+class Batch:
+    """The pulses of consecutive frames first_frame, first_frame + 1, ..."""
+
+    first_frame: int
+    pulses: tuple[tuple[int, ...], ...]
+
+    @property
+    def last_frame(self) -> int:
+        return self.first_frame + len(self.pulses) - 1
+
+
+@dataclass(frozen=True)
+class Planned:
+    """One frame's pulses and the seq of the setpoint that completed it."""
+
+    pulses: tuple[int, ...]
+    command_seq: int
+
+
+@dataclass(frozen=True)
+class _Point:
+    stamp: float
+    pulses: np.ndarray
+    seq: int
+    rate: np.ndarray  # µs/s: the plan's velocity at the setpoint, in pulse terms
+
+
+def earliest_frame(fit: Fit, now: float, frame_s: float) -> int:
+    """The first frame a batch decided at `now` still reaches before its latch point (frame n's
+    widths are latched LATCH_S into frame n - 1)."""
+    return math.floor((fit.remote(now + SEND_AHEAD_S) - LATCH_S) / frame_s) + 2
+
+
+class FrameScheduler:
+    """Frames planned from setpoints, the device's acknowledgement, and the next batch to send."""
+
+    def __init__(self, frame_s: float, batch_max: int, queue_len: int) -> None:
+        self.frame_s = frame_s
+        self.batch_max = batch_max
+        self.queue_len = queue_len
+        self._points: list[_Point] = []
+        self._frames: OrderedDict[int, Planned] = OrderedDict()
+        self.next_frame: int | None = None  # the first frame no setpoint has reached yet
+        self._next_time = 0.0  # and the host time it is planned for
+        self._acked: int | None = None  # the newest frame the device holds (its STATE's frame + ahead)
+        self.stream_start = 0  # the first frame of the current stream
+        self._sent_upto: int | None = None  # the newest frame sent since the stream (re)started
+        self._sent_at = -math.inf
+        self.late_setpoints = 0
+        self.extrapolated = 0  # frames filled from a setpoint's velocity (EXTRAPOLATE_S)
+
+    def clear(self) -> None:
+        """Forget the stream and every planned frame (e-stop, reset, a new link): it starts afresh."""
+        self._points.clear()
+        self._frames.clear()
+        self.next_frame = None
+        self._sent_upto = None
+        self._sent_at = -math.inf
+
+    def add(
+        self,
+        stamp: float,
+        pulses: tuple[int, ...],
+        seq: int,
+        fit: Fit,
+        earliest: int,
+        rate: tuple[float, ...] | None = None,
+    ) -> bool:
+        """Take a setpoint for host time `stamp` (and its velocity, µs/s); fixes every frame it
+        reaches. Returns whether it came too late for one of its frames (then also counted in
+        `late_setpoints`)."""
+        point = _Point(
+            stamp, np.asarray(pulses, dtype=float), seq, np.zeros(len(pulses)) if rate is None else np.asarray(rate)
+        )
+        late = False
+        if self.next_frame is None or not self._points or stamp - self._points[-1].stamp > MAX_GAP_S:
+            first = math.ceil(fit.remote(stamp) / self.frame_s - 1e-9)  # the first frame at or after it
+            late = first < earliest
+            self._points = []
+            self.next_frame = self.stream_start = max(first, earliest)
+            self._next_time = fit.local(self.next_frame * self.frame_s)
+            self._sent_upto = self.next_frame - 1
+        self._points = [*self._points[-1:], point]
+        n, t = self.next_frame, self._next_time
+        while t <= stamp:
+            if n >= earliest:
+                self._frames[n] = Planned(self._at(t), seq)
+            else:
+                late = True
+            n, t = n + 1, self._time_after(n, t, fit)
+        self.next_frame, self._next_time = n, t
+        if late:
+            self.late_setpoints += 1
+        return late
+
+    def extend(self, fit: Fit, earliest: int, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """At its last chance (it is the earliest frame still reachable), fix the next frame no
+        setpoint reached yet from the newest one's velocity, within [lo, hi] µs, when it lies at most
+        EXTRAPOLATE_S past that setpoint. Returns whether it did."""
+        if self.next_frame != earliest or not self._points:
+            return False
+        newest = self._points[-1]
+        t = self._next_time
+        if t - newest.stamp > EXTRAPOLATE_S:
+            return False
+        value = np.clip(newest.pulses + newest.rate * (t - newest.stamp), lo, hi)
+        self._frames[earliest] = Planned(tuple(int(p) for p in np.rint(value)), newest.seq)
+        self.next_frame, self._next_time = earliest + 1, self._time_after(earliest, t, fit)
+        self.extrapolated += 1
+        return True
+
+    def _time_after(self, n: int, t: float, fit: Fit) -> float:
+        """Frame n + 1's time, given frame n's: the fit's, slewed to within SLEW of its period."""
+        period = fit.rate * self.frame_s
+        return min(max(fit.local((n + 1) * self.frame_s), t + (1 - SLEW) * period), t + (1 + SLEW) * period)
+
+    def _at(self, t: float) -> tuple[int, ...]:
+        """The pulses at host time t, interpolated between the setpoints around it."""
+        if len(self._points) == 1 or t <= self._points[0].stamp:
+            value = self._points[-1].pulses if t > self._points[0].stamp else self._points[0].pulses
+        else:
+            a, b = self._points
+            value = a.pulses + (b.pulses - a.pulses) * ((t - a.stamp) / (b.stamp - a.stamp))
+        return tuple(int(p) for p in np.rint(value))
+
+    def ack(self, frame: int, ahead: int, queued: int) -> None:
+        """A STATE: the device is in `frame` and holds `queued` entries up to frame + ahead."""
+        self._acked = frame + ahead if queued else frame
+        while self._frames and next(iter(self._frames)) < frame - HISTORY_FRAMES:
+            self._frames.popitem(last=False)
+
+    def planned(self, frame: int) -> Planned | None:
+        """What was planned for a frame (recent ones only), None when nothing was."""
+        return self._frames.get(frame)
+
+    def batch(self, now: float, earliest: int) -> Batch | None:
+        """The next message's frames: those past the device's acknowledged queue (and past what is
+        still reachable), oldest first, at most batch_max; None when nothing is due. Frames already
+        sent go again only when unacknowledged for RESEND_S."""
+        if self._sent_upto is None:
+            return None
+        acked = self.stream_start - 1 if self._acked is None else min(self._acked, self._sent_upto)
+        first = max(acked + 1, earliest, self.stream_start)
+        last = min(first + self.batch_max, earliest - 2 + self.queue_len)  # the device refuses beyond
+        run: list[tuple[int, ...]] = []
+        for n in range(first, last):
+            planned = self._frames.get(n)
+            if planned is None:
+                break
+            run.append(planned.pulses)
+        if not run:
+            return None
+        batch = Batch(first, tuple(run))
+        if batch.last_frame <= self._sent_upto and now - self._sent_at < RESEND_S:
+            return None
+        self._sent_upto = max(self._sent_upto, batch.last_frame)
+        self._sent_at = now
+        return batch

@@ -1,0 +1,70 @@
+"""The gateway's safety policy for setpoints (pure): which joints/command samples may reach a servo.
+
+A setpoint is stamped with the arm-clock time it is *for* (the gateway host's wall clock, a lead
+ahead of now). It is refused, counted and named when it is outside the joint limits, stamped long
+past (stale) or implausibly far ahead, out of order, sent while the e-stop is engaged, sent before
+the latest re-sync or reset, or sent while the trajectory service is gone. A refused setpoint
+changes nothing: in particular one stamped an hour ahead does not become the "previous" stamp that
+every later one would be out of order against.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from armctl.shared.calibration import limit_violations
+from armctl.shared.config import JointConfig
+from armctl.shared.messages.joints import JointCommand
+
+STALE_S = 0.5  # a setpoint stamped this long ago is stale; a stream silent this long is stale
+MAX_AHEAD_S = 1.0  # a setpoint stamped further ahead than this is refused (the lead is at most 0.5 s)
+
+
+class SetpointPolicy:
+    """The decisions about one command stream; times are the gateway host's wall clock (s)."""
+
+    def __init__(self, joints: Sequence[JointConfig]) -> None:
+        self.joints = joints
+        self.fresh_after = 0.0  # setpoints stamped before this are from before a re-sync or reset
+        self.last_stamp: float | None = None
+        self.estop = False  # engaged here (the firmware latches it too)
+        self.trajectory_alive: bool | None = None  # None until its liveliness token was seen
+
+    def restart(self, now: float) -> None:
+        """A re-sync or an e-stop reset: only setpoints stamped from now on are taken."""
+        self.fresh_after = now
+        self.last_stamp = None
+
+    def engage(self) -> None:
+        self.estop = True
+
+    def reset(self, now: float) -> None:
+        self.estop = False
+        self.restart(now)
+
+    def trajectory(self, alive: bool, now: float) -> None:
+        """The trajectory service came or went; setpoints still in flight from a gone one are stale."""
+        self.trajectory_alive = alive
+        if not alive:
+            self.restart(now)
+
+    def refusal(self, cmd: JointCommand, now: float) -> str | None:
+        """Why `cmd` must not reach the device, None when it may; an accepted one becomes the
+        previous setpoint that the next must follow."""
+        problems = limit_violations(self.joints, cmd.positions)
+        if problems:
+            return "outside the joint limits: " + "; ".join(problems)
+        if self.estop:
+            return "e-stop engaged"
+        if self.trajectory_alive is False:
+            return "stale: the trajectory service is gone from liveliness"
+        if cmd.stamp < now - STALE_S:
+            return f"stale: stamped for {now - cmd.stamp:.3f} s ago"
+        if cmd.stamp > now + MAX_AHEAD_S:
+            return f"stamped {cmd.stamp - now:.3f} s ahead, more than {MAX_AHEAD_S:g} s: a clock is wrong"
+        if cmd.stamp < self.fresh_after:
+            return "stale: stamped before the link re-synchronised or the e-stop was reset"
+        if self.last_stamp is not None and cmd.stamp <= self.last_stamp:
+            return "out of order: stamped no later than the previous setpoint"
+        self.last_stamp = cmd.stamp
+        return None

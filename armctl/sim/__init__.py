@@ -1,0 +1,1 @@
+"""Simulated devices: a Python stand-in for the firmware and the real firmware in simavr."""

@@ -1,0 +1,920 @@
+"""`armctl tui`: the Textual app, a zenoh client of the running services.
+
+Threads: zenoh callbacks hand events to `deliver`, which only posts a Textual message (thread-safe);
+blocking queries run in thread workers and come back through `call_from_thread`. Widgets are touched
+on the app's own thread only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import re
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+from textual import on, work
+from textual.app import App, ComposeResult, SystemCommand
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.css.query import NoMatches
+from textual.message import Message
+from textual.screen import Screen
+from textual.widgets import Button, Checkbox, Footer, Input, Select, TabbedContent, TabPane, Tabs
+
+from armctl.services.bus import RemoteError
+from armctl.shared.arm import ArmModel
+from armctl.shared.calibration import pulses_to_angles
+from armctl.shared.config import ArmConfig, DHRow
+from armctl.shared.keys import SERVICES, ArmKeys
+from armctl.shared.messages.trajectory import GoalRequest, decode_goal_reply
+from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
+from armctl.tui import client as ev
+from armctl.tui.widgets import (
+    DH_FIELDS,
+    JOG_KEYS,
+    ArmView,
+    CalibrateScreen,
+    ConfirmReset,
+    DhEditor,
+    EstopBanner,
+    JointPlot,
+    JointsPanel,
+    MotionBar,
+    PoseEntry,
+    StatusBar,
+    TeachPanel,
+    WrappingLog,
+)
+
+HISTORY_S = 10.0
+REDRAW_HZ = 20.0
+PLOT_HZ = 10.0
+ESTOP_KEY = "f12"
+LOG_LINES = 2000
+ERRORS_KEPT = 500  # a flood of bad messages must not grow memory without bound
+_DH_CELL = re.compile(r"joint\[(\d)\]\.(a|alpha|d|theta_offset)\b")
+
+
+class Client(Protocol):
+    """What the app needs of its zenoh side (tui.client.ArmClient; tests may inject another)."""
+
+    keys: ArmKeys
+    endpoints: tuple[str, ...]
+
+    def start(self, sink: Callable[[Any], None]) -> None: ...
+    def stop(self) -> None: ...
+    def ik(self, x: float, y: float, z: float, phi: float, current: Any) -> dict[str, Any]: ...
+    def get_dh(self) -> tuple[tuple[DHRow, ...], Any]: ...
+    def set_dh(self, rows: Any) -> tuple[tuple[DHRow, ...], Any]: ...
+    def set_servo(self, request: dict[str, Any]) -> dict[str, Any]: ...
+    def goal(self, request: GoalRequest) -> dict[str, Any]: ...
+    def cancel(self) -> dict[str, Any]: ...
+    def estop(self, action: str) -> list[Any]: ...
+    def jog_press(self, joint: int, velocity: float) -> None: ...
+    def jog_release(self) -> None: ...
+
+
+class ClientEvent(Message):
+    """An event of the zenoh side, on its way to the app's thread."""
+
+    def __init__(self, event: Any) -> None:
+        super().__init__()
+        self.event = event
+
+    def can_replace(self, message: Message) -> bool:
+        """A newer joint state or pose replaces one not yet shown (the UI keeps up at any rate)."""
+        return (
+            isinstance(message, ClientEvent)
+            and type(message.event) is type(self.event)
+            and isinstance(self.event, ev.JointsUpdate | ev.PoseUpdate)
+        )
+
+
+class Pane(TabPane):
+    """A tab pane that never pulls the view back to itself once hidden. Textual may hand the focus of
+    a button hidden by a tab switch to a sibling of it, in the hidden pane, which would switch the
+    tabs straight back (so the digits "did nothing" while a button had focus); the focus goes nowhere
+    instead, and the letter keys jog again."""
+
+    def on_tab_pane_focused(self, event: TabPane.Focused) -> None:
+        if not self.display:
+            event.stop()
+            self.screen.set_focus(None)
+
+
+class MainScreen(Screen):
+    """Everything on one screen, in tabs; the status bar, progress and footer stay in view.
+
+    Nothing has focus at first, so the jog keys work at once (Escape leaves an input again). The tab
+    bar takes no focus (the digits and the mouse switch tabs): Tab from nothing lands in the active
+    tab's first field, never on the bar, whose digit keys would switch tabs under the typing."""
+
+    AUTO_FOCUS = None
+
+    def __init__(self, model: ArmModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def on_mount(self) -> None:
+        self.query_one(Tabs).can_focus = False
+        self.app.call_after_refresh(self.app.connect)
+
+    def compose(self) -> ComposeResult:
+        yield StatusBar(id="status")
+        yield EstopBanner(id="estop-banner")
+        with TabbedContent(id="tabs", initial="tab-arm"):
+            with Pane("Arm", id="tab-arm"), Horizontal(classes="split"):
+                yield JointsPanel(self.model, id="joints")
+                with Vertical(classes="views"):
+                    yield ArmView(id="arm-view")
+                    yield JointPlot(HISTORY_S, id="plot")
+            with Pane("Pose", id="tab-pose"), Horizontal(classes="split"):
+                yield PoseEntry(id="pose-entry")
+                yield ArmView(id="pose-view")
+            with Pane("DH", id="tab-dh"):
+                yield DhEditor(self.model.names, id="dh")
+            with Pane("Log", id="tab-log"):
+                yield WrappingLog(LOG_LINES, id="log")
+            with Pane("Teach", id="tab-teach"):
+                yield TeachPanel(id="teach")
+        yield MotionBar(id="motion")
+        yield Footer()
+
+
+class ArmApp(App):
+    """The armctl terminal UI."""
+
+    CSS_PATH = "app.tcss"
+    TITLE = "armctl"
+    BINDINGS: ClassVar[list[Binding]] = [
+        Binding(ESTOP_KEY, "estop", "E-STOP", priority=True, key_display="F12"),
+        Binding("ctrl+r", "reset_estop", "Reset e-stop", priority=True),
+        Binding("m", "move", "Move"),
+        Binding("l", "move_line", "Line"),
+        Binding("c", "cancel", "Cancel"),
+        Binding("h", "home", "Home"),
+        Binding("escape", "leave_input", "Jog keys", show=False),
+        *(
+            Binding(key, f"jog({joint + 1}, {sign})", f"jog {joint + 1}{'+' if sign > 0 else '-'}", show=False)
+            for joint, pair in enumerate(JOG_KEYS)
+            for key, sign in zip(pair, (1, -1), strict=True)
+        ),
+        Binding("1", "tab('tab-arm')", "Arm", show=False),
+        Binding("2", "tab('tab-pose')", "Pose", show=False),
+        Binding("3", "tab('tab-dh')", "DH", show=False),
+        Binding("4", "tab('tab-log')", "Log", show=False),
+        Binding("5", "tab('tab-teach')", "Teach", show=False),
+        Binding("t", "store_waypoint", "Store", show=False),
+        Binding("p", "play_waypoints", "Play"),
+        *(
+            Binding(
+                key.upper(), f"step({joint + 1}, {sign})", f"step {joint + 1}{'+' if sign > 0 else '-'}", show=False
+            )
+            for joint, pair in enumerate(JOG_KEYS)
+            for key, sign in zip(pair, (1, -1), strict=True)
+        ),
+    ]
+
+    def __init__(self, config: ArmConfig, client: Client) -> None:
+        super().__init__()
+        self.config = config
+        self.client = client
+        self.model = ArmModel.from_config(config)
+        self.measured: np.ndarray | None = None
+        self.pose: ev.PoseUpdate | None = None  # as the kinematics service computes it
+        self.target: np.ndarray | None = None
+        self.history: deque[tuple[float, np.ndarray]] = deque()
+        self.alive = dict.fromkeys(SERVICES, False)
+        self.estop_sources = {"device": False, "trajectory": False, "local": False}
+        self.estop_confirmed: list[str] | None = None  # services that confirmed this client's e-stop
+        self.pose_solution: np.ndarray | None = None
+        self.waypoint_path = waypoint_file(config.source)
+        self.waypoints: list[Waypoint] = []
+        self.pulses: tuple[int, ...] | None = None  # the measured servo pulses, µs
+        self.calibration_references: list[tuple[float, float]] = []  # (joint angle rad, pulse µs)
+        self.calibration: Any = None  # a shared.arm_file.Calibration, once two references make one
+        self.calibration_pulse: int | None = None  # the pulse the latest calibration step aimed at
+        self.looping = False  # play the waypoints again whenever the last play succeeded
+        self.loop_goal: str | None = None  # the play running while looping
+        self.errors: deque[str] = deque(maxlen=ERRORS_KEPT)  # the latest, for tests and the curious
+        self._stale_drawing = False
+        self._shown: tuple | None = None  # what the joints panel and drawings show now
+        self._plotted = -math.inf  # monotonic time of the latest plot
+        self.main = MainScreen(self.model)
+
+    # -------------------------------------------------------------- lifecycle
+
+    def get_default_screen(self) -> Screen:
+        return self.main
+
+    def connect(self) -> None:
+        """Once the main screen is up: show the arm file's table, then start the zenoh side."""
+        self.main.query_one(DhEditor).show_table(self.model.dh, "from the arm file")
+        self._load_waypoints()
+        self._redraw()
+        self.set_interval(1.0 / REDRAW_HZ, self._redraw_if_stale)
+        self.client.start(self.deliver)
+
+    def on_unmount(self) -> None:
+        self.client.stop()
+
+    def deliver(self, event: Any) -> None:
+        """The client's sink; runs on zenoh and client threads, so it only posts a message."""
+        self.post_message(ClientEvent(event))
+
+    def log_line(self, line: str, error: bool = False) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        self.main.query_one("#log", WrappingLog).write_line(f"{stamp} {'ERROR ' if error else ''}{line}")
+        if error:
+            self.errors.append(line)
+
+    # -------------------------------------------------------------- events from the zenoh side
+
+    def on_client_event(self, message: ClientEvent) -> None:
+        with contextlib.suppress(NoMatches):  # arrived while the app is closing and its widgets are gone
+            self._handle(message.event)
+
+    def _handle(self, event: Any) -> None:
+        status = self.main.query_one(StatusBar)
+        match event:
+            case ev.Connection(connected=connected, endpoints=endpoints, message=words):
+                status.show_connection(connected, endpoints, words)
+                self.log_line(f"router {'connected' if connected else 'disconnected'} {words}".strip())
+            case ev.Presence(service=service, alive=alive):
+                self.alive[service] = alive
+                status.show_presence(service, alive)
+                self.log_line(f"{service} {'present' if alive else 'absent'}")
+                if service == "gateway" and not alive:
+                    self._device(None)
+                if service == "kinematics" and alive:
+                    self.fetch_dh()
+            case ev.JointsUpdate(state=state):
+                self.measured = np.asarray(state.positions, dtype=float)
+                self.pulses = tuple(state.pulses_us)
+                if isinstance(self.screen, CalibrateScreen):
+                    self.screen.show_pulse(self.pulses[self.screen.joint])
+                self.history.append((state.stamp, self.measured))
+                while self.history and self.history[0][0] < state.stamp - HISTORY_S:
+                    self.history.popleft()
+                self._stale_drawing = True
+            case ev.DeviceUpdate(status=device):
+                self._device(device)
+            case ev.TrajectoryUpdate(status=traj):
+                self.main.query_one(MotionBar).show(traj)
+                self._set_estop("trajectory", traj.state == "estop")
+                if traj.last is not None and traj.last.goal == self.loop_goal:
+                    self._play_ended(traj.last.outcome)
+            case ev.PoseUpdate():
+                self.pose = event
+                self._stale_drawing = True
+            case ev.DhUpdate(rows=rows, version=version):
+                self._use_dh(rows, version)
+            case ev.BadMessage(key=key, error=error):
+                self.log_line(f"bad message on {key}: {error}", error=True)
+            case ev.JogProblem(message=words):
+                self.notify(words, severity="warning", timeout=3)
+                self.log_line(words, error=True)
+
+    def _device(self, device: Any) -> None:
+        self.main.query_one(StatusBar).show_device(device)
+        self._set_estop("device", bool(device and device.estop))
+
+    def _set_estop(self, source: str, engaged: bool) -> None:
+        """Sources: "local" (pressed here) until a service reports the e-stop itself; then the
+        reports of the device and trajectory decide (so a reset elsewhere shows here too)."""
+        if source != "local" and engaged:
+            self.estop_sources["local"] = False
+        self.estop_sources[source] = engaged
+        self._show_estop()
+
+    def _show_estop(self) -> None:
+        engaged = self.estop_engaged
+        self.main.set_class(engaged, "-estop")
+        if not engaged:
+            return
+        who = sorted({s for s in ("device", "trajectory") if self.estop_sources[s]} | set(self.estop_confirmed or ()))
+        if who:
+            words = f"E-STOP ENGAGED ({', '.join(who)}) — motion stopped"
+        elif self.estop_confirmed is None:
+            words = "E-STOP PRESSED — waiting for the services to confirm"
+        else:
+            words = "E-STOP PRESSED — NO SERVICE CONFIRMED IT: cut the power"
+        self.main.query_one(EstopBanner).update(f"■ {words} ■   ctrl+r: reset")
+
+    @property
+    def estop_engaged(self) -> bool:
+        return any(self.estop_sources.values())
+
+    def _use_dh(self, rows: tuple[DHRow, ...], version: Any) -> None:
+        try:
+            self.model = ArmModel.from_config(self.config.with_dh(rows, "DH table from kinematics"))
+        except ValueError as exc:
+            self.log_line(f"kinematics announced a DH table the TUI cannot use: {exc}", error=True)
+            return
+        self.main.query_one(DhEditor).show_table(rows, version)
+        self._redraw()
+
+    def _redraw_if_stale(self) -> None:
+        """Joint states and poses come at the gateway's rate; the screen follows at REDRAW_HZ at most."""
+        if self._stale_drawing:
+            with contextlib.suppress(NoMatches):  # the app is closing and its widgets are gone
+                self._redraw()
+
+    def _redraw(self) -> None:
+        """Show the latest state: readouts always (they repaint only on change), the joints and the
+        drawings when what they show changed, the scrolling plot at PLOT_HZ at most."""
+        self._stale_drawing = False
+        screen = self.main
+        position, phi = (None, None) if self.pose is None else (self.pose.position, self.pose.phi)
+        screen.query_one(JointsPanel).show_pose(position, phi)
+        screen.query_one(DhEditor).show_fk(position, phi)
+        ghost = self.pose_solution if self.pose_solution is not None else self.target
+        shown = (id(self.model), *(None if a is None else a.tobytes() for a in (self.measured, self.target, ghost)))
+        if shown != self._shown:
+            self._shown = shown
+            screen.query_one(JointsPanel).show(self.measured, self.target)
+            screen.query_one("#arm-view", ArmView).show(self.model, self.measured, self.target)
+            screen.query_one("#pose-view", ArmView).show(self.model, self.measured, ghost)
+        now = time.monotonic()
+        if now - self._plotted < 1.0 / PLOT_HZ:
+            self._stale_drawing = True  # plotted on a later tick
+            return
+        self._plotted = now
+        if self.history:
+            stamps = np.array([s for s, _ in self.history])
+            angles = np.array([q for _, q in self.history])
+        else:
+            stamps, angles = np.zeros(0), np.zeros((0, 4))
+        screen.query_one(JointPlot).show(self.model, stamps, angles)
+
+    # -------------------------------------------------------------- background queries
+
+    @work(thread=True, group="query")
+    def run_call(self, what: str, call: Callable[[], Any], done: Callable[[Any], None] | None = None) -> None:
+        """Run a blocking client call off the event loop; its result or error comes back on the UI thread."""
+        try:
+            result = call()
+        except RemoteError as exc:
+            self.call_from_thread(self._failed, what, exc)
+            return
+        except ValueError as exc:
+            self.call_from_thread(self._failed, what, RemoteError("malformed", str(exc)))
+            return
+        if done is not None:
+            self.call_from_thread(done, result)
+
+    def _failed(self, what: str, error: RemoteError) -> None:
+        self.log_line(f"{what}: {error.code}: {error.message}", error=True)
+        self.notify(f"{what}: {error.message}", title=error.code, severity="error", timeout=6)
+        if what.startswith("pose"):
+            self.main.query_one(PoseEntry).show_reason(error.message)
+        if what == "E-stop":  # nobody could be asked (no router): say so on the banner
+            self._estop_engaged([])
+
+    def fetch_dh(self) -> None:
+        self.run_call("DH table", self.client.get_dh, lambda result: self._use_dh(*result))
+
+    # -------------------------------------------------------------- e-stop
+
+    def action_estop(self) -> None:
+        """Engage at once (shown before any service answers), then ask every e-stop queryable."""
+        self.estop_confirmed = None
+        self._set_estop("local", True)
+        self.client.jog_release()
+        self.run_call("E-stop", lambda: self.client.estop("engage"), self._estop_engaged)
+
+    def _estop_engaged(self, replies: list[Any]) -> None:
+        self.estop_confirmed = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
+        self._show_estop()
+        confirmed = ", ".join(self.estop_confirmed) or "nobody"
+        self.log_line(f"e-stop engaged; confirmed by {confirmed}", error=not self.estop_confirmed)
+
+    def action_reset_estop(self) -> None:
+        def answered(yes: bool | None) -> None:
+            if yes:
+                self.run_call("E-stop reset", lambda: self.client.estop("reset"), self._estop_reset)
+
+        self.push_screen(ConfirmReset(), answered)
+
+    def _estop_reset(self, replies: list[Any]) -> None:
+        still = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
+        errors = [r.message for r in replies if isinstance(r, RemoteError)]
+        if still or errors:
+            self.log_line(f"e-stop reset refused: {', '.join(still + errors)}", error=True)
+            return
+        self.estop_confirmed = []
+        self._set_estop("local", False)
+        self.log_line("e-stop reset")
+
+    # -------------------------------------------------------------- motion
+
+    def _number(self, selector: str, what: str, default: float | None = None) -> float | None:
+        """An Input's number; blank gives `default`; anything else is refused with words."""
+        text = self.main.query_one(selector, Input).value.strip()
+        if not text:
+            return default
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"{what}: {text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ValueError(f"{what} must be finite")
+        return value
+
+    def _motion_options(self) -> dict[str, Any]:
+        """Duration (blank: as fast as the joints' limits allow) and profile of the next move."""
+        duration = self._number("#duration", "duration")
+        if duration is not None and duration <= 0:
+            raise ValueError("duration must be > 0 s (blank: from the joints' speed limits)")
+        return {"duration": duration, "profile": str(self.main.query_one("#profile", Select).value)}
+
+    def _send_goal(
+        self, request: GoalRequest, target: np.ndarray | None, then: Callable[[str], None] | None = None
+    ) -> None:
+        def accepted(reply: dict[str, Any]) -> None:
+            goal, duration = decode_goal_reply(reply)
+            if then is not None:
+                then(goal)
+            self.target = target
+            if target is not None:
+                self.main.query_one(JointsPanel).show_target(target)
+            self._redraw()
+            self.log_line(f"goal {goal} accepted ({request.kind}, {duration:.2f} s)")
+
+        self.run_call(f"{request.kind} goal", lambda: self.client.goal(request), accepted)
+
+    def _refuse(self, words: str) -> None:
+        self.notify(words, severity="error", timeout=5)
+        self.log_line(words, error=True)
+
+    def action_move_joints(self) -> None:
+        """Move to the typed target angles (a blank one keeps the joint where it is)."""
+        try:
+            base = self.measured if self.measured is not None else self.model.home
+            values = [self._number(f"#target-{i + 1}", f"{self.model.names[i]} target") for i in range(4)]
+            target = np.array([base[i] if v is None else math.radians(v) for i, v in enumerate(values)])
+            request = GoalRequest("joints", positions=target, **self._motion_options())
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self._send_goal(request, target)
+
+    def action_home(self) -> None:
+        try:
+            request = GoalRequest("joints", positions=self.model.home.copy(), **self._motion_options())
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self._send_goal(request, self.model.home.copy())
+
+    def action_cancel(self) -> None:
+        self.looping = False
+        self.client.jog_release()
+        self.run_call("cancel", self.client.cancel, lambda _: self.log_line("goal cancelled"))
+
+    def action_jog(self, joint: int, sign: int) -> None:
+        """One press or key repeat; the client refreshes the jog goal while presses keep coming."""
+        try:
+            speed = self._number("#jog-speed", "jog speed", 30.0)
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self.target = None
+        self.client.jog_press(joint, sign * math.radians(abs(speed or 0.0)))
+
+    def action_leave_input(self) -> None:
+        """Escape: out of a text field, so the letter keys jog again."""
+        if isinstance(self.focused, Input):
+            self.set_focus(None)
+
+    def action_tab(self, tab: str) -> None:
+        self.main.query_one(TabbedContent).active = tab
+
+    @property
+    def active_tab(self) -> str:
+        return self.main.query_one(TabbedContent).active
+
+    @on(TabbedContent.TabActivated)
+    def _tab_shown(self, event: TabbedContent.TabActivated) -> None:
+        """Keys never go to a field out of view: a focus left in the hidden tab goes nowhere (the
+        letter keys jog again, Tab lands in this tab's first field); the footer shows this tab's keys."""
+        focused = self.focused
+        if focused is not None and event.pane not in focused.ancestors:
+            self.set_focus(None)
+        self.refresh_bindings()
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        """m moves what the tab in view shows (the Arm tab's targets, the Pose tab's pose) and l runs
+        the Pose tab's line; neither moves the arm from a tab whose fields are out of view."""
+        if action == "move":
+            return self.active_tab in ("tab-arm", "tab-pose")
+        if action == "move_line":
+            return self.active_tab == "tab-pose"
+        if action == "play_waypoints":
+            return self.active_tab == "tab-teach"
+        return True
+
+    def action_move(self) -> None:
+        if self.active_tab == "tab-pose":
+            self.action_move_pose()
+        elif self.active_tab == "tab-arm":
+            self.action_move_joints()
+
+    # -------------------------------------------------------------- pose entry
+
+    def _pose(self) -> tuple[float, float, float, float]:
+        values = [self._number(f"#pose-{n}", n) for n in ("x", "y", "z", "phi")]
+        if any(v is None for v in values):
+            raise ValueError("enter x, y, z (mm) and φ (°)")
+        x, y, z, phi = values
+        return x / 1000.0, y / 1000.0, z / 1000.0, math.radians(phi)
+
+    def _solve_then(self, then: Callable[[np.ndarray], None] | None, line: bool = False) -> None:
+        """Solve the typed pose, list every branch, mark and ghost the one that will run, then `then(q)`.
+
+        A joint-space move runs the branch nearest the measured angles (kinematics' choice); a line
+        cannot change branch on the way, so it runs the branch the arm is on now (or nothing)."""
+        try:
+            x, y, z, phi = self._pose()
+        except ValueError as exc:
+            self.main.query_one(PoseEntry).show_reason(str(exc))
+            return
+        measured = self.measured
+
+        def solved(reply: dict[str, Any]) -> None:
+            why = "valid and nearest the measured angles"
+            if line and reply.get("q") is not None and measured is not None:
+                reply, why = self._line_branch(reply, measured)
+            self.main.query_one(PoseEntry).show_solution(reply, why)
+            q = reply.get("q")
+            self.pose_solution = None if q is None else np.asarray(q, dtype=float)
+            self._redraw()
+            if then is not None and self.pose_solution is not None:
+                then(self.pose_solution)
+
+        self.run_call("pose solve", lambda: self.client.ik(x, y, z, phi, measured), solved)
+
+    def _line_branch(self, reply: dict[str, Any], measured: np.ndarray) -> tuple[dict[str, Any], str]:
+        """The IK reply with the branch of the measured configuration chosen (a line keeps it), or
+        nothing chosen and the reason when the target lies off that branch."""
+        here = self.model.ik(*(float(c) for c in self.model.pose(measured)), current=measured).branches
+        own = min((b for b in here if b.q is not None), key=lambda b: float(np.sum((np.asarray(b.q) - measured) ** 2)))
+        branch = reply["branches"][own.index]
+        if branch.get("valid"):
+            return {**reply, "chosen": own.index, "q": branch["q"]}, f"a line keeps the arm's branch ({own.name})"
+        reason = f"a line cannot change IK branch, and the target is not reachable on the arm's ({own.name}): use Move"
+        return {**reply, "chosen": None, "q": None, "reason": reason}, ""
+
+    def action_solve(self) -> None:
+        self._solve_then(None)
+
+    def action_move_pose(self) -> None:
+        """Solve (to list the branches and ghost the chosen one), then move to exactly that branch: it
+        goes as a joints goal, so the trajectory service cannot choose another from its own state."""
+        try:
+            options = self._motion_options()
+        except ValueError as exc:
+            self.main.query_one(PoseEntry).show_reason(str(exc))
+            return
+        self._solve_then(lambda q: self._send_goal(GoalRequest("joints", positions=q, **options), q))
+
+    def action_move_line(self) -> None:
+        """Solve on the arm's own branch (the one a line keeps) and ghost it, then run the line."""
+        try:
+            pose = self._pose()
+            profile = self._motion_options()["profile"]
+            speed = self._number("#line-speed", "line speed", 50.0)
+            if speed is None or speed <= 0:
+                raise ValueError("line speed must be > 0 mm/s")
+        except ValueError as exc:
+            self.main.query_one(PoseEntry).show_reason(str(exc))
+            return
+        request = GoalRequest("line", pose=pose, profile=profile, speed=speed / 1000.0)
+        self._solve_then(lambda q: self._send_goal(request, q), line=True)
+
+    # -------------------------------------------------------------- teach-in
+
+    def _load_waypoints(self) -> None:
+        teach = self.main.query_one(TeachPanel)
+        if not self.waypoint_path.exists():
+            teach.show_status(f"{self.waypoint_path}: no waypoints yet (t stores where the arm is)")
+        else:
+            try:
+                self.waypoints = load_waypoints(self.waypoint_path)
+            except ValueError as exc:  # a ConfigError
+                teach.show_status(str(exc), bad=True)
+                self.log_line(str(exc), error=True)
+                return
+            teach.show_status(f"{self.waypoint_path}: {len(self.waypoints)} waypoints")
+        teach.show_waypoints(self.waypoints)
+
+    def _save_waypoints(self, done: str, selected: int | None = None) -> None:
+        teach = self.main.query_one(TeachPanel)
+        try:
+            self.waypoint_path.write_text(format_waypoints(self.waypoints, self.config.source), encoding="utf-8")
+        except OSError as exc:
+            teach.show_status(f"{self.waypoint_path}: cannot be written: {exc.strerror or exc}", bad=True)
+            return
+        teach.show_waypoints(self.waypoints, selected)
+        teach.show_status(f"{self.waypoint_path}: {done}")
+        self.log_line(f"waypoints: {done}")
+
+    def action_store_waypoint(self) -> None:
+        """Store the measured joints as a waypoint (the name typed, or the next free wpN)."""
+        if self.measured is None:
+            self._refuse("no measured joint state to store")
+            return
+        if self.waypoints and self.waypoints[0].joints is None:
+            self._refuse(f"{self.waypoint_path} holds pose waypoints; a taught waypoint is joint angles")
+            return
+        names = {w.name for w in self.waypoints}
+        name = self.main.query_one("#teach-name", Input).value.strip()
+        if not name:
+            name = next(f"wp{i}" for i in range(1, len(names) + 2) if f"wp{i}" not in names)
+        if name in names:
+            self._refuse(f"a waypoint named {name!r} exists already")
+            return
+        stop = self.main.query_one("#teach-stop", Checkbox).value
+        self.waypoints.append(Waypoint(name, tuple(float(q) for q in self.measured), stop=stop))
+        self.main.query_one("#teach-name", Input).value = ""
+        self._save_waypoints(f"stored {name!r}", len(self.waypoints) - 1)
+
+    def _reorder(self, offset: int | None) -> None:
+        """Move the selected waypoint by `offset` (None deletes it)."""
+        i = self.main.query_one(TeachPanel).selected()
+        if i is None:
+            return
+        if offset is None:
+            gone = self.waypoints.pop(i)
+            self._save_waypoints(f"deleted {gone.name!r}", i)
+            return
+        j = i + offset
+        if 0 <= j < len(self.waypoints):
+            self.waypoints.insert(j, self.waypoints.pop(i))
+            self._save_waypoints(f"moved {self.waypoints[j].name!r} to {j}", j)
+
+    def action_play_waypoints(self, loop: bool = False) -> None:
+        """Play the waypoints once (or looped until c cancels) as one waypoints goal."""
+        try:
+            request = GoalRequest("waypoints", waypoints=to_command(self.waypoints))
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        self.looping = loop
+        target = None if self.waypoints[-1].joints is None else np.array(self.waypoints[-1].joints)
+        self._send_goal(request, target, self._playing)
+
+    def _playing(self, goal: str) -> None:
+        self.loop_goal = goal
+
+    def _play_ended(self, outcome: str) -> None:
+        self.loop_goal = None
+        if self.looping and outcome == "succeeded":
+            self.action_play_waypoints(loop=True)
+        else:
+            self.looping = False
+
+    def action_step(self, joint: int, sign: int) -> None:
+        """Fine jog: move one joint by the step size from where the last goal aimed (or the arm is)."""
+        try:
+            step = self._number("#step-size", "step size", 0.5)
+        except ValueError as exc:
+            self._refuse(str(exc))
+            return
+        base = self.target if self.target is not None else self.measured
+        if base is None or not step:
+            return
+        target = base.copy()
+        j = joint - 1
+        target[j] = min(max(target[j] + sign * math.radians(abs(step)), self.model.lower[j]), self.model.upper[j])
+        self._send_goal(GoalRequest("joints", positions=target), target)
+
+    # -------------------------------------------------------------- calibration
+
+    def action_calibrate(self, joint: int) -> None:
+        """The calibration dialog of one joint (1-4): step its servo live, take two references."""
+        self.calibration_references, self.calibration, self.calibration_pulse = [], None, None
+        self.push_screen(CalibrateScreen(joint - 1, self.model.names[joint - 1], self.config.source))
+
+    def calibration_step(self, pulse_us: int) -> None:
+        """Move the joint to `pulse_us` µs from the last step's pulse (or the measured one), the other
+        joints where the last goal aimed (or where they are)."""
+        screen = self.screen
+        if not isinstance(screen, CalibrateScreen) or self.pulses is None or self.measured is None:
+            return
+        j = screen.joint
+        pulse = (self.calibration_pulse if self.calibration_pulse is not None else self.pulses[j]) + pulse_us
+        joint = self.config.joints[j]
+        angle = float(pulses_to_angles([joint], np.array([pulse]))[0])
+        if not joint.min <= angle <= joint.max:
+            screen.show_result(f"{pulse} µs lies beyond the joint's limits in the present calibration", bad=True)
+            return
+        target = (self.target if self.target is not None else self.measured).copy()
+        target[j] = angle
+        self.calibration_pulse = pulse
+        self._send_goal(GoalRequest("joints", positions=target), target)
+
+    def calibration_take(self, text: str) -> None:
+        """The link sits at `text` degrees now: a reference at the measured pulse; two make a calibration."""
+        from armctl.shared.arm_file import calibrate_joint  # tomlkit: only calibration needs it
+
+        screen = self.screen
+        if not isinstance(screen, CalibrateScreen) or self.pulses is None:
+            return
+        try:
+            seen = math.radians(float(text))
+        except ValueError:
+            seen = math.nan
+        if not math.isfinite(seen):
+            screen.show_result(f"the angle the link is at, in degrees: {text!r} is not a number", bad=True)
+            return
+        j = screen.joint
+        self.calibration_references = [*self.calibration_references[-1:], (seen, float(self.pulses[j]))]
+        taken = [
+            f"reference {i + 1}: {math.degrees(a):g}° at {p:.0f} µs"
+            for i, (a, p) in enumerate(self.calibration_references)
+        ]
+        if len(self.calibration_references) < 2:
+            screen.show_result("\n".join([*taken, "now step to a second angle at least 10° away"]))
+            return
+        try:
+            text_now = Path(self.config.source).read_text(encoding="utf-8")
+            self.calibration = calibrate_joint(self.config, text_now, j, *self.calibration_references)
+        except (OSError, ValueError) as exc:
+            self.calibration = None
+            screen.show_result("\n".join([*taken, f"no calibration: {exc}"]), bad=True)
+            return
+        screen.show_result("\n".join([*taken, *self.calibration.words(self.config), "Write saves it"]))
+
+    def calibration_write(self) -> None:
+        screen = self.screen
+        calibration = self.calibration
+        if not isinstance(screen, CalibrateScreen) or calibration is None:
+            return
+        try:
+            Path(self.config.source).write_text(calibration.text, encoding="utf-8")
+        except OSError as exc:
+            screen.show_result(f"{self.config.source} cannot be written: {exc.strerror or exc}", bad=True)
+            return
+        self.run_call("calibration", lambda: self._apply_calibration(calibration), self._calibration_applied)
+
+    def _apply_calibration(self, calibration: Any) -> tuple[Any, str, bool]:
+        """(calibration, words, applied): the written calibration sent to the running gateway (a
+        worker thread)."""
+        from armctl.shared.arm_file import applied_words  # tomlkit: only calibration needs it
+
+        try:
+            self.client.set_servo(calibration.request())
+        except RemoteError as exc:
+            return calibration, applied_words(self.config.source, (exc.code, exc.message)), False
+        return calibration, applied_words(self.config.source, None), True
+
+    def _calibration_applied(self, result: tuple[Any, str, bool]) -> None:
+        calibration, words, applied = result
+        if applied:  # the next calibration steps convert pulses as the gateway now does
+            self.config = self.config.with_servo(calibration.joint, calibration.servo, calibration.limits)
+        self.log_line(f"calibration of joint {calibration.joint + 1}: {words}")
+        screen = self.screen
+        if isinstance(screen, CalibrateScreen):
+            screen.show_result(words)
+
+    # -------------------------------------------------------------- DH table
+
+    def action_apply_dh(self) -> None:
+        editor = self.main.query_one(DhEditor)
+        editor.clear_errors()
+        rows = []
+        for row in range(1, 5):
+            values = {}
+            for field, title, scale in DH_FIELDS:
+                selector = f"#dh-{row}-{field}"
+                try:
+                    value = self._number(selector, title)
+                except ValueError as exc:
+                    value, problem = None, str(exc)
+                else:
+                    problem = "" if value is not None else f"{title} is empty"
+                if value is None:
+                    editor.show_error(row, field, problem)
+                    return
+                values[field] = value / scale if scale else math.radians(value)
+            rows.append(DHRow(**values))
+
+        def applied(result: tuple[tuple[DHRow, ...], Any]) -> None:
+            self._use_dh(*result)
+            self.log_line(f"DH table applied (version {result[1]})")
+
+        self.run_call("DH table", lambda: self._set_dh(rows), applied)
+
+    def _set_dh(self, rows: list[DHRow]) -> tuple[tuple[DHRow, ...], Any]:
+        try:
+            return self.client.set_dh(rows)
+        except RemoteError as exc:
+            self.call_from_thread(self._dh_rejected, exc)
+            raise
+
+    def _dh_rejected(self, error: RemoteError) -> None:
+        match = _DH_CELL.search(error.message)
+        editor = self.main.query_one(DhEditor)
+        if match:
+            editor.show_error(int(match.group(1)), match.group(2), error.message[match.end() :].lstrip(": "))
+        else:
+            editor.show_error(None, None, error.message)
+
+    def action_reload_dh(self) -> None:
+        self.fetch_dh()
+
+    # -------------------------------------------------------------- buttons, inputs, palette
+
+    @on(Button.Pressed)
+    def _button(self, event: Button.Pressed) -> None:
+        actions = {
+            "move-joints": self.action_move_joints,
+            "home": self.action_home,
+            "cancel": self.action_cancel,
+            "solve": self.action_solve,
+            "move-pose": self.action_move_pose,
+            "move-line": self.action_move_line,
+            "dh-apply": self.action_apply_dh,
+            "dh-reload": self.action_reload_dh,
+            "teach-store": self.action_store_waypoint,
+            "teach-up": lambda: self._reorder(-1),
+            "teach-down": lambda: self._reorder(+1),
+            "teach-delete": lambda: self._reorder(None),
+            "teach-play": self.action_play_waypoints,
+            "teach-loop": lambda: self.action_play_waypoints(loop=True),
+        }
+        if event.button.id in actions:
+            actions[event.button.id]()
+
+    @on(Input.Submitted)
+    def _submitted(self, event: Input.Submitted) -> None:
+        """Enter in a field does the obvious thing for its panel."""
+        name = event.input.id or ""
+        if name.startswith("target-") or name == "duration":
+            self.action_move_joints()
+        elif name.startswith("pose-"):
+            self.action_solve()
+        elif name.startswith("dh-"):
+            self.action_apply_dh()
+        elif name == "teach-name":
+            self.action_store_waypoint()
+
+    def get_system_commands(self, screen: Screen) -> Iterable[SystemCommand]:
+        yield from super().get_system_commands(screen)
+        yield SystemCommand("E-stop", f"Stop all motion now ({ESTOP_KEY.upper()} on every screen)", self.action_estop)
+        yield SystemCommand("Reset e-stop", "Let the arm move again (asks first; ctrl+r)", self.action_reset_estop)
+        yield SystemCommand(
+            "Move joints", "Move to the typed target angles (m on the Arm tab)", self.action_move_joints
+        )
+        yield SystemCommand("Home", "Move every joint to its home angle (h)", self.action_home)
+        yield SystemCommand("Cancel goal", "Stop the running goal with a smooth ramp (c)", self.action_cancel)
+        yield SystemCommand("Solve pose", "List every IK branch of the typed pose", self.action_solve)
+        yield SystemCommand(
+            "Move to pose", "Move to the typed pose in joint space (m on the Pose tab)", self.action_move_pose
+        )
+        yield SystemCommand(
+            "Move in a line", "Move to the typed pose along a straight line (l on the Pose tab)", self.action_move_line
+        )
+        yield SystemCommand(
+            "Apply DH table", "Send the edited DH table to the kinematics service", self.action_apply_dh
+        )
+        yield SystemCommand("Reload DH table", "Fetch the DH table from the kinematics service", self.action_reload_dh)
+        for joint, (plus, minus) in enumerate(JOG_KEYS):
+            name = self.model.names[joint]
+            for key, sign in ((plus, 1), (minus, -1)):
+                yield SystemCommand(
+                    f"Jog {name} {'+' if sign > 0 else '-'}",
+                    f"A short jog of joint {joint + 1} (hold {key} to keep moving)",
+                    lambda j=joint + 1, s=sign: self.action_jog(j, s),
+                )
+        yield SystemCommand(
+            "Store waypoint", "Store where the arm is as a named waypoint (t)", self.action_store_waypoint
+        )
+        yield SystemCommand(
+            "Play waypoints", "Move through every waypoint, once (p on the Teach tab)", self.action_play_waypoints
+        )
+        yield SystemCommand(
+            "Loop waypoints",
+            "Play the waypoints again and again until cancelled (c)",
+            lambda: self.action_play_waypoints(loop=True),
+        )
+        for joint, name in enumerate(self.model.names, start=1):
+            yield SystemCommand(
+                f"Calibrate {name}",
+                f"Step joint {joint}'s servo to two angles you can see; write its calibration to the arm file",
+                lambda j=joint: self.action_calibrate(j),
+            )
+        for tab, title in (
+            ("tab-arm", "Arm"),
+            ("tab-pose", "Pose"),
+            ("tab-dh", "DH"),
+            ("tab-log", "Log"),
+            ("tab-teach", "Teach"),
+        ):
+            yield SystemCommand(f"Show {title} tab", f"Switch to the {title} tab", lambda t=tab: self.action_tab(t))

@@ -1,0 +1,326 @@
+"""The TUI's zenoh side: one client session, its subscriptions, its queries, nothing visual.
+
+Why separate from the widgets: zenoh callbacks run on zenoh's threads, and tests drive this class
+without a terminal. Every subscription callback decodes its payload and hands an event to `sink`
+(the app wraps it in a Textual message and posts it, which is thread-safe); a payload that does not
+decode becomes a `BadMessage` event, never an exception on a zenoh thread. The queries block, so
+the app calls them from worker threads.
+
+Connection: a client session cannot open while the router is down, so a monitor thread retries the
+open, then watches the routers the session reaches; zenoh itself reconnects a session whose router
+came back (subscriptions and liveliness tokens are restored).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from armctl.services import bus
+from armctl.shared import codec
+from armctl.shared.config import DHRow
+from armctl.shared.keys import ArmKeys, parse_alive
+from armctl.shared.messages.joints import DeviceStatus, JointState
+from armctl.shared.messages.kinematics import Pose, dh_rows_message
+from armctl.shared.messages.trajectory import GoalRequest, JogCommand, TrajectoryStatus, decode_dh_change
+from armctl.tui.jog import Jog, JogHold
+
+OPEN_TIMEOUT_MS = 1000
+MONITOR_PERIOD_S = 0.25
+DEVICE_STALE_S = 3.0  # device/status comes at least once a second
+JOG_PERIOD_S = 0.1  # a jog goal must be refreshed at least every 0.25 s
+JOG_TIMEOUT_S = 0.5
+QUERY_TIMEOUT_S = 2.0
+
+
+# ------------------------------------------------------------------ events (to the UI)
+
+
+@dataclass(frozen=True)
+class Connection:
+    connected: bool
+    endpoints: tuple[str, ...]
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class Presence:
+    service: str
+    alive: bool
+
+
+@dataclass(frozen=True)
+class JointsUpdate:
+    state: JointState
+
+
+@dataclass(frozen=True)
+class DeviceUpdate:
+    status: DeviceStatus | None  # None: no status for DEVICE_STALE_S (gateway gone or silent)
+
+
+@dataclass(frozen=True)
+class TrajectoryUpdate:
+    status: TrajectoryStatus
+
+
+@dataclass(frozen=True)
+class PoseUpdate:
+    stamp: float
+    position: tuple[float, float, float]  # m
+    phi: float  # rad
+
+
+@dataclass(frozen=True)
+class DhUpdate:
+    rows: tuple[DHRow, ...]
+    version: Any
+
+
+@dataclass(frozen=True)
+class BadMessage:
+    key: str
+    error: str
+
+
+@dataclass(frozen=True)
+class JogProblem:
+    message: str
+
+
+Event = (
+    Connection
+    | Presence
+    | JointsUpdate
+    | DeviceUpdate
+    | TrajectoryUpdate
+    | PoseUpdate
+    | DhUpdate
+    | BadMessage
+    | JogProblem
+)
+Sink = Callable[[Event], None]
+
+
+# ------------------------------------------------------------------ payload decoding
+
+
+def decode_dh(message: dict[str, Any]) -> tuple[tuple[DHRow, ...], Any]:
+    """The DH table of a config/dh reply or publication: rows in SI, and the version."""
+    rows, version = decode_dh_change(message)
+    return tuple(rows), version
+
+
+# ------------------------------------------------------------------ the client
+
+
+class ArmClient:
+    """A zenoh client of one arm's services; `start(sink)` begins delivering events."""
+
+    def __init__(self, keys: ArmKeys, connect: Sequence[str]) -> None:
+        self.keys = keys
+        self.endpoints = tuple(connect)
+        self._sink: Sink = lambda event: None
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._connected = False
+        self._announced: tuple[bool, str] | None = None
+        self._device_seen = 0.0
+        self._device_stale = True
+        self._jog = JogHold()
+        self._jog_lock = threading.Lock()
+
+    # -------------------------------------------------------------- lifecycle
+
+    def start(self, sink: Sink) -> None:
+        self._sink = sink
+        for target, name in ((self._monitor, "armctl-tui-monitor"), (self._jogger, "armctl-tui-jog")):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def stop(self) -> None:
+        """Undeclare everything and close: the only exit that never hangs."""
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout=3.0)
+        with self._lock:
+            session, self._session = self._session, None
+            declared, self._declared = self._declared, []
+        if session is not None:
+            bus.close_all(session, declared)
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    def _emit(self, event: Any) -> None:
+        with contextlib.suppress(Exception):  # the app is gone or closing; nothing to tell
+            self._sink(event)
+
+    def _open(self) -> None:
+        """One attempt to open the session; once open (a client session is connected to a router),
+        queries may go out, then the subscriptions start delivering."""
+        try:
+            session = bus.open_session(self.endpoints, extra={"connect/timeout_ms": OPEN_TIMEOUT_MS})
+        except Exception as exc:  # zenoh.ZError: router unreachable
+            self._set_connected(False, f"cannot reach {', '.join(self.endpoints)}: {str(exc).split(' at ')[0]}")
+            return
+        with self._lock:
+            self._session = session
+        self._set_connected(True)
+        subscriptions = (
+            (self.keys.joints_state, self._joints),
+            (self.keys.device_status, self._device),
+            (self.keys.trajectory_status, self._traj),
+            (self.keys.pose, self._pose),
+            (self.keys.config_dh, self._dh),
+        )
+        declared = [session.declare_subscriber(key, self._on(key, handle)) for key, handle in subscriptions]
+        declared.append(session.liveliness().declare_subscriber(self.keys.alive_any, self._alive, history=True))
+        with self._lock:
+            self._declared = declared
+
+    def _set_connected(self, connected: bool, message: str = "") -> None:
+        if (connected, message) != self._announced:
+            self._announced = (connected, message)
+            self._connected = connected
+            self._emit(Connection(connected, self.endpoints, message))
+
+    def _monitor(self) -> None:
+        """Open (retrying while the router is down), then watch the link and the device's freshness."""
+        while not self._stop.is_set():
+            if self._session is None:
+                self._open()
+                if self._session is None:
+                    self._stop.wait(MONITOR_PERIOD_S)
+                    continue
+            try:
+                routers = self._session.info.routers_zid()
+            except Exception:  # closed under us during stop
+                routers = []
+            if bool(routers) != self._connected:
+                self._set_connected(bool(routers), "" if routers else "router lost; reconnecting")
+            if not self._device_stale and time.monotonic() - self._device_seen > DEVICE_STALE_S:
+                self._device_stale = True
+                self._emit(DeviceUpdate(None))
+            self._stop.wait(MONITOR_PERIOD_S)
+
+    # -------------------------------------------------------------- subscriptions
+
+    def _on(self, key: str, handle: Callable[[dict[str, Any]], Any]) -> Callable[[zenoh.Sample], None]:
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                event = handle(codec.decode(sample.payload.to_bytes()))
+            except (codec.MessageError, ValueError, TypeError, KeyError) as exc:
+                self._emit(BadMessage(key, str(exc)))
+                return
+            except Exception as exc:  # no payload may raise out of a zenoh callback
+                self._emit(BadMessage(key, f"{type(exc).__name__}: {exc}"))
+                return
+            self._emit(event)
+
+        return callback
+
+    def _joints(self, message: dict[str, Any]) -> JointsUpdate:
+        return JointsUpdate(JointState.from_message(message))
+
+    def _device(self, message: dict[str, Any]) -> DeviceUpdate:
+        status = DeviceStatus.from_message(message)
+        self._device_seen = time.monotonic()
+        self._device_stale = False
+        return DeviceUpdate(status)
+
+    def _traj(self, message: dict[str, Any]) -> TrajectoryUpdate:
+        return TrajectoryUpdate(TrajectoryStatus.from_message(message))
+
+    def _pose(self, message: dict[str, Any]) -> PoseUpdate:
+        pose = Pose.from_message(message)
+        return PoseUpdate(pose.stamp, tuple(pose.position.tolist()), pose.phi)
+
+    def _dh(self, message: dict[str, Any]) -> DhUpdate:
+        return DhUpdate(*decode_dh(message))
+
+    def _alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        parsed = parse_alive(key)
+        if parsed is None or parsed[0] != self.keys.arm:
+            self._emit(BadMessage(key, "not a liveliness token of a known service"))
+            return
+        self._emit(Presence(parsed[1], sample.kind == zenoh.SampleKind.PUT))
+
+    # -------------------------------------------------------------- queries (blocking: worker threads)
+
+    def _require(self) -> zenoh.Session:
+        session = self._session
+        if session is None or not self._connected:
+            raise bus.RemoteError("disconnected", f"not connected to the router ({', '.join(self.endpoints)})")
+        return session
+
+    def call(self, key: str, request: dict[str, Any], timeout: float = QUERY_TIMEOUT_S) -> dict[str, Any]:
+        return bus.call(self._require(), key, request, timeout)
+
+    def ik(self, x: float, y: float, z: float, phi: float, current: Sequence[float] | None) -> dict[str, Any]:
+        request: dict[str, Any] = {"x": x, "y": y, "z": z, "phi": phi}
+        if current is not None:
+            request["current"] = [float(v) for v in current]
+        return self.call(self.keys.ik, request)
+
+    def set_servo(self, request: dict[str, Any]) -> dict[str, Any]:
+        """A joint's servo calibration to the running gateway (armctl/shared/arm_file.Calibration.request)."""
+        return self.call(self.keys.config_servo, request)
+
+    def get_dh(self) -> tuple[tuple[DHRow, ...], Any]:
+        return decode_dh(self.call(self.keys.config_dh, {}))
+
+    def set_dh(self, rows: Sequence[DHRow]) -> tuple[tuple[DHRow, ...], Any]:
+        return decode_dh(self.call(self.keys.config_dh, {"dh": dh_rows_message(rows)}))
+
+    def goal(self, request: GoalRequest) -> dict[str, Any]:
+        return self.call(self.keys.trajectory_goal, request.to_message())
+
+    def cancel(self) -> dict[str, Any]:
+        return self.call(self.keys.trajectory_cancel, {})
+
+    def estop(self, action: str) -> list[dict[str, Any] | bus.RemoteError]:
+        """Engage or reset at every e-stop queryable (trajectory and gateway)."""
+        return bus.call_all(self._require(), self.keys.estop, {"action": action}, QUERY_TIMEOUT_S)
+
+    # -------------------------------------------------------------- jogging
+
+    def jog_press(self, joint: int, velocity: float) -> None:
+        """One key press (or repeat) of a jog key; the jog thread turns presses into refreshed goals."""
+        with self._jog_lock:
+            self._jog.press(Jog(joint, velocity), time.monotonic())
+
+    def jog_release(self) -> None:
+        with self._jog_lock:
+            self._jog.release()
+
+    def _jogger(self) -> None:
+        """While a jog is held, re-send its goal every JOG_PERIOD_S; on release send velocity 0 once."""
+        sent: Jog | None = None
+        while not self._stop.wait(JOG_PERIOD_S):
+            with self._jog_lock:
+                held = self._jog.held(time.monotonic())
+            if held is None and sent is None:
+                continue
+            jog = held or Jog(sent.joint, 0.0)
+            try:
+                request = GoalRequest("jog", jog=JogCommand(jog.joint, None, jog.velocity))
+                self.call(self.keys.trajectory_goal, request.to_message(), JOG_TIMEOUT_S)
+            except bus.RemoteError as exc:
+                self._emit(JogProblem(f"jog joint {jog.joint}: {exc.message}"))
+                with self._jog_lock:
+                    self._jog.release()
+                held = None
+            sent = held

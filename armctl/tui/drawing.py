@@ -1,0 +1,128 @@
+"""What the arm and the joint plot look like on a braille canvas (pure: model + angles in, dots out).
+
+Side view: the vertical plane the arm lies in (the plane of its base angle), horizontal axis the
+signed distance from the base axis along that plane, vertical axis z. Top view: x, y seen from above.
+Each configuration is projected onto its own plane, so a ghosted target compares shape with shape.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from armctl.shared.arm import ArmModel
+from armctl.tui.canvas import BrailleCanvas, Viewport
+
+ARM_LAYERS = ("frame", "target", "arm", "joint")
+JOINT_COLOURS = 4
+PLOT_LAYERS = ("frame", *(f"j{i + 1}" for i in range(JOINT_COLOURS)))
+
+
+def joint_points(model: ArmModel, q: Sequence[float]) -> np.ndarray:
+    """Base-frame origins of the DH frames 0..4 (base, shoulder, elbow, wrist, tool): (5, 3) m."""
+    return model.frames(np.asarray(q, dtype=float))[:, :3, 3]
+
+
+def side_points(model: ArmModel, q: Sequence[float]) -> list[tuple[float, float]]:
+    frames = model.frames(np.asarray(q, dtype=float))
+    direction = frames[1, :3, 0]  # x of frame 1 is horizontal, along the arm's plane (alpha1 = 90°)
+    horizontal = direction[:2] / max(float(np.hypot(*direction[:2])), 1e-12)
+    return [(float(p[:2] @ horizontal), float(p[2])) for p in frames[:, :3, 3]]
+
+
+def top_points(model: ArmModel, q: Sequence[float]) -> list[tuple[float, float]]:
+    return [(float(p[0]), float(p[1])) for p in joint_points(model, q)]
+
+
+SAMPLES_PER_JOINT = 11
+
+
+@functools.lru_cache(maxsize=8)
+def workspace(model: ArmModel) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+    """Where any part of the arm can be within its joint limits: (r, z) extent of the side view and
+    the (x, y) half-width of the top view, m, from a grid over the limits (cached per model)."""
+    grid = [np.linspace(lo, hi, SAMPLES_PER_JOINT) for lo, hi in zip(model.lower, model.upper, strict=True)]
+    q = np.stack(np.meshgrid(*grid, indexing="ij"), axis=-1).reshape(-1, 4)
+    frames = model.frames(q)
+    points = frames[:, :, :3, 3]
+    direction = frames[:, 1, :3, 0]
+    horizontal = direction[:, :2] / np.maximum(np.linalg.norm(direction[:, :2], axis=1), 1e-12)[:, None]
+    r = np.einsum("nfk,nk->nf", points[:, :, :2], horizontal)
+    margin = 0.05 * float(np.ptp(points[..., 2]) + 1e-3)
+    side_r = (float(r.min()) - margin, float(r.max()) + margin)
+    side_z = (min(float(points[..., 2].min()), 0.0) - margin, float(points[..., 2].max()) + margin)
+    reach = float(np.abs(points[..., :2]).max()) + margin
+    return side_r, side_z, (reach, reach)
+
+
+def draw_side(
+    canvas: BrailleCanvas, model: ArmModel, measured: Sequence[float] | None, target: Sequence[float] | None
+) -> None:
+    (r0, r1), z_range, _ = workspace(model)
+    d1 = float(model.d[0])
+    view = Viewport(canvas, (r0, r1), z_range)
+    canvas.line(*view(r0, 0.0), *view(r1, 0.0), "frame")  # the floor
+    canvas.line(*view(0.0, 0.0), *view(0.0, d1 * 0.2), "frame")
+    _draw_chain(canvas, view, side_points, model, measured, target)
+
+
+def draw_top(
+    canvas: BrailleCanvas, model: ArmModel, measured: Sequence[float] | None, target: Sequence[float] | None
+) -> None:
+    *_, (reach, _) = workspace(model)
+    view = Viewport(canvas, (-reach, reach), (-reach, reach))
+    cx, cy = view(0.0, 0.0)
+    canvas.circle(cx, cy, max(view.scale * float(model.a[0] + 0.015), 1.5), "frame")
+    for x, y in ((reach, 0.0), (0.0, reach)):  # the x and y axes, short ticks
+        canvas.line(cx, cy, *view(x * 0.15, y * 0.15), "frame")
+    _draw_chain(canvas, view, top_points, model, measured, target)
+
+
+def _draw_chain(canvas, view, project, model, measured, target) -> None:
+    for q, layer in ((target, "target"), (measured, "arm")):
+        if q is None:
+            continue
+        points = [view(*p) for p in project(model, q)]
+        canvas.polyline(points, layer)
+        if layer == "arm":
+            for x, y in points[1:]:
+                for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+                    canvas.dot(x + dx - 0.5, y + dy - 0.5, "joint")
+
+
+def plot_range(model: ArmModel) -> tuple[float, float]:
+    """Degrees shown by the plot: every joint's range, rounded out to 45°."""
+    lo = math.floor(math.degrees(float(model.lower.min())) / 45.0) * 45.0
+    hi = math.ceil(math.degrees(float(model.upper.max())) / 45.0) * 45.0
+    return lo, hi
+
+
+def draw_plot(
+    canvas: BrailleCanvas,
+    stamps: np.ndarray,
+    angles_deg: np.ndarray,
+    window: float,
+    y_range: tuple[float, float],
+) -> None:
+    """Joint angles (N, 4) in degrees at `stamps` (N,) s; the right edge is the newest stamp."""
+    lo, hi = y_range
+    w, h = canvas.dot_width - 1, canvas.dot_height - 1
+    if w <= 0 or h <= 0:
+        return
+    zero_y = h - (0.0 - lo) / (hi - lo) * h
+    for x in range(0, w + 1, 3):
+        canvas.dot(x, zero_y, "frame")
+    if len(stamps) == 0:
+        return
+    newest = float(stamps[-1])
+    keep = stamps >= newest - window
+    xs = w - (newest - stamps[keep]) / window * w
+    ys = h - (np.clip(angles_deg[keep], lo, hi) - lo) / (hi - lo) * h
+    # one sample per dot column is all the canvas can show (the newest always among them)
+    _, first = np.unique(np.rint(xs[::-1]), return_index=True)
+    pick = np.sort(len(xs) - 1 - first)
+    for j in range(min(angles_deg.shape[1], JOINT_COLOURS)):
+        canvas.polyline(np.column_stack([xs[pick], ys[pick, j]]), f"j{j + 1}")

@@ -1,0 +1,1 @@
+"""Test instruments: serial and TCP proxies that delay, corrupt or watch a link, and loopback helpers."""
