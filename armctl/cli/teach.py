@@ -26,7 +26,7 @@ import zenoh
 
 from armctl.cli.launcher import Unreachable, first_sample, open_client, read_state
 from armctl.cli.main import OneLineParser, finite_number, positive_number
-from armctl.cli.trajectory import Interrupt, send_goal
+from armctl.cli.trajectory import send_goal
 from armctl.services import bus
 from armctl.shared import codec
 from armctl.shared import recording as rec
@@ -38,6 +38,7 @@ from armctl.shared.messages import trajectory as msg
 from armctl.shared.messages.joints import JointCommand, JointState
 from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
 from armctl.shared.trajectory import Limits, PlanError
+from armctl.signals import StopSignals
 
 if TYPE_CHECKING:
     from armctl.shared.arm_file import Calibration
@@ -416,7 +417,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         print(f"recording arm {keys.arm} to {path}; Ctrl-C stops", flush=True)
         end = math.inf if args.seconds is None else start + args.seconds
         try:
-            with Interrupt() as interrupted:
+            with StopSignals() as interrupted:
                 while not interrupted.is_set() and time.monotonic() < end:
                     try:
                         item = arrived.get(timeout=0.1)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -24,6 +23,7 @@ from armctl.shared import codec
 from armctl.shared.config import ConfigError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
+from armctl.signals import StopSignals
 
 OUTCOME_GRACE_S = 5.0  # beyond the goal's duration, how long to wait for its outcome
 JOG_REFRESH_PERIOD_S = 0.1  # well inside the service's 0.25 s refresh window
@@ -104,21 +104,6 @@ class StatusWatch:
             return self.latest
 
 
-class Interrupt:
-    """SIGINT/SIGTERM set an event while a command waits (zenoh swallows KeyboardInterrupt)."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-
-    def __enter__(self) -> threading.Event:
-        self.previous = {s: signal.signal(s, lambda *_: self.event.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self.event
-
-    def __exit__(self, *_: Any) -> None:
-        for s, handler in self.previous.items():
-            signal.signal(s, handler)
-
-
 def _with_session(args: argparse.Namespace, body: Callable[[zenoh.Session, ArmKeys], int]) -> int:
     try:
         _, keys, connect = bus.resolve(args)
@@ -136,7 +121,7 @@ def _follow(session: zenoh.Session, keys: ArmKeys, watch: StatusWatch, goal: str
     """Print the goal's progress until its outcome; Ctrl-C cancels it."""
     deadline = time.monotonic() + duration + OUTCOME_GRACE_S
     shown = -1.0
-    with Interrupt() as interrupted:
+    with StopSignals() as interrupted:
         while goal not in watch.outcomes and time.monotonic() < deadline:
             if interrupted.is_set():
                 try:
@@ -209,7 +194,7 @@ def cmd_jog(args: argparse.Namespace) -> int:
                 return 1
             print(f"goal {goal} jogging {args.target} at {args.velocity:g}; Ctrl-C stops", flush=True)
             end = math.inf if args.hold is None else time.monotonic() + args.hold
-            with Interrupt() as interrupted:
+            with StopSignals() as interrupted:
                 while time.monotonic() < end and goal not in watch.outcomes:
                     if interrupted.wait(JOG_REFRESH_PERIOD_S):
                         break

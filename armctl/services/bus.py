@@ -11,7 +11,6 @@ import argparse
 import itertools
 import json
 import os
-import signal
 import sys
 import threading
 from collections.abc import Callable, Iterable, Sequence
@@ -271,18 +270,6 @@ class PeerFilter:
             sender = source or "unknown"
             return f"not from the {self.service} (sent by session {sender}; the {self.service} is {holders[0]})"
         return None
-
-
-def wait_for_signal(extra_stop: threading.Event | None = None) -> None:
-    """Block until SIGINT or SIGTERM (or `extra_stop` is set)."""
-    stop = extra_stop or threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        while not stop.wait(0.2):
-            pass
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def close_all(session: zenoh.Session, declared: Iterable[Any]) -> None:

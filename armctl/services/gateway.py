@@ -57,6 +57,7 @@ from armctl.shared.messages.joints import (
 )
 from armctl.shared.schedule import FrameScheduler, earliest_frame
 from armctl.shared.setpoints import STALE_S, SetpointPolicy
+from armctl.signals import wait_for_stop
 
 SERVICE = "gateway"
 FRAME_S = wire.FRAME_US / 1e6
@@ -519,7 +520,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str
     declared += bus.declare_alive(session, keys, SERVICE)
     print(f"gateway: serving {keys.arm} on {port_spec}", flush=True)
     try:
-        bus.wait_for_signal()
+        wait_for_stop()
     finally:
         gateway.stop()
         bus.close_all(session, reversed(declared))

@@ -21,6 +21,7 @@ from armctl.shared.config import ArmConfig, ConfigError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import kinematics as msg
 from armctl.shared.messages.joints import JointState
+from armctl.signals import wait_for_stop
 
 SERVICE = "kinematics"
 Publish = Callable[[dict[str, Any]], None]
@@ -111,7 +112,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
     service.announce()
     log(f"serving arm {keys.arm} ({config.source})")
     try:
-        bus.wait_for_signal()
+        wait_for_stop()
     finally:
         bus.close_all(session, reversed(declared))
 

@@ -24,7 +24,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TextIO
 
 import zenoh
 
@@ -39,6 +39,7 @@ from armctl.services.security import (
     tls_endpoints,
 )
 from armctl.shared.keys import SERVICES, ArmKeys, parse_alive
+from armctl.signals import StopSignals
 
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 30.0
@@ -363,10 +364,6 @@ def default_log_file() -> Path:
     return state / "armctl" / "up.log"
 
 
-def _install_stop_handlers(stop: threading.Event) -> dict[int, Any]:
-    return {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-
 class Stack:
     """One `armctl up`: the parts, the launcher's own zenoh session and the way down."""
 
@@ -463,8 +460,7 @@ def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
     with contextlib.ExitStack() as files:
         stream = files.enter_context(log_path.open("a", encoding="utf-8")) if log_path else out
         log = LogSink(stream, max(map(len, names)))
-        stop = threading.Event()
-        previous = _install_stop_handlers(stop)
+        stop = files.enter_context(StopSignals())
         status = 0
         stack: Stack | None = None
         try:
@@ -489,8 +485,6 @@ def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
             log.say("stopping")
             if stack is not None:
                 stack.down()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
             log.say("stopped")
     if log_path is not None:
         print(f"armctl: stopped; the logs are in {log_path}", file=out, flush=True)

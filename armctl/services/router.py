@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from armctl.services import bus, security
+from armctl.signals import wait_for_stop
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -15,7 +16,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 def run(listen: Sequence[str], extra: dict | None = None, base: Path | None = None) -> None:
     session = bus.open_session(mode="router", listen=listen, extra=extra, base=base)
     print(f"router: listening on {', '.join(listen)}", flush=True)
-    bus.wait_for_signal()
+    wait_for_stop()
     session.close()
 
 

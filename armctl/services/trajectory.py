@@ -49,6 +49,7 @@ from armctl.shared.config import MAX_RATE_HZ, ArmConfig, ConfigError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
 from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
+from armctl.signals import wait_for_stop
 
 SERVICE = "trajectory"
 FROM_REST = ("line", "waypoints")  # goal kinds planned from rest (a goal arriving in motion brakes first)
@@ -585,7 +586,7 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     declared += bus.declare_alive(session, keys, SERVICE)
     log(f"serving arm {keys.arm} at {rate_hz:g} Hz")
     try:
-        bus.wait_for_signal()
+        wait_for_stop()
     finally:
         stop.set()
         stream.join(timeout=2.0)

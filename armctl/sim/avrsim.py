@@ -26,6 +26,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from armctl.signals import StopSignals
+
 ROOT = Path(__file__).resolve().parents[2]  # the checkout: firmware/ sits beside armctl/
 HARNESS = ROOT / "firmware" / "sim" / "build" / "armctl_sim"
 FIRMWARE_ELF = ROOT / "firmware" / "build" / "armctl_firmware.elf"
@@ -343,35 +345,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
 
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
     sim = AvrSim(args.elf, fast=args.fast)
-    try:
-        pty = sim.start()
-    except (AvrSimUnavailable, RuntimeError) as exc:
-        print(f"avrsim: {exc}", file=sys.stderr)
-        return 1
-    try:
-        if args.link:
-            args.link.unlink(missing_ok=True)
-            args.link.symlink_to(pty)
-        print(f"PTY {pty}", flush=True)
-        next_status = args.status_every
-        while not stop.wait(0.2):
-            if not sim.running():
-                print(f"avrsim: harness exited: {sim.exit}", file=sys.stderr)
-                return 1
-            snap = sim.snapshot()
-            if args.status_every > 0 and snap.now_us / 1e6 >= next_status:
-                print(_summary(snap, sim.pins), flush=True)
-                next_status += args.status_every
-        return 0
-    finally:
-        sim.stop()
-        if args.link and args.link.is_symlink():
-            args.link.unlink()
-
+    with StopSignals() as stop:
+        try:
+            pty = sim.start()
+        except (AvrSimUnavailable, RuntimeError) as exc:
+            print(f"avrsim: {exc}", file=sys.stderr)
+            return 1
+        try:
+            if args.link:
+                args.link.unlink(missing_ok=True)
+                args.link.symlink_to(pty)
+            print(f"PTY {pty}", flush=True)
+            next_status = args.status_every
+            while not stop.wait(0.2):
+                if not sim.running():
+                    print(f"avrsim: harness exited: {sim.exit}", file=sys.stderr)
+                    return 1
+                snap = sim.snapshot()
+                if args.status_every > 0 and snap.now_us / 1e6 >= next_status:
+                    print(_summary(snap, sim.pins), flush=True)
+                    next_status += args.status_every
+            return 0
+        finally:
+            sim.stop()
+            if args.link and args.link.is_symlink():
+                args.link.unlink()
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -23,7 +23,6 @@ import contextlib
 import errno
 import os
 import select
-import signal
 import sys
 import threading
 import time
@@ -39,6 +38,7 @@ from armctl.shared import wire
 from armctl.shared.calibration import angles_to_pulses
 from armctl.shared.config import ConfigError, JointConfig, load_config
 from armctl.shared.frame_queue import FrameQueue
+from armctl.signals import StopSignals
 
 SERVO_SPEED_DEG_S = 60.0 / 0.15
 FRAME_S = wire.FRAME_US / 1e6
@@ -336,11 +336,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"simdevice: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     core = DeviceCore.for_joints(config.joints, time.monotonic())
-    run(core, stop, (lambda line: print(line, flush=True)) if args.trace else None, args.link)
+    with StopSignals() as stop:
+        run(core, stop, (lambda line: print(line, flush=True)) if args.trace else None, args.link)
     return 0
 
 
