@@ -51,7 +51,13 @@ def test_queue_rules(name: str) -> None:
         elif action == "insert":
             first, pulses, *kv = args
             result = queue.insert(int(first), _pulses(pulses))
-            got = {"accepted": result.accepted, "late": queue.late, "early": queue.early, "queued": len(queue.entries)}
+            got = {
+                "accepted": result.accepted,
+                "copies": result.copies,
+                "late": queue.late,
+                "early": queue.early,
+                "queued": len(queue.entries),
+            }
             assert got == _expect(kv), where
         elif action == "latch":
             frame, played, *kv = args

@@ -14,18 +14,20 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from armctl.shared.wire import FRAME_MODULUS, QUEUE_LEN, frame_diff
+from armctl.shared.wire import FRAME_MODULUS, PLAYED_LEN, QUEUE_LEN, frame_diff
 
 Pulses = tuple[int, ...]
 
 
 @dataclass(frozen=True)
 class Inserted:
-    """What one QUEUE_TARGETS did: entries taken, and those refused as late or early."""
+    """What one QUEUE_TARGETS did: entries taken, those refused as late or early, and copies of
+    entries already played (a re-sent batch): ignored, not late."""
 
     accepted: int
     late: int
     early: int
+    copies: int = 0
 
 
 @dataclass
@@ -35,6 +37,8 @@ class FrameQueue:
     capacity: int = QUEUE_LEN
     latched: int = 0  # the newest frame whose widths are fixed (frame 0 never pulses)
     entries: list[tuple[int, Pulses]] = field(default_factory=list)
+    # the entry frame f played, as sent, kept as (f, pulses) in slot f % PLAYED_LEN until a later one
+    played: dict[int, tuple[int, Pulses]] = field(default_factory=dict)
     late: int = 0
     early: int = 0
     underruns: int = 0
@@ -43,11 +47,13 @@ class FrameQueue:
 
     def insert(self, first_frame: int, pulses_us: Sequence[Pulses]) -> Inserted:
         """Take a batch for frames first_frame, first_frame + 1, ... in order."""
-        accepted = late = early = 0
+        accepted = late = early = copies = 0
         for k, pulses in enumerate(pulses_us):
             frame = (first_frame + k) % FRAME_MODULUS
             offset = frame_diff(frame, self.latched)
-            if offset <= 0:
+            if offset <= 0 and self.played.get(frame % PLAYED_LEN) == (frame, tuple(pulses)):
+                copies += 1
+            elif offset <= 0:
                 late += 1
             elif offset > self.capacity:
                 early += 1
@@ -57,7 +63,7 @@ class FrameQueue:
                 accepted += 1
         self.late = (self.late + late) % FRAME_MODULUS
         self.early = (self.early + early) % FRAME_MODULUS
-        return Inserted(accepted, late, early)
+        return Inserted(accepted, late, early, copies)
 
     def latch(self, min_us: Sequence[int], max_us: Sequence[int]) -> Pulses | None:
         """Fix frame latched + 1: its entry's pulses clamped to [min_us, max_us], or None to hold."""
@@ -67,6 +73,7 @@ class FrameQueue:
             self.entries.pop(0)
         if self.entries and self.entries[0][0] == frame:
             _, pulses = self.entries.pop(0)
+            self.played[frame % PLAYED_LEN] = (frame, pulses)
             self.streaming = True
             self.underrun = False
             return tuple(min(max(p, lo), hi) for p, lo, hi in zip(pulses, min_us, max_us, strict=True))

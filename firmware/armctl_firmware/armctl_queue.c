@@ -17,6 +17,30 @@ void armctl_queue_init(armctl_queue_t *q, uint8_t capacity, uint32_t latched, ui
     }
 }
 
+/* Whether `frame`, already latched, played exactly these pulses from an entry (main loop). */
+static uint8_t is_played_copy(armctl_queue_t *q, uint32_t frame, const uint16_t pulses_us[ARMCTL_JOINTS])
+{
+    uint8_t same;
+    ARMCTL_ATOMIC
+    {
+        uint8_t slot = frame & (ARMCTL_PLAYED_LEN - 1u);
+        const armctl_entry_t *p = &q->history[slot];
+        same = (q->history_set >> slot & 1u) && p->frame == frame &&
+               memcmp(p->pulses_us, pulses_us, sizeof p->pulses_us) == 0;
+    }
+    return same;
+}
+
+/* A late entry: a copy of what its frame played changes nothing; anything else is counted. */
+static armctl_insert_t refuse_late(armctl_queue_t *q, uint32_t frame, const uint16_t pulses_us[ARMCTL_JOINTS])
+{
+    if (is_played_copy(q, frame, pulses_us)) {
+        return ARMCTL_COPY;
+    }
+    q->late++;
+    return ARMCTL_LATE;
+}
+
 armctl_insert_t armctl_queue_insert(armctl_queue_t *q, uint32_t frame,
                                     const uint16_t pulses_us[ARMCTL_JOINTS])
 {
@@ -24,30 +48,33 @@ armctl_insert_t armctl_queue_insert(armctl_queue_t *q, uint32_t frame,
     ARMCTL_ATOMIC { latched = q->latched; }
     int32_t offset = armctl_frame_diff(frame, latched);
     if (offset <= 0) {
-        q->late++;
-        return ARMCTL_LATE;
+        return refuse_late(q, frame, pulses_us);
     }
     if (offset > (int32_t)q->capacity) {
         q->early++;
         return ARMCTL_EARLY;
     }
-    /* Drop every entry for this frame or later, one at a time from the tail: the interrupt only
-     * ever pops the head, and each step is a few instructions with interrupts off. */
+    /* Drop every entry for a later frame, one at a time from the tail: the interrupt only ever pops
+     * the head, and each step is a few instructions with interrupts off. An entry for this very
+     * frame stays until it is overwritten below, so the latch never finds it missing meanwhile. */
     for (uint8_t more = 1; more;) {
         ARMCTL_ATOMIC
         {
             uint8_t tail = SLOT(q->head + q->count - 1u);
-            more = q->count != 0 && armctl_frame_diff(q->entry[tail].frame, frame) >= 0;
+            more = q->count != 0 && armctl_frame_diff(q->entry[tail].frame, frame) > 0;
             if (more) {
                 q->count--;
             }
         }
     }
-    armctl_insert_t result = ARMCTL_QUEUED;
+    uint8_t late = 0;
     ARMCTL_ATOMIC
     {
+        armctl_entry_t *tail = &q->entry[SLOT(q->head + q->count - 1u)];
         if (armctl_frame_diff(frame, q->latched) <= 0) {
-            result = ARMCTL_LATE; /* its frame was latched while the tail was trimmed */
+            late = 1; /* its frame was latched while the tail was trimmed */
+        } else if (q->count != 0 && tail->frame == frame) {
+            memcpy(tail->pulses_us, pulses_us, sizeof tail->pulses_us);
         } else {
             armctl_entry_t *e = &q->entry[SLOT(q->head + q->count)];
             e->frame = frame;
@@ -55,10 +82,7 @@ armctl_insert_t armctl_queue_insert(armctl_queue_t *q, uint32_t frame,
             q->count++;
         }
     }
-    if (result == ARMCTL_LATE) {
-        q->late++;
-    }
-    return result;
+    return late ? refuse_late(q, frame, pulses_us) : ARMCTL_QUEUED;
 }
 
 void armctl_queue_clear(armctl_queue_t *q)
@@ -120,6 +144,8 @@ const uint16_t *armctl_queue_latch(armctl_queue_t *q)
         for (uint8_t j = 0; j < ARMCTL_JOINTS; j++) {
             out[j] = clamp(e->pulses_us[j], q->min_us[j], q->max_us[j]);
         }
+        q->history[frame & (ARMCTL_PLAYED_LEN - 1u)] = *e;
+        q->history_set |= (uint8_t)(1u << (frame & (ARMCTL_PLAYED_LEN - 1u)));
         q->head = SLOT(q->head + 1u);
         q->count--;
         q->streaming = 1;

@@ -26,16 +26,21 @@ extern "C" {
 
 #define ARMCTL_JOINTS 4
 #define ARMCTL_QUEUE_LEN 32 /* entries (640 ms of frames); a power of two */
+/* Entries played, kept to tell a re-sent copy of one from a late new target (160 ms); a power of two. */
+#define ARMCTL_PLAYED_LEN 8
 
 typedef struct {
     uint32_t frame;
     uint16_t pulses_us[ARMCTL_JOINTS];
 } armctl_entry_t;
 
-typedef enum { ARMCTL_QUEUED = 0, ARMCTL_LATE, ARMCTL_EARLY } armctl_insert_t;
+/* COPY: an entry for a frame already played, equal to the entry it played (a re-sent copy): a no-op. */
+typedef enum { ARMCTL_QUEUED = 0, ARMCTL_LATE, ARMCTL_EARLY, ARMCTL_COPY } armctl_insert_t;
 
 typedef struct {
     armctl_entry_t entry[ARMCTL_QUEUE_LEN]; /* a ring sorted by frame: head first */
+    armctl_entry_t history[ARMCTL_PLAYED_LEN]; /* the entry frame f played, as sent, in [f % LEN] */
+    uint8_t history_set;                       /* bit i: history[i] holds a played entry */
     volatile uint8_t head;
     volatile uint8_t count;
     uint8_t capacity;            /* <= ARMCTL_QUEUE_LEN */
@@ -55,7 +60,8 @@ typedef struct {
 void armctl_queue_init(armctl_queue_t *q, uint8_t capacity, uint32_t latched, uint16_t min_us,
                        uint16_t max_us);
 
-/* Main loop: take the entry for `frame` (late/early ones are refused and counted). */
+/* Main loop: take the entry for `frame` (late/early ones are refused and counted; a copy of a
+ * played entry changes nothing). */
 armctl_insert_t armctl_queue_insert(armctl_queue_t *q, uint32_t frame,
                                     const uint16_t pulses_us[ARMCTL_JOINTS]);
 

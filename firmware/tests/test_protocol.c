@@ -449,6 +449,7 @@ static void run_queue_step(const fields_t *f)
     } else if (strcmp(action, "insert") == 0) {
         uint32_t frame = strtoul(f->tok[3], NULL, 10);
         unsigned long accepted = 0;
+        unsigned long copies = 0;
         unsigned long j4[ARMCTL_JOINTS];
         for (const char *text = f->tok[4]; *text != '\0'; frame++) {
             const char *rest = joints(text, j4);
@@ -456,13 +457,16 @@ static void run_queue_step(const fields_t *f)
             for (int j = 0; j < ARMCTL_JOINTS; j++) {
                 pulses[j] = (uint16_t)j4[j];
             }
-            accepted += armctl_queue_insert(q, frame, pulses) == ARMCTL_QUEUED;
+            armctl_insert_t result = armctl_queue_insert(q, frame, pulses);
+            accepted += result == ARMCTL_QUEUED;
+            copies += result == ARMCTL_COPY;
             text = *rest == '/' ? rest + 1 : rest;
         }
-        CHECK(accepted == expect_kv(f, 5, "accepted") && q->late == expect_kv(f, 5, "late") &&
-                  q->early == expect_kv(f, 5, "early") && q->count == expect_kv(f, 5, "queued"),
-              "queue %s insert %s: accepted %lu late %lu early %lu queued %u", name, f->tok[3],
-              accepted, (unsigned long)q->late, (unsigned long)q->early, q->count);
+        CHECK(accepted == expect_kv(f, 5, "accepted") && copies == expect_kv(f, 5, "copies") &&
+                  q->late == expect_kv(f, 5, "late") && q->early == expect_kv(f, 5, "early") &&
+                  q->count == expect_kv(f, 5, "queued"),
+              "queue %s insert %s: accepted %lu copies %lu late %lu early %lu queued %u", name,
+              f->tok[3], accepted, copies, (unsigned long)q->late, (unsigned long)q->early, q->count);
     } else if (strcmp(action, "latch") == 0) {
         q->played = 0;
         const uint16_t *w = armctl_queue_latch(q);
