@@ -18,7 +18,7 @@ def command(seq: int, stamp: float, q: np.ndarray = HOME) -> JointCommand:
 
 
 def policy() -> SetpointPolicy:
-    return SetpointPolicy(load_config().joints)
+    return SetpointPolicy(load_config().joints, LEAD)
 
 
 def test_a_stream_stamped_a_lead_ahead_is_taken_in_order() -> None:
@@ -44,13 +44,30 @@ def test_a_setpoint_stamped_an_hour_ahead_wedges_nothing() -> None:
     assert p.refusal(command(3, NOW + LEAD + 0.02), NOW + 0.02) is None
 
 
-def test_estop_refuses_until_reset_and_then_only_setpoints_stamped_after_the_reset() -> None:
+def test_estop_refuses_until_reset_and_then_only_setpoints_sent_after_the_reset() -> None:
+    """A setpoint sent just before the reset (stamped up to a lead after it) is still on its way
+    when the reset lands: it is refused; the first one sent after the reset is taken."""
     p = policy()
     p.engage()
     assert p.refusal(command(1, NOW + LEAD), NOW) == "e-stop engaged"
     p.reset(NOW + 1.0)
     assert "before" in p.refusal(command(2, NOW + 0.95), NOW + 1.0)
-    assert p.refusal(command(3, NOW + 1.0 + LEAD), NOW + 1.0) is None
+    assert "before" in p.refusal(command(3, NOW + 1.0 + LEAD - 0.001), NOW + 1.002), "sent 1 ms before the reset"
+    assert p.refusal(command(4, NOW + 1.0 + LEAD), NOW + 1.0) is None
+
+
+def test_after_a_re_sync_no_setpoint_sent_before_it_comes_through() -> None:
+    """A stream at 50 Hz, a lead ahead, runs across a re-sync: every setpoint sent before it is
+    refused however late it arrives (at once, or just before its stamp); every one sent after it
+    is taken."""
+    sent = NOW + 0.02 * np.arange(40)
+    resync = sent[20] - 0.005
+    for arrival_delay in (0.001, LEAD - 0.001):
+        p = policy()
+        p.restart(resync)
+        for seq, t in enumerate(sent, start=1):
+            why = p.refusal(command(seq, t + LEAD), max(t + arrival_delay, resync))
+            assert (why is None) == (t >= resync), (seq, t - resync, why)
 
 
 def test_a_trajectory_gone_from_liveliness_is_stale_until_it_is_back() -> None:

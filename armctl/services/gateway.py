@@ -14,7 +14,7 @@ limits, stale, far ahead, out of order, during an e-stop or from a trajectory se
 the firmware clamps to the same limits as pulse ranges, holds when its queue runs dry and trips its
 watchdog when the stream stops. The link survives the port vanishing: it reports down, retries with
 back-off, and on return says hello, configures and syncs the clock again, then waits for setpoints
-stamped after the re-sync, so an old setpoint is never replayed.
+sent after the re-sync (stamped a lead after it or later), so an old setpoint is never replayed.
 
 Parts: armctl/services/seriallink.py (port, framing, reader, handshake), armctl/shared/clocksync.py (device
 frames <-> host time), armctl/shared/setpoints.py (policy), armctl/shared/schedule.py (frames and batches);
@@ -102,7 +102,7 @@ class Gateway:
         self.configure_frame = check_config(config)
         self.pulse_lo = np.array(self.configure_frame.min_us)
         self.pulse_hi = np.array(self.configure_frame.max_us)
-        self.policy = SetpointPolicy(config.joints)
+        self.policy = SetpointPolicy(config.joints, config.trajectory.lead)
         self.clock = ClockSync(CLOCK_WINDOW_S, offset_window_s=CLOCK_OFFSET_WINDOW_S)
         self.scheduler = FrameScheduler(FRAME_S, wire.BATCH_MAX, wire.QUEUE_LEN)
         self._stop = threading.Event()

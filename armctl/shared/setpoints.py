@@ -6,6 +6,10 @@ past (stale) or implausibly far ahead, out of order, sent while the e-stop is en
 the latest re-sync or reset, or sent while the trajectory service is gone. A refused setpoint
 changes nothing: in particular one stamped an hour ahead does not become the "previous" stamp that
 every later one would be out of order against.
+
+"Sent before the reset" is told by the stamp: a setpoint is stamped a lead after it was sent, so
+one stamped before reset + lead was sent before the reset, from a plan made before it; only the
+stream planned afterwards is taken (its first setpoint is the first stamped reset + lead or later).
 """
 
 from __future__ import annotations
@@ -23,16 +27,18 @@ MAX_AHEAD_S = 1.0  # a setpoint stamped further ahead than this is refused (the 
 class SetpointPolicy:
     """The decisions about one command stream; times are the gateway host's wall clock (s)."""
 
-    def __init__(self, joints: Sequence[JointConfig]) -> None:
+    def __init__(self, joints: Sequence[JointConfig], lead: float) -> None:
         self.joints = joints
-        self.fresh_after = 0.0  # setpoints stamped before this are from before a re-sync or reset
+        self.lead = lead  # s: the arm file's [trajectory] lead: a setpoint is stamped this long after it is sent
+        self.fresh_after = 0.0  # setpoints stamped before this were sent before a re-sync or reset
         self.last_stamp: float | None = None
         self.estop = False  # engaged here (the firmware latches it too)
         self.trajectory_alive: bool | None = None  # None until its liveliness token was seen
 
     def restart(self, now: float) -> None:
-        """A re-sync or an e-stop reset: only setpoints stamped from now on are taken."""
-        self.fresh_after = now
+        """A re-sync or an e-stop reset: only setpoints sent from now on (stamped now + lead or
+        later) are taken."""
+        self.fresh_after = now + self.lead
         self.last_stamp = None
 
     def engage(self) -> None:
