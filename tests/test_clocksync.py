@@ -83,3 +83,24 @@ def test_nothing_is_predicted_before_a_sample() -> None:
     assert not sync.ready
     with pytest.raises(AssertionError, match="no clock sample"):
         sync.local(1.0)
+
+
+def test_an_emulator_that_lags_and_catches_up_moves_the_offset_not_the_rate() -> None:
+    """simavr keeps real time until its core is busy: it falls 200 ms behind within 0.4 s, then runs
+    1.5x fast until it is back. The fit follows it into the lag and back out within a few frames,
+    and its rate (the lower hull's) stays within 0.1 % of the device's throughout."""
+    rng = np.random.default_rng(4)
+    sync = ClockSync(window_s=4.0, offset_window_s=0.1)
+    device, host = arrivals(rng, 150, rate=1.0, offset=5.0)
+    lag = np.concatenate([np.linspace(0, 0.2, 20), np.linspace(0.2, 0, 40), np.zeros(40)])
+    host = np.concatenate([host, arrivals(rng, lag.size, 1.0, 5.0, device[-1] + FRAME_S)[1] + lag])
+    device = FRAME_S * np.arange(host.size)
+    behind = []
+    for k, (d, h) in enumerate(zip(device, host, strict=True)):
+        sync.add(d, h)
+        assert sync.fit is not None
+        if k >= 50:  # a second of samples in
+            assert sync.fit.rate == pytest.approx(1.0, abs=0.001)
+        behind.append(sync.local(d) - (5.0 + d + 0.0002))
+    assert max(behind) > 0.15, "the fit followed the device into its lag"
+    assert behind[-1] == pytest.approx(0.0, abs=0.002), "and back out"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from armctl.shared.clocksync import Fit
-from armctl.shared.schedule import RESEND_S, SLEW, Batch, FrameScheduler, earliest_frame
+from armctl.shared.schedule import HURRY, RESEND_S, SLEW, Batch, FrameScheduler, earliest_frame
 
 FRAME_S = 0.02
 BATCH_MAX = 5
@@ -65,20 +65,56 @@ def test_a_stalled_stream_is_bridged_by_interpolation() -> None:
     assert np.all(np.abs(steps - 20) <= 1)
 
 
-def test_a_jump_of_the_clock_fit_is_slewed_in_not_stepped() -> None:
-    """The emulator stalled 50 ms: the refit moves every later frame 50 ms, yet no frame's step
-    differs from the others by more than the slew."""
+@pytest.mark.parametrize(("jump_s", "slew"), [(0.05, SLEW), (-0.05, HURRY)])
+def test_a_jump_of_the_clock_fit_is_slewed_in_not_stepped(jump_s: float, slew: float) -> None:
+    """The device lagged (or ran ahead) 50 ms: the refit moves every later frame 50 ms, yet no
+    frame's step differs from the others by more than the slew (the hurry when the frames come
+    earlier than planned), and no frame is lost meanwhile."""
     sched = scheduler()
     fit = Fit(0.0, 1.0)
     late = 0
-    for seq, stamp in enumerate(10.0 + 0.02 * np.arange(120), start=1):
+    for seq, stamp in enumerate(10.0 + 0.02 * np.arange(160), start=1):
         if seq == 40:
-            fit = Fit(0.05, 1.0)
+            fit = Fit(jump_s, 1.0)
         late += sched.add(stamp, ramp(stamp), seq, fit, earliest_frame(fit, stamp - LEAD_S, FRAME_S))
     assert late == 0
     steps = np.diff(planned_run(sched, sched.stream_start, sched.next_frame - 1))
-    assert np.all(np.abs(steps - 20) <= 20 * SLEW + 1), steps
-    assert np.any(steps > 20 + 1), "the jump was slewed in"
+    assert np.all(np.abs(steps - 20) <= 20 * slew + 1), steps
+    assert np.any(np.abs(steps - 20) > 0.5), "the jump was slewed in"
+
+
+def test_a_plan_that_fell_behind_the_device_skips_the_frames_it_lost_and_goes_on() -> None:
+    """An emulator that ran slow for seconds then speeds up: its fitted rate lags, the plan falls
+    behind what the device can still take; the next setpoint counts late once, the frames that
+    became unreachable are skipped (the device holds through them) and the plan goes on from where
+    it was, on the curve: never back, never a double step."""
+    sched = scheduler()
+    fit = Fit(0.0, 1.0)
+    for seq, stamp in enumerate(10.0 + 0.02 * np.arange(20), start=1):
+        sched.add(stamp, ramp(stamp), seq, fit, earliest_frame(fit, stamp - LEAD_S, FRAME_S))
+    last = sched.next_frame - 1
+    ahead = Fit(-0.3, 1.0)  # the device is 300 ms further on than planned
+    stamps = 10.0 + 0.02 * np.arange(20, 40)
+    late = [
+        sched.add(s, ramp(s), k, ahead, earliest_frame(ahead, s - LEAD_S, FRAME_S)) for k, s in enumerate(stamps, 21)
+    ]
+    assert late[0] and not any(late[1:])
+    restart = earliest_frame(ahead, stamps[0] - LEAD_S, FRAME_S)
+    assert restart > last + 1 and all(sched.planned(n) is None for n in range(last + 1, restart))
+    steps = np.diff(planned_run(sched, last, last) + planned_run(sched, restart, sched.next_frame - 1))
+    assert len(steps) > 10 and np.all(np.abs(steps - 20) <= 20 * HURRY + 1), steps
+
+
+def test_a_device_that_stopped_reporting_is_not_taken_to_have_moved_on() -> None:
+    """The emulator's core stalled 300 ms: no STATE since frame 500. The fit extrapolates the device
+    15 frames on, but what is reachable stays one frame past the last report, so the frames the
+    device still needs are kept and sent, and nothing goes past its queue's reach."""
+    fit = Fit(0.0, 1.0)
+    while_reporting = earliest_frame(fit, 10.0, FRAME_S, reported=500)
+    assert while_reporting == earliest_frame(fit, 10.0, FRAME_S) == 502
+    assert earliest_frame(fit, 10.0 + 0.019, FRAME_S, reported=500) == 503, "a report may be on its way"
+    stalled = earliest_frame(fit, 10.3, FRAME_S, reported=500)
+    assert stalled == 503 < earliest_frame(fit, 10.3, FRAME_S)
 
 
 def test_a_frame_due_before_its_setpoint_came_is_filled_from_the_last_ones_velocity() -> None:

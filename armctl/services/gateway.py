@@ -61,11 +61,12 @@ from armctl.signals import wait_for_stop
 
 SERVICE = "gateway"
 FRAME_S = wire.FRAME_US / 1e6
-# The clock sync fits the device's rate over this much device time (20 frames) and its offset over
-# the last 0.1 s: the firmware in simavr runs as fast as its core lets it (0.5-1.5x real time,
-# changing within a second), and a prediction 100 ms ahead must follow that; a crystal would allow
-# far longer windows.
-CLOCK_WINDOW_S = 0.4
+# The clock sync fits the device's rate over this much device time and its offset, where the device
+# is now, over the last 0.1 s: the firmware in simavr keeps real time but falls behind by up to a few
+# hundred ms when its core is busy, then runs fast until it is back. The rate's lower hull over 4 s
+# stays put through that (over 0.4 s it swung by up to 35 % from one STATE to the next, and the
+# frames' periods with it); the offset follows it, and the scheduler follows the offset smoothly.
+CLOCK_WINDOW_S = 4.0
 CLOCK_OFFSET_WINDOW_S = 0.1
 REPORT_TIMEOUT_S = 1.0  # the device sends STATE every frame; silence this long = gone
 BACKOFF_MIN_S = 0.1
@@ -175,7 +176,7 @@ class Gateway:
                     tuple(int(p) for p in pulses),
                     cmd.seq,
                     fit,
-                    earliest_frame(fit, mono, FRAME_S),
+                    earliest_frame(fit, mono, FRAME_S, self._frame),
                     tuple(float(r) for r in rate),
                 )
                 if late:
@@ -342,17 +343,18 @@ class Gateway:
                 link, batch = self._link if self._up else None, None
                 fit = self.clock.fit
                 if link is not None and fit is not None and not self.policy.estop:
-                    earliest = earliest_frame(fit, now, FRAME_S)
+                    earliest = earliest_frame(fit, now, FRAME_S, self._frame)
                     self.scheduler.extend(fit, earliest, self.pulse_lo, self.pulse_hi)
                     batch = self.scheduler.batch(now, earliest)
                 if self._last_command_at is not None and now - self._last_command_at > STALE_S:
                     self._last_command_at = None
                     self._message = f"command stream stale: silent for {STALE_S:g} s; holding"
-                status = self._status()
             if link is not None and batch is not None:
                 with contextlib.suppress(LinkError):  # the link thread reports it and reconnects
                     queued = wire.QueueTargets(batch.first_frame % wire.FRAME_MODULUS, batch.pulses)
                     link.write(queued, unless=lambda: self.policy.estop)  # an ESTOP since is not overtaken
+            with self._lock:
+                status = self._status()  # after the write: frames_sent never lags what went out
             c = status.counters
             signature = (status.link, status.firmware, status.estop, status.watchdog, status.armed, status.message)
             signature += (c["rejected_commands"], c["late_setpoints"])

@@ -3,20 +3,24 @@
 Each sample pairs a remote time (when the peer packed a message: a device frame's start, a
 publisher's stamp) with the local time the message arrived. An arrival is never early, only late
 by a delay that varies (a UART, a pty, a busy core, a network), so the true map runs along the
-*lower envelope* of the samples. The fit: the rate is a least-squares line through the window's
-samples, refit on the half that arrived earliest relative to it (a late arrival, however late,
-changes nothing); the offset lowers that line onto the earliest arrival of the last
-`offset_window_s` only, so it follows a remote clock whose rate wanders (the firmware in simavr
-lags and catches up by tens of ms within a second) as soon as a few samples say so. A crystal
-would be fitted over a longer window, as Klipper's clocksync does for an MCU. Without a rate fit
-(two hosts' clocks, rates equal within ppm) the map is an offset: the smallest (local - remote) of
-the window.
+*lower envelope* of the samples. The rate is the slope of the line under every sample of the
+window that lies closest to them on average: the lower convex hull's edge over the window's mean
+time (the linear programme of Moon, Skelly and Towsley for clock skew, 1999). Late arrivals lie
+above the hull, so however late and however many (a device that lagged for part of the window)
+they leave it alone, where a least-squares line refit on the earliest half of the arrivals was
+tilted by them. The offset lowers that line onto the earliest arrival of the last `offset_window_s`
+only, so the map follows a remote clock that lags and catches up (the firmware in simavr falls up
+to a few hundred ms behind real time when its core is busy, then runs fast until it is back) as soon
+as a few samples say so, while the rate stays put.
+Without a rate fit (two hosts' clocks, rates equal within ppm) the map is an offset: the smallest
+(local - remote) of the window.
 """
 
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 
@@ -89,12 +93,8 @@ class ClockSync:
         x = np.array([r for r, _ in self._samples])
         y = np.array([loc for _, loc in self._samples])
         if self.fit_rate and x.size >= MIN_FIT_SAMPLES and np.ptp(x) >= self.min_span_s:
-            keep = np.ones(x.size, dtype=bool)
-            for _ in range(2):  # fit, keep the earlier half of the arrivals, fit again
-                slope, intercept = np.polyfit(x[keep] - self._newest, y[keep], 1)
-                residual = y - (intercept + slope * (x - self._newest))
-                keep = residual <= np.median(residual[keep])
-            if MIN_RATE <= slope <= MAX_RATE:
+            slope = _envelope_slope(x - self._newest, y - y.max())
+            if slope is not None and MIN_RATE <= slope <= MAX_RATE:
                 rate = float(slope)
         recent = x >= self._newest - self.offset_window_s
         return Fit(float(np.min(y[recent] - rate * x[recent])), rate)
@@ -108,3 +108,20 @@ class ClockSync:
         """The remote time of a local instant (the fit must be ready)."""
         assert self.fit is not None, "no clock sample yet"
         return self.fit.remote(local)
+
+
+def _envelope_slope(x: np.ndarray, y: np.ndarray) -> float | None:
+    """The slope of the lower convex hull's edge over the mean of x (None if the samples span no time)."""
+    hull: list[int] = []
+    for i in np.argsort(x, kind="stable"):
+        while len(hull) >= 2:
+            o, a = hull[-2], hull[-1]
+            if (x[a] - x[o]) * (y[i] - y[o]) - (y[a] - y[o]) * (x[i] - x[o]) > 0:
+                break
+            hull.pop()  # a lies on or above the segment o -> i: not on the lower hull
+        hull.append(int(i))
+    mean = float(np.mean(x))
+    for a, b in pairwise(hull):
+        if x[a] <= mean <= x[b] and x[b] > x[a]:
+            return float((y[b] - y[a]) / (x[b] - x[a]))
+    return None

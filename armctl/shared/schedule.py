@@ -1,12 +1,12 @@
 """Setpoints stamped in time -> one pulse set per device servo frame, and what to send for them (pure).
 
 A setpoint is stamped with the host time it is *for*, a lead ahead of now. Each device frame gets
-its own pulses, interpolated between the setpoints around the frame's predicted start (the clock
-sync's fit maps device frames to host time), so the servos step once per frame on the planned
-curve whatever the phase, jitter or stalls of the stream. The frames' times advance smoothly (a
-refit is slewed in, SLEW). A frame is fixed once the newest setpoint reaches past its time; one
-whose latch point has already passed is never sent (the setpoint that came too late for it is
-counted), so nothing is ever applied late.
+its own pulses, interpolated between the setpoints around the frame's planned start (the clock
+sync's fit maps device frames to host time), so the servos step once per frame on the planned curve
+whatever the phase, jitter or stalls of the stream. The frames' times advance smoothly, so
+consecutive frames step evenly even while the device's clock wanders (SLEW). A frame is fixed once
+the newest setpoint reaches past its time; one whose latch point has already passed is never sent
+(the setpoint that came too late for it is counted), so nothing is ever applied late.
 
 Sending is ack-by-state and resend: the device's STATE says how far its queue reaches (frame +
 ahead); every batch carries the fixed frames beyond that, oldest first, up to the batch size, so a
@@ -28,6 +28,9 @@ from armctl.shared.clocksync import Fit
 # latest (after the last channel's pulse, docs/serial-protocol.md): later frames are not sent.
 SEND_AHEAD_S = 0.012
 LATCH_S = 0.011
+# The device reports every frame (STATE, packed at its start), so by the fit the first reachable frame
+# is at most this many past the newest report's frame + 2 while the reports flow (one is on its way).
+REPORT_SLACK_FRAMES = 1
 # A setpoint this long after the previous one starts a new stream: no interpolation across the gap.
 MAX_GAP_S = 0.25
 # With nothing new to send, frames the device has not acknowledged are sent again after this long.
@@ -38,10 +41,19 @@ RESEND_S = 0.03
 EXTRAPOLATE_S = 0.03
 # Frames kept after they were played, to name the setpoint each reported frame came from.
 HISTORY_FRAMES = 64
-# A frame's time follows the clock sync, but one frame's duration never differs from the fitted
-# frame period by more than this fraction: a refit (a jump of the emulator, a burst of late samples)
-# is slewed in over several frames instead of showing as one short or long step at the servo.
-SLEW = 0.2
+# Consecutive device frames get samples of the plan evenly spaced, however the device's clock wanders
+# against the host's: a frame's time is one fitted period after the previous frame's, moved towards
+# the clock sync's prediction by 1/CATCH_UP_FRAMES of the gap, at most SLEW of a period when the
+# device's frames come later than planned and HURRY when they come earlier. The firmware in simavr
+# lags by a few hundred ms and catches up within a second: the plan barely follows the lag (it only
+# plays later meanwhile) and so has little to make up when the device races back, which it does
+# quickly, since a device ahead of the plan would take its frames before their setpoints came. So
+# a refit is slewed in over several frames instead of showing as one short or long step at the servo
+# (periods within 0.75-1.05x the fitted one). Frames that became unreachable before any setpoint
+# reached them hold (counted late); the plan goes on from the first reachable frame, never back.
+CATCH_UP_FRAMES = 5
+SLEW = 0.05
+HURRY = 0.25
 
 
 @dataclass(frozen=True)
@@ -72,10 +84,14 @@ class _Point:
     rate: np.ndarray  # µs/s: the plan's velocity at the setpoint, in pulse terms
 
 
-def earliest_frame(fit: Fit, now: float, frame_s: float) -> int:
+def earliest_frame(fit: Fit, now: float, frame_s: float, reported: int | None = None) -> int:
     """The first frame a batch decided at `now` still reaches before its latch point (frame n's
-    widths are latched LATCH_S into frame n - 1)."""
-    return math.floor((fit.remote(now + SEND_AHEAD_S) - LATCH_S) / frame_s) + 2
+    widths are latched LATCH_S into frame n - 1), by the fit of where the device is now; but at most
+    REPORT_SLACK_FRAMES past what the newest STATE (`reported`, its frame) allows: a device that
+    stopped reporting (an emulator whose core stalled, a link stuck) has not moved on the way the fit
+    extrapolates, and its frames must neither be given up as unreachable nor queued past its reach."""
+    by_fit = math.floor((fit.remote(now + SEND_AHEAD_S) - LATCH_S) / frame_s) + 2
+    return by_fit if reported is None else min(by_fit, reported + 2 + REPORT_SLACK_FRAMES)
 
 
 class FrameScheduler:
@@ -127,13 +143,14 @@ class FrameScheduler:
             self.next_frame = self.stream_start = max(first, earliest)
             self._next_time = fit.local(self.next_frame * self.frame_s)
             self._sent_upto = self.next_frame - 1
+        elif self.next_frame < earliest:  # frames were lost (they hold): go on from the first reachable
+            late = True  # one, at its time by the fit or, for a device ahead of the plan, where the plan was
+            self.next_frame = earliest  # (never back along the plan)
+            self._next_time = max(self._next_time, fit.local(earliest * self.frame_s))
         self._points = [*self._points[-1:], point]
         n, t = self.next_frame, self._next_time
-        while t <= stamp:
-            if n >= earliest:
-                self._frames[n] = Planned(self._at(t), seq)
-            else:
-                late = True
+        while t <= stamp:  # n >= earliest throughout
+            self._frames[n] = Planned(self._at(t), seq)
             n, t = n + 1, self._time_after(n, t, fit)
         self.next_frame, self._next_time = n, t
         if late:
@@ -157,9 +174,11 @@ class FrameScheduler:
         return True
 
     def _time_after(self, n: int, t: float, fit: Fit) -> float:
-        """Frame n + 1's time, given frame n's: the fit's, slewed to within SLEW of its period."""
+        """Frame n + 1's time, given frame n's: a fitted period later, moved towards the fit's
+        prediction by a share of the gap (see SLEW, HURRY)."""
         period = fit.rate * self.frame_s
-        return min(max(fit.local((n + 1) * self.frame_s), t + (1 - SLEW) * period), t + (1 + SLEW) * period)
+        gap = fit.local((n + 1) * self.frame_s) - (t + period)
+        return t + period + min(max(gap / CATCH_UP_FRAMES, -HURRY * period), SLEW * period)
 
     def _at(self, t: float) -> tuple[int, ...]:
         """The pulses at host time t, interpolated between the setpoints around it."""
