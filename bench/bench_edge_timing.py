@@ -3,7 +3,8 @@
     .venv/bin/python -m bench.bench_edge_timing [--runs N] [--clock-seconds S]
 
 Prints, per condition (idle, one busy process beside the stack, the trajectory SIGSTOPped for 60 ms
-mid-move, its zenoh link through a 20 ± 15 ms delay proxy), over N jogs at 60 °/s and N cubic moves:
+mid-move, its zenoh link through a 20 ± 15 ms delay proxy), over N rounds of the proof's motions
+(tests/edge_rig.py `motions`: a jog at 60 °/s out and back, cubic moves of 50° and 100°):
 the frames judged, held (step < 0.5x the local median), doubled (> 1.5x) and the largest and smallest
 one-frame step as a multiple of the local median; then jog press -> first moving frame, e-stop
 arrival -> first held frame, and the clock sync's drift and offset over a run of S seconds. Only pins
@@ -14,7 +15,6 @@ goal was accepted. Needs `make -C firmware` and `make -C firmware/sim`.
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 import time
@@ -22,7 +22,7 @@ import time
 from armctl.services import bus
 from armctl.sim.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
 from tests.conftest import Processes
-from tests.edge_rig import CUBIC_S, FRAME_US, HOME, JOG_RAD_S, JOG_S, Judgement, Rig, estop_arrival_us
+from tests.edge_rig import FRAME_US, JOG_RAD_S, Judgement, Rig, estop_arrival_us, motions
 from tests.instruments.loopback import free_port, wait_for_port
 
 CONDITIONS = {
@@ -48,13 +48,8 @@ def condition(name: str, runs: int, stall: bool = False, **kw) -> list[Judgement
     seen = []
     try:
         with rig:
-            for k in range(runs):
-                direction = 1 if k % 2 == 0 else -1
-                stall_at = 0.5 if stall else None
-                seen.append(rig.judge(rig.jog(1, direction * JOG_RAD_S, JOG_S, stall_at=stall_at)))
-                target = HOME.copy()
-                target[0] += direction * math.radians(50.0)
-                seen.append(rig.judge(rig.move(target, CUBIC_S, stall_at=stall_at)))
+            for _ in range(runs):
+                seen += [j for _, j in motions(rig, stall)]
             c = rig.watch.status().counters
             late = f"late setpoints {c['late_setpoints']}, device late {c['late']}"
             print(f"  {name}: underruns {c['underruns']}, {late}", flush=True)
@@ -137,7 +132,7 @@ def row(name: str, seen: list[Judgement]) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", type=int, default=4, help="jogs and cubic moves per condition (default 4)")
+    parser.add_argument("--runs", type=int, default=2, help="rounds of the motions per condition (default 2)")
     parser.add_argument("--clock-seconds", type=float, default=120.0, help="length of the clock-sync run")
     args = parser.parse_args()
     try:

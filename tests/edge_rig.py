@@ -286,3 +286,19 @@ def estop_arrival_us(rig: Rig, since_us: float) -> float:
             if isinstance(frame.msg, wire.Estop):
                 return byte.t_us
     raise AssertionError(f"no ESTOP reached the device (pin {PIN})")
+
+
+def motions(rig: Rig, stall: bool = False) -> list[tuple[str, Judgement]]:
+    """A jog out and back, then cubic moves to CUBIC_DEG / 2 either side of home (50° and 100°): every
+    motion's one-frame step is many times the pulse's 1 µs resolution (a 10° cubic in 1.5 s steps by
+    2 µs, where rounding alone makes 1, 2, 3 µs steps), so a held or doubled frame is the stack's.
+    The trajectory stalled mid-way if asked."""
+    stall_at = 0.5 if stall else None
+    seen = []
+    for direction in (1, -1):
+        seen.append((f"jog {direction:+d}", rig.judge(rig.jog(1, direction * JOG_RAD_S, JOG_S, stall_at=stall_at))))
+    for target in (HOME[0] + math.radians(CUBIC_DEG / 2), HOME[0] - math.radians(CUBIC_DEG / 2)):
+        positions = HOME.copy()
+        positions[0] = target
+        seen.append(("cubic", rig.judge(rig.move(positions, CUBIC_S, stall_at=stall_at))))
+    return seen

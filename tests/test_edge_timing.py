@@ -11,40 +11,14 @@ figures are printed by bench/bench_edge_timing.py.
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from tests.conftest import Processes
-from tests.edge_rig import (
-    CUBIC_DEG,
-    CUBIC_S,
-    FRAME_US,
-    HOME,
-    JOG_RAD_S,
-    JOG_S,
-    Judgement,
-    Rig,
-    estop_arrival_us,
-    judge,
-)
+from tests.edge_rig import FRAME_US, JOG_RAD_S, Judgement, Rig, estop_arrival_us, judge, motions
 
 CORRUPTION = 0.08
 
 pytestmark = [pytest.mark.usefixtures("avr_built"), pytest.mark.pin_timing]
-
-
-def motions(rig: Rig, stall: bool = False) -> list[tuple[str, Judgement]]:
-    """A jog out and back, and a cubic move there and back; the trajectory stalled mid-way if asked."""
-    stall_at = 0.5 if stall else None
-    seen = []
-    for direction in (1, -1):
-        seen.append((f"jog {direction:+d}", rig.judge(rig.jog(1, direction * JOG_RAD_S, JOG_S, stall_at=stall_at))))
-    for target in (HOME[0] + math.radians(CUBIC_DEG / 2), HOME[0] - math.radians(CUBIC_DEG / 2)):
-        positions = HOME.copy()
-        positions[0] = target
-        seen.append(("cubic", rig.judge(rig.move(positions, CUBIC_S, stall_at=stall_at))))
-    return seen
 
 
 def assert_smooth(seen: list[tuple[str, Judgement]], rig: Rig) -> None:
