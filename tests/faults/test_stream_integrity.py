@@ -40,16 +40,19 @@ def test_back_to_back_setpoints_each_reach_their_frames(
             processes.start("armctl.services.gateway", *args)
             wait_until("link up", lambda: (s := recorder.latest(recorder.devices)) and s.link == "up", 20.0)
             start = time.time() + LEAD_S
+            paced = time.monotonic()
             published = []
             seq = 0
-            for _ in range(BURSTS):
+            for burst in range(1, BURSTS + 1):
                 for _ in range(PER_BURST):
                     q = home + np.radians([RAMP_DEG_S * PERIOD_S * seq, 0.0, 0.0, 0.0])
                     stamp = start + PERIOD_S * seq
                     publisher.put(codec.encode(JointCommand(seq + 1, stamp, q, np.zeros(4)).to_message()))
                     published.append(angles_to_pulses(config.joints, q))
                     seq += 1
-                time.sleep(PER_BURST * PERIOD_S)
+                # on a fixed schedule: on a loaded host a sleep overshoots, and 20 overshoots added up
+                # would publish the last bursts after their stamps' lead, a delay of the test's own
+                time.sleep(max(0.0, paced + burst * PER_BURST * PERIOD_S - time.monotonic()))
             status = wait_until(
                 "the gateway's status after the bursts",
                 lambda: recorder.latest(recorder.devices),
