@@ -19,7 +19,7 @@ import statistics
 import sys
 import time
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.sim.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
 from tests.conftest import Processes
 from tests.edge_rig import FRAME_US, JOG_RAD_S, Judgement, Rig, estop_arrival_us, motions
@@ -38,7 +38,7 @@ def stack(processes: Processes, **kw):
     processes.start("armctl.services.router", "--listen", f"tcp/127.0.0.1:{port}")
     wait_for_port(port)
     router = f"tcp/127.0.0.1:{port}"
-    session = bus.open_session([router])
+    session = transport.open_session([router])
     return session, Rig(processes, router, session, **kw)
 
 

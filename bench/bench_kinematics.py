@@ -31,7 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from armctl.services import bus, identities, security
+from armctl.client import transport
+from armctl.services import identities, security
 from armctl.shared.arm import ArmModel
 from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
@@ -103,21 +104,21 @@ def through_service(n_queries: int, secure: Path | None = None) -> None:
         else:
             procs.start("armctl.cli.main", "router", "--listen", endpoint, "--secure", str(secure))
         wait_for_port(port)
-        env = {bus.ZENOH_CONFIG_ENV: str(roles.config("kinematics"))} if roles else {}
+        env = {transport.ZENOH_CONFIG_ENV: str(roles.config("kinematics"))} if roles else {}
         procs.start("armctl.services.kinematics", "--connect", endpoint, env=env)
-        session = bus.open_session([endpoint], base=roles.config("viewer") if roles else None)
+        session = transport.open_session([endpoint], base=roles.config("viewer") if roles else None)
         try:
-            alive = lambda: bus.alive_services(session, keys, 0.5)  # noqa: E731
+            alive = lambda: transport.alive_services(session, keys, 0.5)  # noqa: E731
             wait_until("the kinematics service's token", alive, 20, until=lambda up: "kinematics" in up)
             model = ArmModel.seed()
             _, poses = sample_poses(model, n_queries, seed=3)
             requests = [dict(zip(("x", "y", "z", "phi"), p, strict=True)) for p in poses.tolist()]
             for request in requests[:100]:  # warm up routes and caches
-                bus.call(session, keys.ik, request)
+                transport.call(session, keys.ik, request)
             rtt = []
             for request in requests:
                 start = time.perf_counter()
-                bus.call(session, keys.ik, request)
+                transport.call(session, keys.ik, request)
                 rtt.append(time.perf_counter() - start)
         finally:
             session.close()

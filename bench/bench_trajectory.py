@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import JointCommand
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
@@ -71,7 +71,7 @@ class Bench:
         processes.start("armctl.services.router", "--listen", self.endpoint, stdout=subprocess.DEVNULL, **extra)
         wait_for_port(port)
         self.keys = ArmKeys(arm)
-        self.session = bus.open_session([self.endpoint])
+        self.session = transport.open_session([self.endpoint])
         self.fake = FakeGateway(self.endpoint, self.keys, HOME, lag=0.02)
         self.fake.up()
 
@@ -87,7 +87,7 @@ class Bench:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
-        alive = lambda: bus.alive_services(self.session, self.keys, 0.3)  # noqa: E731
+        alive = lambda: transport.alive_services(self.session, self.keys, 0.3)  # noqa: E731
         wait_until("the trajectory service's token", alive, 20.0, until=lambda up: "trajectory" in up)
         wait_until("a setpoint stream", lambda: len(self.fake.received()), 10.0, until=lambda n: n > 5)
         return proc
@@ -110,7 +110,9 @@ class Bench:
         for i in range(count):
             target = HOME + np.radians([5.0 if i % 2 else -5.0, 0.0, 0.0, 0.0])
             sent = time.monotonic()
-            reply = bus.call(self.session, self.keys.trajectory_goal, {"kind": "joints", "positions": target.tolist()})
+            reply = transport.call(
+                self.session, self.keys.trajectory_goal, {"kind": "joints", "positions": target.tolist()}
+            )
             goal = reply["goal"]
 
             arrived = wait_until(
@@ -131,7 +133,7 @@ class Bench:
         i = 0
         while time.monotonic() < end:
             target = HOME + np.radians([30.0 if i % 2 else -30.0, 10.0 if i % 3 else -10.0, 0.0, 5.0])
-            bus.call(self.session, self.keys.trajectory_goal, {"kind": "joints", "positions": target.tolist()})
+            transport.call(self.session, self.keys.trajectory_goal, {"kind": "joints", "positions": target.tolist()})
             i += 1
             time.sleep(0.7)
         with self.fake.lock:

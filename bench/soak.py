@@ -46,8 +46,9 @@ from typing import Any
 
 import numpy as np
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec, wire
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import DeviceStatus, JointCommand
 from armctl.shared.messages.trajectory import GoalRequest
@@ -173,11 +174,11 @@ def goals(session, stop: threading.Event, rng: random.Random, outcome: dict[str,
         target = np.radians(HOME_DEG + np.array([rng.uniform(-40.0, 40.0) for _ in HOME_DEG]))
         duration = rng.choice([None, rng.uniform(0.3, 1.5)])
         try:
-            bus.call(
+            transport.call(
                 session, KEYS.trajectory_goal, GoalRequest("joints", positions=target, duration=duration).to_message()
             )
             outcome["accepted"] += 1
-        except bus.RemoteError as exc:
+        except ArmError as exc:
             outcome[f"refused {exc.code}"] = outcome.get(f"refused {exc.code}", 0) + 1
         stop.wait(rng.uniform(0.2, 1.5))
 
@@ -245,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"soak: the device did not start: {line!r}")
         threading.Thread(target=drain, args=(procs.procs["device"],), daemon=True).start()
         time.sleep(0.5)
-        session = bus.open_session([endpoint])
+        session = transport.open_session([endpoint])
         watch = Watch(session)
         mitm = Mitm(line.split()[1], logdir / "port", observe=watch.on_line, keep=False).start()
         procs.start("gateway", "-m", "armctl.services.gateway", "--connect", endpoint, "--port", str(mitm.link))

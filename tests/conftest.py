@@ -89,9 +89,9 @@ def router(processes: Processes) -> str:
 @pytest.fixture
 def client_session(router: str) -> Iterator:
     """A zenoh client session on the test router, closed after the test."""
-    from armctl.services import bus
+    from armctl.client import transport
 
-    session = bus.open_session([router])
+    session = transport.open_session([router])
     yield session
     session.close()
 
@@ -123,9 +123,9 @@ def wait_routed(endpoint: str, key: str, timeout: float = 10.0) -> None:
     """Wait until the router knows a subscriber on `key` (a publisher in a fresh session of its own
     sees a match): a put on `key` from then on reaches that subscriber. Use it where the test's
     own subscriber is the only one on the key, instead of sleeping for its declaration to travel."""
-    from armctl.services import bus
+    from armctl.client import transport
 
-    session = bus.open_session([endpoint])
+    session = transport.open_session([endpoint])
     try:
         publisher = session.declare_publisher(key)
         wait_until(f"a subscriber on {key} known to the router", lambda: publisher.matching_status.matching, timeout)

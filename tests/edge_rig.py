@@ -22,8 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec, wire
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
 from armctl.shared.messages.joints import DeviceStatus, JointState
@@ -206,7 +207,7 @@ class Rig:
     def _accepts_goals(self) -> bool:
         try:
             self.call({"kind": "joints", "positions": list(self.here()), "duration": 0.2})
-        except bus.RemoteError:
+        except ArmError:
             return False
         return True
 
@@ -224,7 +225,7 @@ class Rig:
         self._tmp.cleanup()
 
     def call(self, goal: dict[str, Any]) -> dict[str, Any]:
-        return bus.call(self.session, KEYS.trajectory_goal, msg.GoalRequest.from_message(goal).to_message())
+        return transport.call(self.session, KEYS.trajectory_goal, msg.GoalRequest.from_message(goal).to_message())
 
     def here(self) -> np.ndarray:
         """The measured joints, rad."""
@@ -269,7 +270,7 @@ class Rig:
         os.kill(self.trajectory.pid, signal.SIGCONT)
 
     def estop(self, action: str = "engage") -> None:
-        bus.call_all(self.session, KEYS.estop, {"action": action})
+        transport.call_all(self.session, KEYS.estop, {"action": action})
 
     def judge(self, span: tuple[float, float]) -> Judgement:
         assert self.pins is not None

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec
 from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
@@ -198,7 +198,7 @@ def first_state(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None
 def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float = 0.5) -> dict[str, Any]:
     """A joint goal through the trajectory service; its reply."""
     goal = GoalRequest("joints", positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
-    return bus.call(session, ArmKeys(arm).trajectory_goal, goal.to_message())
+    return transport.call(session, ArmKeys(arm).trajectory_goal, goal.to_message())
 
 
 def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: float = 20.0, atol: float = 1.0) -> bool:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from armctl.cli.launcher import first_sample, read_state
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec
 from armctl.shared.arm_file import with_servo_calibration
 from armctl.shared.calibration import (
@@ -25,6 +25,7 @@ from armctl.shared.calibration import (
     reachable_range,
 )
 from armctl.shared.config import ConfigError, load_config
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import JointCommand, JointState, servo_request
 from armctl.shared.messages.trajectory import GoalRequest
@@ -85,11 +86,11 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
         for name in ("gateway", "trajectory"):
             extra = ("--port", str(directory / "tty")) if name == "gateway" else ()
             procs.start(f"armctl.services.{name}", "--connect", endpoint, "--config", str(arm_file), *extra)
-        session = bus.open_session([endpoint])
+        session = transport.open_session([endpoint])
         try:
             wait_until(
                 "gateway and trajectory",
-                lambda: bus.alive_services(session, KEYS, 0.5),
+                lambda: transport.alive_services(session, KEYS, 0.5),
                 20.0,
                 until=lambda up: {"gateway", "trajectory"} <= up,
             )
@@ -117,16 +118,16 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
 )
 def test_the_gateway_refuses_a_calibration_up_would_refuse_and_changes_nothing(stack, change, words):
     endpoint, _ = stack
-    session = bus.open_session([endpoint])
+    session = transport.open_session([endpoint])
     try:
-        before = bus.call(session, KEYS.config_servo, {})
+        before = transport.call(session, KEYS.config_servo, {})
         base = SEED.joints[0]
         request = {**servo_request(0, base.servo, (base.min, base.max)), **change}
-        with pytest.raises(bus.RemoteError) as refused:
-            bus.call(session, KEYS.config_servo, request)
+        with pytest.raises(ArmError) as refused:
+            transport.call(session, KEYS.config_servo, request)
         assert refused.value.code == "invalid_calibration" and words in refused.value.message
         assert "nothing changed" in refused.value.message
-        assert bus.call(session, KEYS.config_servo, {}) == before
+        assert transport.call(session, KEYS.config_servo, {}) == before
     finally:
         session.close()
 
@@ -152,9 +153,9 @@ def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_
     assert math.degrees(config.joints[0].max) == pytest.approx(173.0, abs=0.01)
     assert "# One [[joint]] per joint" in arm_file.read_text()  # its comments kept
 
-    session = bus.open_session([endpoint])
+    session = transport.open_session([endpoint])
     try:  # the gateway converts with the new calibration, no restart: the held angle, 7° more of servo
-        in_use = bus.call(session, KEYS.config_servo, {})["servo"][0]
+        in_use = transport.call(session, KEYS.config_servo, {})["servo"][0]
         assert math.degrees(in_use["offset"]) == pytest.approx(HORN_OFF_DEG, abs=0.01)
         assert math.degrees(in_use["max"]) == pytest.approx(173.0, abs=0.01)
         held = first_sample(session, KEYS.joints_command, JointCommand.from_message, 5.0)
@@ -179,7 +180,7 @@ def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_
         status = Latest(session, KEYS.device_status)
         target = np.array(held.positions, dtype=float)
         target[0] = math.radians(178.0)
-        assert bus.call(
+        assert transport.call(
             session, KEYS.trajectory_goal, GoalRequest("joints", positions=target, duration=0.5).to_message()
         )
         wait_until(

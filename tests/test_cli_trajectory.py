@@ -11,7 +11,7 @@ import pytest
 
 from armctl.cli import trajectory as cli_trajectory
 from armctl.cli.main import OneLineParser
-from armctl.services import bus
+from armctl.client import transport
 from tests.test_trajectory_service import HOME, MODEL, Stack, stack, streaming
 
 __all__ = ["stack"]  # the fixture, shared with the service tests
@@ -75,7 +75,7 @@ def test_jog_refreshes_for_the_time_then_releases(running, capsys):
 def test_estop_reset_cancel_and_an_aborted_move(running, capsys):
     assert armctl(running, "cancel") == 0
     assert "no goal was running" in capsys.readouterr().out
-    timer = threading.Timer(0.5, lambda: bus.call_all(running.session, running.keys.estop, {"action": "engage"}))
+    timer = threading.Timer(0.5, lambda: transport.call_all(running.session, running.keys.estop, {"action": "engage"}))
     timer.start()
     try:
         assert armctl(running, "move", *degrees(HOME + np.radians([60, 0, 0, 0])), "--duration", "3") == 1

@@ -21,7 +21,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.services import gateway as gw
 from armctl.services import seriallink as sl
 from armctl.shared import codec, wire
@@ -292,7 +292,7 @@ def test_estop_latches_refuses_and_resets(
 ) -> None:
     link_up(watch)
     settle(stream, watch, HOME)
-    replies = bus.call_all(client_session, KEYS.estop, {"action": "engage"})
+    replies = transport.call_all(client_session, KEYS.estop, {"action": "engage"})
     assert {"service": "gateway", "engaged": True} in replies
     watch.wait_status(lambda s: s.estop)
     wait_until("ESTOP at the device", device.received, until=lambda frames: "ESTOP" in frames)
@@ -304,7 +304,7 @@ def test_estop_latches_refuses_and_resets(
     assert not [line for line in after if line.startswith("RX QUEUE_TARGETS") and " queued " in line]
     assert watch.state().pulses_us == HOME_PULSES
 
-    replies = bus.call_all(client_session, KEYS.estop, {"action": "reset"})
+    replies = transport.call_all(client_session, KEYS.estop, {"action": "reset"})
     assert {"service": "gateway", "engaged": False} in replies
     watch.wait_status(lambda s: not s.estop)
     settle(stream, watch, stream.positions)
@@ -419,8 +419,13 @@ def test_an_arm_file_the_firmware_cannot_take_is_refused_at_start(tmp_path: Path
     (tmp_path / "arm.toml").write_text(text)
     done = subprocess.run(
         [
-            sys.executable, "-m", "armctl.services.gateway",
-            "--config", str(tmp_path / "arm.toml"), "--port", "/nonexistent",
+            sys.executable,
+            "-m",
+            "armctl.services.gateway",
+            "--config",
+            str(tmp_path / "arm.toml"),
+            "--port",
+            "/nonexistent",
         ],
         capture_output=True,
         text=True,

@@ -13,10 +13,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec
 from armctl.shared.arm import ArmModel
 from armctl.shared.config import load_config
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import JointState
 from armctl.shared.messages.kinematics import Pose
@@ -33,7 +34,7 @@ def kinematics(processes: Processes, router: str, client_session) -> Any:
     proc = processes.start("armctl.services.kinematics", "--connect", router)
     wait_until(
         "the kinematics token",
-        lambda: bus.alive_services(client_session, KEYS, 0.5),
+        lambda: transport.alive_services(client_session, KEYS, 0.5),
         30,
         until=lambda up: "kinematics" in up,
     )
@@ -80,14 +81,14 @@ def raw_query(session, key: str, payload: bytes | None) -> tuple[bool, dict[str,
 
 
 def call(session, key: str, request: dict[str, Any] | None) -> dict[str, Any]:
-    return bus.call(session, key, request, timeout=5.0)
+    return transport.call(session, key, request, timeout=5.0)
 
 
-def error_of(session, key: str, request: Any) -> bus.RemoteError:
+def error_of(session, key: str, request: Any) -> ArmError:
     payload = request if isinstance(request, bytes) else msgpack.packb(request)
     ok, reply = raw_query(session, key, payload)
     assert not ok, reply
-    return bus.RemoteError(reply["code"], reply["message"])
+    return ArmError(reply["code"], reply["message"])
 
 
 # ------------------------------------------------------------------ replies
@@ -275,12 +276,12 @@ def test_every_joint_state_sample_becomes_a_pose(kinematics, router, client_sess
 
 
 def test_sigterm_removes_the_token_and_exits_cleanly(kinematics, client_session):
-    assert "kinematics" in bus.alive_services(client_session, KEYS, 0.5)
+    assert "kinematics" in transport.alive_services(client_session, KEYS, 0.5)
     kinematics.send_signal(signal.SIGTERM)
     assert kinematics.wait(10) == 0
     wait_until(
         "the kinematics token gone",
-        lambda: bus.alive_services(client_session, KEYS, 0.5),
+        lambda: transport.alive_services(client_session, KEYS, 0.5),
         10,
         until=lambda up: "kinematics" not in up,
     )

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 from armctl.cli.launcher import choose_device
-from armctl.services import bus, launcher
+from armctl.client import transport
+from armctl.services import launcher
 from armctl.shared.arm import ArmModel
 from tests.conftest import ROOT, Processes, free_port, wait_until
 from tests.stackutil import Lines, armctl, children, first_state, move, reaches, read_until, running
@@ -164,7 +165,7 @@ def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines
     nobody = armctl("state", "--arm", "arm9", "--connect", endpoint, "--timeout", "0.5")
     assert nobody.returncode == 1 and "no joints/state from arm9 within 0.5 s" in nobody.stderr
     target = (100.0, 80.0, -70.0, 10.0)
-    session = bus.open_session([endpoint])
+    session = transport.open_session([endpoint])
     try:
         first_state(session, "arm0")
         move(session, "arm0", target)
@@ -293,7 +294,7 @@ def test_up_with_the_firmware_in_simavr_moves_the_arm() -> None:
         pids = children(proc.pid)
         assert any("armctl.sim.avrsim" in cmd for cmd in pids.values())
         assert any("armctl_sim" in c for c in pids.values())
-        session = bus.open_session([endpoint])
+        session = transport.open_session([endpoint])
         try:
             first_state(session, "arm0")
             target = (80.0, 100.0, -100.0, -10.0)

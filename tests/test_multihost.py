@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armctl.services import bus
+from armctl.client import transport
 from tests.conftest import ROOT, wait_until
 from tests.stackutil import Lines
 
@@ -121,7 +121,7 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hosts, dic
         pytest.skip(reason)
     lease = tmp_path_factory.mktemp("zenoh") / "lease.json5"
     lease.write_text(f"{{transport: {{link: {{tx: {{lease: {LEASE_MS}}}}}}}}}\n")
-    env = {bus.ZENOH_CONFIG_ENV: str(lease)}
+    env = {transport.ZENOH_CONFIG_ENV: str(lease)}
     tty = Path(tmp_path_factory.mktemp("dev")) / "tty"
     h = Hosts()
     try:
@@ -226,7 +226,7 @@ def secure_hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hos
         timeout=30,
     )
     assert done.returncode == 0, done.stderr
-    role = lambda name: {bus.ZENOH_CONFIG_ENV: str(secure / f"{name}.json5")}  # noqa: E731
+    role = lambda name: {transport.ZENOH_CONFIG_ENV: str(secure / f"{name}.json5")}  # noqa: E731
     tty = Path(tmp_path_factory.mktemp("dev")) / "tty"
     h = Hosts()
     try:
@@ -247,8 +247,8 @@ def secure_hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Hos
 
 def test_the_secure_recipe_across_hosts_moves_for_the_operator_only(secure_hosts: tuple[Hosts, Path]) -> None:
     h, secure = secure_hosts
-    viewer = {bus.ZENOH_CONFIG_ENV: str(secure / "viewer.json5")}
-    operator = {bus.ZENOH_CONFIG_ENV: str(secure / "operator.json5")}
+    viewer = {transport.ZENOH_CONFIG_ENV: str(secure / "viewer.json5")}
+    operator = {transport.ZENOH_CONFIG_ENV: str(secure / "operator.json5")}
     wait_until("every service", lambda: (status(h, viewer) or {}).get("missing"), 30, until=lambda m: m == [])
     wait_until(
         "a state",
@@ -264,4 +264,4 @@ def test_the_secure_recipe_across_hosts_moves_for_the_operator_only(secure_hosts
     assert moved.returncode == 0, moved.stdout + moved.stderr
     assert np.allclose(state_deg(h, viewer), TARGET_DEG, atol=2.0)
     anonymous = h.run(3, ["status", "--connect", f"tcp/10.77.1.1:{PORT}"], {})
-    assert anonymous.returncode == 1 and bus.ZENOH_CONFIG_ENV in anonymous.stderr
+    assert anonymous.returncode == 1 and transport.ZENOH_CONFIG_ENV in anonymous.stderr

@@ -23,8 +23,10 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from armctl.client import transport
 from armctl.services import bus, launcher, security
 from armctl.shared import codec
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
 from armctl.shared.messages.trajectory import GoalRequest
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
@@ -44,11 +46,11 @@ OWNERS = {
 
 
 def as_role(secure: Path, role: str) -> dict[str, str]:
-    return {bus.ZENOH_CONFIG_ENV: str(security.SecureDir(secure).config(role))}
+    return {transport.ZENOH_CONFIG_ENV: str(security.SecureDir(secure).config(role))}
 
 
 def login(endpoint: str, secure: Path, role: str) -> zenoh.Session:
-    return bus.open_session([endpoint], base=security.SecureDir(secure).config(role))
+    return transport.open_session([endpoint], base=security.SecureDir(secure).config(role))
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +100,10 @@ def stack(secure: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[st
         viewer = login(endpoint, secure, "viewer")
         try:
             wait_until(
-                "every service", lambda: bus.alive_services(viewer, KEYS), 30, until=lambda up: up == set(SERVICES)
+                "every service",
+                lambda: transport.alive_services(viewer, KEYS),
+                30,
+                until=lambda up: up == set(SERVICES),
             )
             first_state(viewer, "arm0")
         finally:
@@ -121,7 +126,7 @@ def test_no_session_without_a_certificate_of_this_set_up(
     stack: str, secure: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
     with pytest.raises(zenoh.ZError):
-        bus.open_session([stack.replace("tls/", "tcp/")])  # plain TCP, no certificate
+        transport.open_session([stack.replace("tls/", "tcp/")])  # plain TCP, no certificate
     stranger = tmp_path_factory.mktemp("stranger") / "set-up"
     assert armctl("secure", "init", str(stranger)).returncode == 0
     with pytest.raises(zenoh.ZError):  # a certificate named "operator", but signed by another CA
@@ -240,7 +245,7 @@ def test_a_fake_estop_queryable_is_never_asked_and_fake_replies_never_arrive(
     try:
         for role in ("operator", "viewer", "kinematics"):
             routed_after(sessions, role)
-        replies = bus.call_all(other_operator, KEYS.estop, {"action": "reset"})
+        replies = transport.call_all(other_operator, KEYS.estop, {"action": "reset"})
         assert sorted(r["service"] for r in replies) == ["gateway", "trajectory"], replies
         assert not any(r["engaged"] for r in replies), replies
     finally:
@@ -270,18 +275,18 @@ def test_only_an_operator_commands_goals_estop_the_dh_table_and_the_servo_calibr
         )
         for role in ("viewer", "gateway", "kinematics", "trajectory"):
             for key, request in requests:
-                with pytest.raises(bus.RemoteError) as refused:
-                    bus.call(sessions[role], key, request, timeout=0.5)
+                with pytest.raises(ArmError) as refused:
+                    transport.call(sessions[role], key, request, timeout=0.5)
                 assert refused.value.code == "no_reply", f"{key} answered a {role}"
-        assert bus.call(viewer, KEYS.fk, {"q": [0.0, 1.0, -1.0, 0.0]})["position"], "reads are open to every role"
+        assert transport.call(viewer, KEYS.fk, {"q": [0.0, 1.0, -1.0, 0.0]})["position"], "reads are open to every role"
         moved = state.later(10)  # the device's states for a while after the refused goals
         assert np.allclose(np.degrees(moved["positions"]), start, atol=0.5), "a refused goal moved the arm"
 
-        assert bus.call(operator, KEYS.config_dh)["dh"], "the operator reads the DH table"
-        assert bus.call(operator, KEYS.config_servo)["servo"], "the operator reads the servo calibration"
-        assert bus.call(operator, KEYS.trajectory_goal, goal(TARGET_DEG)).get("goal")
+        assert transport.call(operator, KEYS.config_dh)["dh"], "the operator reads the DH table"
+        assert transport.call(operator, KEYS.config_servo)["servo"], "the operator reads the servo calibration"
+        assert transport.call(operator, KEYS.trajectory_goal, goal(TARGET_DEG)).get("goal")
         assert reaches(operator, "arm0", TARGET_DEG)
-        assert bus.call(operator, KEYS.trajectory_goal, goal(HOME_DEG)).get("goal")
+        assert transport.call(operator, KEYS.trajectory_goal, goal(HOME_DEG)).get("goal")
         assert reaches(operator, "arm0", HOME_DEG)
     finally:
         state.close()
@@ -349,7 +354,7 @@ def proxy(stack: str) -> Iterator[TcpProxy]:
 def test_a_proxy_in_the_path_reads_nothing_of_a_goal(proxy: TcpProxy, secure: Path) -> None:
     operator = login(f"tls/127.0.0.1:{proxy.port}", secure, "operator")
     try:
-        assert bus.call(operator, KEYS.trajectory_goal, goal(HOME_DEG)).get("goal")
+        assert transport.call(operator, KEYS.trajectory_goal, goal(HOME_DEG)).get("goal")
     finally:
         operator.close()
     assert len(proxy.recorded) > 1000, "the session went through the proxy"
@@ -363,7 +368,7 @@ def test_the_same_proxy_reads_a_plain_session(processes: Processes) -> None:
     processes.start("armctl.services.router", "--listen", f"tcp/127.0.0.1:{port}")
     wait_for_port(port)
     plain = TcpProxy(port)
-    session = bus.open_session([f"tcp/127.0.0.1:{plain.port}"])
+    session = transport.open_session([f"tcp/127.0.0.1:{plain.port}"])
     try:
         session.put(KEYS.trajectory_goal, codec.encode(goal(HOME_DEG)))
         wait_until("the goal on the plain line", lambda: plain.seen(b"trajectory/goal"), 10)
@@ -378,10 +383,12 @@ def test_a_proxy_that_rewrites_bytes_breaks_the_session_and_moves_nothing(
     viewer = login(stack, secure, "viewer")
     operator = login(f"tls/127.0.0.1:{proxy.port}", secure, "operator")
     try:
-        assert bus.call(operator, KEYS.fk, {"q": [0.0, 1.0, -1.0, 0.0]})["position"], "the session works untouched"
+        assert transport.call(operator, KEYS.fk, {"q": [0.0, 1.0, -1.0, 0.0]})["position"], (
+            "the session works untouched"
+        )
         proxy.tamper.set()
-        with pytest.raises(bus.RemoteError):
-            bus.call(operator, KEYS.trajectory_goal, goal(TARGET_DEG), timeout=1.5)
+        with pytest.raises(ArmError):
+            transport.call(operator, KEYS.trajectory_goal, goal(TARGET_DEG), timeout=1.5)
         assert proxy.tampered > 0
         assert not reaches(viewer, "arm0", TARGET_DEG, timeout=1.5), "an altered goal moved the arm"
     finally:
@@ -400,7 +407,7 @@ def test_up_secure_gives_each_part_its_role_and_only_the_operator_moves_the_arm(
         )
         assert f"router tls/127.0.0.1:{port}" in up.wait("ready —", 60)
         anonymous = armctl("status", "--connect", f"tcp/127.0.0.1:{port}")
-        assert anonymous.returncode == 1 and bus.ZENOH_CONFIG_ENV in anonymous.stderr
+        assert anonymous.returncode == 1 and transport.ZENOH_CONFIG_ENV in anonymous.stderr
         operator = login(f"tls/127.0.0.1:{port}", secure, "operator")
         try:
             refused = armctl(
@@ -442,8 +449,8 @@ def test_a_viewers_flood_of_huge_requests_logs_a_few_bounded_lines_with_a_count(
         mark = len(out.lines)
         request = {"q": [0.0, 1.0, -1.0, 0.0], "x" * 100_000: 1}
         for _ in range(200):
-            with pytest.raises(bus.RemoteError) as refused:
-                bus.call(sessions["viewer"], ArmKeys("flood").fk, request)
+            with pytest.raises(ArmError) as refused:
+                transport.call(sessions["viewer"], ArmKeys("flood").fk, request)
             assert refused.value.code == "malformed" and len(refused.value.message) < 1000
         out.wait("more like it in the last 1 s", 5, start=mark)
         logged = [line for line in out.lines[mark:] if "fk: rejected request" in line]
@@ -464,7 +471,7 @@ def test_a_role_key_cannot_pose_as_the_router(secure: Path, tmp_path: Path) -> N
     impostor = tmp_path / "impostor.json5"
     impostor.write_text(identities.role_config("router", read("ca.pem"), read("viewer.pem"), read("viewer.key")))
     port = free_port()
-    router = bus.open_session(mode="router", listen=[f"tls/127.0.0.1:{port}"], base=impostor)
+    router = transport.open_session(mode="router", listen=[f"tls/127.0.0.1:{port}"], base=impostor)
     try:
         wait_for_port(port)
         with pytest.raises(zenoh.ZError):

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from armctl.client import transport
 from armctl.services import bus
 from armctl.shared import codec
 from armctl.shared import trajectory as tr
@@ -43,7 +44,7 @@ class FakeGateway:
     """Test double of the gateway: token, command subscriber, lagged echo of the commands as state."""
 
     def __init__(self, endpoint: str, keys: ArmKeys, start: np.ndarray, lag: float = 0.04, armed: bool = True) -> None:
-        self.session = bus.open_session([endpoint])
+        self.session = transport.open_session([endpoint])
         self.keys = keys
         self.lag = lag
         self.lock = threading.Lock()
@@ -117,7 +118,7 @@ class FakeGateway:
         self.thread.join()
         entities = [self.subscriber, self.state_pub, self.status_pub, self.estop_queryable]
         entities += [self.token] if self.token else []
-        bus.close_all(self.session, entities)
+        transport.close_all(self.session, entities)
 
 
 class Watcher:
@@ -172,13 +173,13 @@ class Stack:
             "armctl.services.trajectory", "--connect", self.router, "--arm", self.keys.arm, *extra
         )
         self.log = Lines(self.service)
-        alive = lambda: bus.alive_services(self.session, self.keys, 0.3)  # noqa: E731
+        alive = lambda: transport.alive_services(self.session, self.keys, 0.3)  # noqa: E731
         wait_until("the trajectory token", alive, 30.0, until=lambda up: "trajectory" in up)
 
     def stop_service(self) -> None:
         self.processes.stop(self.service)
         assert self.service.returncode == 0, "the service exits cleanly on SIGTERM"
-        alive = lambda: bus.alive_services(self.session, self.keys, 0.3)  # noqa: E731
+        alive = lambda: transport.alive_services(self.session, self.keys, 0.3)  # noqa: E731
         wait_until("the trajectory token gone", alive, 10.0, until=lambda up: "trajectory" not in up)
 
     def gateway(self, start: np.ndarray = HOME, up: bool = True) -> FakeGateway:
@@ -189,7 +190,7 @@ class Stack:
         return fake
 
     def goal(self, request: dict[str, Any]) -> dict[str, Any]:
-        return bus.call(self.session, self.keys.trajectory_goal, request)
+        return transport.call(self.session, self.keys.trajectory_goal, request)
 
     def error(self, key: str, payload: Any) -> str:
         """The error code of a query that must fail."""
@@ -253,14 +254,14 @@ def test_the_estop_queryable_stops_the_stream_and_a_reset_restarts_it(stack):
     streaming(fake)
     goal = stack.goal({"kind": "joints", "positions": (HOME + np.radians([50, 0, 0, 0])).tolist(), "duration": 3})
     streaming(fake, 10)
-    replies = bus.call_all(stack.session, stack.keys.estop, {"action": "engage"})
+    replies = transport.call_all(stack.session, stack.keys.estop, {"action": "engage"})
     assert {"service": "trajectory", "engaged": True} in replies
     count = len(fake.received())
     assert stack.watcher.outcome(goal["goal"])[0] == "aborted"
     assert stack.watcher.later(5).state == "estop"
     assert len(fake.received()) <= count + 1, "streaming stops at once"
     assert stack.error(stack.keys.trajectory_goal, {"kind": "joints", "positions": HOME.tolist()}) == "estop"
-    assert {"service": "trajectory", "engaged": False} in bus.call_all(
+    assert {"service": "trajectory", "engaged": False} in transport.call_all(
         stack.session, stack.keys.estop, {"action": "reset"}
     )
     streaming(fake)

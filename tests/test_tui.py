@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec
 from armctl.shared.arm import ArmModel
 from armctl.shared.calibration import load_checked_config
@@ -56,16 +56,16 @@ class Stack:
 
 def bring_up(endpoint: str, timeout: float = 15.0) -> set[str]:
     """Wait for every service and the first joint state (the trajectory service arms the device)."""
-    session = bus.open_session([endpoint])
+    session = transport.open_session([endpoint])
     try:
         wait_until(
             "every service",
-            lambda: bus.alive_services(session, KEYS, 0.5),
+            lambda: transport.alive_services(session, KEYS, 0.5),
             timeout,
             until=lambda up: up >= set(SERVICES),
         )
         first_state(session, KEYS.arm)
-        return bus.alive_services(session, KEYS, 0.5)
+        return transport.alive_services(session, KEYS, 0.5)
     finally:
         session.close()
 
@@ -145,9 +145,9 @@ HOME = [90.0, 90.0, -90.0, 0.0]
 
 
 def reset_estop(endpoint: str) -> None:
-    session = bus.open_session([endpoint])
+    session = transport.open_session([endpoint])
     try:
-        bus.call_all(session, KEYS.estop, {"action": "reset"})
+        transport.call_all(session, KEYS.estop, {"action": "reset"})
     finally:
         session.close()
 
@@ -305,7 +305,7 @@ async def test_the_app_survives_garbage_on_every_key_it_subscribes_to(stack: Sta
     garbage = (b"\xc1\xff not msgpack", codec.encode({"positions": "left"}), b"\x93\x01\x02\x03")
     async with app.run_test(size=(100, 30)) as pilot:
         await ready(pilot, app)
-        session = bus.open_session([stack.endpoint])
+        session = transport.open_session([stack.endpoint])
         token = None
         try:
             for key in keys:

@@ -12,7 +12,8 @@ import pytest
 import zenoh
 
 from armctl.cli.launcher import read_state
-from armctl.services import bus, launcher
+from armctl.client import transport
+from armctl.services import launcher
 from armctl.shared.keys import ArmKeys
 from tests.conftest import Processes, free_port, wait_until
 from tests.stackutil import (
@@ -46,10 +47,10 @@ def network(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, zen
         for name in ("kinematics", "trajectory", "gateway"):
             args = ["service", name, "--arm", "arm1", "--connect", endpoint]
             drain(start_argv(procs, launcher.armctl_argv(*args, *(["--port", str(tty)] if name == "gateway" else []))))
-        session = bus.open_session([endpoint])
+        session = transport.open_session([endpoint])
         wait_until(
             "arm1's three services",
-            lambda: bus.alive_services(session, ArmKeys("arm1")),
+            lambda: transport.alive_services(session, ArmKeys("arm1")),
             30,
             until=lambda up: len(up) == 3,
         )

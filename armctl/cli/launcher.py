@@ -16,11 +16,13 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from armctl.services import bus, launcher, router, security
+from armctl.client import transport
+from armctl.services import launcher, router, security
 from armctl.shared import codec
 from armctl.shared.arm import ArmModel
 from armctl.shared.calibration import load_checked_config
 from armctl.shared.config import ConfigError
+from armctl.shared.errors import NotConnected
 from armctl.shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
 from armctl.shared.messages.joints import DeviceStatus, JointState
 from armctl.shared.messages.kinematics import Pose
@@ -79,7 +81,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     st.set_defaults(func=cmd_status)
 
     sa = sub.add_parser("state", help="the measured joints (deg) and pose (mm, deg) of an arm")
-    bus.add_common_args(sa)
+    transport.add_common_args(sa)
     sa.add_argument("--json", action="store_true", help="one JSON document")
     sa.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the gateway's state")
     sa.set_defaults(func=cmd_state)
@@ -166,7 +168,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         except security.SecurityError as exc:
             print(f"armctl router: error: {exc}", file=sys.stderr)
             return 2
-        base, listen = secure.config(security.ROUTER), security.tls_endpoints(listen)
+        base, listen = secure.config(security.ROUTER), transport.tls_endpoints(listen)
     if security.beyond_loopback(listen):
         extra["scouting/multicast/enabled"] = True  # answer `armctl service`'s scouting on the network
     if args.insecure and security.beyond_loopback(listen):
@@ -187,7 +189,7 @@ def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
             found.extend(h.locators)
             done.set()
 
-    scout = zenoh.scout(hello, what="router", config=bus.zenoh_config(mode="client"))
+    scout = zenoh.scout(hello, what="router", config=transport.zenoh_config(mode="client"))
     done.wait(timeout)
     scout.stop()
     reachable = security.beyond_loopback(found)
@@ -306,28 +308,13 @@ def format_status(arms: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-class Unreachable(Exception):
-    """No session to the router: the message says where and what to check."""
-
-
-def open_client(endpoints: list[str]) -> zenoh.Session:
-    try:
-        return bus.open_session(endpoints)
-    except zenoh.ZError as exc:
-        login = (
-            f"; a secured router (--secure) needs a role's identity in ${bus.ZENOH_CONFIG_ENV} and an address its "
-            "certificate names (`armctl secure init --host`; docs/security.md)"
-        )
-        raise Unreachable(f"no zenoh router reachable at {', '.join(endpoints)} ({exc}){login}") from None
-
-
 def cmd_status(args: argparse.Namespace) -> int:
     try:
-        session = open_client(args.connect or list(load_checked_config(args.config).zenoh.connect))
+        session = transport.open_client(args.connect or list(load_checked_config(args.config).zenoh.connect))
     except ConfigError as exc:
         print(f"armctl status: error: {exc}", file=sys.stderr)
         return 2
-    except Unreachable as exc:
+    except NotConnected as exc:
         print(f"armctl status: {exc}", file=sys.stderr)
         return 1
     try:
@@ -369,13 +356,13 @@ def cmd_state(args: argparse.Namespace) -> int:
     """The measured joints and the pose: the kinematics service's (its DH table may have been
     changed at run time), or, when it does not publish, the arm file's forward kinematics."""
     try:
-        config, keys, connect = bus.resolve(args)
+        config, keys, connect = transport.resolve(args)
     except ConfigError as exc:
         print(f"armctl state: error: {exc}", file=sys.stderr)
         return 2
     try:
-        session = open_client(connect)
-    except Unreachable as exc:
+        session = transport.open_client(connect)
+    except NotConnected as exc:
         print(f"armctl state: {exc}", file=sys.stderr)
         return 1
     try:

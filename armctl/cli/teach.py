@@ -24,15 +24,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import zenoh
 
-from armctl.cli.launcher import Unreachable, first_sample, open_client, read_state
+from armctl.cli.launcher import first_sample, read_state
 from armctl.cli.main import OneLineParser, finite_number, positive_number
 from armctl.cli.trajectory import send_goal
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec
 from armctl.shared import recording as rec
 from armctl.shared import waypoints as wp
 from armctl.shared.calibration import pulses_to_angles
 from armctl.shared.config import ArmConfig, ConfigError
+from armctl.shared.errors import ArmError, NotConnected
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
 from armctl.shared.messages.joints import JointCommand, JointState
@@ -73,7 +74,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     for parser in (play, add, actions.choices["list"], remove, move):
         parser.add_argument("--file", metavar="FILE", help="the waypoint file (default: beside the arm file)")
-        bus.add_common_args(parser)
+        transport.add_common_args(parser)
     for name, func in (("play", cmd_play), ("add", cmd_add), ("list", cmd_list), ("remove", cmd_remove)):
         actions.choices[name].set_defaults(func=func)
     move.set_defaults(func=cmd_move)
@@ -83,21 +84,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     step.add_argument("joint", type=int, choices=range(1, 5), metavar="JOINT", help="1-4")
     step.add_argument("degrees", type=finite_number, metavar="DEGREES", help="e.g. 0.2 or -0.5")
-    bus.add_common_args(step)
+    transport.add_common_args(step)
     step.set_defaults(func=cmd_step)
 
     calibrate = sub.add_parser(
         "calibrate", help="calibrate a joint's servo from two reference angles you can see, into the arm file"
     )
     calibrate.add_argument("joint", type=int, choices=range(1, 5), metavar="JOINT", help="1-4")
-    bus.add_common_args(calibrate)
+    transport.add_common_args(calibrate)
     calibrate.set_defaults(func=cmd_calibrate)
 
     record = sub.add_parser("record", help="record measured joint states and goals (JSON lines) until Ctrl-C")
     record.add_argument("file", metavar="FILE")
     record.add_argument("--for", dest="seconds", type=positive_number, metavar="S", help="stop after S seconds")
     record.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
-    bus.add_common_args(record)
+    transport.add_common_args(record)
     record.set_defaults(func=cmd_record)
 
     replay = sub.add_parser("replay", help="move to a recording's start, then replay it as a waypoint trajectory")
@@ -110,7 +111,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="at the recorded timing divided by S (default 1)",
     )
     replay.add_argument("--csv", metavar="OUT", help="instead: write the recording as CSV (t_s, joints in °) to OUT")
-    bus.add_common_args(replay)
+    transport.add_common_args(replay)
     replay.set_defaults(func=cmd_replay)
 
 
@@ -123,19 +124,19 @@ def _connect(args: argparse.Namespace, verb: str) -> tuple[ArmConfig, ArmKeys, z
     """The arm file, keys and a session for `armctl VERB`; or, printed, the exit status why not
     (2 for a bad arm file, 1 for an unreachable router)."""
     try:
-        config, keys, connect = bus.resolve(args)
-        return config, keys, open_client(connect)
+        config, keys, connect = transport.resolve(args)
+        return config, keys, transport.open_client(connect)
     except ConfigError as exc:
         print(f"armctl {verb}: error: {exc}", file=sys.stderr)
         return 2
-    except Unreachable as exc:
+    except NotConnected as exc:
         print(f"armctl {verb}: {exc}", file=sys.stderr)
         return 1
 
 
 def _file(args: argparse.Namespace) -> tuple[Path, str]:
     """The waypoint file and the arm file it belongs to."""
-    config, _, _ = bus.resolve(args)
+    config, _, _ = transport.resolve(args)
     return (Path(args.file) if args.file else waypoint_file(config.source)), config.source
 
 
@@ -171,9 +172,9 @@ def cmd_add(args: argparse.Namespace) -> int:
         return None if state is None else tuple(float(q) for q in state.positions)
 
     try:
-        _, keys, connect = bus.resolve(args)
-        session = open_client(connect)
-    except (ConfigError, Unreachable) as exc:
+        _, keys, connect = transport.resolve(args)
+        session = transport.open_client(connect)
+    except (ConfigError, NotConnected) as exc:
         return _fail(args, str(exc), 2 if isinstance(exc, ConfigError) else 1)
     try:
         joints = measured(session, keys)
@@ -366,8 +367,8 @@ def _apply(session: zenoh.Session, keys: ArmKeys, found: Calibration, source: st
     from armctl.shared.arm_file import applied_words  # tomlkit: only this command needs it
 
     try:
-        bus.call(session, keys.config_servo, found.request())
-    except bus.RemoteError as exc:
+        transport.call(session, keys.config_servo, found.request())
+    except ArmError as exc:
         return applied_words(source, (exc.code, exc.message))
     return applied_words(source, None)
 
@@ -455,7 +456,7 @@ def _write(out: Any, item: tuple[str, Any, float], start: float, counts: dict[st
 
 def cmd_replay(args: argparse.Namespace) -> int:
     try:
-        config, keys, _ = bus.resolve(args)
+        config, keys, _ = transport.resolve(args)
         with Path(args.file).open(encoding="utf-8") as lines:
             recording = rec.parse_recording(lines, args.file)
     except OSError as exc:

@@ -18,9 +18,10 @@ from typing import Any
 import zenoh
 
 from armctl.cli.main import finite_number, positive_number
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec
 from armctl.shared.config import ConfigError
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
 from armctl.signals import StopSignals
@@ -43,7 +44,7 @@ def _motion_args(parser: argparse.ArgumentParser) -> None:
         "--duration", type=positive_number, metavar="S", help="seconds (default: as fast as the limits allow)"
     )
     parser.add_argument("--profile", choices=msg.PROFILES, default="cubic", help="time profile (default cubic)")
-    bus.add_common_args(parser)
+    transport.add_common_args(parser)
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -65,16 +66,16 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     jog.add_argument("target", type=_jog_target, metavar="JOINT", help="1-4, or x, y, z, phi")
     jog.add_argument("velocity", type=finite_number, metavar="DEG_PER_S", help="deg/s (mm/s for x, y, z)")
     jog.add_argument("--for", dest="hold", type=positive_number, metavar="S", help="seconds (default: until Ctrl-C)")
-    bus.add_common_args(jog)
+    transport.add_common_args(jog)
     jog.set_defaults(func=cmd_jog)
 
     cancel = sub.add_parser("cancel", help="stop the running goal with a smooth ramp down")
-    bus.add_common_args(cancel)
+    transport.add_common_args(cancel)
     cancel.set_defaults(func=cmd_cancel)
 
     for name, action, words in (("estop", "engage", "engage the e-stop"), ("reset", "reset", "reset the e-stop")):
         p = sub.add_parser(name, help=f"{words} at the trajectory service and the gateway")
-        bus.add_common_args(p)
+        transport.add_common_args(p)
         p.set_defaults(func=lambda args, action=action: cmd_estop(args, action))
 
 
@@ -106,11 +107,11 @@ class StatusWatch:
 
 def _with_session(args: argparse.Namespace, body: Callable[[zenoh.Session, ArmKeys], int]) -> int:
     try:
-        _, keys, connect = bus.resolve(args)
+        _, keys, connect = transport.resolve(args)
     except ConfigError as exc:
         print(f"armctl {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    session = bus.open_session(connect)
+    session = transport.open_session(connect)
     try:
         return body(session, keys)
     finally:
@@ -125,8 +126,8 @@ def _follow(session: zenoh.Session, keys: ArmKeys, watch: StatusWatch, goal: str
         while goal not in watch.outcomes and time.monotonic() < deadline:
             if interrupted.is_set():
                 try:
-                    bus.call(session, keys.trajectory_cancel, {"goal": goal})
-                except bus.RemoteError as exc:
+                    transport.call(session, keys.trajectory_cancel, {"goal": goal})
+                except ArmError as exc:
                     print(f"cancel failed ({exc.code}): {exc.message}", file=sys.stderr)
                 interrupted.clear()
                 deadline = time.monotonic() + OUTCOME_GRACE_S
@@ -147,8 +148,10 @@ def send_goal(args: argparse.Namespace, request: msg.GoalRequest) -> int:
         watch = StatusWatch(session, keys)
         try:
             try:
-                goal, duration = msg.decode_goal_reply(bus.call(session, keys.trajectory_goal, request.to_message()))
-            except bus.RemoteError as exc:
+                goal, duration = msg.decode_goal_reply(
+                    transport.call(session, keys.trajectory_goal, request.to_message())
+                )
+            except ArmError as exc:
                 print(f"armctl {args.command}: rejected ({exc.code}): {exc.message}", file=sys.stderr)
                 return 1
             print(f"goal {goal} accepted: {request.kind}, {duration:.2f} s", flush=True)
@@ -188,8 +191,8 @@ def cmd_jog(args: argparse.Namespace) -> int:
         watch = StatusWatch(session, keys)
         try:
             try:
-                goal, _ = msg.decode_goal_reply(bus.call(session, keys.trajectory_goal, jog(velocity)))
-            except bus.RemoteError as exc:
+                goal, _ = msg.decode_goal_reply(transport.call(session, keys.trajectory_goal, jog(velocity)))
+            except ArmError as exc:
                 print(f"armctl jog: rejected ({exc.code}): {exc.message}", file=sys.stderr)
                 return 1
             print(f"goal {goal} jogging {args.target} at {args.velocity:g}; Ctrl-C stops", flush=True)
@@ -199,14 +202,14 @@ def cmd_jog(args: argparse.Namespace) -> int:
                     if interrupted.wait(JOG_REFRESH_PERIOD_S):
                         break
                     try:
-                        bus.call(session, keys.trajectory_goal, jog(velocity))
-                    except bus.RemoteError as exc:
+                        transport.call(session, keys.trajectory_goal, jog(velocity))
+                    except ArmError as exc:
                         print(f"armctl jog: refresh refused ({exc.code}): {exc.message}", file=sys.stderr)
                         break
             if goal not in watch.outcomes:
                 try:
-                    bus.call(session, keys.trajectory_goal, jog(0.0))
-                except bus.RemoteError as exc:
+                    transport.call(session, keys.trajectory_goal, jog(0.0))
+                except ArmError as exc:
                     print(f"armctl jog: release refused ({exc.code}): {exc.message}", file=sys.stderr)
             return _follow(session, keys, watch, goal, 0.0)
         finally:
@@ -218,8 +221,8 @@ def cmd_jog(args: argparse.Namespace) -> int:
 def cmd_cancel(args: argparse.Namespace) -> int:
     def body(session: zenoh.Session, keys: ArmKeys) -> int:
         try:
-            cancelled = bus.call(session, keys.trajectory_cancel, {}).get("cancelled")
-        except bus.RemoteError as exc:
+            cancelled = transport.call(session, keys.trajectory_cancel, {}).get("cancelled")
+        except ArmError as exc:
             print(f"armctl cancel: {exc.code}: {exc.message}", file=sys.stderr)
             return 1
         print(f"cancelled goal {cancelled}" if cancelled else "no goal was running")
@@ -230,13 +233,13 @@ def cmd_cancel(args: argparse.Namespace) -> int:
 
 def cmd_estop(args: argparse.Namespace, action: str) -> int:
     def body(session: zenoh.Session, keys: ArmKeys) -> int:
-        replies = bus.call_all(session, keys.estop, {"action": action})
+        replies = transport.call_all(session, keys.estop, {"action": action})
         if not replies:
             print(f"armctl {args.command}: no service answered on {keys.estop}", file=sys.stderr)
             return 1
         failed = False
         for reply in replies:
-            if isinstance(reply, bus.RemoteError):
+            if isinstance(reply, ArmError):
                 failed = True
                 print(f"error ({reply.code}): {reply.message}", file=sys.stderr)
             else:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared.config import ConfigError
 
 
@@ -15,7 +15,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         help="the terminal UI: jog joints, enter poses, see the arm",
         description="The armctl terminal UI. F12 is the e-stop on every screen; ctrl+p lists every action.",
     )
-    bus.add_common_args(parser)
+    transport.add_common_args(parser)
     parser.set_defaults(func=run)
 
 
@@ -24,7 +24,7 @@ def run(args: argparse.Namespace) -> int:
     from armctl.tui.client import ArmClient
 
     try:
-        config, keys, connect = bus.resolve(args)
+        config, keys, connect = transport.resolve(args)
     except ConfigError as exc:
         print(f"armctl tui: error: {exc}", file=sys.stderr)
         return 2

@@ -1,109 +1,35 @@
-"""Zenoh plumbing shared by every armctl process: sessions, liveliness, queries, clean shutdown.
+"""The server side of a service's zenoh plumbing: queryables that answer every request, subscribers
+that drop what does not decode, liveliness, sourced publications and peer filtering.
 
-Why the shutdown dance: once zenoh 1.10 is open in a process, Ctrl-C no longer raises
-KeyboardInterrupt, and a process exiting with a callback subscriber still declared hangs. So every
-process waits on an event set by SIGINT/SIGTERM, then undeclares what it declared and closes.
+The session, the common options, queries and the clean exit are the client side's
+(armctl/client/transport.py): a service is a client of the router like any other.
 """
 
 from __future__ import annotations
 
-import argparse
 import itertools
-import json
 import os
 import sys
 import threading
-from collections.abc import Callable, Iterable, Sequence
-from contextlib import ExitStack
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
-from armctl.services import logs, security
+from armctl.services import logs
 from armctl.shared import codec
-from armctl.shared.calibration import load_checked_config
-from armctl.shared.config import ArmConfig
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 
-DEFAULT_QUERY_TIMEOUT_S = 2.0
 REALTIME_PRIORITY = 10  # SCHED_FIFO priority of a timing-critical process, when the system grants it
 GIL_SWITCH_INTERVAL_S = 0.0005  # a thread waits at most this long for another thread's GIL
-ZENOH_CONFIG_ENV = "ARMCTL_ZENOH_CONFIG"
-
-
-class RemoteError(Exception):
-    """An error reply (or no reply) from a service: a code and words for people."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
-
-
-def zenoh_config(
-    mode: str = "client",
-    connect: Sequence[str] = (),
-    listen: Sequence[str] = (),
-    extra: dict[str, Any] | None = None,
-    base: str | os.PathLike[str] | None = None,
-) -> zenoh.Config:
-    """A zenoh config: explicit endpoints switch multicast scouting off (it only adds noise then).
-
-    It starts from the zenoh config file `base`, else the one named by $ARMCTL_ZENOH_CONFIG, so a
-    role's TLS identity or lease settings reach every armctl process alike (docs/security.md). A
-    config that carries a TLS identity reaches and serves `tcp/` endpoints as `tls/` ones: a role
-    never falls back to plain text."""
-    path = base or os.environ.get(ZENOH_CONFIG_ENV)
-    config = zenoh.Config.from_file(str(path)) if path else zenoh.Config()
-    if security.has_tls_identity(config):
-        connect, listen = security.tls_endpoints(connect), security.tls_endpoints(listen)
-    config.insert_json5("mode", json.dumps(mode))
-    if connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    config.insert_json5("scouting/multicast/enabled", json.dumps(not connect and mode != "router"))
-    for key, value in (extra or {}).items():
-        config.insert_json5(key, json.dumps(value))
-    return config
-
-
-def open_session(
-    connect: Sequence[str] = (),
-    mode: str = "client",
-    listen: Sequence[str] = (),
-    extra: dict[str, Any] | None = None,
-    base: str | os.PathLike[str] | None = None,
-) -> zenoh.Session:
-    return zenoh.open(zenoh_config(mode, connect, listen, extra, base))
-
-
-def add_common_args(parser: argparse.ArgumentParser) -> None:
-    """--config, --arm and --connect, the same for every process and client."""
-    parser.add_argument("--config", metavar="FILE", help="arm file (TOML); the seed arm when omitted")
-    parser.add_argument("--arm", metavar="ID", help="arm id (default: the arm file's arm_id)")
-    parser.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        action="append",
-        help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; default: the arm file's)",
-    )
-
-
-def resolve(args: argparse.Namespace) -> tuple[ArmConfig, ArmKeys, list[str]]:
-    """The arm config (checked as `armctl up` checks it), its keys and the endpoints to connect to,
-    from the common arguments."""
-    config = load_checked_config(args.config)
-    arm = args.arm or config.arm_id
-    connect = list(args.connect) if args.connect else list(config.zenoh.connect)
-    return config, ArmKeys(arm), connect
 
 
 def reply_ok(query: zenoh.Query, message: dict[str, Any]) -> None:
     query.reply(query.key_expr, codec.encode(message))
 
 
-def reply_error(query: zenoh.Query, error: codec.MessageError | RemoteError) -> None:
+def reply_error(query: zenoh.Query, error: ArmError) -> None:
     query.reply_err(codec.encode({"code": error.code, "message": logs.bounded(error.message)}))
 
 
@@ -121,12 +47,12 @@ def serve(handler: Callable[[dict[str, Any]], dict[str, Any]], name: str, log: C
     def callback(query: zenoh.Query) -> None:
         try:
             reply_ok(query, handler(request_payload(query)))
-        except (codec.MessageError, RemoteError) as exc:
+        except ArmError as exc:
             limited(f"{name}: rejected request", f"{name}: rejected request: {exc}")
             reply_error(query, exc)
         except Exception as exc:  # a bug must not kill the service; the client still hears why
             limited(f"{name}: internal error", f"{name}: internal error: {type(exc).__name__}: {exc}")
-            reply_error(query, RemoteError("internal", f"{type(exc).__name__}: {exc}"))
+            reply_error(query, ArmError("internal", f"{type(exc).__name__}: {exc}"))
 
     return callback
 
@@ -151,53 +77,6 @@ def subscriber_callback(
             limited(f"{name}: internal error", f"{name}: internal error: {type(exc).__name__}: {exc}")
 
     return callback
-
-
-def _replies(session: zenoh.Session, key: str, request: dict[str, Any] | None, timeout: float, target: Any):
-    payload = codec.encode(request) if request is not None else None
-    # No consolidation: several queryables answer on the same key (e-stop), and AUTO keeps only one.
-    return session.get(key, payload=payload, timeout=timeout, target=target, consolidation=zenoh.ConsolidationMode.NONE)
-
-
-def _decode_reply(reply: zenoh.Reply) -> dict[str, Any]:
-    if reply.ok is not None:
-        return codec.decode(reply.ok.payload.to_bytes())
-    try:
-        error = codec.decode(reply.err.payload.to_bytes())
-        raise RemoteError(str(error.get("code", "error")), str(error.get("message", "")))
-    except codec.MessageError as exc:
-        raise RemoteError("error", reply.err.payload.to_string()) from exc
-
-
-def call(
-    session: zenoh.Session, key: str, request: dict[str, Any] | None = None, timeout: float = DEFAULT_QUERY_TIMEOUT_S
-) -> dict[str, Any]:
-    """One request to one service: its reply map, or RemoteError (its error reply, or no reply)."""
-    for reply in _replies(session, key, request, timeout, zenoh.QueryTarget.BEST_MATCHING):
-        return _decode_reply(reply)
-    raise RemoteError("no_reply", f"no service answered on {key} within {timeout:g} s")
-
-
-def call_all(
-    session: zenoh.Session, key: str, request: dict[str, Any] | None = None, timeout: float = DEFAULT_QUERY_TIMEOUT_S
-) -> list[dict[str, Any] | RemoteError]:
-    """A request to every queryable on the key (e-stop reaches trajectory and gateway alike)."""
-    results: list[dict[str, Any] | RemoteError] = []
-    for reply in _replies(session, key, request, timeout, zenoh.QueryTarget.ALL):
-        try:
-            results.append(_decode_reply(reply))
-        except RemoteError as exc:
-            results.append(exc)
-    return results
-
-
-def alive_services(session: zenoh.Session, keys: ArmKeys, timeout: float = 1.0) -> set[str]:
-    """Which services of the arm have their liveliness token up now."""
-    found = set()
-    for reply in session.liveliness().get(keys.alive_any, timeout=timeout):
-        if reply.ok is not None:
-            found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-    return found
 
 
 def realtime(log: Callable[[str], None]) -> None:
@@ -270,11 +149,3 @@ class PeerFilter:
             sender = source or "unknown"
             return f"not from the {self.service} (sent by session {sender}; the {self.service} is {holders[0]})"
         return None
-
-
-def close_all(session: zenoh.Session, declared: Iterable[Any]) -> None:
-    """Undeclare subscribers, queryables and tokens, then close: the only exit that never hangs."""
-    with ExitStack() as stack:
-        stack.callback(session.close)
-        for entity in declared:
-            stack.callback(entity.undeclare)

@@ -39,12 +39,14 @@ import numpy as np
 import serial
 import zenoh
 
+from armctl.client import transport
 from armctl.services import bus, logs
 from armctl.services.seriallink import LinkError, SerialLink, error_name, open_port
 from armctl.shared import codec, wire
 from armctl.shared.calibration import angles_to_pulses, check_config, pulses_to_angles
 from armctl.shared.clocksync import ClockSync, Fit
 from armctl.shared.config import ArmConfig, ConfigError
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import (
     DeviceStatus,
@@ -224,14 +226,14 @@ class Gateway:
             link = self._link if self._up else None
             configured = self._configured
         if link is None:
-            raise bus.RemoteError("link_down", "the device is not connected; the e-stop stays engaged")
+            raise ArmError("link_down", "the device is not connected; the e-stop stays engaged")
         try:
             link.write(wire.Reset())
             refused = None if configured else link.configure(self.configure_frame)
         except LinkError as exc:
-            raise bus.RemoteError("link_down", f"{exc}; the e-stop stays engaged") from None
+            raise ArmError("link_down", f"{exc}; the e-stop stays engaged") from None
         if refused is not None:
-            raise bus.RemoteError("device", f"the firmware refused CONFIGURE after the reset ({error_name(refused)})")
+            raise ArmError("device", f"the firmware refused CONFIGURE after the reset ({error_name(refused)})")
         with self._lock:
             self.policy.reset(time.time())
             self.scheduler.clear()
@@ -254,20 +256,20 @@ class Gateway:
                     return servo_message(self.config)
                 link, configured = (self._link, self._configured) if self._up else (None, False)
             if link is None:
-                raise bus.RemoteError("link_down", "the device is not connected; nothing changed")
+                raise ArmError("link_down", "the device is not connected; nothing changed")
             if not configured:
-                raise bus.RemoteError("estop", "the firmware's e-stop is latched: reset it first; nothing changed")
+                raise ArmError("estop", "the firmware's e-stop is latched: reset it first; nothing changed")
             frame = check_config(changed)
             try:
                 refused = link.configure(frame)
             except LinkError as exc:
-                raise bus.RemoteError("link_down", f"{exc}; nothing changed") from None
+                raise ArmError("link_down", f"{exc}; nothing changed") from None
             if refused is not None:
                 why = f"the firmware refused CONFIGURE ({error_name(refused)}); nothing changed"
-                raise bus.RemoteError("device", why)
+                raise ArmError("device", why)
             with self._lock:
                 if self._link is not link:  # it went down and up meanwhile: the handshake CONFIGUREd the old
-                    raise bus.RemoteError("link_down", "the link restarted meanwhile; nothing changed")
+                    raise ArmError("link_down", "the link restarted meanwhile; nothing changed")
                 self.config, self.joints, self.configure_frame = changed, changed.joints, frame
                 self.pulse_lo, self.pulse_hi = np.array(frame.min_us), np.array(frame.max_us)
                 self.policy.joints = changed.joints
@@ -488,7 +490,7 @@ def _log(text: str) -> None:
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str) -> None:
     """The zenoh shell: declare, wire the callbacks to a Gateway, serve until a signal."""
     bus.realtime(_log)
-    session = bus.open_session(connect)
+    session = transport.open_session(connect)
     states = bus.SourcedPublisher(session, keys.joints_state)
     statuses = bus.SourcedPublisher(session, keys.device_status)
     trajectory = bus.PeerFilter(session, keys, "trajectory")  # joints/command: from it only
@@ -525,18 +527,18 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str
         wait_for_stop()
     finally:
         gateway.stop()
-        bus.close_all(session, reversed(declared))
+        transport.close_all(session, reversed(declared))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m armctl.services.gateway", description=__doc__.split("\n\n")[0])
-    bus.add_common_args(parser)
+    transport.add_common_args(parser)
     parser.add_argument(
         "--port", help="device path, pty, socket://HOST:PORT or auto (Uno / CH340 by USB id); default: the arm file's"
     )
     args = parser.parse_args(argv)
     try:
-        config, keys, connect = bus.resolve(args)
+        config, keys, connect = transport.resolve(args)
     except (ConfigError, ValueError) as exc:
         print(f"gateway: {exc}", file=sys.stderr)
         return 2

@@ -14,6 +14,7 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from armctl.client import transport
 from armctl.services import bus
 from armctl.shared import codec
 from armctl.shared.arm import ArmModel
@@ -85,7 +86,7 @@ class KinematicsService:
 
 
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
-    session = bus.open_session(connect)
+    session = transport.open_session(connect)
     poses = bus.SourcedPublisher(session, keys.pose)
     announcements = bus.SourcedPublisher(session, keys.config_dh)
     service = KinematicsService(
@@ -114,15 +115,15 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
     try:
         wait_for_stop()
     finally:
-        bus.close_all(session, reversed(declared))
+        transport.close_all(session, reversed(declared))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m armctl.services.kinematics", description=__doc__.splitlines()[0])
-    bus.add_common_args(parser)
+    transport.add_common_args(parser)
     args = parser.parse_args(argv)
     try:
-        config, keys, connect = bus.resolve(args)
+        config, keys, connect = transport.resolve(args)
     except ConfigError as exc:
         parser.exit(2, f"{SERVICE}: {exc}\n")
     run(config, keys, connect)

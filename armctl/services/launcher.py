@@ -28,7 +28,7 @@ from typing import TextIO
 
 import zenoh
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.services.security import (
     LAUNCHER_ROLE,
     TUI_ROLE,
@@ -36,7 +36,6 @@ from armctl.services.security import (
     SecurityError,
     beyond_loopback,
     insecure_warning,
-    tls_endpoints,
 )
 from armctl.shared.keys import SERVICES, ArmKeys, parse_alive
 from armctl.signals import StopSignals
@@ -326,7 +325,7 @@ def router_argv(listen: Sequence[str], secure: SecureDir | None, insecure: bool)
 
 def role_env(secure: SecureDir | None, role: str) -> tuple[tuple[str, str], ...]:
     """The environment that gives a part its role's identity (nothing without --secure)."""
-    return ((bus.ZENOH_CONFIG_ENV, str(secure.config(role))),) if secure else ()
+    return ((transport.ZENOH_CONFIG_ENV, str(secure.config(role))),) if secure else ()
 
 
 class AliveWatch:
@@ -375,7 +374,7 @@ class Stack:
             self.secure = SecureDir(opts.secure).check() if opts.secure else None
         except SecurityError as exc:
             raise LaunchError(str(exc)) from None
-        listen = tls_endpoints(opts.listen) if self.secure else list(opts.listen)
+        listen = transport.tls_endpoints(opts.listen) if self.secure else list(opts.listen)
         self.router = connect_endpoint(listen[0])
         self.workdir = Path(tempfile.mkdtemp(prefix="armctl-up-"))
         self.sup = Supervisor(log)
@@ -398,7 +397,7 @@ class Stack:
             port = str(self.workdir / "tty")
         try:
             base = self.secure.config(LAUNCHER_ROLE) if self.secure else None
-            self.session = bus.open_session([self.router], base=base)
+            self.session = transport.open_session([self.router], base=base)
         except zenoh.ZError as exc:
             raise LaunchError(f"the launcher cannot join its own router at {self.router}: {exc}") from None
         self.watch = AliveWatch(self.session, ArmKeys(opts.arm), self._on_change)

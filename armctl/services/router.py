@@ -7,14 +7,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from armctl.services import bus, security
+from armctl.client import transport
+from armctl.services import security
 from armctl.signals import wait_for_stop
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def run(listen: Sequence[str], extra: dict | None = None, base: Path | None = None) -> None:
-    session = bus.open_session(mode="router", listen=listen, extra=extra, base=base)
+    session = transport.open_session(mode="router", listen=listen, extra=extra, base=base)
     print(f"router: listening on {', '.join(listen)}", flush=True)
     wait_for_stop()
     session.close()

@@ -23,7 +23,6 @@ CLIENT_ROLES = (GATEWAY, KINEMATICS, TRAJECTORY, OPERATOR, VIEWER)
 ROLES = (ROUTER, *CLIENT_ROLES)
 LAUNCHER_ROLE = VIEWER  # `armctl up` itself only watches liveliness tokens
 TUI_ROLE = OPERATOR
-TLS = "transport/link/tls"
 
 
 class SecurityError(RuntimeError):
@@ -61,11 +60,6 @@ def insecure_warning(endpoints: Sequence[str]) -> str:
     )
 
 
-def tls_endpoints(endpoints: Sequence[str]) -> list[str]:
-    """`tcp/HOST:PORT` becomes `tls/HOST:PORT`: a secured process speaks TLS only."""
-    return [f"tls/{e.removeprefix('tcp/')}" if e.startswith("tcp/") else e for e in endpoints]
-
-
 @dataclass(frozen=True)
 class SecureDir:
     """The files of a set-up written by `armctl secure init DIR`."""
@@ -95,12 +89,3 @@ def load_acl(path: Path) -> dict[str, Any]:
     except (OSError, zenoh.ZError) as exc:
         raise SecurityError(f"{path}: not a usable zenoh access_control file: {exc}") from None
     return json.loads(config.get_json("access_control"))
-
-
-def has_tls_identity(config: zenoh.Config) -> bool:
-    """True when a zenoh config carries a TLS certificate of its own (a role's or the router's)."""
-    for side in ("connect", "listen"):
-        for suffix in ("certificate", "certificate_base64"):
-            if json.loads(config.get_json(f"{TLS}/{side}_{suffix}")) is not None:
-                return True
-    return False

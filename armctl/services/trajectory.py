@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from armctl.client import transport
 from armctl.services import bus
 from armctl.shared import codec
 from armctl.shared import trajectory as tr
@@ -534,7 +535,7 @@ def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
 
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float) -> None:
     bus.realtime(log)
-    session = bus.open_session(connect)
+    session = transport.open_session(connect)
     commands = bus.SourcedPublisher(
         session,
         keys.joints_command,
@@ -590,16 +591,16 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     finally:
         stop.set()
         stream.join(timeout=2.0)
-        bus.close_all(session, reversed(declared))
+        transport.close_all(session, reversed(declared))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m armctl.services.trajectory", description=__doc__.splitlines()[0])
-    bus.add_common_args(parser)
+    transport.add_common_args(parser)
     parser.add_argument("--rate", type=float, metavar="HZ", help="setpoint stream rate (default: the arm file's)")
     args = parser.parse_args(argv)
     try:
-        config, keys, connect = bus.resolve(args)
+        config, keys, connect = transport.resolve(args)
     except ConfigError as exc:
         parser.exit(2, f"trajectory: {exc}\n")
     rate = args.rate if args.rate is not None else config.trajectory.rate_hz

@@ -13,20 +13,14 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from armctl.shared.errors import Malformed
+
 MAX_PAYLOAD_BYTES = 1 << 20
 MAX_ARRAY_LEN = 100_000
 
 
-class MessageError(ValueError):
-    """A payload that cannot be used; `code` is machine-readable, `message` for people."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
-
-    def to_payload(self) -> bytes:
-        return encode({"code": self.code, "message": self.message})
+class MessageError(Malformed):
+    """What the decoders raise: an ArmError (armctl/shared/errors.py) with the code they give."""
 
 
 def _plain(value: Any) -> Any:

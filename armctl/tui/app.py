@@ -26,10 +26,10 @@ from textual.message import Message
 from textual.screen import Screen
 from textual.widgets import Button, Checkbox, Footer, Input, Select, TabbedContent, TabPane, Tabs
 
-from armctl.services.bus import RemoteError
 from armctl.shared.arm import ArmModel
 from armctl.shared.calibration import pulses_to_angles
 from armctl.shared.config import ArmConfig, DHRow
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import SERVICES, ArmKeys
 from armctl.shared.messages.trajectory import GoalRequest, decode_goal_reply
 from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
@@ -359,16 +359,16 @@ class ArmApp(App):
         """Run a blocking client call off the event loop; its result or error comes back on the UI thread."""
         try:
             result = call()
-        except RemoteError as exc:
+        except ArmError as exc:
             self.call_from_thread(self._failed, what, exc)
             return
         except ValueError as exc:
-            self.call_from_thread(self._failed, what, RemoteError("malformed", str(exc)))
+            self.call_from_thread(self._failed, what, ArmError("malformed", str(exc)))
             return
         if done is not None:
             self.call_from_thread(done, result)
 
-    def _failed(self, what: str, error: RemoteError) -> None:
+    def _failed(self, what: str, error: ArmError) -> None:
         self.log_line(f"{what}: {error.code}: {error.message}", error=True)
         self.notify(f"{what}: {error.message}", title=error.code, severity="error", timeout=6)
         if what.startswith("pose"):
@@ -403,7 +403,7 @@ class ArmApp(App):
 
     def _estop_reset(self, replies: list[Any]) -> None:
         still = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
-        errors = [r.message for r in replies if isinstance(r, RemoteError)]
+        errors = [r.message for r in replies if isinstance(r, ArmError)]
         if still or errors:
             self.log_line(f"e-stop reset refused: {', '.join(still + errors)}", error=True)
             return
@@ -770,7 +770,7 @@ class ArmApp(App):
 
         try:
             self.client.set_servo(calibration.request())
-        except RemoteError as exc:
+        except ArmError as exc:
             return calibration, applied_words(self.config.source, (exc.code, exc.message)), False
         return calibration, applied_words(self.config.source, None), True
 
@@ -814,11 +814,11 @@ class ArmApp(App):
     def _set_dh(self, rows: list[DHRow]) -> tuple[tuple[DHRow, ...], Any]:
         try:
             return self.client.set_dh(rows)
-        except RemoteError as exc:
+        except ArmError as exc:
             self.call_from_thread(self._dh_rejected, exc)
             raise
 
-    def _dh_rejected(self, error: RemoteError) -> None:
+    def _dh_rejected(self, error: ArmError) -> None:
         match = _DH_CELL.search(error.message)
         editor = self.main.query_one(DhEditor)
         if match:

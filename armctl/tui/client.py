@@ -22,9 +22,10 @@ from typing import Any
 
 import zenoh
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec
 from armctl.shared.config import DHRow
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys, parse_alive
 from armctl.shared.messages.joints import DeviceStatus, JointState
 from armctl.shared.messages.kinematics import Pose, dh_rows_message
@@ -157,7 +158,7 @@ class ArmClient:
             session, self._session = self._session, None
             declared, self._declared = self._declared, []
         if session is not None:
-            bus.close_all(session, declared)
+            transport.close_all(session, declared)
 
     @property
     def connected(self) -> bool:
@@ -171,7 +172,7 @@ class ArmClient:
         """One attempt to open the session; once open (a client session is connected to a router),
         queries may go out, then the subscriptions start delivering."""
         try:
-            session = bus.open_session(self.endpoints, extra={"connect/timeout_ms": OPEN_TIMEOUT_MS})
+            session = transport.open_session(self.endpoints, extra={"connect/timeout_ms": OPEN_TIMEOUT_MS})
         except Exception as exc:  # zenoh.ZError: router unreachable
             self._set_connected(False, f"cannot reach {', '.join(self.endpoints)}: {str(exc).split(' at ')[0]}")
             return
@@ -263,11 +264,11 @@ class ArmClient:
     def _require(self) -> zenoh.Session:
         session = self._session
         if session is None or not self._connected:
-            raise bus.RemoteError("disconnected", f"not connected to the router ({', '.join(self.endpoints)})")
+            raise ArmError("disconnected", f"not connected to the router ({', '.join(self.endpoints)})")
         return session
 
     def call(self, key: str, request: dict[str, Any], timeout: float = QUERY_TIMEOUT_S) -> dict[str, Any]:
-        return bus.call(self._require(), key, request, timeout)
+        return transport.call(self._require(), key, request, timeout)
 
     def ik(self, x: float, y: float, z: float, phi: float, current: Sequence[float] | None) -> dict[str, Any]:
         request: dict[str, Any] = {"x": x, "y": y, "z": z, "phi": phi}
@@ -291,9 +292,9 @@ class ArmClient:
     def cancel(self) -> dict[str, Any]:
         return self.call(self.keys.trajectory_cancel, {})
 
-    def estop(self, action: str) -> list[dict[str, Any] | bus.RemoteError]:
+    def estop(self, action: str) -> list[dict[str, Any] | ArmError]:
         """Engage or reset at every e-stop queryable (trajectory and gateway)."""
-        return bus.call_all(self._require(), self.keys.estop, {"action": action}, QUERY_TIMEOUT_S)
+        return transport.call_all(self._require(), self.keys.estop, {"action": action}, QUERY_TIMEOUT_S)
 
     # -------------------------------------------------------------- jogging
 
@@ -318,7 +319,7 @@ class ArmClient:
             try:
                 request = GoalRequest("jog", jog=JogCommand(jog.joint, None, jog.velocity))
                 self.call(self.keys.trajectory_goal, request.to_message(), JOG_TIMEOUT_S)
-            except bus.RemoteError as exc:
+            except ArmError as exc:
                 self._emit(JogProblem(f"jog joint {jog.joint}: {exc.message}"))
                 with self._jog_lock:
                     self._jog.release()

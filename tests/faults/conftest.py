@@ -29,7 +29,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from armctl.services import bus, launcher
+from armctl.client import transport
+from armctl.services import launcher
 from armctl.shared import codec, wire
 from armctl.shared.calibration import pulses_to_angles
 from armctl.shared.config import SEED_ARM_FILE, ArmConfig, load_config
@@ -324,7 +325,7 @@ class Stack:
             raise
 
     def open_client(self) -> zenoh.Session:
-        session = bus.open_session([self.endpoint])
+        session = transport.open_session([self.endpoint])
         self.sessions.append(session)
         return session
 
@@ -356,12 +357,12 @@ class Stack:
         status = self.recorder.latest(self.recorder.devices)
         traj = self.recorder.latest(self.recorder.trajectories)
         if (status is not None and status.estop) or (traj is not None and traj.state == "estop"):
-            bus.call_all(self.session, KEYS.estop, {"action": "reset"})
+            transport.call_all(self.session, KEYS.estop, {"action": "reset"})
 
     def goal(self, deg: tuple[float, ...], duration: float | None = None, session: zenoh.Session | None = None):
-        """Send a joint goal (degrees); the reply map (raises bus.RemoteError on refusal)."""
+        """Send a joint goal (degrees); the reply map (raises ArmError on refusal)."""
         request = GoalRequest("joints", positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
-        return bus.call(session or self.session, KEYS.trajectory_goal, request.to_message(), timeout=3.0)
+        return transport.call(session or self.session, KEYS.trajectory_goal, request.to_message(), timeout=3.0)
 
     def under_way(self, goal_id: str, progress: float) -> None:
         """Wait until the trajectory's status says the goal is `progress` (0..1) through its plan."""

@@ -9,9 +9,10 @@ import time
 
 import numpy as np
 
-from armctl.services import bus
+from armctl.client import transport
 from armctl.shared import codec, wire
 from armctl.shared.calibration import angles_to_pulses
+from armctl.shared.errors import ArmError
 from armctl.shared.messages.joints import JointCommand
 from armctl.shared.messages.trajectory import OUTCOMES
 from tests.conftest import wait_until
@@ -48,7 +49,7 @@ def _estop_mid_move(stack: Stack) -> None:
     goal = stack.goal(TARGET_DEG, 1.2)["goal"]
     stack.under_way(goal, 0.2)
     t_request = time.time()
-    replies = bus.call_all(second, KEYS.estop, {"action": "engage"})
+    replies = transport.call_all(second, KEYS.estop, {"action": "engage"})
     assert sorted(replies, key=str) == [{"engaged": True, "service": s} for s in ("gateway", "trajectory")], replies
     stopped = wait_until(
         "the trajectory service in e-stop",
@@ -67,7 +68,7 @@ def _estop_mid_move(stack: Stack) -> None:
     for client in (stack.session, second):
         try:
             stack.goal(HOME_DEG, 1.0, session=client)
-        except bus.RemoteError as exc:
+        except ArmError as exc:
             assert exc.code == "estop", exc
             refused += 1
     figures["goals_refused"] = refused
@@ -117,7 +118,7 @@ def _estop_mid_move(stack: Stack) -> None:
     figures["latched_states_seen"] = len(states)
 
     t_reset = time.time()
-    replies = bus.call_all(second, KEYS.estop, {"action": "reset"})
+    replies = transport.call_all(second, KEYS.estop, {"action": "reset"})
     assert sorted(replies, key=str) == [{"engaged": False, "service": s} for s in ("gateway", "trajectory")], replies
     _, first = wait_until("targets after the reset", lambda: stack.targets(t_reset), 10.0)[0]
     measured = states[-1].pulses_us  # where the arm stood, latched (nothing moves it meanwhile)
@@ -163,7 +164,7 @@ def test_two_clients_sending_goals_at_once_one_active_every_goal_ends(stack: Sta
             try:
                 reply = stack.goal(target, rng.uniform(0.3, 0.8), session=session)
                 item = (time.time(), reply["goal"], "")
-            except bus.RemoteError as exc:
+            except ArmError as exc:
                 item = (time.time(), "", exc.code)
             with lock:
                 results.append(item)

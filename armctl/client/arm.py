@@ -1,0 +1,492 @@
+"""The Python API: one arm of a running armctl stack, SI units like the wire (docs/python-api.md).
+
+    with armctl.connect() as arm:
+        arm.move_to(0.15, 0.0, 0.05, 0.0).wait()
+        print(arm.state().positions)
+
+Every motion returns a `Goal` once the trajectory service accepted it (a refusal raises an
+ArmError); `goal.wait()` returns when it succeeded and raises GoalFailed when it did not. A
+motion waits (up to `link_timeout`, saying so) for the gateway's link to the device when the
+trajectory service answers that no gateway can move the arm yet. Ctrl-C while a goal runs cancels
+it, then raises KeyboardInterrupt as usual; closing (or leaving the `with`) undeclares everything,
+so a script never hangs at exit, and a forgotten close is made before the interpreter exits.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from armctl.client import transport
+from armctl.client.jog import JogKeepAlive
+from armctl.client.watch import Watcher
+from armctl.shared.config import ArmConfig, DHRow
+from armctl.shared.errors import ArmError, NoReply, Refused
+from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.joints import JOINTS, DeviceStatus, JointState
+from armctl.shared.messages.kinematics import Pose, dh_rows_message
+from armctl.shared.trajectory import JOG_AXES
+
+log = logging.getLogger(__name__)
+
+LINK_TIMEOUT_S = 15.0  # how long a motion waits for the gateway's link (a real Uno resets as its port opens)
+STATE_TIMEOUT_S = 2.0  # the gateway publishes a state every servo frame
+FRESH_STATE_S = 0.1  # a state this recent counts as "now"
+OUTCOME_GRACE_S = 5.0  # beyond a goal's duration, how long its outcome may take
+LINK_RETRY_S = 0.25
+KEPT_OUTCOMES = 256
+
+
+class ToolPose(NamedTuple):
+    """Where the tool is: x, y, z in m (base frame), phi the pitch in rad."""
+
+    x: float
+    y: float
+    z: float
+    phi: float
+
+
+@dataclass(frozen=True)
+class Status:
+    """What `arm.status()` says: the services alive, the device link, the trajectory, the e-stop."""
+
+    arm: str
+    services: frozenset[str]
+    device: DeviceStatus | None  # None: no device/status from a gateway
+    trajectory: msg.TrajectoryStatus | None  # None: no trajectory/status
+    estop: bool | None  # engaged at the firmware or the trajectory service; None when neither is known
+
+    @property
+    def link_up(self) -> bool:
+        return self.device is not None and self.device.link == "up"
+
+
+class Goal:
+    """An accepted goal: its id, kind and planned duration (s); `progress` (0..1) and `outcome`
+    (None while it runs, else succeeded, preempted, cancelled, aborted or rejected) follow
+    trajectory/status."""
+
+    def __init__(self, arm: Arm, goal_id: str, kind: str, duration: float) -> None:
+        self._arm = arm
+        self.id = goal_id
+        self.kind = kind
+        self.duration = duration
+        self.accepted_at = time.monotonic()
+
+    def __repr__(self) -> str:
+        return f"Goal({self.id!r}, {self.kind}, {self.duration:.2f} s, {self.outcome or f'{self.progress:.0%}'})"
+
+    @property
+    def outcome(self) -> str | None:
+        last = self._arm._outcome(self.id)
+        return None if last is None else last.outcome
+
+    @property
+    def message(self) -> str:
+        """The service's words about the outcome ("" while running or when it said none)."""
+        last = self._arm._outcome(self.id)
+        return "" if last is None else last.message
+
+    @property
+    def progress(self) -> float:
+        return 1.0 if self.outcome == "succeeded" else self._arm._progress(self.id)
+
+    def done(self) -> bool:
+        return self.outcome is not None
+
+    def wait(self, timeout: float | None = None) -> str:
+        """Block until the goal ends: "succeeded", or GoalFailed (its code is the outcome).
+        TimeoutError after `timeout` s while it still runs; NoReply when no outcome comes within
+        its duration and a grace. Ctrl-C cancels the goal, then raises KeyboardInterrupt."""
+        try:
+            last = self._arm._wait_outcome(self, timeout)
+        except KeyboardInterrupt:
+            self.cancel()
+            raise
+        if last.outcome != "succeeded":
+            raise ArmError(
+                last.outcome, f"goal {self.id} ({self.kind}) {last.outcome}: {last.message or 'no reason given'}"
+            )
+        return last.outcome
+
+    def cancel(self) -> None:
+        """Stop it with a smooth ramp down (a jog: let go of it)."""
+        self._arm._cancel_goal(self)
+
+
+class Arm:
+    """A client of one arm's services (see `armctl.connect`)."""
+
+    def __init__(
+        self,
+        endpoint: str | Sequence[str] | None = None,
+        arm: str | None = None,
+        *,
+        config: str | None = None,
+        link_timeout: float = LINK_TIMEOUT_S,
+        notify: Callable[[str], None] | None = None,
+    ) -> None:
+        connect = [endpoint] if isinstance(endpoint, str) else endpoint
+        self.config: ArmConfig
+        self.config, self.keys, self.endpoints = transport.resolve_endpoints(config, arm, connect)
+        self.link_timeout = link_timeout
+        self._notify = notify or log.info
+        self._lock = threading.Condition()
+        self._outcomes: OrderedDict[str, msg.LastOutcome] = OrderedDict()
+        self._trajectory: msg.TrajectoryStatus | None = None
+        self._jogs: dict[str, float | None] = {}  # jog goal id -> when it was let go (None: held)
+        self._closed = False
+        self.session = transport.open_client(self.endpoints)
+        try:
+            self._joints = Watcher(self.session, self.keys.joints_state, JointState.from_message)
+            self._device = Watcher(self.session, self.keys.device_status, DeviceStatus.from_message)
+            self._status = Watcher(
+                self.session, self.keys.trajectory_status, msg.TrajectoryStatus.from_message, self._on_trajectory
+            )
+            self._pose = Watcher(self.session, self.keys.pose, Pose.from_message)
+        except BaseException:
+            self.session.close()
+            raise
+        self._keepalive = JogKeepAlive(self._send_jog, self._jog_refused)
+        _open_arms.add(self)
+
+    # ---------------------------------------------------------------- lifecycle
+
+    def __enter__(self) -> Arm:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None, tb: TracebackType | None) -> None:
+        if kind is KeyboardInterrupt:
+            self._cancel_running()
+        self.close()
+
+    def close(self) -> None:
+        """Let go of any jog, undeclare every subscriber and close the session (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._lock.notify_all()
+        _open_arms.discard(self)
+        self._keepalive.close()
+        try:
+            for watcher in (self._joints, self._device, self._status, self._pose):
+                watcher.close()
+        finally:
+            self.session.close()
+
+    # ---------------------------------------------------------------- watching
+
+    def state(self, timeout: float = STATE_TIMEOUT_S) -> JointState:
+        """The measured joints now (the latest state if it is fresh, else the next); NoReply when
+        the gateway sends none within `timeout`."""
+        state = self._joints.fresh(FRESH_STATE_S) or self._joints.wait_next(timeout)
+        if state is None:
+            raise NoReply("no_reply", f"no joints/state from arm {self.keys.arm} within {timeout:g} s (is it up?)")
+        return state
+
+    def watch(self, callback: Callable[[JointState], None] | None = None) -> Watch:
+        """Every measured state from now on: iterate it (`for state in arm.watch(): ...`), or give
+        a callback (it runs on zenoh's thread). Close the watch (or leave its `with`) to stop."""
+        return Watch(self, callback)
+
+    def pose(self, timeout: float = STATE_TIMEOUT_S) -> ToolPose:
+        """The tool's pose from the latest measured state, as the kinematics service computes it."""
+        pose = self._pose.fresh(FRESH_STATE_S) or self._pose.wait_next(timeout)
+        if pose is None:
+            raise NoReply("no_reply", f"no pose from arm {self.keys.arm}'s kinematics within {timeout:g} s")
+        x, y, z = (float(v) for v in pose.position)
+        return ToolPose(x, y, z, float(pose.phi))
+
+    def status(self, wait: float = 1.5) -> Status:
+        """The arm's services, device link, trajectory state and e-stop (waiting up to `wait` for
+        the device and trajectory status they publish at least once a second)."""
+        services = frozenset(transport.alive_services(self.session, self.keys))
+        device, trajectory = self._device.latest, self._status.latest
+        if device is None and "gateway" in services:
+            device = self._device.wait_next(wait)
+        if trajectory is None and "trajectory" in services:
+            trajectory = self._status.wait_next(wait)
+        known = [s for s in (device and device.estop, trajectory and trajectory.state == "estop") if s is not None]
+        return Status(self.keys.arm, services, device, trajectory, any(known) if known else None)
+
+    # ---------------------------------------------------------------- motion
+
+    def move(self, q: Sequence[float], duration: float | None = None, profile: str = "cubic") -> Goal:
+        """To joint angles `q` (rad, base first), in `duration` s or as fast as the limits allow."""
+        positions = np.asarray(q, dtype=float)
+        if positions.shape != (JOINTS,):
+            raise ArmError("malformed", f"q must be {JOINTS} joint angles (rad), got shape {positions.shape}")
+        return self._goal(msg.GoalRequest("joints", positions=positions, duration=duration, profile=profile))
+
+    def move_to(
+        self,
+        x: float,
+        y: float,
+        z: float,
+        phi: float,
+        line: bool = False,
+        speed: float | None = None,
+        duration: float | None = None,
+        profile: str = "cubic",
+    ) -> Goal:
+        """The tool to (x, y, z) m with pitch phi rad: through IK in joint space, or with
+        `line=True` along a straight line at `speed` m/s (checked before anything moves)."""
+        if speed is not None and not line:
+            raise ArmError("malformed", "speed applies to a straight line only (line=True)")
+        pose = (float(x), float(y), float(z), float(phi))
+        kind = "line" if line else "pose"
+        request = msg.GoalRequest(
+            kind, pose=pose, duration=duration, profile=profile, speed=msg.DEFAULT_SPEED if speed is None else speed
+        )
+        return self._goal(request)
+
+    def home(self, duration: float | None = None) -> Goal:
+        """To the arm file's home angles (the file given to connect, the seed arm's by default)."""
+        return self.move([j.home for j in self.config.joints], duration)
+
+    def jog(
+        self, joint: int | None = None, velocity: float = 0.0, *, axis: str | None = None, duration: float | None = None
+    ) -> Goal:
+        """Jog a joint (1-4, rad/s) or the tool along an axis (x, y, z in m/s, phi in rad/s) for
+        `duration` s, or until `goal.cancel()` / `arm.cancel()`; the keep-alive refreshes it."""
+        if (joint is None) == (axis is None):
+            raise ArmError("malformed", f"jog either a joint (1-{JOINTS}) or an axis ({', '.join(JOG_AXES)})")
+        command = msg.JogCommand(joint, axis, float(velocity))
+        goal = self._goal(msg.GoalRequest("jog", jog=command))
+        with self._lock:
+            self._jogs[goal.id] = None
+        self._keepalive.hold(command, duration)
+        return goal
+
+    def cancel(self) -> str | None:
+        """Stop whatever goal runs, with a smooth ramp down; the id of the goal cancelled, or None."""
+        self._keepalive.release()
+        return self._call(self.keys.trajectory_cancel, {}).get("cancelled")
+
+    def estop(self) -> dict[str, bool]:
+        """Engage the e-stop at every e-stop queryable (the trajectory service and the gateway's
+        firmware latch); {service: engaged}. ArmError when one refused or a live one did not answer."""
+        return self._estop("engage")
+
+    def reset(self) -> dict[str, bool]:
+        """Release the e-stop at every e-stop queryable; {service: engaged}."""
+        return self._estop("reset")
+
+    # ---------------------------------------------------------------- kinematics and DH (the service's)
+
+    def fk(self, q: Sequence[float]) -> ToolPose:
+        reply = self._call(self.keys.fk, {"q": [float(v) for v in q]})
+        x, y, z = (float(v) for v in reply["position"])
+        return ToolPose(x, y, z, float(reply["phi"]))
+
+    def ik(self, x: float, y: float, z: float, phi: float, current: Sequence[float] | None = None) -> np.ndarray:
+        """The joint angles (rad) of a pose, the branch nearest `current` (default: the measured
+        joints); Unreachable, with the service's reason, when no branch is valid."""
+        if current is None:
+            current = self.state().positions
+        request = {
+            "x": float(x),
+            "y": float(y),
+            "z": float(z),
+            "phi": float(phi),
+            "current": [float(v) for v in current],
+        }
+        reply = self._call(self.keys.ik, request)
+        if reply.get("q") is None:
+            raise ArmError("unreachable", str(reply.get("reason") or "no IK solution"))
+        return np.asarray(reply["q"], dtype=float)
+
+    def jacobian(self, q: Sequence[float]) -> np.ndarray:
+        """6×4: rows vx, vy, vz (m/s) and ωx, ωy, ωz (rad/s) per rad/s of each joint."""
+        return np.asarray(self._call(self.keys.jacobian, {"q": [float(v) for v in q]})["J"], dtype=float)
+
+    def dh(self) -> tuple[DHRow, ...]:
+        """The DH table the kinematics service uses now (SI)."""
+        rows, _ = msg.decode_dh_change(self._call(self.keys.config_dh, {}))
+        return tuple(rows)
+
+    def set_dh(self, rows: Sequence[DHRow]) -> tuple[DHRow, ...]:
+        """A new DH table for the kinematics service (validated there; refused whole or taken whole)."""
+        rows_, _ = msg.decode_dh_change(self._call(self.keys.config_dh, {"dh": dh_rows_message(list(rows))}))
+        return tuple(rows_)
+
+    # ---------------------------------------------------------------- inside
+
+    def _call(self, key: str, request: dict[str, Any], timeout: float = transport.DEFAULT_QUERY_TIMEOUT_S) -> dict:
+        if self._closed:
+            raise ArmError("disconnected", "this arm's connection is closed")
+        return transport.call(self.session, key, request, timeout)
+
+    def _goal(self, request: msg.GoalRequest) -> Goal:
+        """Send a goal; while no gateway can move the arm, retry until its link is up (bounded)."""
+        deadline: float | None = None
+        while True:
+            try:
+                reply = self._call(self.keys.trajectory_goal, request.to_message())
+                break
+            except Refused as exc:
+                if exc.code != "no_gateway":
+                    raise
+                now = time.monotonic()
+                if deadline is None:
+                    deadline = now + self.link_timeout
+                    self._notify(f"waiting up to {self.link_timeout:g} s for the gateway's link to the device")
+                if now >= deadline:
+                    raise ArmError(
+                        "no_gateway",
+                        f"{exc.message} (waited {self.link_timeout:g} s for the gateway's link to the device)",
+                    ) from None
+                self._joints.wait_next(LINK_RETRY_S)
+        goal_id, duration = msg.decode_goal_reply(reply)
+        return Goal(self, goal_id, request.kind, duration)
+
+    def _send_jog(self, command: msg.JogCommand) -> None:
+        self._call(self.keys.trajectory_goal, msg.GoalRequest("jog", jog=command).to_message(), JOG_TIMEOUT_S)
+
+    def _jog_refused(self, command: msg.JogCommand, error: ArmError) -> None:
+        self._notify(f"jog {command.joint or command.axis}: refresh refused ({error.code}): {error.message}")
+        self._let_go()
+
+    def _let_go(self) -> None:
+        with self._lock:
+            now = time.monotonic()
+            for goal_id, released in self._jogs.items():
+                if released is None:
+                    self._jogs[goal_id] = now
+            self._lock.notify_all()
+
+    def _on_trajectory(self, status: msg.TrajectoryStatus, _key: str) -> None:
+        with self._lock:
+            self._trajectory = status
+            if status.last is not None:
+                self._outcomes[status.last.goal] = status.last
+                self._outcomes.move_to_end(status.last.goal)
+                while len(self._outcomes) > KEPT_OUTCOMES:
+                    self._outcomes.popitem(last=False)
+                self._jogs.pop(status.last.goal, None)
+            self._lock.notify_all()
+
+    def _outcome(self, goal_id: str) -> msg.LastOutcome | None:
+        with self._lock:
+            return self._outcomes.get(goal_id)
+
+    def _progress(self, goal_id: str) -> float:
+        with self._lock:
+            status = self._trajectory
+        return status.progress if status is not None and status.goal == goal_id else 0.0
+
+    def _wait_outcome(self, goal: Goal, timeout: float | None) -> msg.LastOutcome:
+        asked = None if timeout is None else time.monotonic() + timeout
+        with self._lock:
+            while (last := self._outcomes.get(goal.id)) is None:
+                now = time.monotonic()
+                if self._closed:
+                    raise ArmError("disconnected", f"closed while waiting for goal {goal.id}")
+                if asked is not None and now >= asked:
+                    raise TimeoutError(f"goal {goal.id} ({goal.kind}) still running after {timeout:g} s")
+                if goal.id in self._jogs:  # a jog runs while held, then needs its ramp down
+                    released = self._jogs[goal.id]
+                    deadline = None if released is None else released + OUTCOME_GRACE_S
+                else:
+                    deadline = goal.accepted_at + goal.duration + OUTCOME_GRACE_S
+                if deadline is not None and now >= deadline:
+                    raise NoReply("no_reply", f"no outcome of goal {goal.id} from the trajectory service")
+                ends = [t for t in (asked, deadline) if t is not None]
+                self._lock.wait(min([*ends, now + 0.5]) - now)
+        return last
+
+    def _cancel_goal(self, goal: Goal) -> None:
+        if goal.id in self._jogs:
+            self._keepalive.release()
+            self._let_go()
+        if goal.done():
+            return
+        self._call(self.keys.trajectory_cancel, {"goal": goal.id})
+
+    def _cancel_running(self) -> None:
+        """After Ctrl-C outside `wait()`: stop the goal that runs now, if any."""
+        self._keepalive.release()
+        with self._lock:
+            running = self._trajectory.goal if self._trajectory is not None else None
+        if running is not None:
+            try:
+                self._call(self.keys.trajectory_cancel, {"goal": running})
+            except ArmError as exc:
+                log.warning("cancel after Ctrl-C: %s", exc)
+
+    def _estop(self, action: str) -> dict[str, bool]:
+        if self._closed:
+            raise ArmError("disconnected", "this arm's connection is closed")
+        self._keepalive.release()
+        replies = transport.call_all(self.session, self.keys.estop, {"action": action})
+        errors = [r for r in replies if isinstance(r, ArmError)]
+        if errors:
+            raise errors[0]
+        answered = {str(r.get("service")): bool(r.get("engaged")) for r in replies if isinstance(r, dict)}
+        expected = transport.alive_services(self.session, self.keys) & set(ESTOP_SERVICES)
+        missing = sorted(expected - answered.keys())
+        if not answered or missing:
+            who = ", ".join(missing) if missing else "no service"
+            raise NoReply("no_reply", f"e-stop {action}: {who} did not answer on {self.keys.estop}")
+        return answered
+
+
+ESTOP_SERVICES = ("trajectory", "gateway")  # the services with an e-stop queryable (armctl/shared/keys.py)
+JOG_TIMEOUT_S = 0.5  # a refresh slower than this would let the jog lapse anyway
+
+
+class Watch:
+    """`arm.watch()`: an iterator of measured states, or a callback, until closed."""
+
+    def __init__(self, arm: Arm, callback: Callable[[JointState], None] | None) -> None:
+        on_sample = None if callback is None else (lambda state, _key: callback(state))
+        self._watcher = Watcher(arm.session, arm.keys.joints_state, JointState.from_message, on_sample)
+
+    def __iter__(self) -> Iterator[JointState]:
+        return iter(self._watcher)
+
+    def __enter__(self) -> Watch:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._watcher.close()
+
+
+def connect(
+    endpoint: str | Sequence[str] | None = None,
+    arm: str | None = "arm0",
+    *,
+    config: str | None = None,
+    link_timeout: float = LINK_TIMEOUT_S,
+    notify: Callable[[str], None] | None = None,
+) -> Arm:
+    """One arm of a running stack: `endpoint` is the router (default: the arm file's, loopback),
+    `arm` its id (None: the arm file's), `config` the arm file (for home and the endpoints; the seed
+    arm by default). Use it as a context manager, or call `close()`."""
+    return Arm(endpoint, arm, config=config, link_timeout=link_timeout, notify=notify)
+
+
+_open_arms: weakref.WeakSet[Arm] = weakref.WeakSet()
+
+
+def _close_forgotten() -> None:
+    """A callback subscriber still declared at exit hangs the interpreter; this runs before the
+    interpreter waits for its threads, where an `atexit` handler would be too late."""
+    for arm in list(_open_arms):
+        arm.close()
+
+
+threading._register_atexit(_close_forgotten)  # type: ignore[attr-defined]  # concurrent.futures uses it too

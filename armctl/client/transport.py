@@ -1,0 +1,200 @@
+"""The zenoh side every armctl process shares: the session, the common options, queries, a clean exit.
+
+Why the shutdown dance: once zenoh 1.10 is open in a process, Ctrl-C no longer raises
+KeyboardInterrupt, and a process exiting with a callback subscriber still declared hangs. So a
+process waits on an event set by SIGINT/SIGTERM (`Interrupt`), then undeclares what it declared
+and closes (`close_all`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import threading
+from collections.abc import Iterable, Sequence
+from contextlib import ExitStack
+from typing import Any
+
+import zenoh
+
+from armctl.shared import codec
+from armctl.shared.calibration import load_checked_config
+from armctl.shared.config import ArmConfig
+from armctl.shared.errors import ArmError, NotConnected
+from armctl.shared.keys import ArmKeys
+
+DEFAULT_QUERY_TIMEOUT_S = 2.0
+ZENOH_CONFIG_ENV = "ARMCTL_ZENOH_CONFIG"
+TLS = "transport/link/tls"
+
+
+def tls_endpoints(endpoints: Sequence[str]) -> list[str]:
+    """`tcp/HOST:PORT` becomes `tls/HOST:PORT`: a secured process speaks TLS only."""
+    return [f"tls/{e.removeprefix('tcp/')}" if e.startswith("tcp/") else e for e in endpoints]
+
+
+def has_tls_identity(config: zenoh.Config) -> bool:
+    """True when a zenoh config carries a TLS certificate of its own (a role's or the router's)."""
+    for side in ("connect", "listen"):
+        for suffix in ("certificate", "certificate_base64"):
+            if json.loads(config.get_json(f"{TLS}/{side}_{suffix}")) is not None:
+                return True
+    return False
+
+
+def zenoh_config(
+    mode: str = "client",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    extra: dict[str, Any] | None = None,
+    base: str | os.PathLike[str] | None = None,
+) -> zenoh.Config:
+    """A zenoh config: explicit endpoints switch multicast scouting off (it only adds noise then).
+
+    It starts from the zenoh config file `base`, else the one named by $ARMCTL_ZENOH_CONFIG, so a
+    role's TLS identity or lease settings reach every armctl process alike (docs/security.md). A
+    config that carries a TLS identity reaches and serves `tcp/` endpoints as `tls/` ones: a role
+    never falls back to plain text."""
+    path = base or os.environ.get(ZENOH_CONFIG_ENV)
+    config = zenoh.Config.from_file(str(path)) if path else zenoh.Config()
+    if has_tls_identity(config):
+        connect, listen = tls_endpoints(connect), tls_endpoints(listen)
+    config.insert_json5("mode", json.dumps(mode))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(not connect and mode != "router"))
+    for key, value in (extra or {}).items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def open_session(
+    connect: Sequence[str] = (),
+    mode: str = "client",
+    listen: Sequence[str] = (),
+    extra: dict[str, Any] | None = None,
+    base: str | os.PathLike[str] | None = None,
+) -> zenoh.Session:
+    return zenoh.open(zenoh_config(mode, connect, listen, extra, base))
+
+
+def open_client(endpoints: Sequence[str], extra: dict[str, Any] | None = None) -> zenoh.Session:
+    """A client session to the router, or NotConnected saying where and what to check."""
+    try:
+        return open_session(endpoints, extra=extra)
+    except zenoh.ZError as exc:
+        login = (
+            f"; a secured router (--secure) needs a role's identity in ${ZENOH_CONFIG_ENV} and an address its "
+            "certificate names (`armctl secure init --host`; docs/security.md)"
+        )
+        raise NotConnected(
+            "disconnected", f"no zenoh router reachable at {', '.join(endpoints)} ({exc}){login}"
+        ) from None
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    """--config, --arm and --connect, the same for every process and client."""
+    parser.add_argument("--config", metavar="FILE", help="arm file (TOML); the seed arm when omitted")
+    parser.add_argument("--arm", metavar="ID", help="arm id (default: the arm file's arm_id)")
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        help="zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; default: the arm file's)",
+    )
+
+
+def resolve_endpoints(
+    config_file: str | os.PathLike[str] | None, arm: str | None, connect: Sequence[str] | None
+) -> tuple[ArmConfig, ArmKeys, list[str]]:
+    """The arm config (checked as `armctl up` checks it), its keys and the endpoints to connect to."""
+    config = load_checked_config(None if config_file is None else str(config_file))
+    endpoints = list(connect) if connect else list(config.zenoh.connect)
+    return config, ArmKeys(arm or config.arm_id), endpoints
+
+
+def resolve(args: argparse.Namespace) -> tuple[ArmConfig, ArmKeys, list[str]]:
+    """`resolve_endpoints` of the common arguments."""
+    return resolve_endpoints(args.config, args.arm, args.connect)
+
+
+def _replies(session: zenoh.Session, key: str, request: dict[str, Any] | None, timeout: float, target: Any):
+    payload = codec.encode(request) if request is not None else None
+    # No consolidation: several queryables answer on the same key (e-stop), and AUTO keeps only one.
+    return session.get(key, payload=payload, timeout=timeout, target=target, consolidation=zenoh.ConsolidationMode.NONE)
+
+
+def _decode_reply(reply: zenoh.Reply) -> dict[str, Any]:
+    if reply.ok is not None:
+        return codec.decode(reply.ok.payload.to_bytes())
+    try:
+        error = codec.decode(reply.err.payload.to_bytes())
+    except ValueError as exc:  # the codec's own error: not even a map
+        raise ArmError("error", reply.err.payload.to_string()) from exc
+    raise ArmError(str(error.get("code", "error")), str(error.get("message", "")))
+
+
+def call(
+    session: zenoh.Session, key: str, request: dict[str, Any] | None = None, timeout: float = DEFAULT_QUERY_TIMEOUT_S
+) -> dict[str, Any]:
+    """One request to one service: its reply map, or ArmError (its error reply; NoReply for none)."""
+    for reply in _replies(session, key, request, timeout, zenoh.QueryTarget.BEST_MATCHING):
+        return _decode_reply(reply)
+    raise ArmError("no_reply", f"no service answered on {key} within {timeout:g} s")
+
+
+def call_all(
+    session: zenoh.Session, key: str, request: dict[str, Any] | None = None, timeout: float = DEFAULT_QUERY_TIMEOUT_S
+) -> list[dict[str, Any] | ArmError]:
+    """A request to every queryable on the key (e-stop reaches trajectory and gateway alike)."""
+    results: list[dict[str, Any] | ArmError] = []
+    for reply in _replies(session, key, request, timeout, zenoh.QueryTarget.ALL):
+        try:
+            results.append(_decode_reply(reply))
+        except ArmError as exc:
+            results.append(exc)
+    return results
+
+
+def alive_services(session: zenoh.Session, keys: ArmKeys, timeout: float = 1.0) -> set[str]:
+    """Which services of the arm have their liveliness token up now."""
+    found = set()
+    for reply in session.liveliness().get(keys.alive_any, timeout=timeout):
+        if reply.ok is not None:
+            found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return found
+
+
+class Interrupt:
+    """SIGINT/SIGTERM set an event while the block runs (zenoh swallows KeyboardInterrupt); the
+    previous handlers come back after it."""
+
+    def __init__(self, event: threading.Event | None = None) -> None:
+        self.event = event or threading.Event()
+
+    def __enter__(self) -> threading.Event:
+        self.previous = {s: signal.signal(s, lambda *_: self.event.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self.event
+
+    def __exit__(self, *_: Any) -> None:
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
+
+
+def wait_for_signal(extra_stop: threading.Event | None = None) -> None:
+    """Block until SIGINT or SIGTERM (or `extra_stop` is set)."""
+    with Interrupt(extra_stop) as stop:
+        while not stop.wait(0.2):
+            pass
+
+
+def close_all(session: zenoh.Session, declared: Iterable[Any]) -> None:
+    """Undeclare subscribers, queryables and tokens, then close: the only exit that never hangs."""
+    with ExitStack() as stack:
+        stack.callback(session.close)
+        for entity in declared:
+            stack.callback(entity.undeclare)

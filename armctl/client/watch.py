@@ -1,0 +1,148 @@
+"""Watching a key: decode every sample into its typed message or drop it, keep the latest, wait for
+the next, iterate, or call back.
+
+Why one class: a zenoh callback runs on zenoh's thread and must never raise, a payload that does
+not decode is dropped (and said, to `on_error`), and a reader waits for a sample *newer* than its
+question. That dance was written once per command before; it lives here now.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from armctl.shared import codec
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+QUEUE_DEPTH = 256  # an iterator that falls this far behind loses its oldest samples, not the newest
+_CLOSED = object()
+
+
+class Watcher(Generic[T]):
+    """A subscriber on `key` (wildcards allowed) whose samples become `decode(map)`.
+
+    `on_sample(value, key)` runs on zenoh's thread for each good sample; `on_error(key, words)` for
+    each dropped one. `latest` is the newest value (per key in `by_key`)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        decode: Callable[[dict[str, Any]], T],
+        on_sample: Callable[[T, str], None] | None = None,
+        on_error: Callable[[str, str], None] | None = None,
+    ) -> None:
+        self.key = key
+        self.latest: T | None = None
+        self.received_at = 0.0  # time.monotonic() of the latest
+        self.count = 0
+        self.by_key: dict[str, T] = {}
+        self._decode = decode
+        self._on_sample = on_sample
+        self._on_error = on_error
+        self._cond = threading.Condition()
+        self._queues: list[queue.Queue[Any]] = []
+        self._closed = False
+        self.subscriber = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            value = self._decode(codec.decode(sample.payload.to_bytes()))
+        except ValueError as exc:  # an ArmError('malformed') or a ConfigError: a bad message
+            self._dropped(key, str(exc))
+            return
+        except Exception as exc:  # a bug must not raise on zenoh's thread, nor silence the watcher
+            self._dropped(key, f"{type(exc).__name__}: {exc}")
+            return
+        with self._cond:
+            self.latest, self.received_at = value, time.monotonic()
+            self.count += 1
+            self.by_key[key] = value
+            for q in self._queues:
+                _put_dropping_oldest(q, value)
+            self._cond.notify_all()
+        if self._on_sample is not None:
+            try:
+                self._on_sample(value, key)
+            except Exception:  # the callback's own bug: said, never raised on zenoh's thread
+                log.exception("%s: the callback raised", key)
+
+    def _dropped(self, key: str, words: str) -> None:
+        log.debug("%s: dropped a sample: %s", key, words)
+        if self._on_error is not None:
+            try:
+                self._on_error(key, words)
+            except Exception:
+                log.exception("%s: the error callback raised", key)
+
+    def wait_next(self, timeout: float) -> T | None:
+        """The first sample to arrive after this call, or None within `timeout`."""
+        with self._cond:
+            start = self.count
+            self._cond.wait_for(lambda: self.count > start or self._closed, timeout)
+            return self.latest if self.count > start else None
+
+    def wait_for(self, accept: Callable[[T], bool], timeout: float) -> T | None:
+        """The latest value once `accept(value)` holds (the latest now counts), or None in `timeout`."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._closed or (self.latest is not None and accept(self.latest)), timeout)
+            return self.latest if self.latest is not None and accept(self.latest) else None
+
+    def fresh(self, within: float) -> T | None:
+        """The latest value when it arrived less than `within` seconds ago."""
+        with self._cond:
+            return self.latest if self.latest is not None and time.monotonic() - self.received_at < within else None
+
+    def __iter__(self) -> Iterator[T]:
+        """Every sample from now on, in order, until `close()`."""
+        q: queue.Queue[Any] = queue.Queue(QUEUE_DEPTH)
+        with self._cond:
+            if self._closed:
+                return
+            self._queues.append(q)
+        try:
+            while (item := q.get()) is not _CLOSED:
+                yield item
+        finally:
+            with self._cond:
+                if q in self._queues:
+                    self._queues.remove(q)
+
+    def close(self) -> None:
+        """Undeclare (a declared callback subscriber hangs a process at exit) and end every iterator."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            for q in self._queues:
+                _put_dropping_oldest(q, _CLOSED)
+            self._cond.notify_all()
+        self.subscriber.undeclare()
+
+
+def _put_dropping_oldest(q: queue.Queue[Any], item: Any) -> None:
+    while True:
+        try:
+            q.put_nowait(item)
+            return
+        except queue.Full:
+            with contextlib.suppress(queue.Empty):
+                q.get_nowait()
+
+
+def first_sample(session: zenoh.Session, key: str, decode: Callable[[dict[str, Any]], T], timeout: float) -> T | None:
+    """The next valid sample on `key`, decoded, or None within `timeout`."""
+    watcher = Watcher(session, key, decode)
+    try:
+        return watcher.wait_for(lambda _: True, timeout)
+    finally:
+        watcher.close()
