@@ -6,7 +6,7 @@ The Python API (docs/python-api.md)::
 
     with armctl.connect() as arm:               # the router on loopback, arm "arm0"
         arm.move_to(0.15, 0.0, 0.05, 0.0).wait()
-        print(arm.state().positions)            # rad, base first
+        print(arm.state())                      # the measured joints, rad
 
 and the same for asyncio with `async with armctl.connect_async() as arm:`.
 """
@@ -24,7 +24,7 @@ except PackageNotFoundError:  # run from a checkout that was never installed
 # not pull zenoh in.
 _API = {
     "armctl.client.aio": ("AsyncArm", "AsyncGoal", "connect_async"),
-    "armctl.client.arm": ("Arm", "Goal", "Status", "ToolPose", "Watch", "connect"),
+    "armctl.client.arm": ("Arm", "Goal", "State", "Status", "ToolPose", "Watch", "connect"),
     "armctl.shared.errors": (
         "ArmError",
         "EstopEngaged",

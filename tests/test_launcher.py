@@ -18,15 +18,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import serial
 
 from armctl.cli.launcher import choose_device
 from armctl.client import transport
 from armctl.services import launcher
 from armctl.shared.arm import ArmModel
 from tests.conftest import ROOT, Processes, free_port, wait_until
-from tests.stackutil import Lines, armctl, children, first_state, move, reaches, read_until, running
+from tests.stackutil import HOME_DEG, Lines, armctl, children, first_state, move, reaches, read_until, running
 
-READY = re.compile(r"ready — router (\S+), arm (\S+) \(kinematics, trajectory, gateway\) in ([\d.]+) s")
+READY = re.compile(r"ready — router (\S+), arm (\S+) \(kinematics, trajectory, gateway, device link up\) in ([\d.]+) s")
 
 
 def start_up(*args: str, **kwargs) -> subprocess.Popen:
@@ -318,11 +319,40 @@ def test_up_with_a_port_drives_that_device_and_starts_no_simulator(processes: Pr
         lines.wait("ready —", 60)
         pids = children(proc.pid)
         assert not any("simdevice" in cmd or "avrsim" in cmd for cmd in pids.values()), pids
+        session = transport.open_session([endpoint])
+        try:  # ready means usable: the first goal right after the ready line is taken
+            assert move(session, "arm0", HOME_DEG)["accepted"]
+        finally:
+            session.close()
         done = armctl("status", "--json", "--connect", endpoint)
         (arm,) = json.loads(done.stdout)["arms"]
         assert arm["device"]["port"] == str(tty) and arm["device"]["link"] == "up"
     finally:
         stop_and_check(proc, pids)
+
+
+def test_up_refuses_a_serial_port_another_process_holds_in_one_line(processes: Processes, tmp_path: Path) -> None:
+    tty = tmp_path / "tty"
+    read_until(processes.start("armctl.sim.simdevice", "--link", str(tty)), "PTY ")
+    holder = serial.Serial(str(tty), exclusive=True)  # as the gateway of another stack holds it
+    try:
+        done = armctl("up", "--port", str(tty), "--listen", f"tcp/127.0.0.1:{free_port()}")
+    finally:
+        holder.close()
+    assert done.returncode == 1 and done.stdout == "", done.stdout
+    assert done.stderr.startswith(f"armctl up: error: serial port {tty} is taken by pid {os.getpid()} (")
+    assert len(done.stderr.splitlines()) == 1, done.stderr
+
+
+def test_a_port_nothing_answers_on_is_no_ready_line_but_the_gateways_words(tmp_path: Path) -> None:
+    master, far_end = os.openpty()  # a port with no device behind it
+    try:
+        done = armctl("up", "--port", os.ttyname(far_end), "--listen", f"tcp/127.0.0.1:{free_port()}", "--timeout", "3")
+    finally:
+        os.close(master)
+        os.close(far_end)
+    assert done.returncode == 1 and "ready —" not in done.stdout
+    assert "error: the gateway's link to the device is not up within 3 s (link down)" in done.stdout, done.stdout
 
 
 class Collect(io.StringIO):

@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from armctl.client import transport
-from armctl.services import launcher, router, security
+from armctl.services import launcher, router, security, seriallink
 from armctl.shared import codec
 from armctl.shared.arm import ArmModel
 from armctl.shared.calibration import load_checked_config
@@ -140,6 +140,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if refuse_open("armctl up", args, listen):
         return 2
     device, port = choose_device(args.sim, args.port, config.serial.port)
+    if device == "port" and port is not None and (taken := seriallink.port_taken(port)):
+        print(f"armctl up: error: {taken}", file=sys.stderr)
+        return 1
     opts = launcher.StackOptions(
         arm=args.arm or config.arm_id,
         config=args.config,

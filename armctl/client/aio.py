@@ -20,10 +20,9 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from armctl.client.arm import LINK_TIMEOUT_S, STATE_TIMEOUT_S, Arm, Goal, Status, ToolPose
+from armctl.client.arm import LINK_TIMEOUT_S, STATE_TIMEOUT_S, Arm, Goal, State, Status, ToolPose
 from armctl.client.watch import QUEUE_DEPTH
 from armctl.shared.config import DHRow
-from armctl.shared.messages.joints import JointState
 
 T = TypeVar("T")
 
@@ -111,7 +110,7 @@ class AsyncArm:
 
     # ---------------------------------------------------------------- the API
 
-    async def state(self, timeout: float = STATE_TIMEOUT_S) -> JointState:
+    async def state(self, timeout: float = STATE_TIMEOUT_S) -> State:
         return await _in_thread(self.arm.state, timeout)
 
     async def pose(self, timeout: float = STATE_TIMEOUT_S) -> ToolPose:
@@ -120,12 +119,12 @@ class AsyncArm:
     async def status(self, wait: float = 1.5) -> Status:
         return await _in_thread(self.arm.status, wait)
 
-    async def watch(self) -> AsyncIterator[JointState]:
+    async def watch(self) -> AsyncIterator[State]:
         """Every measured state from now on (`async for state in arm.watch(): ...`)."""
         loop = asyncio.get_running_loop()
-        arrived: asyncio.Queue[JointState] = asyncio.Queue(QUEUE_DEPTH)
+        arrived: asyncio.Queue[State] = asyncio.Queue(QUEUE_DEPTH)
 
-        def put(state: JointState) -> None:
+        def put(state: State) -> None:
             if arrived.full():
                 arrived.get_nowait()
             arrived.put_nowait(state)

@@ -15,6 +15,7 @@ so a script never hangs at exit, and a forgotten close is made before the interp
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 import weakref
@@ -38,6 +39,7 @@ from armctl.shared.trajectory import JOG_AXES
 
 log = logging.getLogger(__name__)
 
+CONNECT_ENV = "ARMCTL_CONNECT"  # the router endpoint(s) of connect(endpoint=None), comma-separated
 LINK_TIMEOUT_S = 15.0  # how long a motion waits for the gateway's link (a real Uno resets as its port opens)
 STATE_TIMEOUT_S = 2.0  # the gateway publishes a state every servo frame
 FRESH_STATE_S = 0.1  # a state this recent counts as "now"
@@ -53,6 +55,27 @@ class ToolPose(NamedTuple):
     y: float
     z: float
     phi: float
+
+
+@dataclass(frozen=True)
+class State:
+    """One measured joint state: `q` in rad (base first), `stamp` in s since the epoch on the
+    gateway host's clock (when the device's servo frame started), the servo pulses in µs."""
+
+    q: tuple[float, ...]
+    stamp: float
+    pulses_us: tuple[int, ...]
+
+    @classmethod
+    def of(cls, state: JointState) -> State:
+        return cls(tuple(float(v) for v in state.positions), float(state.stamp), tuple(state.pulses_us))
+
+    def __str__(self) -> str:
+        return "q = (" + ", ".join(f"{v:.4f}" for v in self.q) + ") rad"
+
+
+def _state(message: dict[str, Any]) -> State:
+    return State.of(JointState.from_message(message))
 
 
 @dataclass(frozen=True)
@@ -135,6 +158,8 @@ class Arm:
         link_timeout: float = LINK_TIMEOUT_S,
         notify: Callable[[str], None] | None = None,
     ) -> None:
+        if endpoint is None and os.environ.get(CONNECT_ENV):
+            endpoint = os.environ[CONNECT_ENV].split(",")
         connect = [endpoint] if isinstance(endpoint, str) else endpoint
         self.config: ArmConfig
         self.config, self.keys, self.endpoints = transport.resolve_endpoints(config, arm, connect)
@@ -147,7 +172,7 @@ class Arm:
         self._closed = False
         self.session = transport.open_client(self.endpoints)
         try:
-            self._joints = Watcher(self.session, self.keys.joints_state, JointState.from_message)
+            self._joints = Watcher(self.session, self.keys.joints_state, _state)
             self._device = Watcher(self.session, self.keys.device_status, DeviceStatus.from_message)
             self._status = Watcher(
                 self.session, self.keys.trajectory_status, msg.TrajectoryStatus.from_message, self._on_trajectory
@@ -186,7 +211,7 @@ class Arm:
 
     # ---------------------------------------------------------------- watching
 
-    def state(self, timeout: float = STATE_TIMEOUT_S) -> JointState:
+    def state(self, timeout: float = STATE_TIMEOUT_S) -> State:
         """The measured joints now (the latest state if it is fresh, else the next); NoReply when
         the gateway sends none within `timeout`."""
         state = self._joints.fresh(FRESH_STATE_S) or self._joints.wait_next(timeout)
@@ -194,7 +219,7 @@ class Arm:
             raise NoReply("no_reply", f"no joints/state from arm {self.keys.arm} within {timeout:g} s (is it up?)")
         return state
 
-    def watch(self, callback: Callable[[JointState], None] | None = None) -> Watch:
+    def watch(self, callback: Callable[[State], None] | None = None) -> Watch:
         """Every measured state from now on: iterate it (`for state in arm.watch(): ...`), or give
         a callback (it runs on zenoh's thread). Close the watch (or leave its `with`) to stop."""
         return Watch(self, callback)
@@ -226,6 +251,8 @@ class Arm:
         positions = np.asarray(q, dtype=float)
         if positions.shape != (JOINTS,):
             raise ArmError("malformed", f"q must be {JOINTS} joint angles (rad), got shape {positions.shape}")
+        if not np.all(np.isfinite(positions)):
+            raise ArmError("malformed", f"q must be finite joint angles (rad), got {q}")
         return self._goal(msg.GoalRequest("joints", positions=positions, duration=duration, profile=profile))
 
     def move_to(
@@ -293,7 +320,7 @@ class Arm:
         """The joint angles (rad) of a pose, the branch nearest `current` (default: the measured
         joints); Unreachable, with the service's reason, when no branch is valid."""
         if current is None:
-            current = self.state().positions
+            current = self.state().q
         request = {
             "x": float(x),
             "y": float(y),
@@ -448,11 +475,11 @@ JOG_TIMEOUT_S = 0.5  # a refresh slower than this would let the jog lapse anyway
 class Watch:
     """`arm.watch()`: an iterator of measured states, or a callback, until closed."""
 
-    def __init__(self, arm: Arm, callback: Callable[[JointState], None] | None) -> None:
+    def __init__(self, arm: Arm, callback: Callable[[State], None] | None) -> None:
         on_sample = None if callback is None else (lambda state, _key: callback(state))
-        self._watcher = Watcher(arm.session, arm.keys.joints_state, JointState.from_message, on_sample)
+        self._watcher = Watcher(arm.session, arm.keys.joints_state, _state, on_sample)
 
-    def __iter__(self) -> Iterator[JointState]:
+    def __iter__(self) -> Iterator[State]:
         return iter(self._watcher)
 
     def __enter__(self) -> Watch:
@@ -473,7 +500,8 @@ def connect(
     link_timeout: float = LINK_TIMEOUT_S,
     notify: Callable[[str], None] | None = None,
 ) -> Arm:
-    """One arm of a running stack: `endpoint` is the router (default: the arm file's, loopback),
+    """One arm of a running stack: `endpoint` is the router (default: $ARMCTL_CONNECT, else the
+    arm file's, loopback),
     `arm` its id (None: the arm file's), `config` the arm file (for home and the endpoints; the seed
     arm by default). Use it as a context manager, or call `close()`."""
     return Arm(endpoint, arm, config=config, link_timeout=link_timeout, notify=notify)

@@ -29,6 +29,7 @@ from typing import TextIO
 import zenoh
 
 from armctl.client import transport
+from armctl.client.watch import Watcher
 from armctl.services.security import (
     LAUNCHER_ROLE,
     TUI_ROLE,
@@ -38,6 +39,7 @@ from armctl.services.security import (
     insecure_warning,
 )
 from armctl.shared.keys import SERVICES, ArmKeys, parse_alive
+from armctl.shared.messages.joints import DeviceStatus, JointState
 from armctl.signals import StopSignals
 
 BACKOFF_START_S = 0.5
@@ -355,7 +357,7 @@ class AliveWatch:
 
 
 def ready_line(router: str, arm: str, seconds: float) -> str:
-    return f"ready — router {router}, arm {arm} ({', '.join(SERVICES)}) in {seconds:.1f} s"
+    return f"ready — router {router}, arm {arm} ({', '.join(SERVICES)}, device link up) in {seconds:.1f} s"
 
 
 def default_log_file() -> Path:
@@ -415,8 +417,36 @@ class Stack:
                 missing = ", ".join(sorted(set(SERVICES) - self.watch.alive))
                 raise LaunchError(f"no liveliness token from {missing} within {opts.ready_timeout:g} s")
             time.sleep(0.05)
+        self._wait_usable(deadline)
         self.ready.set()
         return ready_line(self.router, opts.arm, time.monotonic() - t0)
+
+    def _wait_usable(self, deadline: float) -> None:
+        """Ready means the arm can move: the gateway's link to the device is up (a real Uno resets
+        as its port opens and says hello a second or two later) and its joint states flow (the
+        trajectory service's condition for taking a goal)."""
+        assert self.session is not None
+        keys = ArmKeys(self.opts.arm)
+        device = Watcher(self.session, keys.device_status, DeviceStatus.from_message)
+        joints = Watcher(self.session, keys.joints_state, JointState.from_message)
+        try:
+            while not (device.latest is not None and device.latest.link == "up" and joints.latest is not None):
+                dead = self.sup.first_dead()
+                if dead is not None:
+                    time.sleep(0.1)
+                    raise LaunchError(self.sup.died(dead))
+                if self.stop.is_set():
+                    raise Interrupted
+                if time.monotonic() > deadline:
+                    why = "no device status" if device.latest is None else f"link {device.latest.link}"
+                    said = f": {device.latest.message}" if device.latest is not None and device.latest.message else ""
+                    raise LaunchError(
+                        f"the gateway's link to the device is not up within {self.opts.ready_timeout:g} s ({why}){said}"
+                    )
+                time.sleep(0.05)
+        finally:
+            device.close()
+            joints.close()
 
     def _on_change(self, service: str, up: bool) -> None:
         if self.ready.is_set():

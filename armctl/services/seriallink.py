@@ -11,10 +11,13 @@ belong to an unrelated program by then.
 
 from __future__ import annotations
 
+import fcntl
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import serial
 from serial.tools import list_ports
@@ -43,6 +46,58 @@ def find_board() -> str:
             return info.device
     ids = ", ".join(f"{v:04x}:{p:04x}" for v, p in sorted(BOARD_USB_IDS))
     raise LinkError(f"no Arduino Uno or CH340 adapter found (USB ids {ids})")
+
+
+def port_holders(device: str, proc: Path = Path("/proc")) -> dict[int, str]:
+    """The processes (pid -> command line) that hold `device` open now, as far as /proc shows
+    (this user's processes; Linux)."""
+    target = os.path.realpath(device)
+    found: dict[int, str] = {}
+    for entry in proc.glob("[0-9]*"):
+        try:
+            if int(entry.name) != os.getpid() and any(
+                os.path.realpath(fd) == target for fd in (entry / "fd").iterdir()
+            ):
+                command = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                found[int(entry.name)] = " ".join(command.split())
+        except OSError:  # gone meanwhile, or another user's
+            continue
+    return found
+
+
+def _locked(device: str) -> bool:
+    """Whether another process holds `device` under the exclusive lock a gateway takes (pyserial's
+    `exclusive`). Opening a real Uno's port resets it; the gateway's handshake waits for that anyway."""
+    try:
+        fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError:
+        return False  # the gateway opens it and says why it cannot
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+    return False
+
+
+def port_taken(device: str) -> str | None:
+    """Why the gateway cannot have `device` to itself now, in words, or None. A real serial port
+    that any process holds open is taken (a serial monitor takes no lock, yet it would split the
+    device's bytes with the gateway); a pty, whose far end is the device itself, is taken when a
+    process holds it locked as a gateway does. URLs and `auto` are the gateway's to resolve."""
+    if "://" in device or device in ("auto", "sim") or not os.path.exists(device):
+        return None
+    pty = os.path.realpath(device).startswith("/dev/pts/")
+    holders = {} if pty else port_holders(device)
+    if not holders and not _locked(device):
+        return None
+    holders = holders or port_holders(device)
+    if not holders:
+        return f"serial port {device} is locked by another process (another user's gateway?)"
+    (pid, command), *more = sorted(holders.items())
+    others = f" and {len(more)} more" if more else ""
+    return f"serial port {device} is taken by pid {pid} ({command[:60]}){others}: stop it first"
 
 
 def open_port(spec: str, baud: int) -> tuple[serial.SerialBase, str]:
