@@ -12,8 +12,13 @@ import math
 import re
 import signal
 import sys
-from collections.abc import Sequence
-from typing import NoReturn
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, NoReturn
+
+from armctl import __version__
+
+if TYPE_CHECKING:
+    from armctl.client.arm import Arm
 
 # Each module defines `add_commands(subparsers)`; its commands set `func(args) -> int`.
 COMMAND_MODULES = (
@@ -59,8 +64,33 @@ def positive_number(text: str) -> float:
     return value
 
 
+def say(text: str) -> None:
+    """A line for the person at the terminal that is not the command's output (stderr)."""
+    print(text, file=sys.stderr, flush=True)
+
+
+def run_on_arm(args: argparse.Namespace, body: Callable[[Arm], int]) -> int:
+    """`body(arm)` on the arm of the common arguments (--config, --arm, --connect), closed after;
+    a bad arm file is one line and status 2, an unreachable router one line and status 1."""
+    from armctl.client.arm import Arm
+    from armctl.shared.config import ConfigError
+    from armctl.shared.errors import NotConnected
+
+    try:
+        arm = Arm(args.connect, args.arm, config=args.config, notify=lambda text: say(f"armctl {args.command}: {text}"))
+    except ConfigError as exc:
+        say(f"armctl {args.command}: error: {exc}")
+        return 2
+    except NotConnected as exc:
+        say(f"armctl {args.command}: {exc.message}")
+        return 1
+    with arm:
+        return body(arm)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="armctl", description="Control a small servo robot arm over Eclipse Zenoh.")
+    parser.add_argument("--version", action="version", version=f"armctl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub)

@@ -245,7 +245,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         return _fail(args, str(exc))
     while True:
-        status = send_goal(args, request)
+        status = send_goal(args, lambda arm: arm.send(request))
         if status != 0 or not args.loop:
             return status
 
@@ -269,7 +269,7 @@ def cmd_step(args: argparse.Namespace) -> int:
     target = np.array(state.positions, dtype=float)
     joint = config.joints[args.joint - 1]
     target[args.joint - 1] = min(max(target[args.joint - 1] + math.radians(args.degrees), joint.min), joint.max)
-    return send_goal(args, msg.GoalRequest("joints", positions=target))
+    return send_goal(args, lambda arm: arm.send(msg.GoalRequest("joints", positions=target)))
 
 
 CALIBRATE_HELP = """\
@@ -331,7 +331,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
                 target = np.array((held or state).positions, dtype=float)  # the other joints stay put
                 target[j] = angle
-                if send_goal(args, msg.GoalRequest("joints", positions=target)) != 0:
+                if (
+                    send_goal(args, lambda arm, target=target: arm.send(msg.GoalRequest("joints", positions=target)))
+                    != 0
+                ):
                     return 1
                 commanded = pulse + step
                 print(f"servo to {commanded} µs", flush=True)
@@ -487,8 +490,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         f"(within {REPLAY_TOLERANCE_DEG:g}°), first to the recording's start",
         flush=True,
     )
-    status = send_goal(args, msg.GoalRequest("joints", positions=recording.positions[0].copy()))
+    status = send_goal(args, lambda arm: arm.send(msg.GoalRequest("joints", positions=recording.positions[0].copy())))
     if status != 0:
         return status
     command = msg.WaypointsCommand(points=points, times=tuple(float(t) for t in times), stops=tuple(stops))
-    return send_goal(args, msg.GoalRequest("waypoints", waypoints=command))
+    return send_goal(args, lambda arm: arm.send(msg.GoalRequest("waypoints", waypoints=command)))

@@ -1,4 +1,5 @@
-"""`armctl move | moveto | jog | cancel | estop | reset`: clients of the trajectory service.
+"""`armctl move | moveto | home | jog | cancel | estop | reset`: the Python API (armctl/client/arm.py)
+at the command line.
 
 Degrees and millimetres here (the human edge), SI on the wire. Each motion command prints its
 goal's progress and outcome from trajectory/status; exit status 0 when the goal succeeded, 1 when
@@ -9,26 +10,17 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
-import threading
-import time
 from collections.abc import Callable
-from typing import Any
 
-import zenoh
-
-from armctl.cli.main import finite_number, positive_number
+from armctl.cli.main import finite_number, positive_number, run_on_arm, say
 from armctl.client import transport
-from armctl.shared import codec
-from armctl.shared.config import ConfigError
+from armctl.client.arm import Arm, Goal
 from armctl.shared.errors import ArmError
-from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
 from armctl.signals import StopSignals
 
-OUTCOME_GRACE_S = 5.0  # beyond the goal's duration, how long to wait for its outcome
-JOG_REFRESH_PERIOD_S = 0.1  # well inside the service's 0.25 s refresh window
 PROGRESS_STEP = 0.1  # print progress every 10 %
+POLL_S = 0.1
 
 
 def _jog_target(text: str) -> int | str:
@@ -62,6 +54,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _motion_args(moveto)
     moveto.set_defaults(func=cmd_moveto)
 
+    home = sub.add_parser("home", help="move the joints to the arm file's home angles")
+    home.add_argument(
+        "--duration", type=positive_number, metavar="S", help="seconds (default: as fast as the limits allow)"
+    )
+    transport.add_common_args(home)
+    home.set_defaults(func=cmd_home)
+
     jog = sub.add_parser("jog", help="jog a joint (deg/s) or the tool along x, y, z (mm/s) or phi (deg/s)")
     jog.add_argument("target", type=_jog_target, metavar="JOINT", help="1-4, or x, y, z, phi")
     jog.add_argument("velocity", type=finite_number, metavar="DEG_PER_S", help="deg/s (mm/s for x, y, z)")
@@ -79,171 +78,104 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         p.set_defaults(func=lambda args, action=action: cmd_estop(args, action))
 
 
-class StatusWatch:
-    """trajectory/status as it arrives; declared before the goal is sent so no outcome is missed."""
-
-    def __init__(self, session: zenoh.Session, keys: ArmKeys) -> None:
-        self.lock = threading.Condition()
-        self.latest: msg.TrajectoryStatus | None = None
-        self.outcomes: dict[str, msg.LastOutcome] = {}
-        self.subscriber = session.declare_subscriber(keys.trajectory_status, self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        try:
-            status = msg.TrajectoryStatus.from_message(codec.decode(sample.payload.to_bytes()))
-        except codec.MessageError:
-            return
-        with self.lock:
-            self.latest = status
-            if status.last is not None:
-                self.outcomes[status.last.goal] = status.last
-            self.lock.notify_all()
-
-    def wait(self, timeout: float) -> msg.TrajectoryStatus | None:
-        with self.lock:
-            self.lock.wait(timeout)
-            return self.latest
-
-
-def _with_session(args: argparse.Namespace, body: Callable[[zenoh.Session, ArmKeys], int]) -> int:
-    try:
-        _, keys, connect = transport.resolve(args)
-    except ConfigError as exc:
-        print(f"armctl {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    session = transport.open_session(connect)
-    try:
-        return body(session, keys)
-    finally:
-        session.close()
-
-
-def _follow(session: zenoh.Session, keys: ArmKeys, watch: StatusWatch, goal: str, duration: float) -> int:
-    """Print the goal's progress until its outcome; Ctrl-C cancels it."""
-    deadline = time.monotonic() + duration + OUTCOME_GRACE_S
+def follow(arm: Arm, goal: Goal) -> int:
+    """Print the goal's progress until its outcome (Ctrl-C cancels it); 0 when it succeeded."""
     shown = -1.0
     with StopSignals() as interrupted:
-        while goal not in watch.outcomes and time.monotonic() < deadline:
+        while True:
             if interrupted.is_set():
-                try:
-                    transport.call(session, keys.trajectory_cancel, {"goal": goal})
-                except ArmError as exc:
-                    print(f"cancel failed ({exc.code}): {exc.message}", file=sys.stderr)
                 interrupted.clear()
-                deadline = time.monotonic() + OUTCOME_GRACE_S
-            status = watch.wait(0.1)
-            if status is not None and status.goal == goal and status.progress >= shown + PROGRESS_STEP:
-                shown = status.progress
-                print(f"goal {goal}: {100 * status.progress:3.0f}%  {status.time_left:.1f} s left", flush=True)
-    outcome = watch.outcomes.get(goal)
-    if outcome is None:
-        print(f"goal {goal}: no outcome from the trajectory service within {duration + OUTCOME_GRACE_S:.1f} s")
-        return 1
-    print(f"goal {goal} {outcome.outcome}" + (f": {outcome.message}" if outcome.message else ""), flush=True)
-    return 0 if outcome.outcome == "succeeded" else 1
-
-
-def send_goal(args: argparse.Namespace, request: msg.GoalRequest) -> int:
-    def body(session: zenoh.Session, keys: ArmKeys) -> int:
-        watch = StatusWatch(session, keys)
-        try:
+                try:
+                    goal.cancel()
+                except ArmError as exc:
+                    say(f"cancel failed ({exc.code}): {exc.message}")
             try:
-                goal, duration = msg.decode_goal_reply(
-                    transport.call(session, keys.trajectory_goal, request.to_message())
-                )
+                goal.wait(POLL_S)
+                break
+            except TimeoutError:
+                pass
             except ArmError as exc:
-                print(f"armctl {args.command}: rejected ({exc.code}): {exc.message}", file=sys.stderr)
-                return 1
-            print(f"goal {goal} accepted: {request.kind}, {duration:.2f} s", flush=True)
-            return _follow(session, keys, watch, goal, duration)
-        finally:
-            watch.subscriber.undeclare()
+                if goal.outcome is None:  # no outcome at all, or the connection went
+                    print(f"goal {goal.id}: {exc.message}", flush=True)
+                    return 1
+                break
+            if goal.kind != "jog" and goal.progress >= shown + PROGRESS_STEP:
+                shown = goal.progress
+                print(f"goal {goal.id}: {100 * shown:3.0f}%  {goal.time_left:.1f} s left", flush=True)
+    print(f"goal {goal.id} {goal.outcome}" + (f": {goal.message}" if goal.message else ""), flush=True)
+    return 0 if goal.outcome == "succeeded" else 1
 
-    return _with_session(args, body)
+
+def send_goal(args: argparse.Namespace, start: Callable[[Arm], Goal]) -> int:
+    """Start a goal on the arm of the arguments and follow it; a refusal is one line, status 1."""
+
+    def body(arm: Arm) -> int:
+        try:
+            goal = start(arm)
+        except ArmError as exc:
+            say(f"armctl {args.command}: rejected ({exc.code}): {exc.message}")
+            return 1
+        if goal.kind == "jog":
+            print(f"goal {goal.id} jogging {args.target} at {args.velocity:g}; Ctrl-C stops", flush=True)
+        else:
+            print(f"goal {goal.id} accepted: {goal.kind}, {goal.duration:.2f} s", flush=True)
+        return follow(arm, goal)
+
+    return run_on_arm(args, body)
 
 
 def cmd_move(args: argparse.Namespace) -> int:
     positions = [math.radians(v) for v in args.joints]
-    request = msg.GoalRequest("joints", positions=positions, duration=args.duration, profile=args.profile)
-    return send_goal(args, request)
+    return send_goal(args, lambda arm: arm.move(positions, args.duration, args.profile))
 
 
 def cmd_moveto(args: argparse.Namespace) -> int:
     x, y, z, phi = args.pose
-    pose = (x / 1000.0, y / 1000.0, z / 1000.0, math.radians(phi))
     if args.speed is not None and not args.line:
-        print("armctl moveto: error: --speed applies to a --line only", file=sys.stderr)
+        say("armctl moveto: error: --speed applies to a --line only")
         return 2
-    speed = msg.DEFAULT_SPEED if args.speed is None else args.speed / 1000.0
-    kind = "line" if args.line else "pose"
-    return send_goal(args, msg.GoalRequest(kind, pose=pose, duration=args.duration, profile=args.profile, speed=speed))
+    speed = None if args.speed is None else args.speed / 1000.0
+    return send_goal(
+        args,
+        lambda arm: arm.move_to(
+            x / 1000.0, y / 1000.0, z / 1000.0, math.radians(phi), args.line, speed, args.duration, args.profile
+        ),
+    )
+
+
+def cmd_home(args: argparse.Namespace) -> int:
+    return send_goal(args, lambda arm: arm.home(args.duration))
 
 
 def cmd_jog(args: argparse.Namespace) -> int:
     joint = args.target if isinstance(args.target, int) else None
     axis = args.target if isinstance(args.target, str) else None
     velocity = args.velocity / 1000.0 if axis in ("x", "y", "z") else math.radians(args.velocity)
-
-    def jog(v: float) -> dict[str, Any]:
-        return msg.GoalRequest("jog", jog=msg.JogCommand(joint, axis, v)).to_message()
-
-    def body(session: zenoh.Session, keys: ArmKeys) -> int:
-        watch = StatusWatch(session, keys)
-        try:
-            try:
-                goal, _ = msg.decode_goal_reply(transport.call(session, keys.trajectory_goal, jog(velocity)))
-            except ArmError as exc:
-                print(f"armctl jog: rejected ({exc.code}): {exc.message}", file=sys.stderr)
-                return 1
-            print(f"goal {goal} jogging {args.target} at {args.velocity:g}; Ctrl-C stops", flush=True)
-            end = math.inf if args.hold is None else time.monotonic() + args.hold
-            with StopSignals() as interrupted:
-                while time.monotonic() < end and goal not in watch.outcomes:
-                    if interrupted.wait(JOG_REFRESH_PERIOD_S):
-                        break
-                    try:
-                        transport.call(session, keys.trajectory_goal, jog(velocity))
-                    except ArmError as exc:
-                        print(f"armctl jog: refresh refused ({exc.code}): {exc.message}", file=sys.stderr)
-                        break
-            if goal not in watch.outcomes:
-                try:
-                    transport.call(session, keys.trajectory_goal, jog(0.0))
-                except ArmError as exc:
-                    print(f"armctl jog: release refused ({exc.code}): {exc.message}", file=sys.stderr)
-            return _follow(session, keys, watch, goal, 0.0)
-        finally:
-            watch.subscriber.undeclare()
-
-    return _with_session(args, body)
+    return send_goal(args, lambda arm: arm.jog(joint, velocity, axis=axis, duration=args.hold))
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:
-    def body(session: zenoh.Session, keys: ArmKeys) -> int:
+    def body(arm: Arm) -> int:
         try:
-            cancelled = transport.call(session, keys.trajectory_cancel, {}).get("cancelled")
+            cancelled = arm.cancel()
         except ArmError as exc:
-            print(f"armctl cancel: {exc.code}: {exc.message}", file=sys.stderr)
+            say(f"armctl cancel: {exc.code}: {exc.message}")
             return 1
         print(f"cancelled goal {cancelled}" if cancelled else "no goal was running")
         return 0
 
-    return _with_session(args, body)
+    return run_on_arm(args, body)
 
 
 def cmd_estop(args: argparse.Namespace, action: str) -> int:
-    def body(session: zenoh.Session, keys: ArmKeys) -> int:
-        replies = transport.call_all(session, keys.estop, {"action": action})
-        if not replies:
-            print(f"armctl {args.command}: no service answered on {keys.estop}", file=sys.stderr)
+    def body(arm: Arm) -> int:
+        try:
+            engaged = arm.estop() if action == "engage" else arm.reset()
+        except ArmError as exc:
+            say(f"armctl {args.command}: error ({exc.code}): {exc.message}")
             return 1
-        failed = False
-        for reply in replies:
-            if isinstance(reply, ArmError):
-                failed = True
-                print(f"error ({reply.code}): {reply.message}", file=sys.stderr)
-            else:
-                print(f"{reply.get('service', '?')}: e-stop {'engaged' if reply.get('engaged') else 'released'}")
-        return 1 if failed else 0
+        for service, on in engaged.items():
+            print(f"{service}: e-stop {'engaged' if on else 'released'}")
+        return 0
 
-    return _with_session(args, body)
+    return run_on_arm(args, body)

@@ -121,7 +121,18 @@ class Goal:
 
     @property
     def progress(self) -> float:
-        return 1.0 if self.outcome == "succeeded" else self._arm._progress(self.id)
+        if self.outcome == "succeeded":
+            return 1.0
+        running = self._arm._running(self.id)
+        return 0.0 if running is None else running.progress
+
+    @property
+    def time_left(self) -> float:
+        """s, as the trajectory service estimates it (the planned duration before it says)."""
+        if self.done():
+            return 0.0
+        running = self._arm._running(self.id)
+        return self.duration if running is None else running.time_left
 
     def done(self) -> bool:
         return self.outcome is not None
@@ -142,7 +153,7 @@ class Goal:
         return last.outcome
 
     def cancel(self) -> None:
-        """Stop it with a smooth ramp down (a jog: let go of it)."""
+        """Stop it with a smooth ramp down (a jog: let go of it; it succeeds once at rest)."""
         self._arm._cancel_goal(self)
 
 
@@ -295,6 +306,12 @@ class Arm:
         self._keepalive.hold(command, duration)
         return goal
 
+    def send(self, request: msg.GoalRequest) -> Goal:
+        """Any goal of docs/protocol.md as its request (a waypoints goal, say)."""
+        if request.kind == "jog":
+            raise ArmError("malformed", "a jog needs its keep-alive: use jog()")
+        return self._goal(request)
+
     def cancel(self) -> str | None:
         """Stop whatever goal runs, with a smooth ramp down; the id of the goal cancelled, or None."""
         self._keepalive.release()
@@ -407,10 +424,11 @@ class Arm:
         with self._lock:
             return self._outcomes.get(goal_id)
 
-    def _progress(self, goal_id: str) -> float:
+    def _running(self, goal_id: str) -> msg.TrajectoryStatus | None:
+        """The latest trajectory status while it names this goal as the active one."""
         with self._lock:
             status = self._trajectory
-        return status.progress if status is not None and status.goal == goal_id else 0.0
+        return status if status is not None and status.goal == goal_id else None
 
     def _wait_outcome(self, goal: Goal, timeout: float | None) -> msg.LastOutcome:
         asked = None if timeout is None else time.monotonic() + timeout
@@ -436,9 +454,8 @@ class Arm:
         if goal.id in self._jogs:
             self._keepalive.release()
             self._let_go()
-        if goal.done():
-            return
-        self._call(self.keys.trajectory_cancel, {"goal": goal.id})
+        elif not goal.done():
+            self._call(self.keys.trajectory_cancel, {"goal": goal.id})
 
     def _cancel_running(self) -> None:
         """After Ctrl-C outside `wait()`: stop the goal that runs now, if any."""
