@@ -3,23 +3,26 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 import zenoh
 
 from armctl.client import transport
+from armctl.services.launcher import armctl_argv
 from armctl.shared import codec
 from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import JointCommand
 from armctl.shared.messages.trajectory import GoalRequest
-from tests.conftest import ROOT, Processes, wait_until
+from tests.conftest import ROOT, Processes, free_port, wait_until
 
 HOME_DEG = tuple(float(np.degrees(j.home)) for j in load_config().joints)
 
@@ -34,6 +37,44 @@ def armctl(*args: str, env: dict[str, str] | None = None, timeout: float = 30.0,
         text=True,
         timeout=timeout,
     )
+
+
+def start_up(*args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen(
+        armctl_argv("up", *args),
+        cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        stdout=kwargs.pop("stdout", subprocess.PIPE),
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kwargs,
+    )
+
+
+def stop_and_check(proc: subprocess.Popen, pids: dict[int, str], sig: int = signal.SIGTERM) -> float:
+    """Signal the launcher; it must exit 0 and take every process it started with it. Seconds taken."""
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    assert proc.wait(15) == 0
+    took = time.monotonic() - t0
+    left = {pid: cmd for pid, cmd in pids.items() if running(pid)}
+    assert not left, f"processes left behind: {left}"
+    return took
+
+
+@contextmanager
+def sim_stack(*args: str) -> Iterator[tuple[subprocess.Popen, Lines, str]]:
+    """`armctl up ARGS` (the simulated arm unless told) on a free loopback port, until ready; the
+    launcher, its output and the router's endpoint. Stopped after, leaving no process behind."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_up("--listen", endpoint, *args)
+    lines = Lines(proc)
+    try:
+        lines.wait("ready —", 60)
+        yield proc, lines, endpoint
+    finally:
+        if proc.poll() is None:
+            stop_and_check(proc, children(proc.pid))
 
 
 def start_argv(procs: Processes, argv: Sequence[str], env: dict[str, str] | None = None) -> subprocess.Popen:

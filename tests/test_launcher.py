@@ -25,32 +25,22 @@ from armctl.client import transport
 from armctl.services import launcher
 from armctl.shared.arm import ArmModel
 from tests.conftest import ROOT, Processes, free_port, wait_until
-from tests.stackutil import HOME_DEG, Lines, armctl, children, first_state, move, reaches, read_until, running
+from tests.stackutil import (
+    HOME_DEG,
+    Lines,
+    armctl,
+    children,
+    first_state,
+    move,
+    reaches,
+    read_until,
+    running,
+    sim_stack,
+    start_up,
+    stop_and_check,
+)
 
 READY = re.compile(r"ready — router (\S+), arm (\S+) \(kinematics, trajectory, gateway, device link up\) in ([\d.]+) s")
-
-
-def start_up(*args: str, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen(
-        launcher.armctl_argv("up", *args),
-        cwd=ROOT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        stdout=kwargs.pop("stdout", subprocess.PIPE),
-        stderr=subprocess.STDOUT,
-        text=True,
-        **kwargs,
-    )
-
-
-def stop_and_check(proc: subprocess.Popen, pids: dict[int, str], sig: int = signal.SIGTERM) -> float:
-    """Signal the launcher; it must exit 0 and take every process it started with it. Seconds taken."""
-    t0 = time.monotonic()
-    proc.send_signal(sig)
-    assert proc.wait(15) == 0
-    took = time.monotonic() - t0
-    left = {pid: cmd for pid, cmd in pids.items() if running(pid)}
-    assert not left, f"processes left behind: {left}"
-    return took
 
 
 def pid_of(proc: subprocess.Popen, needle: str) -> int:
@@ -61,15 +51,8 @@ def pid_of(proc: subprocess.Popen, needle: str) -> int:
 @pytest.fixture
 def up() -> Iterator[tuple[subprocess.Popen, Lines, str]]:
     """`armctl up` (the simulated arm, the default) on a free loopback port, until ready."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = start_up("--listen", endpoint)
-    lines = Lines(proc)
-    try:
-        lines.wait("ready —", 60)
-        yield proc, lines, endpoint
-    finally:
-        if proc.poll() is None:
-            stop_and_check(proc, children(proc.pid))
+    with sim_stack() as running_stack:
+        yield running_stack
 
 
 def test_up_prints_one_ready_line_supervises_and_stops_cleanly(up: tuple[subprocess.Popen, Lines, str]) -> None:
