@@ -16,11 +16,12 @@ import numpy as np
 import zenoh
 
 from armctl.client import transport
+from armctl.client.watch import first_sample
 from armctl.services.launcher import armctl_argv
 from armctl.shared import codec
 from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
-from armctl.shared.messages.joints import JointCommand
+from armctl.shared.messages.joints import JointCommand, JointState
 from armctl.shared.messages.trajectory import GoalRequest
 from tests.conftest import ROOT, Processes, free_port, wait_until
 
@@ -228,10 +229,13 @@ def running(pid: int) -> bool:
         return False
 
 
+def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointState | None:
+    """The next joints/state sample of the arm, or None within `timeout`."""
+    return first_sample(session, keys.joints_state, JointState.from_message, timeout)
+
+
 def first_state(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
     """Wait for the arm's first joints/state: from then on its trajectory service takes goals."""
-    from armctl.cli.launcher import read_state
-
     if read_state(session, ArmKeys(arm), timeout) is None:
         raise TimeoutError(f"{arm}: no joints/state within {timeout} s")
 
@@ -244,7 +248,6 @@ def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float
 
 def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: float = 20.0, atol: float = 1.0) -> bool:
     """Whether the arm's measured joints come within `atol` degrees of `deg` within `timeout`."""
-    from armctl.cli.launcher import read_state
 
     def near() -> bool:
         state = read_state(session, ArmKeys(arm), 1.0)

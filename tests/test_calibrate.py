@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armctl.cli.launcher import first_sample, read_state
 from armctl.client import transport
+from armctl.client.watch import first_sample
 from armctl.shared import codec
 from armctl.shared.arm_file import with_servo_calibration
 from armctl.shared.calibration import (
@@ -30,7 +30,7 @@ from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import JointCommand, JointState, servo_request
 from armctl.shared.messages.trajectory import GoalRequest
 from tests.conftest import ROOT, Processes, free_port, wait_for_port, wait_until
-from tests.stackutil import Latest, first_state
+from tests.stackutil import Latest, first_state, read_state
 
 SEED = load_config()
 KEYS = ArmKeys("arm0")

@@ -171,6 +171,26 @@ def test_state_prints_measured_joints_and_pose(up: tuple[subprocess.Popen, Lines
     assert "(from the kinematics)" in text.stdout
 
 
+def test_state_follow_is_one_json_line_a_sample_until_ctrl_c(up: tuple[subprocess.Popen, Lines, str]) -> None:
+    _, _, endpoint = up
+    follow = subprocess.Popen(
+        launcher.armctl_argv("state", "--follow", "--json", "--connect", endpoint),
+        cwd=ROOT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        samples = [json.loads(follow.stdout.readline()) for _ in range(5)]
+    finally:
+        follow.send_signal(signal.SIGINT)
+        assert follow.wait(15) == 0, follow.stderr.read()
+    stamps = [sample["stamp"] for sample in samples]
+    assert stamps == sorted(stamps) and len(set(stamps)) == 5, "one line per measured state, in order"
+    assert all(list(sample["joints_deg"]) == ["base", "shoulder", "elbow", "wrist"] for sample in samples)
+
+
 def test_up_fails_clearly_when_the_router_port_is_taken() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     first = start_up("--listen", endpoint)

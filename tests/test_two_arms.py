@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from armctl.cli.launcher import read_state
 from armctl.client import transport
 from armctl.services import launcher
 from armctl.shared.keys import ArmKeys
@@ -25,6 +24,7 @@ from tests.stackutil import (
     first_state,
     move,
     reaches,
+    read_state,
     read_until,
     running,
     start_argv,

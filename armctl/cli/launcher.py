@@ -10,28 +10,28 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
+import numpy as np
 import zenoh
 
+from armctl.cli.main import run_on_arm, say
 from armctl.client import transport
+from armctl.client.arm import Arm, State, ToolPose
+from armctl.client.watch import Watcher
 from armctl.services import launcher, router, security, seriallink
-from armctl.shared import codec
 from armctl.shared.arm import ArmModel
 from armctl.shared.calibration import load_checked_config
 from armctl.shared.config import ConfigError
-from armctl.shared.errors import NotConnected
+from armctl.shared.errors import NoReply, NotConnected
 from armctl.shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
-from armctl.shared.messages.joints import DeviceStatus, JointState
-from armctl.shared.messages.kinematics import Pose
+from armctl.shared.messages.joints import DeviceStatus
 from armctl.shared.messages.trajectory import TrajectoryStatus
 
 SCOUT_TIMEOUT_S = 3.0
 STATUS_WAIT_S = 1.5  # the gateway publishes device/status at least once a second
 POSE_WAIT_S = 0.5  # kinematics publishes a pose for every joints/state sample
-T = TypeVar("T")
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -82,7 +82,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     sa = sub.add_parser("state", help="the measured joints (deg) and pose (mm, deg) of an arm")
     transport.add_common_args(sa)
-    sa.add_argument("--json", action="store_true", help="one JSON document")
+    sa.add_argument("--json", action="store_true", help="one JSON document (with --follow: one JSON line a state)")
+    sa.add_argument("--follow", action="store_true", help="every measured state until Ctrl-C (pose from the arm file)")
     sa.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the gateway's state")
     sa.set_defaults(func=cmd_state)
 
@@ -213,30 +214,13 @@ def cmd_service(args: argparse.Namespace) -> int:
     return int(importlib.import_module(f"armctl.services.{args.name}").main(rest) or 0)
 
 
-class _LatestPerArm:
-    """The latest valid message per arm on a wildcard key (`armctl/*/...`)."""
+def _by_arm(watcher: Watcher[Any]) -> dict[str, Any]:
+    """The latest value per arm of a watcher on `armctl/*/...`."""
+    return {key.split("/")[1]: value for key, value in watcher.per_key().items()}
 
-    def __init__(self, session: zenoh.Session, key: str, decode: Callable[[dict[str, Any]], Any]) -> None:
-        self.latest: dict[str, Any] = {}
-        self._lock = threading.Lock()
-        self._decode = decode
-        self.subscriber = session.declare_subscriber(key, self._on)
 
-    def _on(self, sample: zenoh.Sample) -> None:
-        try:
-            value = self._decode(codec.decode(sample.payload.to_bytes()))
-        except codec.MessageError:
-            return
-        with self._lock:
-            self.latest[str(sample.key_expr).split("/")[1]] = value
-
-    def has(self, arms: set[str]) -> bool:
-        with self._lock:
-            return arms <= self.latest.keys()
-
-    def get(self, arm: str) -> Any:
-        with self._lock:
-            return self.latest.get(arm)
+def _arms(watcher: Watcher[Any]) -> set[str]:
+    return set(_by_arm(watcher))
 
 
 def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[dict[str, Any]]:
@@ -247,20 +231,23 @@ def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[d
         if reply.ok is not None and (parsed := parse_alive(str(reply.ok.key_expr))):
             arms.setdefault(parsed[0], set()).add(parsed[1])
     every = ArmKeys("*")
-    devices = _LatestPerArm(session, every.device_status, DeviceStatus.from_message)
-    trajectories = _LatestPerArm(session, every.trajectory_status, TrajectoryStatus.from_message)
+    devices = Watcher(session, every.device_status, DeviceStatus.from_message)
+    trajectories = Watcher(session, every.trajectory_status, TrajectoryStatus.from_message)
     try:
         with_gateway = {arm for arm, services in arms.items() if "gateway" in services}
         with_trajectory = {arm for arm, services in arms.items() if "trajectory" in services}
         deadline = time.monotonic() + wait
-        while time.monotonic() < deadline and not (devices.has(with_gateway) and trajectories.has(with_trajectory)):
+        while time.monotonic() < deadline and not (
+            with_gateway <= _arms(devices) and with_trajectory <= _arms(trajectories)
+        ):
             time.sleep(0.02)
     finally:
-        devices.subscriber.undeclare()
-        trajectories.subscriber.undeclare()
+        devices.close()
+        trajectories.close()
+    device, trajectory = _by_arm(devices), _by_arm(trajectories)
     return [
-        arm_status(arm, arms.get(arm, set()), devices.get(arm), trajectories.get(arm))
-        for arm in sorted(arms.keys() | devices.latest.keys())
+        arm_status(arm, arms.get(arm, set()), device.get(arm), trajectory.get(arm))
+        for arm in sorted(arms.keys() | device.keys())
     ]
 
 
@@ -328,74 +315,58 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0 if arms else 1
 
 
-def first_sample(session: zenoh.Session, key: str, decode: Callable[[dict[str, Any]], T], timeout: float) -> T | None:
-    """The next valid sample on `key`, decoded, or None within `timeout`."""
-    box: list[T] = []
-    got = threading.Event()
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        if got.is_set():
-            return
-        try:
-            box.append(decode(codec.decode(sample.payload.to_bytes())))
-            got.set()
-        except codec.MessageError:
-            pass
-
-    subscriber = session.declare_subscriber(key, on_sample)
-    try:
-        got.wait(timeout)
-    finally:
-        subscriber.undeclare()
-    return box[0] if box else None
+def state_report(arm: Arm, model: ArmModel, state: State, pose: ToolPose | None) -> dict[str, Any]:
+    """One state as `--json` prints it: joints in degrees, the pose in mm and degrees (the
+    kinematics service's when given, else the arm file's forward kinematics) and where it came from."""
+    x, y, z, phi = pose if pose is not None else model.pose(np.asarray(state.q))
+    return {
+        "arm": arm.keys.arm,
+        "stamp": state.stamp,
+        "joints_deg": {name: math.degrees(v) for name, v in zip(model.names, state.q, strict=True)},
+        "pose": {"x_mm": float(x) * 1e3, "y_mm": float(y) * 1e3, "z_mm": float(z) * 1e3, "phi_deg": math.degrees(phi)},
+        "pose_from": "kinematics" if pose is not None else "arm file",
+    }
 
 
-def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointState | None:
-    """The next joints/state sample of the arm, or None within `timeout`."""
-    return first_sample(session, keys.joints_state, JointState.from_message, timeout)
+def format_state(report: dict[str, Any]) -> str:
+    joints, pose = report["joints_deg"], report["pose"]
+    return (
+        f"{report['arm']} joints (deg): " + "  ".join(f"{n} {v:7.2f}" for n, v in joints.items()) + "\n"
+        f"{report['arm']} pose: x {pose['x_mm']:.1f} mm  y {pose['y_mm']:.1f} mm  z {pose['z_mm']:.1f} mm"
+        f"  phi {pose['phi_deg']:.2f} deg  (from the {report['pose_from']})"
+    )
 
 
 def cmd_state(args: argparse.Namespace) -> int:
     """The measured joints and the pose: the kinematics service's (its DH table may have been
-    changed at run time), or, when it does not publish, the arm file's forward kinematics."""
-    try:
-        config, keys, connect = transport.resolve(args)
-    except ConfigError as exc:
-        print(f"armctl state: error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        session = transport.open_client(connect)
-    except NotConnected as exc:
-        print(f"armctl state: {exc}", file=sys.stderr)
-        return 1
-    try:
-        state = read_state(session, keys, args.timeout)
-        published = None if state is None else first_sample(session, keys.pose, Pose.from_message, POSE_WAIT_S)
-    finally:
-        session.close()
-    if state is None:
-        print(
-            f"armctl state: no joints/state from {keys.arm} within {args.timeout:g} s (is its gateway up?)",
-            file=sys.stderr,
-        )
-        return 1
-    model = ArmModel.from_config(config)
-    if published is not None:
-        q, (x, y, z), phi, source = published.q, published.position, published.phi, "kinematics"
-    else:
-        q, (x, y, z, phi), source = state.positions, model.pose(state.positions), "arm file"
-    joints = {name: math.degrees(float(v)) for name, v in zip(model.names, q, strict=True)}
-    pose = {"x_mm": float(x) * 1e3, "y_mm": float(y) * 1e3, "z_mm": float(z) * 1e3, "phi_deg": math.degrees(phi)}
-    if args.json:
-        report = {"arm": keys.arm, "stamp": state.stamp, "joints_deg": joints, "pose": pose, "pose_from": source}
-        print(json.dumps(report))
-    else:
-        print(f"{keys.arm} joints (deg): " + "  ".join(f"{n} {v:7.2f}" for n, v in joints.items()))
-        print(
-            f"{keys.arm} pose: x {pose['x_mm']:.1f} mm  y {pose['y_mm']:.1f} mm  z {pose['z_mm']:.1f} mm"
-            f"  phi {pose['phi_deg']:.2f} deg  (from the {source})"
-        )
-    return 0
+    changed at run time), or, when it does not publish, the arm file's forward kinematics. With
+    --follow every state until Ctrl-C, its pose from the arm file (one line, or one JSON line, each)."""
+
+    def body(arm: Arm) -> int:
+        model = ArmModel.from_config(arm.config)
+        try:
+            state = arm.state(args.timeout)
+        except NoReply:
+            say(f"armctl state: no joints/state from {arm.keys.arm} within {args.timeout:g} s (is its gateway up?)")
+            return 1
+        if args.follow:
+            show = (lambda r: json.dumps(r)) if args.json else (lambda r: format_state(r).replace("\n", "  |  "))
+            try:
+                with arm.watch() as states:
+                    for sample in states:
+                        print(show(state_report(arm, model, sample, None)), flush=True)
+            except KeyboardInterrupt:
+                pass
+            return 0
+        try:
+            pose = arm.pose(POSE_WAIT_S)
+        except NoReply:
+            pose = None
+        report = state_report(arm, model, state, pose)
+        print(json.dumps(report) if args.json else format_state(report))
+        return 0
+
+    return run_on_arm(args, body)
 
 
 def cmd_secure_init(args: argparse.Namespace) -> int:

@@ -12,7 +12,6 @@ Exit status as for `armctl move`: 0 succeeded, 1 did not, 2 a bad argument or fi
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import queue
 import sys
@@ -22,21 +21,17 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import zenoh
 
-from armctl.cli.launcher import first_sample, read_state
-from armctl.cli.main import OneLineParser, finite_number, positive_number
-from armctl.cli.trajectory import send_goal
+from armctl.cli.main import OneLineParser, finite_number, positive_number, run_on_arm, say
+from armctl.cli.trajectory import send_goal, start_and_follow
 from armctl.client import transport
-from armctl.shared import codec
+from armctl.client.arm import Arm
 from armctl.shared import recording as rec
 from armctl.shared import waypoints as wp
 from armctl.shared.calibration import pulses_to_angles
 from armctl.shared.config import ArmConfig, ConfigError
-from armctl.shared.errors import ArmError, NotConnected
-from armctl.shared.keys import ArmKeys
+from armctl.shared.errors import ArmError, NoReply
 from armctl.shared.messages import trajectory as msg
-from armctl.shared.messages.joints import JointCommand, JointState
 from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
 from armctl.shared.trajectory import Limits, PlanError
 from armctl.signals import StopSignals
@@ -120,20 +115,6 @@ def _fail(args: argparse.Namespace, words: str, status: int = 2) -> int:
     return status
 
 
-def _connect(args: argparse.Namespace, verb: str) -> tuple[ArmConfig, ArmKeys, zenoh.Session] | int:
-    """The arm file, keys and a session for `armctl VERB`; or, printed, the exit status why not
-    (2 for a bad arm file, 1 for an unreachable router)."""
-    try:
-        config, keys, connect = transport.resolve(args)
-        return config, keys, transport.open_client(connect)
-    except ConfigError as exc:
-        print(f"armctl {verb}: error: {exc}", file=sys.stderr)
-        return 2
-    except NotConnected as exc:
-        print(f"armctl {verb}: {exc}", file=sys.stderr)
-        return 1
-
-
 def _file(args: argparse.Namespace) -> tuple[Path, str]:
     """The waypoint file and the arm file it belongs to."""
     config, _, _ = transport.resolve(args)
@@ -167,21 +148,19 @@ def _index(waypoints: list[Waypoint], name: str) -> int:
 
 
 def cmd_add(args: argparse.Namespace) -> int:
-    def measured(session: zenoh.Session, keys: ArmKeys) -> tuple[float, ...] | None:
-        state = read_state(session, keys, STATE_WAIT_S)
-        return None if state is None else tuple(float(q) for q in state.positions)
+    measured: list[tuple[float, ...]] = []
 
-    try:
-        _, keys, connect = transport.resolve(args)
-        session = transport.open_client(connect)
-    except (ConfigError, NotConnected) as exc:
-        return _fail(args, str(exc), 2 if isinstance(exc, ConfigError) else 1)
-    try:
-        joints = measured(session, keys)
-    finally:
-        session.close()
-    if joints is None:
-        return _fail(args, f"no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", 1)
+    def read(arm: Arm) -> int:
+        try:
+            measured.append(arm.state(STATE_WAIT_S).q)
+        except NoReply as exc:
+            return _fail(args, exc.message, 1)
+        return 0
+
+    status = run_on_arm(args, read)
+    if status != 0:
+        return status
+    (joints,) = measured
 
     def add(waypoints: list[Waypoint]) -> str:
         if any(w.name == args.name for w in waypoints):
@@ -254,22 +233,19 @@ def cmd_step(args: argparse.Namespace) -> int:
     """A joints goal: where the arm is held (the trajectory stream's latest setpoint: exact, and
     steps add up even while the servo settles; the measured state when nothing streams) with one
     joint moved by the step, stopping at its limit."""
-    connected = _connect(args, "step")
-    if isinstance(connected, int):
-        return connected
-    config, keys, session = connected
-    try:
-        held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
-        state = held or read_state(session, keys, STATE_WAIT_S)
-    finally:
-        session.close()
-    if state is None:
-        print(f"armctl step: no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", file=sys.stderr)
-        return 1
-    target = np.array(state.positions, dtype=float)
-    joint = config.joints[args.joint - 1]
-    target[args.joint - 1] = min(max(target[args.joint - 1] + math.radians(args.degrees), joint.min), joint.max)
-    return send_goal(args, lambda arm: arm.send(msg.GoalRequest("joints", positions=target)))
+
+    def body(arm: Arm) -> int:
+        try:
+            held = arm.setpoint(STATE_WAIT_S) or arm.state(STATE_WAIT_S).q
+        except NoReply as exc:
+            say(f"armctl step: {exc.message}")
+            return 1
+        target = np.array(held, dtype=float)
+        joint = arm.config.joints[args.joint - 1]
+        target[args.joint - 1] = min(max(target[args.joint - 1] + math.radians(args.degrees), joint.min), joint.max)
+        return start_and_follow(args, arm, lambda: arm.move(target))
+
+    return run_on_arm(args, body)
 
 
 CALIBRATE_HELP = """\
@@ -297,80 +273,73 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     into the arm file, comments kept (armctl/shared/arm_file.py), then apply it to the running gateway
     (config/servo)."""
     if args.config is None:
-        print("armctl calibrate: error: give --config FILE, the arm file to calibrate", file=sys.stderr)
+        say("armctl calibrate: error: give --config FILE, the arm file to calibrate")
         return 2
-    connected = _connect(args, "calibrate")
-    if isinstance(connected, int):
-        return connected
-    config, keys, session = connected
-    j = args.joint - 1
+    return run_on_arm(args, lambda arm: _calibrate(args, arm))
+
+
+def _calibrate(args: argparse.Namespace, arm: Arm) -> int:
+    config, j = arm.config, args.joint - 1
     joint = config.joints[j]
     references: list[tuple[float, float]] = []
     found: Calibration | None = None
     commanded: int | None = None  # the pulse of the latest step, which the servo reports once there
     print(f"joint {args.joint} ({joint.name}), arm file {config.source}\n{CALIBRATE_HELP}", flush=True)
-    try:
-        for raw in sys.stdin:
-            line = raw.strip()
-            state = read_state(session, keys, STATE_WAIT_S)
-            if state is None:
-                print(f"no joint state from arm {keys.arm} within {STATE_WAIT_S:g} s (is it up?)", file=sys.stderr)
+    for raw in sys.stdin:
+        line = raw.strip()
+        try:
+            state = arm.state(STATE_WAIT_S)
+        except NoReply as exc:
+            say(exc.message)
+            return 1
+        if commanded is not None:  # the servo may still be on its way
+            state = arm.wait_for(lambda s, pulse=commanded: s.pulses_us[j] == pulse, STATE_WAIT_S) or state
+        pulse = state.pulses_us[j]
+        step = _pulse_step(line)
+        if step is not None:
+            pulses = np.array(state.pulses_us, dtype=float)
+            pulses[j] += step
+            angle = float(pulses_to_angles(config.joints, pulses)[j])
+            if not joint.min <= angle <= joint.max:
+                print(f"{pulse + step} µs lies beyond the joint's limits in the present calibration")
+                continue
+            target = np.array(arm.setpoint(STATE_WAIT_S) or state.q, dtype=float)  # the other joints stay put
+            target[j] = angle
+            if start_and_follow(args, arm, lambda target=target: arm.move(target)) != 0:
                 return 1
-            deadline = time.monotonic() + STATE_WAIT_S
-            while commanded is not None and state.pulses_us[j] != commanded and time.monotonic() < deadline:
-                state = read_state(session, keys, STATE_WAIT_S) or state  # the servo is still on its way
-            pulse = state.pulses_us[j]
-            step = _pulse_step(line)
-            if step is not None:
-                pulses = np.array(state.pulses_us, dtype=float)
-                pulses[j] += step
-                angle = float(pulses_to_angles(config.joints, pulses)[j])
-                if not joint.min <= angle <= joint.max:
-                    print(f"{pulse + step} µs lies beyond the joint's limits in the present calibration")
-                    continue
-                held = first_sample(session, keys.joints_command, JointCommand.from_message, STATE_WAIT_S)
-                target = np.array((held or state).positions, dtype=float)  # the other joints stay put
-                target[j] = angle
-                if (
-                    send_goal(args, lambda arm, target=target: arm.send(msg.GoalRequest("joints", positions=target)))
-                    != 0
-                ):
-                    return 1
-                commanded = pulse + step
-                print(f"servo to {commanded} µs", flush=True)
-            elif line.startswith("at "):
-                try:
-                    seen = math.radians(finite_number(line[3:]))
-                except argparse.ArgumentTypeError as exc:
-                    print(f"the angle the link is at, in degrees: {exc}")
-                    continue
-                references = [*references[-1:], (seen, float(pulse))]
-                print(f"reference {len(references)}: {math.degrees(seen):g}° at {pulse} µs", flush=True)
-                if len(references) == 2:
-                    found = _calibration(config, j, references)
-            elif line == "write":
-                if found is None:
-                    print("take two references first (at DEG, twice)")
-                    continue
-                Path(config.source).write_text(found.text, encoding="utf-8")
-                print(_apply(session, keys, found, config.source))
-                return 0
-            elif line in ("quit", "q"):
-                break
-            elif line:
-                print(f"unknown: {line!r}\n{CALIBRATE_HELP}")
-    finally:
-        session.close()
+            commanded = pulse + step
+            print(f"servo to {commanded} µs", flush=True)
+        elif line.startswith("at "):
+            try:
+                seen = math.radians(finite_number(line[3:]))
+            except argparse.ArgumentTypeError as exc:
+                print(f"the angle the link is at, in degrees: {exc}")
+                continue
+            references = [*references[-1:], (seen, float(pulse))]
+            print(f"reference {len(references)}: {math.degrees(seen):g}° at {pulse} µs", flush=True)
+            if len(references) == 2:
+                found = _calibration(config, j, references)
+        elif line == "write":
+            if found is None:
+                print("take two references first (at DEG, twice)")
+                continue
+            Path(config.source).write_text(found.text, encoding="utf-8")
+            print(_apply(arm, found, config.source))
+            return 0
+        elif line in ("quit", "q"):
+            break
+        elif line:
+            print(f"unknown: {line!r}\n{CALIBRATE_HELP}")
     print("nothing written")
     return 1
 
 
-def _apply(session: zenoh.Session, keys: ArmKeys, found: Calibration, source: str) -> str:
+def _apply(arm: Arm, found: Calibration, source: str) -> str:
     """Send a written calibration to the running gateway; the words saying whether it took it."""
     from armctl.shared.arm_file import applied_words  # tomlkit: only this command needs it
 
     try:
-        transport.call(session, keys.config_servo, found.request())
+        arm.set_servo(found.joint, found.servo, found.limits)
     except ArmError as exc:
         return applied_words(source, (exc.code, exc.message))
     return applied_words(source, None)
@@ -390,35 +359,27 @@ def _calibration(config: ArmConfig, j: int, references: list[tuple[float, float]
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    """Zenoh's callbacks only queue what arrives; this thread writes the lines, and on Ctrl-C (or
-    --for) undeclares, writes what is left and closes the file."""
+    """The watches' callbacks only queue what arrives; this thread writes the lines, and on Ctrl-C
+    (or --for) stops watching, writes what is left and closes the file."""
     path = Path(args.file)
     if path.exists() and not args.force:
-        print(f"armctl record: error: {path} exists (--force overwrites it)", file=sys.stderr)
+        say(f"armctl record: error: {path} exists (--force overwrites it)")
         return 2
-    connected = _connect(args, "record")
-    if isinstance(connected, int):
-        return connected
-    config, keys, session = connected
+    return run_on_arm(args, lambda arm: _record(args, arm, path))
+
+
+def _record(args: argparse.Namespace, arm: Arm, path: Path) -> int:
     arrived: queue.Queue[tuple[str, Any, float]] = queue.Queue()
-
-    def listen(kind: str, decode: Callable[[dict[str, Any]], Any]) -> Callable[[zenoh.Sample], None]:
-        def on_sample(sample: zenoh.Sample) -> None:
-            with contextlib.suppress(codec.MessageError):  # a bad message is no part of the recording
-                arrived.put((kind, decode(codec.decode(sample.payload.to_bytes())), time.monotonic()))
-
-        return on_sample
-
     start = time.monotonic()
     counts = {"state": 0, "goal": 0}
     seen: dict[str, Any] = {"goal": None, "last": None}
     with path.open("w", encoding="utf-8") as out:
-        out.write(rec.header_line(keys.arm, [j.name for j in config.joints], time.time()) + "\n")
-        subscribers = [
-            session.declare_subscriber(keys.joints_state, listen("state", JointState.from_message)),
-            session.declare_subscriber(keys.trajectory_status, listen("status", msg.TrajectoryStatus.from_message)),
+        out.write(rec.header_line(arm.keys.arm, [j.name for j in arm.config.joints], time.time()) + "\n")
+        watches = [
+            arm.watch(lambda state: arrived.put(("state", state, time.monotonic()))),
+            arm.watch_trajectory(lambda status: arrived.put(("status", status, time.monotonic()))),
         ]
-        print(f"recording arm {keys.arm} to {path}; Ctrl-C stops", flush=True)
+        print(f"recording arm {arm.keys.arm} to {path}; Ctrl-C stops", flush=True)
         end = math.inf if args.seconds is None else start + args.seconds
         try:
             with StopSignals() as interrupted:
@@ -429,11 +390,10 @@ def cmd_record(args: argparse.Namespace) -> int:
                         continue
                     _write(out, item, start, counts, seen)
         finally:
-            for subscriber in subscribers:
-                subscriber.undeclare()
+            for watch in watches:
+                watch.close()
             while not arrived.empty():
                 _write(out, arrived.get_nowait(), start, counts, seen)
-            session.close()
     elapsed = time.monotonic() - start
     print(f"{path}: {counts['state']} states and {counts['goal']} goals over {elapsed:.1f} s")
     return 0
@@ -444,7 +404,7 @@ def _write(out: Any, item: tuple[str, Any, float], start: float, counts: dict[st
     kind, value, at = item
     t = at - start
     if kind == "state":
-        out.write(rec.state_line(t, value.stamp, value.positions) + "\n")
+        out.write(rec.state_line(t, value.stamp, value.q) + "\n")
         counts["state"] += 1
         return
     if value.goal is not None and value.goal != seen["goal"]:

@@ -106,22 +106,23 @@ def follow(arm: Arm, goal: Goal) -> int:
     return 0 if goal.outcome == "succeeded" else 1
 
 
+def start_and_follow(args: argparse.Namespace, arm: Arm, start: Callable[[], Goal]) -> int:
+    """Start a goal and follow it to its outcome; a refusal is one line, status 1."""
+    try:
+        goal = start()
+    except ArmError as exc:
+        say(f"armctl {args.command}: rejected ({exc.code}): {exc.message}")
+        return 1
+    if goal.kind == "jog":
+        print(f"goal {goal.id} jogging {args.target} at {args.velocity:g}; Ctrl-C stops", flush=True)
+    else:
+        print(f"goal {goal.id} accepted: {goal.kind}, {goal.duration:.2f} s", flush=True)
+    return follow(arm, goal)
+
+
 def send_goal(args: argparse.Namespace, start: Callable[[Arm], Goal]) -> int:
-    """Start a goal on the arm of the arguments and follow it; a refusal is one line, status 1."""
-
-    def body(arm: Arm) -> int:
-        try:
-            goal = start(arm)
-        except ArmError as exc:
-            say(f"armctl {args.command}: rejected ({exc.code}): {exc.message}")
-            return 1
-        if goal.kind == "jog":
-            print(f"goal {goal.id} jogging {args.target} at {args.velocity:g}; Ctrl-C stops", flush=True)
-        else:
-            print(f"goal {goal.id} accepted: {goal.kind}, {goal.duration:.2f} s", flush=True)
-        return follow(arm, goal)
-
-    return run_on_arm(args, body)
+    """`start(arm)` on the arm of the arguments, followed to its outcome."""
+    return run_on_arm(args, lambda arm: start_and_follow(args, arm, lambda: start(arm)))
 
 
 def cmd_move(args: argparse.Namespace) -> int:

@@ -23,21 +23,23 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import Any, Generic, NamedTuple, TypeVar
 
 import numpy as np
+import zenoh
 
 from armctl.client import transport
 from armctl.client.jog import JogKeepAlive
-from armctl.client.watch import Watcher
-from armctl.shared.config import ArmConfig, DHRow
+from armctl.client.watch import Watcher, first_sample
+from armctl.shared.config import ArmConfig, DHRow, ServoCalibration
 from armctl.shared.errors import ArmError, NoReply, Refused
 from armctl.shared.messages import trajectory as msg
-from armctl.shared.messages.joints import JOINTS, DeviceStatus, JointState
+from armctl.shared.messages.joints import JOINTS, DeviceStatus, JointCommand, JointState, servo_request
 from armctl.shared.messages.kinematics import Pose, dh_rows_message
 from armctl.shared.trajectory import JOG_AXES
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 CONNECT_ENV = "ARMCTL_CONNECT"  # the router endpoint(s) of connect(endpoint=None), comma-separated
 LINK_TIMEOUT_S = 15.0  # how long a motion waits for the gateway's link (a real Uno resets as its port opens)
@@ -230,10 +232,27 @@ class Arm:
             raise NoReply("no_reply", f"no joints/state from arm {self.keys.arm} within {timeout:g} s (is it up?)")
         return state
 
-    def watch(self, callback: Callable[[State], None] | None = None) -> Watch:
+    def wait_for(self, accept: Callable[[State], bool], timeout: float) -> State | None:
+        """The first measured state (the latest included) for which `accept(state)` holds, or None
+        within `timeout` (the arm comes to rest somewhere, a servo reaches its pulse, …)."""
+        return self._joints.wait_for(accept, timeout)
+
+    def setpoint(self, timeout: float = STATE_TIMEOUT_S) -> tuple[float, ...] | None:
+        """Where the trajectory stream holds the arm now: its latest setpoint (rad), exact even
+        while the servos settle; None when nothing streams within `timeout`."""
+        command = first_sample(self.session, self.keys.joints_command, JointCommand.from_message, timeout)
+        return None if command is None else tuple(float(v) for v in command.positions)
+
+    def watch(self, callback: Callable[[State], None] | None = None) -> Watch[State]:
         """Every measured state from now on: iterate it (`for state in arm.watch(): ...`), or give
         a callback (it runs on zenoh's thread). Close the watch (or leave its `with`) to stop."""
-        return Watch(self, callback)
+        return Watch(self.session, self.keys.joints_state, _state, callback)
+
+    def watch_trajectory(
+        self, callback: Callable[[msg.TrajectoryStatus], None] | None = None
+    ) -> Watch[msg.TrajectoryStatus]:
+        """Every trajectory/status from now on (the active goal, its progress, the last outcome)."""
+        return Watch(self.session, self.keys.trajectory_status, msg.TrajectoryStatus.from_message, callback)
 
     def pose(self, timeout: float = STATE_TIMEOUT_S) -> ToolPose:
         """The tool's pose from the latest measured state, as the kinematics service computes it."""
@@ -353,6 +372,11 @@ class Arm:
     def jacobian(self, q: Sequence[float]) -> np.ndarray:
         """6×4: rows vx, vy, vz (m/s) and ωx, ωy, ωz (rad/s) per rad/s of each joint."""
         return np.asarray(self._call(self.keys.jacobian, {"q": [float(v) for v in q]})["J"], dtype=float)
+
+    def set_servo(self, joint: int, servo: ServoCalibration, limits: tuple[float, float]) -> None:
+        """A joint's (0-based) servo calibration and limits (rad) to the running gateway, which
+        converts with it from its next frame on (refused whole, `invalid_calibration`, or taken whole)."""
+        self._call(self.keys.config_servo, servo_request(joint, servo, limits))
 
     def dh(self) -> tuple[DHRow, ...]:
         """The DH table the kinematics service uses now (SI)."""
@@ -489,17 +513,23 @@ ESTOP_SERVICES = ("trajectory", "gateway")  # the services with an e-stop querya
 JOG_TIMEOUT_S = 0.5  # a refresh slower than this would let the jog lapse anyway
 
 
-class Watch:
-    """`arm.watch()`: an iterator of measured states, or a callback, until closed."""
+class Watch(Generic[T]):
+    """`arm.watch()`: an iterator of what arrives on a key, or a callback, until closed."""
 
-    def __init__(self, arm: Arm, callback: Callable[[State], None] | None) -> None:
-        on_sample = None if callback is None else (lambda state, _key: callback(state))
-        self._watcher = Watcher(arm.session, arm.keys.joints_state, _state, on_sample)
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        decode: Callable[[dict[str, Any]], T],
+        callback: Callable[[T], None] | None,
+    ) -> None:
+        on_sample = None if callback is None else (lambda value, _key: callback(value))
+        self._watcher = Watcher(session, key, decode, on_sample)
 
-    def __iter__(self) -> Iterator[State]:
+    def __iter__(self) -> Iterator[T]:
         return iter(self._watcher)
 
-    def __enter__(self) -> Watch:
+    def __enter__(self) -> Watch[T]:
         return self
 
     def __exit__(self, *_: object) -> None:

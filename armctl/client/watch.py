@@ -44,7 +44,7 @@ class Watcher(Generic[T]):
         self.latest: T | None = None
         self.received_at = 0.0  # time.monotonic() of the latest
         self.count = 0
-        self.by_key: dict[str, T] = {}
+        self.by_key: dict[str, T] = {}  # read it through per_key()
         self._decode = decode
         self._on_sample = on_sample
         self._on_error = on_error
@@ -83,6 +83,11 @@ class Watcher(Generic[T]):
                 self._on_error(key, words)
             except Exception:
                 log.exception("%s: the error callback raised", key)
+
+    def per_key(self) -> dict[str, T]:
+        """The latest value of each key the watcher matched (a wildcard's several)."""
+        with self._cond:
+            return dict(self.by_key)
 
     def wait_next(self, timeout: float) -> T | None:
         """The first sample to arrive after this call, or None within `timeout`."""
