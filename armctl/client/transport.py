@@ -1,9 +1,8 @@
 """The zenoh side every armctl process shares: the session, the common options, queries, a clean exit.
 
-Why the shutdown dance: once zenoh 1.10 is open in a process, Ctrl-C no longer raises
-KeyboardInterrupt, and a process exiting with a callback subscriber still declared hangs. So a
-process waits on an event set by SIGINT/SIGTERM (`Interrupt`), then undeclares what it declared
-and closes (`close_all`).
+Why the shutdown dance: a process exiting with a callback subscriber still declared hangs. So a
+process waits on its stop event (armctl/signals.py), then undeclares what it declared and closes
+(`close_all`).
 """
 
 from __future__ import annotations
@@ -11,8 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import threading
 from collections.abc import Iterable, Sequence
 from contextlib import ExitStack
 from typing import Any
@@ -167,29 +164,6 @@ def alive_services(session: zenoh.Session, keys: ArmKeys, timeout: float = 1.0) 
         if reply.ok is not None:
             found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
     return found
-
-
-class Interrupt:
-    """SIGINT/SIGTERM set an event while the block runs (zenoh swallows KeyboardInterrupt); the
-    previous handlers come back after it."""
-
-    def __init__(self, event: threading.Event | None = None) -> None:
-        self.event = event or threading.Event()
-
-    def __enter__(self) -> threading.Event:
-        self.previous = {s: signal.signal(s, lambda *_: self.event.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self.event
-
-    def __exit__(self, *_: Any) -> None:
-        for s, handler in self.previous.items():
-            signal.signal(s, handler)
-
-
-def wait_for_signal(extra_stop: threading.Event | None = None) -> None:
-    """Block until SIGINT or SIGTERM (or `extra_stop` is set)."""
-    with Interrupt(extra_stop) as stop:
-        while not stop.wait(0.2):
-            pass
 
 
 def close_all(session: zenoh.Session, declared: Iterable[Any]) -> None:
