@@ -71,4 +71,3 @@ def wait_for_stop(extra_stop: threading.Event | None = None) -> None:
     """Block the main thread until SIGINT or SIGTERM (or until `extra_stop` is set by anyone)."""
     with StopSignals(extra_stop) as stop:
         stop.wait()
-

@@ -11,7 +11,6 @@ belong to an unrelated program by then.
 
 from __future__ import annotations
 
-import fcntl
 import os
 import threading
 import time
@@ -48,37 +47,38 @@ def find_board() -> str:
     raise LinkError(f"no Arduino Uno or CH340 adapter found (USB ids {ids})")
 
 
-def port_holders(device: str, proc: Path = Path("/proc")) -> dict[int, str]:
-    """The processes (pid -> command line) that hold `device` open now, as far as /proc shows
-    (this user's processes; Linux)."""
+def port_holders(device: str, proc: Path = Path("/proc")) -> set[int]:
+    """The processes that hold `device` open now, as far as /proc shows (this user's; Linux)."""
     target = os.path.realpath(device)
-    found: dict[int, str] = {}
+    found: set[int] = set()
     for entry in proc.glob("[0-9]*"):
         try:
             if int(entry.name) != os.getpid() and any(
                 os.path.realpath(fd) == target for fd in (entry / "fd").iterdir()
             ):
-                command = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-                found[int(entry.name)] = " ".join(command.split())
+                found.add(int(entry.name))
         except OSError:  # gone meanwhile, or another user's
             continue
     return found
 
 
-def _locked(device: str) -> bool:
-    """Whether another process holds `device` under the exclusive lock a gateway takes (pyserial's
-    `exclusive`). Opening a real Uno's port resets it; the gateway's handshake waits for that anyway."""
+def lock_holders(device: str, locks: Path = Path("/proc/locks")) -> set[int]:
+    """The processes that hold `device` under a lock (pyserial's `exclusive`, as a gateway opens
+    its port), from the kernel's table of locks (Linux)."""
+    info = os.stat(device)
+    inode = f"{os.major(info.st_dev):02x}:{os.minor(info.st_dev):02x}:{info.st_ino}"
     try:
-        fd = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        table = locks.read_text().splitlines()
     except OSError:
-        return False  # the gateway opens it and says why it cannot
+        return set()
+    return {int(fields[4]) for fields in (line.split() for line in table) if len(fields) > 5 and fields[5] == inode}
+
+
+def _command(pid: int) -> str:
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    finally:
-        os.close(fd)
-    return False
+        return " ".join(Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")).strip()
+    except OSError:
+        return "another user's process"
 
 
 def port_taken(device: str) -> str | None:
@@ -89,15 +89,12 @@ def port_taken(device: str) -> str | None:
     if "://" in device or device in ("auto", "sim") or not os.path.exists(device):
         return None
     pty = os.path.realpath(device).startswith("/dev/pts/")
-    holders = {} if pty else port_holders(device)
-    if not holders and not _locked(device):
-        return None
-    holders = holders or port_holders(device)
+    holders = sorted(lock_holders(device) | (set() if pty else port_holders(device)))
     if not holders:
-        return f"serial port {device} is locked by another process (another user's gateway?)"
-    (pid, command), *more = sorted(holders.items())
+        return None
+    pid, *more = holders
     others = f" and {len(more)} more" if more else ""
-    return f"serial port {device} is taken by pid {pid} ({command[:60]}){others}: stop it first"
+    return f"serial port {device} is taken by pid {pid} ({' '.join(_command(pid).split())[:60]}){others}: stop it first"
 
 
 def open_port(spec: str, baud: int) -> tuple[serial.SerialBase, str]:

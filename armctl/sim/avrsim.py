@@ -372,5 +372,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.link and args.link.is_symlink():
                 args.link.unlink()
 
+
 if __name__ == "__main__":
     sys.exit(main())
