@@ -195,6 +195,25 @@ def test_a_setpoint_too_late_for_its_frame_is_dropped_and_counted_and_the_next_o
     assert sched.planned(sched.next_frame - 1) is not None and sched.late_setpoints == 1
 
 
+def test_while_the_acknowledgements_stall_every_new_frame_still_goes_out_at_once() -> None:
+    """The device's STATEs stop for 160 ms (an emulator's core descheduled) while the stream goes
+    on: each new frame is in the next batch all the same, with the newest unacknowledged before it,
+    so the device that then races through its queue finds every frame there."""
+    fit = Fit(0.0, 1.0)
+    sched = scheduler()
+    sent: set[int] = set()
+    for seq, stamp in enumerate(10.1 + 0.02 * np.arange(20), start=1):
+        now = stamp - LEAD_S
+        sched.add(stamp, ramp(stamp), seq, fit, earliest_frame(fit, now, FRAME_S))
+        if seq <= 4:  # then no more STATEs
+            sched.ack(round(now / FRAME_S), sched.next_frame - 1 - round(now / FRAME_S), queued=1)
+        batch = sched.batch(now, earliest_frame(fit, now, FRAME_S, reported=round(10.08 / FRAME_S)))
+        assert batch is not None and len(batch.pulses) <= BATCH_MAX
+        assert batch.last_frame == sched.next_frame - 1, "the newest frame goes out"
+        sent |= set(range(batch.first_frame, batch.last_frame + 1))
+    assert sent == set(range(sched.stream_start, sched.next_frame))
+
+
 def test_a_batch_never_reaches_past_the_device_queue() -> None:
     fit = Fit(0.0, 1.0)
     sched = scheduler()

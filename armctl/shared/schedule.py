@@ -202,21 +202,24 @@ class FrameScheduler:
     def batch(self, now: float, earliest: int) -> Batch | None:
         """The next message's frames: those past the device's acknowledged queue (and past what is
         still reachable), oldest first, at most batch_max; None when nothing is due. Frames already
-        sent go again only when unacknowledged for RESEND_S."""
+        sent go again only when unacknowledged for RESEND_S. When frames not sent yet lie beyond
+        batch_max of the unacknowledged ones (the device's STATEs stalled: an emulator whose core was
+        descheduled, a busy host), the message ends at the newest instead, so every new frame still
+        goes out at once: a stalled acknowledgement must not starve the queue of a device that then
+        races through it."""
         if self._sent_upto is None:
             return None
         acked = self.stream_start - 1 if self._acked is None else min(self._acked, self._sent_upto)
         first = max(acked + 1, earliest, self.stream_start)
-        last = min(first + self.batch_max, earliest - 2 + self.queue_len)  # the device refuses beyond
-        run: list[tuple[int, ...]] = []
-        for n in range(first, last):
-            planned = self._frames.get(n)
-            if planned is None:
-                break
-            run.append(planned.pulses)
-        if not run:
+        reach = earliest - 2 + self.queue_len  # the device refuses beyond
+        newest = first - 1
+        while newest + 1 < reach and newest + 1 in self._frames:
+            newest += 1
+        if newest < first:
             return None
-        batch = Batch(first, tuple(run))
+        first = max(first, min(newest - self.batch_max + 1, self._sent_upto + 1))
+        last = min(first + self.batch_max - 1, newest)
+        batch = Batch(first, tuple(self._frames[n].pulses for n in range(first, last + 1)))
         if batch.last_frame <= self._sent_upto and now - self._sent_at < RESEND_S:
             return None
         self._sent_upto = max(self._sent_upto, batch.last_frame)
