@@ -46,8 +46,8 @@ SOAK_INTRO = """## Soak
 random joint goals (most preempted mid-move) and follows every device frame the gateway queues
 (QUEUE_TARGETS on the serial line, protocol v2) to the STATE the device sends for it with the pulses it
 played. No frame may be lost (firmware: its STATE shows other pulses than queued) or missing from the
-stream, and the device may count no underrun, over a clean link. The device's `late` counter is a
-figure: it also counts a re-sent entry for a frame already played from its first copy.
+stream, and the device may count no underrun and no late entry (a re-sent copy of an entry already
+played is not late), over a clean link.
 """
 
 SOAK_ROWS = (

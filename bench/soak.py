@@ -18,12 +18,14 @@ sends once per frame with the pulses it played. The claim is "no frame lost, lat
                 no STATE for the frame on the line (the sim device skips a STATE when its loop stalls)
 - gaps          frames inside the stream that were never queued (the gateway had nothing in time)
 - late, early, underruns   the device's own counters over the run; late_setpoints the gateway's
-                (a late entry may be a re-send of a frame already played: underruns and lost judge)
+                (a re-sent copy of an entry already played is not late: every late entry was a target
+                that came too late)
 - lead          first write of a frame on the line -> its STATE (median, min): the margin kept
 - RSS           of every process after warm-up and at the end (growth above 5 MiB fails the run)
 
 Figures are printed and, with --json, written for `python -m bench.reliability_report`. The exit
-status is 1 when a frame was lost or never queued, the device counted an underrun, or a process grew.
+status is 1 when a frame was lost or never queued, the device counted an underrun or a late entry, or
+a process grew.
 """
 
 from __future__ import annotations
@@ -63,9 +65,9 @@ WARMUP_S = 5.0
 TAIL_S = 1.0  # setpoints of the last second are not judged: their acknowledgement may be in flight
 RSS_GROWTH_LIMIT_KIB = 5 * 1024  # "no growth beyond a few MB" over the run
 FAILURES = ("frames_lost", "frames_gaps")  # any of these above 0 fails the run (an unseen STATE loses no frame)
-# the device's "late" also counts a re-sent entry for a frame already played from its first copy, so it
-# is a figure; a frame that missed its entry is an underrun, and with the firmware a lost frame
-DEVICE_FAILURES = ("underruns",)
+# a frame that missed its entry is an underrun, one whose entry came after its latch point late (a
+# re-sent copy of an entry already played is not counted), and with the firmware a lost frame
+DEVICE_FAILURES = ("underruns", "late")
 
 
 def free_port() -> int:
