@@ -24,11 +24,12 @@ from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
 from armctl.shared.messages.kinematics import ik_reply
+from armctl.shared.messages.trajectory import JogCommand
 from armctl.shared.teach import load_waypoints
 from armctl.tui import client as ev
 from armctl.tui.app import ArmApp
 from armctl.tui.client import ArmClient
-from armctl.tui.jog import Jog, JogHold
+from armctl.tui.jog import JogHold
 from armctl.tui.widgets import Readout
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Lines, first_state
@@ -359,7 +360,7 @@ async def test_a_lost_router_shows_disconnected_and_the_app_reconnects(processes
 
 def test_a_held_key_is_key_repeat_and_silence_is_release() -> None:
     hold = JogHold(first_grace=0.6, release_after=0.3)
-    jog = Jog(1, 0.5)
+    jog = JogCommand(1, None, 0.5)
     hold.press(jog, 0.0)
     assert hold.held(0.5) == jog  # inside the terminal's repeat delay
     for t in (0.55, 0.6, 0.65, 0.7):  # repeats
@@ -369,7 +370,7 @@ def test_a_held_key_is_key_repeat_and_silence_is_release() -> None:
     hold.press(jog, 2.0)
     assert hold.held(2.61) is None  # a single tap jogs for the grace only
     hold.press(jog, 3.0)
-    other = Jog(2, -0.5)
+    other = JogCommand(2, None, -0.5)
     hold.press(other, 3.1)
     assert hold.held(3.2) == other  # another key takes over at once
 

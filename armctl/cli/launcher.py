@@ -242,8 +242,8 @@ def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[d
         ):
             time.sleep(0.02)
     finally:
-        devices.close()
-        trajectories.close()
+        devices.undeclare()
+        trajectories.undeclare()
     device, trajectory = _by_arm(devices), _by_arm(trajectories)
     return [
         arm_status(arm, arms.get(arm, set()), device.get(arm), trajectory.get(arm))

@@ -218,7 +218,7 @@ class Arm:
         self._keepalive.close()
         try:
             for watcher in (self._joints, self._device, self._status, self._pose):
-                watcher.close()
+                watcher.undeclare()
         finally:
             self.session.close()
 
@@ -536,7 +536,7 @@ class Watch(Generic[T]):
         self.close()
 
     def close(self) -> None:
-        self._watcher.close()
+        self._watcher.undeclare()
 
 
 def connect(

@@ -108,7 +108,7 @@ class Watcher(Generic[T]):
             return self.latest if self.latest is not None and time.monotonic() - self.received_at < within else None
 
     def __iter__(self) -> Iterator[T]:
-        """Every sample from now on, in order, until `close()`."""
+        """Every sample from now on, in order, until `undeclare()`."""
         q: queue.Queue[Any] = queue.Queue(QUEUE_DEPTH)
         with self._cond:
             if self._closed:
@@ -122,7 +122,7 @@ class Watcher(Generic[T]):
                 if q in self._queues:
                     self._queues.remove(q)
 
-    def close(self) -> None:
+    def undeclare(self) -> None:
         """Undeclare (a declared callback subscriber hangs a process at exit) and end every iterator."""
         with self._cond:
             if self._closed:
@@ -150,4 +150,4 @@ def first_sample(session: zenoh.Session, key: str, decode: Callable[[dict[str, A
     try:
         return watcher.wait_for(lambda _: True, timeout)
     finally:
-        watcher.close()
+        watcher.undeclare()

@@ -445,8 +445,8 @@ class Stack:
                     )
                 time.sleep(0.05)
         finally:
-            device.close()
-            joints.close()
+            device.undeclare()
+            joints.undeclare()
 
     def _on_change(self, service: str, up: bool) -> None:
         if self.ready.is_set():

@@ -1,9 +1,9 @@
 """The TUI's zenoh side: one client session, its subscriptions, its queries, nothing visual.
 
 Why separate from the widgets: zenoh callbacks run on zenoh's threads, and tests drive this class
-without a terminal. Every subscription callback decodes its payload and hands an event to `sink`
-(the app wraps it in a Textual message and posts it, which is thread-safe); a payload that does not
-decode becomes a `BadMessage` event, never an exception on a zenoh thread. The queries block, so
+without a terminal. Every subscription callback decodes its payload (armctl/client/watch.py) and hands an event to
+`sink` (the app wraps it in a Textual message and posts it, which is thread-safe); a payload that
+does not decode becomes a `BadMessage` event, never an exception on a zenoh thread. The queries block, so
 the app calls them from worker threads.
 
 Connection: a client session cannot open while the router is down, so a monitor thread retries the
@@ -23,19 +23,19 @@ from typing import Any
 import zenoh
 
 from armctl.client import transport
-from armctl.shared import codec
+from armctl.client.jog import JogKeepAlive
+from armctl.client.watch import Watcher
 from armctl.shared.config import DHRow
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys, parse_alive
 from armctl.shared.messages.joints import DeviceStatus, JointState
 from armctl.shared.messages.kinematics import Pose, dh_rows_message
 from armctl.shared.messages.trajectory import GoalRequest, JogCommand, TrajectoryStatus, decode_dh_change
-from armctl.tui.jog import Jog, JogHold
+from armctl.tui.jog import JogHold
 
 OPEN_TIMEOUT_MS = 1000
 MONITOR_PERIOD_S = 0.25
 DEVICE_STALE_S = 3.0  # device/status comes at least once a second
-JOG_PERIOD_S = 0.1  # a jog goal must be refreshed at least every 0.25 s
 JOG_TIMEOUT_S = 0.5
 QUERY_TIMEOUT_S = 2.0
 
@@ -138,20 +138,23 @@ class ArmClient:
         self._device_seen = 0.0
         self._device_stale = True
         self._jog = JogHold()
+        self._keepalive: JogKeepAlive | None = None
         self._jog_lock = threading.Lock()
 
     # -------------------------------------------------------------- lifecycle
 
     def start(self, sink: Sink) -> None:
         self._sink = sink
-        for target, name in ((self._monitor, "armctl-tui-monitor"), (self._jogger, "armctl-tui-jog")):
-            thread = threading.Thread(target=target, name=name, daemon=True)
-            thread.start()
-            self._threads.append(thread)
+        thread = threading.Thread(target=self._monitor, name="armctl-tui-monitor", daemon=True)
+        thread.start()
+        self._threads.append(thread)
+        self._keepalive = JogKeepAlive(self._send_jog, self._jog_refused, self._held)
 
     def stop(self) -> None:
         """Undeclare everything and close: the only exit that never hangs."""
         self._stop.set()
+        if self._keepalive is not None:
+            self._keepalive.close()  # lets go of a held jog while the session is still open
         for thread in self._threads:
             thread.join(timeout=3.0)
         with self._lock:
@@ -186,7 +189,10 @@ class ArmClient:
             (self.keys.pose, self._pose),
             (self.keys.config_dh, self._dh),
         )
-        declared = [session.declare_subscriber(key, self._on(key, handle)) for key, handle in subscriptions]
+        declared: list[Any] = [
+            Watcher(session, key, handle, lambda event, _key: self._emit(event), self._bad)
+            for key, handle in subscriptions
+        ]
         declared.append(session.liveliness().declare_subscriber(self.keys.alive_any, self._alive, history=True))
         with self._lock:
             self._declared = declared
@@ -218,19 +224,8 @@ class ArmClient:
 
     # -------------------------------------------------------------- subscriptions
 
-    def _on(self, key: str, handle: Callable[[dict[str, Any]], Any]) -> Callable[[zenoh.Sample], None]:
-        def callback(sample: zenoh.Sample) -> None:
-            try:
-                event = handle(codec.decode(sample.payload.to_bytes()))
-            except (codec.MessageError, ValueError, TypeError, KeyError) as exc:
-                self._emit(BadMessage(key, str(exc)))
-                return
-            except Exception as exc:  # no payload may raise out of a zenoh callback
-                self._emit(BadMessage(key, f"{type(exc).__name__}: {exc}"))
-                return
-            self._emit(event)
-
-        return callback
+    def _bad(self, key: str, words: str) -> None:
+        self._emit(BadMessage(key, words))
 
     def _joints(self, message: dict[str, Any]) -> JointsUpdate:
         return JointsUpdate(JointState.from_message(message))
@@ -301,27 +296,20 @@ class ArmClient:
     def jog_press(self, joint: int, velocity: float) -> None:
         """One key press (or repeat) of a jog key; the jog thread turns presses into refreshed goals."""
         with self._jog_lock:
-            self._jog.press(Jog(joint, velocity), time.monotonic())
+            self._jog.press(JogCommand(joint, None, velocity), time.monotonic())
 
     def jog_release(self) -> None:
         with self._jog_lock:
             self._jog.release()
 
-    def _jogger(self) -> None:
-        """While a jog is held, re-send its goal every JOG_PERIOD_S; on release send velocity 0 once."""
-        sent: Jog | None = None
-        while not self._stop.wait(JOG_PERIOD_S):
-            with self._jog_lock:
-                held = self._jog.held(time.monotonic())
-            if held is None and sent is None:
-                continue
-            jog = held or Jog(sent.joint, 0.0)
-            try:
-                request = GoalRequest("jog", jog=JogCommand(jog.joint, None, jog.velocity))
-                self.call(self.keys.trajectory_goal, request.to_message(), JOG_TIMEOUT_S)
-            except ArmError as exc:
-                self._emit(JogProblem(f"jog joint {jog.joint}: {exc.message}"))
-                with self._jog_lock:
-                    self._jog.release()
-                held = None
-            sent = held
+    def _held(self) -> JogCommand | None:
+        with self._jog_lock:
+            return self._jog.held(time.monotonic())
+
+    def _send_jog(self, command: JogCommand) -> None:
+        self.call(self.keys.trajectory_goal, GoalRequest("jog", jog=command).to_message(), JOG_TIMEOUT_S)
+
+    def _jog_refused(self, command: JogCommand, error: ArmError) -> None:
+        with self._jog_lock:
+            self._jog.release()
+        self._emit(JogProblem(f"jog joint {command.joint}: {error.message}"))

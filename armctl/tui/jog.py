@@ -8,16 +8,10 @@ until `release_after` after the latest repeat. A single tap therefore jogs for `
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from armctl.shared.messages.trajectory import JogCommand
 
 FIRST_GRACE_S = 0.6
 RELEASE_AFTER_S = 0.3
-
-
-@dataclass(frozen=True)
-class Jog:
-    joint: int  # 1-based
-    velocity: float  # rad/s, signed
 
 
 class JogHold:
@@ -26,11 +20,11 @@ class JogHold:
     def __init__(self, first_grace: float = FIRST_GRACE_S, release_after: float = RELEASE_AFTER_S) -> None:
         self.first_grace = first_grace
         self.release_after = release_after
-        self._jog: Jog | None = None
+        self._jog: JogCommand | None = None
         self._first = 0.0
         self._last = 0.0
 
-    def press(self, jog: Jog, now: float) -> None:
+    def press(self, jog: JogCommand, now: float) -> None:
         """A key press (first or repeated); another joint's or direction's press takes over."""
         if jog != self._jog:
             self._jog = jog
@@ -40,7 +34,7 @@ class JogHold:
     def release(self) -> None:
         self._jog = None
 
-    def held(self, now: float) -> Jog | None:
+    def held(self, now: float) -> JogCommand | None:
         if self._jog is None:
             return None
         repeating = self._last > self._first
