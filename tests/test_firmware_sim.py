@@ -33,6 +33,8 @@ HOST_SEQ_BASE = 40_000  # far from the device's own unsolicited-STATE counter, w
 # Emulated seconds to wait for an answer: generous, because a fast emulator runs ahead of this
 # process, which on a busy machine writes the request and reads the answer late in emulated time.
 ANSWER_TIMEOUT_S = 5.0
+RESEND_EMULATED_S = 0.5
+IDEMPOTENT = (wire.HelloRequest, wire.ClockRequest, wire.Ping)  # asking again changes nothing
 UART_BYTE_US = 10 / 117_647 * 1e6  # 115200 requested, UBRR 16 with U2X gives 117647 baud
 
 
@@ -98,14 +100,28 @@ class Link:
         return found[0]
 
     def request(self, msg: wire.Message, timeout_s: float = ANSWER_TIMEOUT_S) -> wire.Frame:
-        """Send `msg` and return the device's answer to it (the frame carrying its seq)."""
+        """Send `msg` and return the device's answer to it (the frame carrying its seq).
+
+        A question that changes nothing is asked again every RESEND_EMULATED_S, as the gateway's
+        handshake does: the harness drops the device's output while this process is too busy to read
+        the pty (a real USB bridge does the same), and with it, now and then, the answer."""
         since = self.mark()
         seq = self.send(msg)
-        return self.wait_frame(
-            lambda f: f.seq == seq and isinstance(f.msg, wire.State | wire.Hello | wire.Error | wire.Pong | wire.Clock),
-            since,
-            timeout_s,
-        )
+        asked_us = [self.sim.snapshot().now_us]
+
+        def answered(f: wire.Frame) -> bool:
+            return f.seq == seq and isinstance(f.msg, wire.State | wire.Hello | wire.Error | wire.Pong | wire.Clock)
+
+        def seen(snap: Snapshot) -> bool:
+            if any(answered(f) for f in self.received(since)):
+                return True
+            if isinstance(msg, IDEMPOTENT) and snap.now_us - asked_us[0] >= RESEND_EMULATED_S * 1e6:
+                self.port.write(wire.encode_frame(msg, seq))
+                asked_us[0] = snap.now_us
+            return False
+
+        self.sim.wait_for(seen, timeout_s)
+        return next(f for f in self.received(since) if answered(f))
 
     def state(self, timeout_s: float = ANSWER_TIMEOUT_S) -> wire.State:
         """The next STATE the device sends (one comes every frame)."""
@@ -533,11 +549,12 @@ def test_standalone_serves_the_pty_until_sigterm(avr_built: None, processes: Pro
     assert len(children) == 1, "one harness process"
     port = serial.Serial(str(link_path), 115200, timeout=1.0)
     try:
-        port.write(b"\x00" + wire.encode_frame(wire.HelloRequest(), 7))
         decoder = wire.FrameDecoder()
         hello: list[wire.Frame] = []
-        deadline = time.monotonic() + 10.0  # a STATE every frame may have piled up in the pty first
+        deadline = time.monotonic() + 30.0  # a STATE every frame may have piled up in the pty first
         while not hello and time.monotonic() < deadline:
+            # asked again each second: the harness drops the answer if the pty is full when it comes
+            port.write(b"\x00" + wire.encode_frame(wire.HelloRequest(), 7))
             hello = [f for f in decoder.feed(port.read(4096)) if isinstance(f.msg, wire.Hello)]
         assert hello and hello[0].seq == 7
     finally:

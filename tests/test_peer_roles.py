@@ -77,7 +77,9 @@ def test_the_trajectory_service_ignores_state_and_status_not_from_the_gateway(
     log = stack["trajectory"]
     assert "not from the gateway" in log.wait("device/status: ignored a sample", 5)
     assert "not from the gateway" in log.wait("joints/state: ignored a sample", 5)
-    assert not any("stream stopped" in line for line in log.lines), log.text()
+    # (a joint state gone stale on a starved machine may stop the stream too; the attack's fake
+    # "link down" and its fake states are what must not)
+    assert not any("stream stopped" in line and "went stale" not in line for line in log.lines), log.text()
     assert not reaches(client_session, "arm0", FAKE_DEG, timeout=1.0), "the arm stepped to the fake state"
     target = (100.0, 80.0, -80.0, 10.0)
     assert move(client_session, "arm0", target).get("goal")

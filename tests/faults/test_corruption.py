@@ -131,11 +131,13 @@ def run_corruption(processes: Processes, router: str, session, arm: Path, device
         # Both ends' counters converge on what the line carried (a wrong count never does): wait for
         # them rather than read them once, as a busy machine delays either end's reading of the line.
         down, up = mitm.dirs[TO_DEVICE], mitm.dirs[TO_HOST]
-        fw = wait_until(
+        # The gateway goes on talking (clock samples, the idle queue), so the line's counts are read
+        # with the device's in one probe, and that pair is what check_counts compares.
+        fw, line_down = wait_until(
             "the device's receive counters to match the line",
-            lambda: mitm.last_state().frame.msg,
+            lambda: (mitm.last_state().frame.msg, down.counts()),
             20.0,
-            until=lambda m: {k: getattr(m, k) for k in down.counts()} == down.counts(),
+            until=lambda seen: {k: getattr(seen[0], k) for k in seen[1]} == seen[1],
         )
         status = wait_until(
             "the gateway's receive counters to match the line",
@@ -151,6 +153,7 @@ def run_corruption(processes: Processes, router: str, session, arm: Path, device
         result = {
             "mitm": mitm,
             "firmware": fw,
+            "line_down": line_down,
             "status": status,
             "commanded": commanded,
             "written": written,
@@ -173,7 +176,7 @@ def check_counts(seen: dict, device_name: str) -> dict:
         assert sum(d.injected.values()) >= 8, f"too few faults injected {d.name}: {dict(d.injected)}"
         assert set(d.injected) == set(KINDS), d.injected
         assert sum(d.rejected_as.values()) == sum(d.injected.values())
-    expected = down.counts()
+    expected = seen["line_down"]
     got = {"frames_good": fw.frames_good, "crc_errors": fw.crc_errors, "framing_errors": fw.framing_errors}
     got["overruns"] = fw.overruns
     assert got == expected, f"{device_name} counts {got}, the line carried {expected}"
