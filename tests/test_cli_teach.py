@@ -10,26 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armctl.cli import teach as cli_teach
-from armctl.cli import trajectory as cli_trajectory
-from armctl.cli.main import OneLineParser
 from armctl.shared.config import ConfigError
 from armctl.shared.recording import goal_line, header_line, outcome_line, parse_recording, state_line
 from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, parse_waypoints, to_command, waypoint_file
 from tests.conftest import wait_until
 from tests.stackutil import Lines
+from tests.test_cli_trajectory import armctl
 from tests.test_trajectory_service import CONFIG, HOME, LIMITS, Stack, stack, streaming
 
 __all__ = ["stack"]  # the fixture, shared with the service tests
-
-
-def armctl(stack: Stack, *argv: str) -> int:
-    parser = OneLineParser(prog="armctl")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
-    cli_trajectory.add_commands(sub)
-    cli_teach.add_commands(sub)
-    args = parser.parse_args([*argv, "--connect", stack.router, "--arm", stack.keys.arm])
-    return args.func(args)
 
 
 @pytest.fixture

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from armctl.cli import trajectory as cli_trajectory
-from armctl.cli.main import OneLineParser
+from armctl.cli.main import OneLineParser, build_parser
 from armctl.client import transport
 from tests.test_trajectory_service import HOME, MODEL, Stack, stack, streaming
 
@@ -18,9 +18,8 @@ __all__ = ["stack"]  # the fixture, shared with the service tests
 
 
 def armctl(stack: Stack, *argv: str) -> int:
-    parser = OneLineParser(prog="armctl")
-    cli_trajectory.add_commands(parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser))
-    args = parser.parse_args([*argv, "--connect", stack.router, "--arm", stack.keys.arm])
+    """`armctl ARGV` in this process (every command), against the test stack's router and arm."""
+    args = build_parser().parse_args([*argv, "--connect", stack.router, "--arm", stack.keys.arm])
     return args.func(args)
 
 
@@ -112,3 +111,11 @@ def test_bad_arguments_exit_2(argv, capsys):
         parser.parse_args(argv)
     assert exit_.value.code == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_home_moves_to_the_arm_files_home(running, capsys):
+    assert armctl(running, "move", *degrees(HOME + np.radians([30.0, -10.0, 10.0, 5.0]))) == 0
+    capsys.readouterr()
+    assert armctl(running, "home", "--duration", "2") == 0
+    assert "accepted: joints, 2.00 s" in capsys.readouterr().out
+    np.testing.assert_allclose(running.gateways[0].received()[-1].positions, HOME, atol=1e-4)
