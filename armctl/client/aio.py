@@ -20,9 +20,10 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from armctl.client.arm import LINK_TIMEOUT_S, STATE_TIMEOUT_S, Arm, Goal, State, Status, ToolPose
+from armctl.client.arm import LINK_TIMEOUT_S, STATE_TIMEOUT_S, Arm, Goal, State, Status, ToolPose, Watch
 from armctl.client.watch import QUEUE_DEPTH
-from armctl.shared.config import DHRow
+from armctl.shared.config import DHRow, ServoCalibration
+from armctl.shared.messages import trajectory as msg
 
 T = TypeVar("T")
 
@@ -119,19 +120,19 @@ class AsyncArm:
     async def status(self, wait: float = 1.5) -> Status:
         return await _in_thread(self.arm.status, wait)
 
-    async def watch(self) -> AsyncIterator[State]:
+    def watch(self) -> AsyncIterator[State]:
         """Every measured state from now on (`async for state in arm.watch(): ...`)."""
-        loop = asyncio.get_running_loop()
-        arrived: asyncio.Queue[State] = asyncio.Queue(QUEUE_DEPTH)
+        return _iterate(self.arm.watch)
 
-        def put(state: State) -> None:
-            if arrived.full():
-                arrived.get_nowait()
-            arrived.put_nowait(state)
+    def watch_trajectory(self) -> AsyncIterator[msg.TrajectoryStatus]:
+        """Every trajectory/status from now on."""
+        return _iterate(self.arm.watch_trajectory)
 
-        with self.arm.watch(lambda state: loop.call_soon_threadsafe(put, state)):
-            while True:
-                yield await arrived.get()
+    async def wait_for(self, accept: Callable[[State], bool], timeout: float) -> State | None:
+        return await _in_thread(self.arm.wait_for, accept, timeout)
+
+    async def setpoint(self, timeout: float = STATE_TIMEOUT_S) -> tuple[float, ...] | None:
+        return await _in_thread(self.arm.setpoint, timeout)
 
     async def move(self, q: Sequence[float], duration: float | None = None, profile: str = "cubic") -> AsyncGoal:
         return await self._start(self.arm.move, q, duration, profile)
@@ -175,11 +176,30 @@ class AsyncArm:
     async def jacobian(self, q: Sequence[float]) -> np.ndarray:
         return await _in_thread(self.arm.jacobian, q)
 
+    async def set_servo(self, joint: int, servo: ServoCalibration, limits: tuple[float, float]) -> None:
+        await _in_thread(self.arm.set_servo, joint, servo, limits)
+
     async def dh(self) -> tuple[DHRow, ...]:
         return await _in_thread(self.arm.dh)
 
     async def set_dh(self, rows: Sequence[DHRow]) -> tuple[DHRow, ...]:
         return await _in_thread(self.arm.set_dh, rows)
+
+
+async def _iterate(watch: Callable[[Callable[[T], None]], Watch[T]]) -> AsyncIterator[T]:
+    """What a watch's callback gets, through the loop, as an async iterator (the oldest dropped
+    when the consumer falls QUEUE_DEPTH behind)."""
+    loop = asyncio.get_running_loop()
+    arrived: asyncio.Queue[T] = asyncio.Queue(QUEUE_DEPTH)
+
+    def put(value: T) -> None:
+        if arrived.full():
+            arrived.get_nowait()
+        arrived.put_nowait(value)
+
+    with watch(lambda value: loop.call_soon_threadsafe(put, value)):
+        while True:
+            yield await arrived.get()
 
 
 def _cancel_once_accepted(future: asyncio.Future[Goal]) -> None:
