@@ -4,6 +4,7 @@ the examples run as they are, so the docs cannot rot."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import os
 import signal
@@ -51,7 +52,13 @@ def test_moves_report_progress_and_outcome_and_the_state_follows(arm: armctl.Arm
     pose = arm.fk(target)
     assert np.allclose(arm.ik(*pose, current=target), target, atol=1e-6)
     assert arm.jacobian(target).shape == (6, 4)
-    assert len(arm.dh()) == 4
+    rows = arm.dh()
+    longer = (dataclasses.replace(rows[0], d=rows[0].d + 0.01), *rows[1:])
+    try:
+        assert arm.set_dh(longer) == longer and arm.dh() == longer
+        assert arm.fk(target).z == pytest.approx(pose.z + 0.01), "the service computes with the new table"
+    finally:
+        arm.set_dh(rows)
     status = arm.status()
     assert status.services == {"kinematics", "trajectory", "gateway"} and status.link_up and status.estop is False
 

@@ -9,6 +9,7 @@ import threading
 import numpy as np
 import pytest
 
+from armctl.cli import main as cli_main
 from armctl.cli import trajectory as cli_trajectory
 from armctl.cli.main import OneLineParser, build_parser
 from armctl.client import transport
@@ -119,3 +120,23 @@ def test_home_moves_to_the_arm_files_home(running, capsys):
     assert armctl(running, "home", "--duration", "2") == 0
     assert "accepted: joints, 2.00 s" in capsys.readouterr().out
     np.testing.assert_allclose(running.gateways[0].received()[-1].positions, HOME, atol=1e-4)
+
+
+def test_a_move_before_the_gateway_is_up_waits_for_its_link_saying_so(stack, monkeypatch):
+    fake = stack.gateway(up=False)
+    stack.start_service()
+    said: list[str] = []
+    waiting = threading.Event()
+
+    def say(text: str) -> None:
+        said.append(text)
+        waiting.set()
+
+    monkeypatch.setattr(cli_main, "say", say)
+    bring_up = threading.Thread(target=lambda: waiting.wait(10) and fake.up())
+    bring_up.start()
+    try:
+        assert armctl(stack, "move", *degrees(HOME), "--duration", "0.5") == 0, "taken once the gateway is there"
+    finally:
+        bring_up.join()
+    assert said == ["armctl move: waiting up to 15 s for the gateway's link to the device"]
