@@ -102,8 +102,8 @@ def clock_run(seconds: float) -> dict[str, float]:
                 time.sleep(1.0)
                 clock = rig.watch.status().clock
                 if clock is not None:
-                    drifts.append(clock["drift_ppm"])
-                    offsets.append(clock["offset_s"])
+                    drifts.append(clock.drift_ppm)
+                    offsets.append(clock.offset_s)
             c = rig.watch.status().counters
     finally:
         session.close()

@@ -53,7 +53,7 @@ from armctl.shared import codec, wire
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import DeviceStatus, JointCommand
-from armctl.shared.messages.trajectory import GoalRequest
+from armctl.shared.messages.trajectory import JointsGoal
 from armctl.sim.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
 from tests.instruments.serial_mitm import TO_DEVICE, TO_HOST, Mitm, Seen
 
@@ -142,12 +142,12 @@ class Watch:
                 self.played[msg.frame] = (tuple(msg.pulses_us), seen.t)
 
     def _on_command(self, sample) -> None:
-        cmd = JointCommand.from_message(codec.decode(sample.payload.to_bytes()))
+        cmd = codec.decode(sample.payload.to_bytes(), JointCommand)
         with self.lock:
             self.commands.append((cmd.seq, time.time()))
 
     def _on_status(self, sample) -> None:
-        status = DeviceStatus.from_message(codec.decode(sample.payload.to_bytes()))
+        status = codec.decode(sample.payload.to_bytes(), DeviceStatus)
         with self.lock:
             self.status = status
 
@@ -177,7 +177,7 @@ def goals(session, stop: threading.Event, rng: random.Random, outcome: dict[str,
         duration = rng.choice([None, rng.uniform(0.3, 1.5)])
         try:
             transport.call(
-                session, KEYS.trajectory_goal, GoalRequest("joints", positions=target, duration=duration).to_message()
+                session, KEYS.trajectory_goal, JointsGoal(positions=target, duration=duration)
             )
             outcome["accepted"] += 1
         except ArmError as exc:

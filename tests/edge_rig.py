@@ -26,7 +26,6 @@ from armctl.client import transport
 from armctl.shared import codec, wire
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
-from armctl.shared.messages import trajectory as msg
 from armctl.shared.messages.joints import DeviceStatus, JointState
 from armctl.sim.avrsim import FIRMWARE_ELF, AvrSim, Pulse
 from tests.conftest import ROOT, Processes, wait_until
@@ -127,10 +126,10 @@ class Watch:
     states: list[JointState] = field(default_factory=list)
 
     def on_status(self, sample: Any) -> None:
-        self.statuses.append(DeviceStatus.from_message(codec.decode(sample.payload.to_bytes())))
+        self.statuses.append(codec.decode(sample.payload.to_bytes(), DeviceStatus))
 
     def on_state(self, sample: Any) -> None:
-        self.states.append(JointState.from_message(codec.decode(sample.payload.to_bytes())))
+        self.states.append(codec.decode(sample.payload.to_bytes(), JointState))
 
     def status(self) -> DeviceStatus | None:
         return self.statuses[-1] if self.statuses else None
@@ -193,7 +192,7 @@ class Rig:
             f"{WARM_UP_FRAMES} device frames in the clock sync",
             self.watch.status,
             30.0,
-            until=lambda s: s is not None and s.clock is not None and s.clock["samples"] >= WARM_UP_FRAMES,
+            until=lambda s: s is not None and s.clock is not None and s.clock.samples >= WARM_UP_FRAMES,
         )
         if self.mitm is not None and self.corrupt is not None:
             self.mitm.set_faults(FaultPlan(self.corrupt, CORRUPTION_SEED))
@@ -225,7 +224,7 @@ class Rig:
         self._tmp.cleanup()
 
     def call(self, goal: dict[str, Any]) -> dict[str, Any]:
-        return transport.call(self.session, KEYS.trajectory_goal, msg.GoalRequest.from_message(goal).to_message())
+        return transport.call(self.session, KEYS.trajectory_goal, goal)
 
     def here(self) -> np.ndarray:
         """The measured joints, rad."""

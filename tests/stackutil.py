@@ -22,7 +22,7 @@ from armctl.shared import codec
 from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import JointCommand, JointState
-from armctl.shared.messages.trajectory import GoalRequest
+from armctl.shared.messages.trajectory import JointsGoal
 from tests.conftest import ROOT, Processes, free_port, wait_until
 
 HOME_DEG = tuple(float(np.degrees(j.home)) for j in load_config().joints)
@@ -132,7 +132,7 @@ class Latest:
 
     def _on(self, sample: zenoh.Sample) -> None:
         with self._lock:
-            self.value = codec.decode(sample.payload.to_bytes())
+            self.value = codec.decode_untyped(sample.payload.to_bytes())
             self.count += 1
 
     def get(self) -> dict[str, Any] | None:
@@ -155,7 +155,7 @@ def stream_joint_command(session: zenoh.Session, key: str, deg: Sequence[float],
     positions = np.radians(np.asarray(deg, dtype=float))
     for seq in range(n):
         cmd = JointCommand(seq=seq, stamp=time.time(), positions=positions, velocities=np.zeros(4))
-        session.put(key, codec.encode(cmd.to_message()))
+        session.put(key, codec.encode(cmd))
         time.sleep(period)
 
 
@@ -231,7 +231,7 @@ def running(pid: int) -> bool:
 
 def read_state(session: zenoh.Session, keys: ArmKeys, timeout: float) -> JointState | None:
     """The next joints/state sample of the arm, or None within `timeout`."""
-    return first_sample(session, keys.joints_state, JointState.from_message, timeout)
+    return first_sample(session, keys.joints_state, JointState, timeout)
 
 
 def first_state(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None:
@@ -242,8 +242,8 @@ def first_state(session: zenoh.Session, arm: str, timeout: float = 10.0) -> None
 
 def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float = 0.5) -> dict[str, Any]:
     """A joint goal through the trajectory service; its reply."""
-    goal = GoalRequest("joints", positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
-    return transport.call(session, ArmKeys(arm).trajectory_goal, goal.to_message())
+    goal = JointsGoal(positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
+    return transport.call(session, ArmKeys(arm).trajectory_goal, goal)
 
 
 def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: float = 20.0, atol: float = 1.0) -> bool:

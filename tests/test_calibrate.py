@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -28,7 +29,7 @@ from armctl.shared.config import ConfigError, load_config
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import JointCommand, JointState, servo_request
-from armctl.shared.messages.trajectory import GoalRequest
+from armctl.shared.messages.trajectory import JointsGoal
 from tests.conftest import ROOT, Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import Latest, first_state, read_state
 
@@ -109,24 +110,26 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
 
 
 @pytest.mark.parametrize(
-    ("change", "words"),
+    ("change", "code", "words"),
     [
-        ({"offset": math.radians(30.0)}, "its max limit 180° puts the servo at 210°"),
-        ({"min_pulse_us": 2400}, "min_pulse_us: must be below max_pulse_us"),
-        ({"direction": 0}, "direction: must be 1 or -1"),
+        ({"offset": math.radians(30.0)}, "invalid_calibration", "its max limit 180° puts the servo at 210°"),
+        ({"min_pulse_us": 2400}, "invalid_calibration", "min_pulse_us: must be below max_pulse_us"),
+        ({"direction": 0}, "malformed", "Invalid enum value 0 - at `$.direction`"),
+        ({"max_pulse_us": 1e9}, "malformed", "got `float` - at `$.max_pulse_us`"),
+        ({"max_pulse_us": 9000}, "malformed", "<= 3000 - at `$.max_pulse_us`"),
     ],
 )
-def test_the_gateway_refuses_a_calibration_up_would_refuse_and_changes_nothing(stack, change, words):
+def test_the_gateway_refuses_a_calibration_up_would_refuse_and_changes_nothing(stack, change, code, words):
     endpoint, _ = stack
     session = transport.open_session([endpoint])
     try:
         before = transport.call(session, KEYS.config_servo, {})
         base = SEED.joints[0]
-        request = {**servo_request(0, base.servo, (base.min, base.max)), **change}
+        request = {**msgspec.to_builtins(servo_request(0, base.servo, (base.min, base.max))), **change}
         with pytest.raises(ArmError) as refused:
             transport.call(session, KEYS.config_servo, request)
-        assert refused.value.code == "invalid_calibration" and words in refused.value.message
-        assert "nothing changed" in refused.value.message
+        assert refused.value.code == code and words in refused.value.message, refused.value
+        assert code == "malformed" or "nothing changed" in refused.value.message
         assert transport.call(session, KEYS.config_servo, {}) == before
     finally:
         session.close()
@@ -158,7 +161,7 @@ def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_
         in_use = transport.call(session, KEYS.config_servo, {})["servo"][0]
         assert math.degrees(in_use["offset"]) == pytest.approx(HORN_OFF_DEG, abs=0.01)
         assert math.degrees(in_use["max"]) == pytest.approx(173.0, abs=0.01)
-        held = first_sample(session, KEYS.joints_command, JointCommand.from_message, 5.0)
+        held = first_sample(session, KEYS.joints_command, JointCommand, 5.0)
         assert held is not None
         pulse = int(angles_to_pulses(config.joints, held.positions)[0])
         assert pulse == home_pulse - 300 + round(HORN_OFF_DEG * 1856 / 180)
@@ -174,14 +177,14 @@ def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_
         states = session.declare_subscriber(
             KEYS.joints_state,
             lambda s: base_deg.append(
-                math.degrees(JointState.from_message(codec.decode(s.payload.to_bytes())).positions[0])
+                math.degrees(codec.decode(s.payload.to_bytes(), JointState).positions[0])
             ),
         )
         status = Latest(session, KEYS.device_status)
         target = np.array(held.positions, dtype=float)
         target[0] = math.radians(178.0)
         assert transport.call(
-            session, KEYS.trajectory_goal, GoalRequest("joints", positions=target, duration=0.5).to_message()
+            session, KEYS.trajectory_goal, JointsGoal(positions=target, duration=0.5)
         )
         wait_until(
             "the gateway refusing setpoints beyond the new limit",

@@ -85,7 +85,7 @@ def test_the_waypoint_file_reads_back_what_it_wrote_and_refuses_mixtures():
     assert [w.name for w in back] == [w.name for w in waypoints] and [w.stop for w in back] == [True, False]
     np.testing.assert_allclose([w.joints for w in back], [w.joints for w in waypoints], atol=math.radians(1e-3))
     command = to_command(back, 2.0)
-    assert command.times == (0.75, 1.5) and command.stops == (0,) and command.points.shape == (2, 4)
+    assert command.times == [0.75, 1.5] and command.stops == [0] and np.shape(command.points) == (2, 4)
     pose = Waypoint("p", pose=(0.15, 0.0, 0.2, 0.0))
     assert parse_waypoints(format_waypoints([pose], "a.toml"), "w.toml")[0].pose == pytest.approx(pose.pose)
     with pytest.raises(ConfigError, match="joints_deg or pose waypoints, not both"):
@@ -153,7 +153,7 @@ def test_a_recording_reads_back_and_a_bad_line_is_named_by_its_number():
 
 def test_step_moves_one_joint_by_a_fraction_of_a_degree_from_where_it_is_held(running, capsys):
     fake = running.gateways[0]
-    before = fake.received()[-1].positions.copy()
+    before = np.array(fake.received()[-1].positions)
     assert armctl(running, "step", "2", "0.2") == 0
     assert armctl(running, "step", "2", "-0.5") == 0
     assert "succeeded" in capsys.readouterr().out

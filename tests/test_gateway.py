@@ -17,7 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import msgpack
+import msgspec
 import numpy as np
 import pytest
 
@@ -27,7 +27,7 @@ from armctl.services import seriallink as sl
 from armctl.shared import codec, wire
 from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
-from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState
+from armctl.shared.messages.joints import DeviceStatus, EstopRequest, FirmwareInfo, JointCommand, JointState
 from armctl.sim.avrsim import FIRMWARE_ELF, AvrSim
 from armctl.sim.simdevice import DeviceCore
 from tests.conftest import Processes, free_port, wait_until
@@ -103,12 +103,12 @@ class Watch:
         ]
 
     def _on_state(self, sample) -> None:
-        state = JointState.from_message(codec.decode(sample.payload.to_bytes()))
+        state = codec.decode(sample.payload.to_bytes(), JointState)
         with self.lock:
             self.states.append(state)
 
     def _on_status(self, sample) -> None:
-        status = DeviceStatus.from_message(codec.decode(sample.payload.to_bytes()))
+        status = codec.decode(sample.payload.to_bytes(), DeviceStatus)
         with self.lock:
             self.statuses.append(status)
 
@@ -156,7 +156,7 @@ class Stream:
     def publish(self, positions: np.ndarray, stamp: float | None = None) -> int:
         self.seq += 1
         cmd = JointCommand(self.seq, time.time() + LEAD_S if stamp is None else stamp, positions, np.zeros(4))
-        self.publisher.put(codec.encode(cmd.to_message()))
+        self.publisher.put(codec.encode(cmd))
         return self.seq
 
     def _run(self) -> None:
@@ -223,10 +223,10 @@ def settle(stream: Stream, watch: Watch, positions: np.ndarray, timeout: float =
 
 def test_follows_commands_and_reports_status(gateway, device: Device, watch: Watch, stream: Stream) -> None:
     status = link_up(watch)
-    assert status.firmware == {"protocol": 2, "build": "simdev01", "joints": 4, "queue": wire.QUEUE_LEN}
+    assert status.firmware == FirmwareInfo(protocol=2, build="simdev01", joints=4, queue=wire.QUEUE_LEN)
     assert status.port == str(device.link)
     assert device.first_received(4) == ["HELLO_REQ", "CONFIGURE", "PING", "CLOCK_REQ"]
-    assert status.clock is not None and status.clock["samples"] >= sl.CLOCK_SAMPLES
+    assert status.clock is not None and status.clock.samples >= sl.CLOCK_SAMPLES
     assert watch.state() is None  # unarmed: no angle to report yet
 
     state = settle(stream, watch, HOME)
@@ -266,12 +266,15 @@ def test_refuses_out_of_limit_malformed_and_far_stamps_and_goes_on(
     sent = len(device.targets())
     pub = stream.publisher  # declared long ago: its route to the gateway is established
     now = time.time()
-    good = JointCommand(1000, now + LEAD_S, HOME, np.zeros(4)).to_message()
+    good = msgspec.to_builtins(JointCommand(1000, now + LEAD_S, HOME, np.zeros(4)), enc_hook=np.ndarray.tolist)
     bad_payloads = [
         codec.encode({**good, "positions": list(HOME + np.radians([91.0, 0, 0, 0]))}),  # joint 1 at 181°
         codec.encode({**good, "positions": list(HOME + np.radians([0, 0, 91.0, 0]))}),  # elbow at +1°
-        msgpack.packb({**good, "positions": [math.nan, 1.5, -1.5, 0.0], "velocities": [0.0] * 4}),
+        codec.encode({**good, "positions": [math.nan, 1.5, -1.5, 0.0], "velocities": [0.0] * 4}),
         codec.encode({**good, "positions": [1.0, 1.0, -1.0]}),  # 3 joints
+        codec.encode({**good, "positions": [True, True, False, False]}),  # bools are no angles
+        codec.encode({**good, "positions": ["1.2", 1.5, -1.5, 0.0]}),  # nor are strings
+        codec.encode({**good, "positions": [b"2.0", 1.5, -1.5, 0.0]}),  # nor bytes
         codec.encode({**good, "speed": 1.0}),  # unknown field
         b"\xc1 not msgpack",
         codec.encode({**good, "stamp": now + 3600.0}),  # for an hour from now: a clock is wrong
@@ -363,7 +366,7 @@ def test_port_vanishing_and_returning(gateway, device: Device, watch: Watch, str
     assert "waiting for a fresh command stream" in status.message
     assert device.first_received(3) == ["HELLO_REQ", "CONFIGURE", "PING"]
     stale = JointCommand(old_seq, time.time() - 0.2, HOME, np.zeros(4))  # for a time before the re-sync
-    stream.publisher.put(codec.encode(stale.to_message()))
+    stream.publisher.put(codec.encode(stale))
     watch.later("statuses", 2)
     assert device.targets() == []  # nothing replayed: the device is still unarmed
     assert watch.status().armed is False
@@ -379,7 +382,7 @@ def test_same_gateway_drives_the_real_firmware_in_simavr(
         log: list[str] = []
         drain(processes.start("armctl.services.gateway", "--connect", router, "--port", sim.pty), log)
         status = link_up(watch, timeout=15.0)
-        assert status.firmware["protocol"] == 2 and status.firmware["joints"] == 4
+        assert status.firmware is not None and status.firmware.protocol == 2 and status.firmware.joints == 4
         stream.positions = HOME
         stream.running.set()
         snap = sim.wait_for(lambda s: (p := s.pulse(3)) is not None and abs(p.width_us - 1472) <= 5, 5.0)
@@ -483,7 +486,7 @@ class RecordingLink:
 
 def command(seq: int, q: np.ndarray = HOME) -> bytes:
     """A setpoint of a 50 Hz stream that started now: seq k is for LEAD_S + 20 ms * k from now."""
-    return codec.encode(JointCommand(seq, time.time() + LEAD_S + 0.02 * seq, q, np.zeros(4)).to_message())
+    return codec.encode(JointCommand(seq, time.time() + LEAD_S + 0.02 * seq, q, np.zeros(4)))
 
 
 def test_estop_goes_out_at_once_and_drops_every_frame_not_yet_sent() -> None:
@@ -499,13 +502,13 @@ def test_estop_goes_out_at_once_and_drops_every_frame_not_yet_sent() -> None:
     for seq in range(1, 5):
         gate.on_command(command(seq, HOME + np.radians([seq, 0, 0, 0])))
     assert gate.scheduler.next_frame is not None and gate.scheduler.planned(gate.scheduler.next_frame - 1)
-    gate.on_estop({"action": "engage"})
+    gate.on_estop(EstopRequest("engage"))
     assert [type(m) for m in link.written] == [wire.Estop]
     assert gate.scheduler.planned(gate.scheduler.next_frame or 0) is None and gate.scheduler.next_frame is None
     gate.on_command(command(5))
     assert gate._counters["rejected_commands"] == 1 and "e-stop" in gate._message
     gate._configured = True
-    gate.on_estop({"action": "reset"})
+    gate.on_estop(EstopRequest("reset"))
     assert [type(m) for m in link.written] == [wire.Estop, wire.Reset]
     gate.on_command(command(6))
     gate.on_command(command(7))
@@ -516,7 +519,7 @@ def test_a_huge_malformed_command_is_refused_with_a_bounded_line_and_status() ->
     """A 1 MB unknown field name: refused and counted; the log line and device/status quote a bounded part."""
     lines: list[str] = []
     gate = gw.Gateway(load_config(), "unused", lines.append, lambda _: None, lambda _: None)
-    message = JointCommand(1, time.time() + LEAD_S, HOME, np.zeros(4)).to_message()
+    message = msgspec.to_builtins(JointCommand(1, time.time() + LEAD_S, HOME, np.zeros(4)), enc_hook=np.ndarray.tolist)
     gate.on_command(codec.encode({**message, "x" * 1_000_000: 1}))
     assert gate._counters["rejected_commands"] == 1 and "malformed" in gate._message
     assert len(gate._message) < 400 and lines and all(len(line) < 400 for line in lines), (len(gate._message), lines)

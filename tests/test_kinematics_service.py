@@ -9,7 +9,6 @@ import threading
 from collections.abc import Iterator
 from typing import Any
 
-import msgpack
 import numpy as np
 import pytest
 
@@ -20,7 +19,7 @@ from armctl.shared.config import load_config
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import JointState
-from armctl.shared.messages.kinematics import Pose
+from armctl.shared.messages.kinematics import FkReply, Pose
 from tests.conftest import Processes, wait_routed, wait_until
 
 KEYS = ArmKeys("arm0")
@@ -50,7 +49,7 @@ class Collector:
 
     def __call__(self, sample) -> None:
         with self.lock:
-            self.messages.append(codec.decode(sample.payload.to_bytes()))
+            self.messages.append(codec.decode_untyped(sample.payload.to_bytes()))
 
     def snapshot(self) -> list[dict[str, Any]]:
         with self.lock:
@@ -75,8 +74,8 @@ def raw_query(session, key: str, payload: bytes | None) -> tuple[bool, dict[str,
     """(ok, decoded map) of the one reply to a query carrying these exact bytes."""
     for reply in session.get(key, payload=payload, timeout=5.0):
         if reply.ok is not None:
-            return True, codec.decode(reply.ok.payload.to_bytes())
-        return False, codec.decode(reply.err.payload.to_bytes())
+            return True, codec.decode_untyped(reply.ok.payload.to_bytes())
+        return False, codec.decode_untyped(reply.err.payload.to_bytes())
     raise AssertionError(f"no reply on {key}")
 
 
@@ -85,7 +84,7 @@ def call(session, key: str, request: dict[str, Any] | None) -> dict[str, Any]:
 
 
 def error_of(session, key: str, request: Any) -> ArmError:
-    payload = request if isinstance(request, bytes) else msgpack.packb(request)
+    payload = request if isinstance(request, bytes) else codec.encode(request)
     ok, reply = raw_query(session, key, payload)
     assert not ok, reply
     return ArmError(reply["code"], reply["message"])
@@ -100,6 +99,30 @@ def test_fk_reply_is_the_models(kinematics, client_session):
     assert set(reply) == {"T", "position", "phi"}
     np.testing.assert_allclose(reply["T"], SEED.fk(q), atol=1e-15)
     np.testing.assert_allclose(reply["position"] + [reply["phi"]], SEED.pose(q), atol=1e-15)
+
+
+def test_fk_pitch_lies_in_its_documented_range(kinematics, client_session):
+    """q = [0, 0, −π, 0] answered φ = −π; the docs (and the reply's schema) say (−π, π]."""
+    reply = call(client_session, KEYS.fk, {"q": [0.0, 0.0, -math.pi, 0.0]})
+    assert reply["phi"] == math.pi
+    assert codec.decode(codec.encode(reply), FkReply).phi == math.pi
+
+
+def test_every_payload_declares_msgpack(kinematics, router, client_session, subscribe):
+    """Replies, error replies and publications say what they hold, so zenoh's own tools can decode them."""
+    for payload in (codec.encode({"q": [0.0] * 4}), b"garbage"):
+        (reply,) = client_session.get(KEYS.fk, payload=payload, timeout=5.0)
+        answer = reply.ok if reply.ok is not None else reply.err
+        assert str(answer.encoding) == "application/msgpack"
+    encodings: list[str] = []
+    subscriber = client_session.declare_subscriber(KEYS.config_dh, lambda s: encodings.append(str(s.encoding)))
+    try:
+        wait_routed(router, KEYS.config_dh)
+        call(client_session, KEYS.config_dh, {"dh": dh_table(CONFIG.dh)})  # a set is announced
+        wait_until("the announcement", lambda: list(encodings))
+    finally:
+        subscriber.undeclare()
+    assert encodings == ["application/msgpack"]
 
 
 def test_ik_reply_lists_every_branch_and_the_chosen_one(kinematics, client_session):
@@ -137,7 +160,7 @@ def test_batch_ik_reply_is_the_models(kinematics, client_session):
     rng = np.random.default_rng(3)
     poses = SEED.pose(rng.uniform(SEED.lower, SEED.upper, (50, 4)))
     poses[7, :3] *= 3  # out of reach
-    reply = call(client_session, KEYS.ik, {"poses": poses.tolist()})
+    reply = call(client_session, KEYS.ik_batch, {"poses": poses.tolist()})
     batch = SEED.ik_batch(poses)
     assert reply["chosen"][7] is None and reply["q"][7] is None
     assert reply["chosen"][:7] == batch.chosen[:7].tolist()
@@ -158,24 +181,29 @@ def test_jacobian_reply_is_the_models(kinematics, client_session):
 
 BAD_REQUESTS = [
     (KEYS.fk, b"\xc1\xff\x00garbage", "malformed", "not a msgpack payload"),
-    (KEYS.fk, msgpack.packb([1, 2, 3]), "malformed", "expected a map"),
-    (KEYS.fk, {}, "malformed", "missing field 'q'"),
-    (KEYS.fk, {"q": "1234"}, "malformed", "must be an array"),
-    (KEYS.fk, {"q": [0, 0, 0]}, "malformed", "shape 4"),
-    (KEYS.fk, {"q": [0, 0, float("nan"), 0]}, "malformed", "finite"),
-    (KEYS.fk, {"q": [0, 0, 0, 0], "extra": 1}, "malformed", "unknown field 'extra'"),
-    (KEYS.jacobian, {"q": [0, "a", 0, 0]}, "malformed", "only numbers"),
-    (KEYS.ik, {"x": "0.1", "y": 0, "z": 0, "phi": 0}, "malformed", "field 'x' must be a number"),
-    (KEYS.ik, {"x": 0.1, "y": 0, "z": float("inf"), "phi": 0}, "malformed", "'z' must be finite"),
-    (KEYS.ik, {"x": 0.1, "y": 0, "z": 0}, "malformed", "missing field 'phi'"),
-    (KEYS.ik, {"x": 0.1, "y": 0, "z": 0, "phi": 0, "pitch": 0}, "malformed", "unknown field 'pitch'"),
-    (KEYS.ik, {"x": 0.1, "y": 0, "z": 0, "phi": 0, "current": [0, 0]}, "malformed", "'current' must have shape 4"),
-    (KEYS.ik, {"poses": [[0.1, 0, 0]]}, "malformed", "'poses' must have shape N×4"),
-    (KEYS.ik, {"poses": [[0.1, 0, 0, 0]], "x": 1}, "malformed", "unknown field 'x'"),
-    (KEYS.ik, {"poses": [[0.1, 0, 0, 0]] * 2, "current": [[0, 0, 0, 0]] * 3}, "malformed", "shape 2×4"),
-    (KEYS.config_dh, {"dh": "table"}, "malformed", "list of 4 rows"),
-    (KEYS.config_dh, {"table": []}, "malformed", "unknown field 'table'"),
-    (KEYS.config_dh, {"dh": [1, 2, 3, 4]}, "malformed", "dh row 1 (joint[1]) must be a map"),
+    (KEYS.fk, codec.encode([1, 2, 3]), "malformed", "Expected `object`, got `array`"),
+    (KEYS.fk, {}, "malformed", "missing required field `q`"),
+    (KEYS.fk, {"q": "1234"}, "malformed", "Expected `array`, got `str` - at `$.q`"),
+    (KEYS.fk, {"q": [0, 0, 0]}, "malformed", "Expected `array` of length 4, got 3 - at `$.q`"),
+    (KEYS.fk, {"q": [0, 0, float("nan"), 0]}, "malformed", "at `$.q[2]`"),
+    (KEYS.fk, {"q": [0, 0, 0, 0], "extra": 1}, "malformed", "unknown field `extra`"),
+    (KEYS.fk, {"q": [True, True, False, False]}, "malformed", "Expected `float`, got `bool` - at `$.q[0]`"),
+    (KEYS.fk, {"q": [0, 0, 1e300, 0]}, "malformed", "Expected `float` <= 6.28"),
+    (KEYS.jacobian, {"q": [0, "a", 0, 0]}, "malformed", "Expected `float`, got `str` - at `$.q[1]`"),
+    (KEYS.ik, {"x": "0.1", "y": 0, "z": 0, "phi": 0}, "malformed", "Expected `float`, got `str` - at `$.x`"),
+    (KEYS.ik, {"x": b"0.1", "y": 0, "z": 0, "phi": 0}, "malformed", "Expected `float`, got `bytes` - at `$.x`"),
+    (KEYS.ik, {"x": 0.1, "y": 0, "z": float("inf"), "phi": 0}, "malformed", "at `$.z`"),
+    (KEYS.ik, {"x": 0.1, "y": 0, "z": 0}, "malformed", "missing required field `phi`"),
+    (KEYS.ik, {"x": 0.1, "y": 0, "z": 0, "phi": 0, "pitch": 0}, "malformed", "unknown field `pitch`"),
+    (KEYS.ik, {"x": 0.1, "y": 0, "z": 0, "phi": 0, "current": [0, 0]}, "malformed", "length 4, got 2 - at `$.current`"),
+    (KEYS.ik, {"poses": [[0.1, 0, 0, 0]]}, "malformed", "unknown field `poses`"),
+    (KEYS.ik_batch, {"poses": [[0.1, 0, 0]]}, "malformed", "length 4, got 3 - at `$.poses[0]`"),
+    (KEYS.ik_batch, {"poses": [[0.1, 0, 0, 0]], "x": 1}, "malformed", "unknown field `x`"),
+    (KEYS.ik_batch, {"poses": [[0.1, 0, 0, 0]] * 2, "current": [[0, 0, 0, 0]] * 3}, "malformed", "1 or 2 rows"),
+    (KEYS.ik_batch, {"poses": []}, "malformed", "length >= 1"),
+    (KEYS.config_dh, {"dh": "table"}, "malformed", "Expected `array | null`, got `str` - at `$.dh`"),
+    (KEYS.config_dh, {"table": []}, "malformed", "unknown field `table`"),
+    (KEYS.config_dh, {"dh": [1, 2, 3, 4]}, "malformed", "Expected `object`, got `int` - at `$.dh[0]`"),
 ]
 
 
@@ -203,17 +231,23 @@ def test_a_bad_dh_table_is_refused_naming_row_and_parameter(kinematics, client_s
     error = error_of(client_session, KEYS.config_dh, {"dh": table})
     assert error.code == "invalid_dh" and error.message.startswith("joint[2].alpha: must be 0°")
     table = dh_table(CONFIG.dh)
-    table[2]["a"] = -0.1
+    table[2]["a"] = 0.0
     error = error_of(client_session, KEYS.config_dh, {"dh": table})
     assert error.code == "invalid_dh" and "joint[3].a" in error.message
+    table[1]["a"] = 1e-300  # was accepted: IK then said "out of reach by −306.5 mm"
+    error = error_of(client_session, KEYS.config_dh, {"dh": table})
+    assert error.code == "invalid_dh" and error.message.startswith("joint[2].a: must be at least 1 mm"), error
+    table[1]["a"] = 1e300  # was accepted: IK then said "out of reach by −inf mm"
+    error = error_of(client_session, KEYS.config_dh, {"dh": table})
+    assert error.code == "malformed" and "Expected `float` <= 1.0 - at `$.dh[1].a`" in error.message, error
     table = dh_table(CONFIG.dh)
     table[3]["d"] = "x"
     error = error_of(client_session, KEYS.config_dh, {"dh": table})
-    assert error.code == "malformed" and "dh row 4 (joint[4]): field 'd' must be a number" in error.message
+    assert error.code == "malformed" and "Expected `float`, got `str` - at `$.dh[3].d`" in error.message
     table = dh_table(CONFIG.dh)
     del table[0]["theta_offset"]
     error = error_of(client_session, KEYS.config_dh, {"dh": table})
-    assert error.code == "malformed" and "dh row 1" in error.message and "theta_offset" in error.message
+    assert error.code == "malformed" and "missing required field `theta_offset` - at `$.dh[0]`" in error.message
     reply = call(client_session, KEYS.config_dh, {})
     assert reply == {"dh": dh_table(CONFIG.dh), "version": 1}  # nothing changed
 
@@ -259,13 +293,13 @@ def test_every_joint_state_sample_becomes_a_pose(kinematics, router, client_sess
         wait_until("the service's joints/state subscriber", lambda: publisher.matching_status.matching)
         publisher.put(b"\x00 not msgpack")  # dropped with a log line
         publisher.put(codec.encode({"seq": 1}))  # missing fields: dropped
-        publisher.put(codec.encode(state.to_message()))
+        publisher.put(codec.encode(state))
         wait_until("a pose", poses.snapshot, 10)
     finally:
         publisher.undeclare()
     received = poses.snapshot()
     assert len(received) == 1
-    pose = Pose.from_message(received[0])
+    pose = codec.decode(codec.encode(received[0]), Pose)
     assert pose.stamp == 1234.5
     np.testing.assert_allclose([*pose.position, pose.phi], SEED.pose(q), atol=1e-15)
     np.testing.assert_allclose(pose.q, q, atol=0)

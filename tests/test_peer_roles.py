@@ -68,10 +68,10 @@ def test_the_trajectory_service_ignores_state_and_status_not_from_the_gateway(
 ) -> None:
     """The issue's attack: a device/status "link down", then a fake state far away. Taken, the
     trajectory service would restart its stream from the fake state and the arm would jump."""
-    status = DeviceStatus(time.time(), "down", "fake", None, False, False, False).to_message()
+    status = DeviceStatus(time.time(), "down", "fake", None, False, False, False)
     client_session.put(KEYS.device_status, codec.encode(status))
     for seq in range(20):
-        fake = JointState(10_000 + seq, time.time(), np.radians(FAKE_DEG), (1500,) * 4, None, seq, seq).to_message()
+        fake = JointState(10_000 + seq, time.time(), np.radians(FAKE_DEG), (1500,) * 4, None, seq, seq)
         client_session.put(KEYS.joints_state, codec.encode(fake))
         time.sleep(0.02)
     log = stack["trajectory"]
@@ -93,7 +93,7 @@ def test_the_trajectory_service_ignores_a_dh_table_not_from_the_kinematics(
     would be solved for an arm that is not there."""
     config = load_config()
     longer = [dataclasses.replace(row, a=row.a * 1.5) if i == 1 else row for i, row in enumerate(config.dh)]
-    client_session.put(KEYS.config_dh, codec.encode(msg.dh_message(longer, 99)))
+    client_session.put(KEYS.config_dh, codec.encode(msg.dh_table(longer, 99)))
     log = stack["trajectory"]
     assert "not from the kinematics" in log.wait("config/dh: ignored a sample", 5)
     assert sum("new DH table" in line for line in log.lines) == 1, "the intruder's table was taken"

@@ -28,7 +28,7 @@ from armctl.services import bus, launcher, security
 from armctl.shared import codec
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
-from armctl.shared.messages.trajectory import GoalRequest
+from armctl.shared.messages.trajectory import JointsGoal
 from tests.conftest import Processes, free_port, wait_for_port, wait_until
 from tests.stackutil import HOME_DEG, Latest, Lines, armctl, drain, first_state, reaches, read_until, start_argv
 
@@ -255,7 +255,7 @@ def test_a_fake_estop_queryable_is_never_asked_and_fake_replies_never_arrive(
 
 
 def goal(deg: tuple[float, ...]) -> dict:
-    return GoalRequest("joints", positions=np.radians(deg), duration=0.5).to_message()
+    return JointsGoal(positions=np.radians(deg), duration=0.5)
 
 
 def test_only_an_operator_commands_goals_estop_the_dh_table_and_the_servo_calibration(

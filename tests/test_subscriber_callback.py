@@ -31,15 +31,22 @@ class Owner:
         return self._refusal
 
 
-def callback(peer: Any = None, handle: Any = None) -> tuple[Any, list[dict], list[str]]:
-    handled: list[dict] = []
+class Seq(codec.Message):
+    seq: int
+
+
+def callback(peer: Any = None, handle: Any = None) -> tuple[Any, list[Seq], list[str]]:
+    handled: list[Seq] = []
     lines: list[str] = []
-    return bus.subscriber_callback("joints/state", handle or handled.append, lines.append, peer), handled, lines
+    return bus.subscriber_callback("joints/state", Seq, handle or handled.append, lines.append, peer), handled, lines
 
 
-@pytest.mark.parametrize("payload", [b"\xc1\xff\x00garbage", codec.encode([1, 2]), codec.encode({"x" * 10_000: 1})])
+BAD = [b"\xc1\xff\x00garbage", codec.encode([1, 2]), codec.encode({"x" * 10_000: 1}), codec.encode({"seq": True})]
+
+
+@pytest.mark.parametrize("payload", BAD)
 def test_what_does_not_decode_is_logged_once_and_never_handled(payload: bytes) -> None:
-    on_sample, handled, lines = callback(handle=lambda m: codec.check_fields(m, {"seq"}))
+    on_sample, handled, lines = callback()
     on_sample(Sample(payload))
     assert handled == [] and len(lines) == 1 and "joints/state: ignored a bad message" in lines[0]
     assert len(lines[0]) < 400
@@ -48,7 +55,7 @@ def test_what_does_not_decode_is_logged_once_and_never_handled(payload: bytes) -
 def test_a_good_message_from_the_owner_is_handled() -> None:
     on_sample, handled, lines = callback(Owner(None))
     on_sample(Sample(codec.encode({"seq": 1})))
-    assert handled == [{"seq": 1}] and lines == []
+    assert handled == [Seq(1)] and lines == []
 
 
 def test_a_message_from_another_session_is_dropped_before_decoding() -> None:
@@ -60,7 +67,7 @@ def test_a_message_from_another_session_is_dropped_before_decoding() -> None:
 
 
 def test_a_bug_in_the_handler_is_logged_not_raised() -> None:
-    def broken(message: dict) -> None:
+    def broken(message: Seq) -> None:
         raise KeyError("bug")
 
     on_sample, _, lines = callback(handle=broken)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -22,7 +23,8 @@ from armctl.shared.arm import ArmModel
 from armctl.shared.config import DHRow, load_config
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
-from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState
+from armctl.shared.messages.joints import DeviceStatus, EstopRequest, JointCommand, JointState
+from armctl.shared.messages.kinematics import dh_table
 
 CONFIG = load_config()
 LIMITS = tr.Limits.from_config(CONFIG)
@@ -34,6 +36,11 @@ STATE_TIMEOUT = CONFIG.trajectory.state_timeout
 LEAD = CONFIG.trajectory.lead
 EPS = 1e-9
 ARM_SKEW_S = 5000.0  # the gateway host's clock reads this much more than the service's
+
+
+def handle(handler: Any, schema: Any, request: dict[str, Any]) -> dict[str, Any]:
+    """A handler called as its queryable calls it: the request through the schema, the reply as plain values."""
+    return msgspec.to_builtins(handler(codec.decode(codec.encode(request), schema)))
 
 
 class FakeClock:
@@ -99,7 +106,7 @@ class Rig:
             if due and due[-1].seq != self.command_seq:  # the device played it
                 self.command_seq = due[-1].seq
                 if self.following:
-                    self.position = due[-1].positions.copy()
+                    self.position = np.array(due[-1].positions)
             if self.reporting:
                 self.report()
             self.service.tick(self.now)
@@ -114,7 +121,7 @@ class Rig:
         raise AssertionError(f"not done after {limit_s} s of fake time; last status {self.statuses[-1:]}")
 
     def goal(self, **request: Any) -> dict[str, Any]:
-        return self.service.on_goal(request)
+        return handle(self.service.on_goal, msg.GoalRequest, request)
 
     def joints(self, q: np.ndarray, **extra: Any) -> dict[str, Any]:
         return self.goal(kind="joints", positions=np.asarray(q).tolist(), **extra)
@@ -196,6 +203,21 @@ def test_status_goes_out_at_its_rate_when_nothing_changes_and_at_once_on_a_chang
     assert len(rig.statuses) == before + 1 and rig.statuses[-1].goal == reply["goal"]
 
 
+@pytest.mark.parametrize("rate_hz", [50.0, 30.0, 200.0])
+def test_status_keeps_its_rate_over_many_ticks_whatever_the_stream_rate(rate_hz: float) -> None:
+    """trajectory/status came at 9 Hz (each publication timed from the tick it went out on, a tick
+    late whenever float sums fell short of 0.1 s): on a fixed grid it is 10 Hz on average."""
+    rig = Rig(rate_hz=rate_hz)
+    rig.gateway_up()
+    rig.step(int(rate_hz))  # settled: holding, nothing changes from here
+    published: list[float] = []
+    rig.service.publish_status = lambda status: published.append(rig.now)
+    seconds = 10
+    rig.step(int(seconds * rate_hz))
+    assert abs(len(published) - seconds * msg.STATUS_RATE_HZ) <= 1, len(published)
+    assert np.max(np.diff(published)) <= 1.0 / msg.STATUS_RATE_HZ + 1.0 / rate_hz + EPS
+
+
 def test_a_pose_goal_and_a_too_short_duration_is_stretched(rig: Rig) -> None:
     q_target = np.radians([70.0, 80.0, -70.0, 10.0])
     x, y, z, phi = MODEL.pose(q_target)
@@ -217,9 +239,37 @@ def test_refusals_say_why_and_change_nothing(rig: Rig) -> None:
     assert all(c.goal is None and np.array_equal(c.positions, held[0].positions) for c in held)
 
 
+NOT_NUMBERS_OR_ABSURD = [
+    {"kind": "joints", "positions": [True, True, False, False]},  # moved the arm to 57.3°, 57.3°, 0°, 0°
+    {"kind": "joints", "positions": ["1.2", 1.5, -1.5, 0.0]},
+    {"kind": "joints", "positions": [b"2.0", 1.5, -1.5, 0.0]},
+    {"kind": "joints", "positions": [1.5, 1.5, -1.5, 1e300]},
+    {"kind": "joints", "positions": [1.5, 1.5, -1.5, 0.0], "duration": 5e-324},
+    {"kind": "line", "pose": {"x": 0.15, "y": 0.0, "z": 0.2, "phi": 0.0}, "speed": 5e-324},  # was `internal`
+    {"kind": "line", "pose": {"x": 0.15, "y": 0.0, "z": 0.2, "phi": 0.0}, "speed": 1e-300},  # was 3.85e299 s
+    {"kind": "line", "pose": {"x": 0.15, "y": 0.0, "z": 0.2, "phi": 0.0}, "speed": True},
+    {"kind": "pose", "pose": {"x": 1e300, "y": 0.0, "z": 0.2, "phi": 0.0}},
+    {"kind": "jog", "jog": {"joint": True, "velocity": 0.1}},
+    {"kind": "waypoints", "points": [[0.0, 1.5, -1.5, 0.0]], "stops": [False]},
+]
+
+
+@pytest.mark.parametrize("request_", NOT_NUMBERS_OR_ABSURD)
+def test_a_bool_a_string_or_an_absurd_number_is_malformed_and_moves_nothing(rig: Rig, request_) -> None:
+    held = rig.step(2)[-1].positions
+    assert rig.refused(**request_) == "malformed"
+    assert all(c.goal is None and c.positions == held for c in rig.step(5)), "nothing moved"
+
+
+def test_the_slowest_line_is_planned_and_within_the_longest_duration(rig: Rig) -> None:
+    x, y, z, phi = MODEL.pose(HOME + np.radians([5.0, 0.0, 0.0, 0.0]))
+    reply = rig.goal(kind="line", pose={"x": x, "y": y, "z": z, "phi": phi}, speed=0.001)
+    assert 1.0 < reply["duration"] <= 3600.0
+
+
 def test_a_new_dh_table_switches_the_model(rig: Rig) -> None:
     rows = [DHRow(r.a * (1.2 if i in (1, 2) else 1.0), r.alpha, r.d, r.theta_offset) for i, r in enumerate(CONFIG.dh)]
-    rig.service.on_dh(rows)
+    rig.service.on_dh(dh_table(rows, 2))
     longer = ArmModel.from_config(CONFIG.with_dh(rows))
     q_target = np.radians([80.0, 70.0, -60.0, 0.0])
     x, y, z, phi = longer.pose(q_target)
@@ -249,8 +299,8 @@ def test_preemption_continues_from_the_commanded_position_and_velocity(rig: Rig)
 def test_cancel_brakes_at_the_accel_limit_then_holds(rig: Rig) -> None:
     goal = rig.joints(HOME + np.radians([80, 0, 0, 0]), duration=3)
     rig.step(int(1.0 * RATE_HZ))
-    assert rig.service.on_cancel({"goal": "not-this-one"}) == {"cancelled": None}
-    assert rig.service.on_cancel({}) == {"cancelled": goal["goal"]}
+    assert handle(rig.service.on_cancel, msg.CancelRequest, {"goal": "not-this-one"}) == {"cancelled": None}
+    assert handle(rig.service.on_cancel, msg.CancelRequest, {}) == {"cancelled": goal["goal"]}
     assert rig.outcome(goal["goal"]).outcome == "cancelled"
     assert rig.statuses[-1].state == "moving", "braking"
     rig.run_until(lambda: rig.statuses[-1].state == "holding", 5.0)
@@ -259,7 +309,7 @@ def test_cancel_brakes_at_the_accel_limit_then_holds(rig: Rig) -> None:
     i = max(i for i, c in enumerate(rig.commands) if c.goal == goal["goal"])
     steps_within_limits(rig.commands[i - 5 :])
     assert 0 < np.degrees(tail[-1].positions[0] - HOME[0]) < 80, "stopped on the way"
-    assert rig.service.on_cancel({}) == {"cancelled": None}
+    assert handle(rig.service.on_cancel, msg.CancelRequest, {}) == {"cancelled": None}
 
 
 # ------------------------------------------------------------------ e-stop, stale state, link, gateway
@@ -268,7 +318,8 @@ def test_cancel_brakes_at_the_accel_limit_then_holds(rig: Rig) -> None:
 def test_estop_stops_the_stream_at_once_refuses_goals_and_reset_restarts_from_measured(rig: Rig) -> None:
     goal = rig.joints(HOME + np.radians([50, 0, 0, 0]), duration=3)
     rig.step(int(0.5 * RATE_HZ))
-    assert rig.service.on_estop({"action": "engage"}) == {"service": "trajectory", "engaged": True}
+    engaged = handle(rig.service.on_estop, EstopRequest, {"action": "engage"})
+    assert engaged == {"service": "trajectory", "engaged": True}
     outcome = rig.outcome(goal["goal"])
     assert outcome.outcome == "aborted" and "e-stop" in outcome.message
     assert rig.statuses[-1].state == "estop"
@@ -276,7 +327,8 @@ def test_estop_stops_the_stream_at_once_refuses_goals_and_reset_restarts_from_me
     assert rig.refused(kind="joints", positions=HOME.tolist()) == "estop"
     elsewhere = HOME + np.radians([-30.0, 10.0, -10.0, 20.0])
     rig.position = elsewhere  # moved by hand meanwhile
-    assert rig.service.on_estop({"action": "reset"}) == {"service": "trajectory", "engaged": False}
+    released = handle(rig.service.on_estop, EstopRequest, {"action": "reset"})
+    assert released == {"service": "trajectory", "engaged": False}
     resumed = rig.step()
     np.testing.assert_allclose(resumed[0].positions, elsewhere, atol=1e-12)
     assert resumed[0].goal is None

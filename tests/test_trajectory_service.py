@@ -28,7 +28,7 @@ from armctl.shared import trajectory as tr
 from armctl.shared.arm import ArmModel
 from armctl.shared.config import DHRow, load_config
 from armctl.shared.keys import ArmKeys
-from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
+from armctl.shared.messages.joints import DeviceStatus, EstopReply, EstopRequest, JointCommand, JointState
 from armctl.shared.messages.trajectory import TrajectoryStatus
 from tests.conftest import Processes, wait_until
 from tests.stackutil import Lines
@@ -57,19 +57,20 @@ class FakeGateway:
         self.subscriber = self.session.declare_subscriber(keys.joints_command, self._on_command)
         self.state_pub = self.session.declare_publisher(keys.joints_state)
         self.status_pub = self.session.declare_publisher(keys.device_status)
-        self.estop_queryable = self.session.declare_queryable(keys.estop, bus.serve(self._on_estop, "estop", print))
+        serve_estop = bus.serve(self._on_estop, EstopRequest, "estop", print)
+        self.estop_queryable = self.session.declare_queryable(keys.estop, serve_estop)
         self.estop = False
         self.thread = threading.Thread(target=self._publish_loop, daemon=True)
         self.thread.start()
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        command = JointCommand.from_message(codec.decode(sample.payload.to_bytes()))
+        command = codec.decode(sample.payload.to_bytes(), JointCommand)
         with self.lock:
             self.commands.append((time.monotonic(), command))
 
-    def _on_estop(self, request: dict[str, Any]) -> dict[str, Any]:
-        self.estop = decode_estop_request(request) == "engage"
-        return estop_reply("gateway", self.estop)
+    def _on_estop(self, request: EstopRequest) -> EstopReply:
+        self.estop = request.action == "engage"
+        return EstopReply("gateway", self.estop)
 
     def _publish_loop(self) -> None:
         seq = 0
@@ -80,17 +81,17 @@ class FakeGateway:
                 self.armed = self.armed or bool(self.commands)
                 if not self.armed:
                     status = DeviceStatus(time.time(), "up", "fake", None, False, False, False)
-                    self.status_pub.put(codec.encode(status.to_message()))
+                    self.status_pub.put(codec.encode(status))
                     continue
                 now = time.monotonic()
                 followed = [c for t, c in self.commands if t <= now - self.lag]
                 command_seq = None
                 if followed:
-                    self.position = followed[-1].positions.copy()
+                    self.position = np.array(followed[-1].positions)
                     command_seq = followed[-1].seq
                 seq += 1
                 state = JointState(seq, time.time(), self.position.copy(), (1500,) * 4, command_seq, seq, seq)
-            self.state_pub.put(codec.encode(state.to_message()))
+            self.state_pub.put(codec.encode(state))
 
     def up(self) -> None:
         self.token = self.session.liveliness().declare_token(self.keys.alive("gateway"))
@@ -130,7 +131,7 @@ class Watcher:
         self.subscriber = session.declare_subscriber(keys.trajectory_status, self._on)
 
     def _on(self, sample: zenoh.Sample) -> None:
-        status = TrajectoryStatus.from_message(codec.decode(sample.payload.to_bytes()))
+        status = codec.decode(sample.payload.to_bytes(), TrajectoryStatus)
         with self.lock:
             self.statuses.append(status)
 
@@ -196,8 +197,8 @@ class Stack:
         """The error code of a query that must fail."""
         data = payload if isinstance(payload, bytes) else codec.encode(payload)
         for reply in self.session.get(key, payload=data, timeout=2.0):
-            assert reply.ok is None, f"expected an error reply, got {codec.decode(reply.ok.payload.to_bytes())}"
-            return codec.decode(reply.err.payload.to_bytes())["code"]
+            assert reply.ok is None, f"expected an error reply, got {codec.decode_untyped(reply.ok.payload.to_bytes())}"
+            return codec.decode_untyped(reply.err.payload.to_bytes())["code"]
         raise AssertionError(f"no reply on {key}")
 
     def close(self) -> None:

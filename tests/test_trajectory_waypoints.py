@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from armctl.shared import waypoints as wp
-from armctl.shared.messages.joints import JointCommand
-from tests.test_trajectory_decisions import HOME, LEAD, LIMITS, MODEL, PERIOD, Rig, rig, steps_within_limits
+from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.joints import EstopRequest, JointCommand
+from tests.test_trajectory_decisions import HOME, LEAD, LIMITS, MODEL, PERIOD, Rig, handle, rig, steps_within_limits
 
 __all__ = ["rig"]  # the fixture, shared
 
@@ -56,7 +57,7 @@ def test_given_times_are_kept_and_poses_are_solved_from_the_arm_on(rig: Rig) -> 
 
 def test_a_bad_point_anywhere_refuses_the_whole_goal_before_any_setpoint(rig: Rig) -> None:
     rig.step(2)
-    held = rig.commands[-1].positions.copy()
+    held = np.array(rig.commands[-1].positions)
     poses = np.array([MODEL.pose(q) for q in ROUTE])
     poses[2, 0] = 0.9  # the third pose out of reach
     assert rig.refused(kind="waypoints", poses=poses.tolist()) == "unreachable"
@@ -77,16 +78,16 @@ def test_waypoints_preempt_a_move_by_braking_first_and_are_cancelled_and_stopped
     assert rig.outcome(first["goal"]).outcome == "preempted"
     rig.step(40)
     steps_within_limits(rig.commands)  # no jump in position or velocity across the preemption
-    rig.service.on_cancel({})
+    handle(rig.service.on_cancel, msg.CancelRequest, {})
     assert rig.outcome(reply["goal"]).outcome == "cancelled"
     rig.run_until(lambda: rig.statuses[-1].state == "holding")
     steps_within_limits(rig.commands)
     again = rig.goal(kind="waypoints", points=ROUTE.tolist())
     rig.step(5)
-    rig.service.on_estop({"action": "engage"})
+    handle(rig.service.on_estop, EstopRequest, {"action": "engage"})
     assert rig.outcome(again["goal"]).outcome == "aborted"
     sent = len(rig.commands)
     rig.step(5)
     assert len(rig.commands) == sent, "no setpoint after the e-stop"
     assert rig.refused(kind="waypoints", points=ROUTE.tolist()) == "estop"
-    rig.service.on_estop({"action": "reset"})
+    handle(rig.service.on_estop, EstopRequest, {"action": "reset"})

@@ -10,9 +10,10 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -568,8 +569,8 @@ async def test_teach_in_stores_reorders_deletes_and_plays_the_waypoints_once_or_
         await pilot.press("p")
         await app.workers.wait_for_complete()
         (play,) = goals(client)
-        assert play.kind == "waypoints" and play.waypoints.stops == ()
-        np.testing.assert_allclose(np.degrees(play.waypoints.points), [taught[0], taught[2], taught[1]], atol=1e-3)
+        assert play.kind == "waypoints" and play.stops == []
+        np.testing.assert_allclose(np.degrees(play.points), [taught[0], taught[2], taught[1]], atol=1e-3)
         # looped: each success plays again, until c
         await click(pilot, "#teach-loop")
         await app.workers.wait_for_complete()
@@ -606,7 +607,7 @@ async def test_shift_and_a_jog_key_steps_the_joint_by_the_step_size_from_the_las
 def pulses_state(seq: int, degrees: list[float], base_pulse: int) -> ev.JointsUpdate:
     """A measured state whose base servo reports `base_pulse`."""
     update = state(seq, degrees)
-    return ev.JointsUpdate(replace(update.state, pulses_us=(base_pulse, 1500, 1500, 1500)))
+    return ev.JointsUpdate(msgspec.structs.replace(update.state, pulses_us=(base_pulse, 1500, 1500, 1500)))
 
 
 async def test_the_calibration_dialog_steps_the_servo_takes_two_references_and_writes_the_arm_file(
@@ -641,8 +642,8 @@ async def test_the_calibration_dialog_steps_the_servo_takes_two_references_and_w
         await pilot.pause()
         assert "applied to the running gateway" in str(app.screen.query_one("#calibrate-result").content)
         (_, sent), *_ = [r for r in client.requests if r[0] == "set_servo"]
-        assert sent["joint"] == 1 and math.degrees(sent["offset"]) == pytest.approx(7.0, abs=0.01)
-        assert math.degrees(sent["max"]) == pytest.approx(173.0, abs=0.01)
+        assert sent.joint == 1 and math.degrees(sent.offset) == pytest.approx(7.0, abs=0.01)
+        assert math.degrees(sent.max) == pytest.approx(173.0, abs=0.01)
         assert math.degrees(app.config.joints[0].servo.offset) == pytest.approx(7.0, abs=0.01)  # its next steps
         written = load_checked_config(arm_file)
         assert math.degrees(written.joints[0].servo.offset) == pytest.approx(7.0, abs=0.01)

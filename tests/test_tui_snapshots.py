@@ -13,13 +13,22 @@ import numpy as np
 
 from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
-from armctl.shared.messages.joints import DeviceStatus, JointState
-from armctl.shared.messages.trajectory import GoalRequest, LastOutcome, TrajectoryStatus
+from armctl.shared.messages.joints import (
+    DeviceStatus,
+    EstopReply,
+    FirmwareInfo,
+    JointState,
+    ServoReply,
+    ServoRequest,
+    servo_reply,
+)
+from armctl.shared.messages.kinematics import IkReply
+from armctl.shared.messages.trajectory import CancelReply, GoalReply, GoalRequest, LastOutcome, TrajectoryStatus
 from armctl.tui import client as ev
 from armctl.tui.app import ArmApp
 
 ENDPOINT = "tcp/127.0.0.1:7447"
-FIRMWARE = {"protocol": 1, "build": "sim", "joints": 4}
+FIRMWARE = FirmwareInfo(protocol=1, build="sim", joints=4, queue=32)
 
 
 class RecordingClient:
@@ -45,25 +54,25 @@ class RecordingClient:
         self.requests.append(("set_dh", rows))
         return tuple(rows), 2
 
-    def set_servo(self, request: dict[str, Any]) -> dict[str, Any]:
+    def set_servo(self, request: ServoRequest) -> ServoReply:
         self.requests.append(("set_servo", request))
-        return {"servo": []}
+        return servo_reply(self.config)
 
-    def goal(self, request: GoalRequest) -> dict[str, Any]:
+    def goal(self, request: GoalRequest) -> GoalReply:
         self.requests.append(("goal", request))
-        return {"accepted": True, "goal": "g3", "duration": 2.0}
+        return GoalReply(True, "g3", 2.0)
 
     def ik(self, x, y, z, phi, current):
         self.requests.append(("ik", (x, y, z, phi)))
-        return {"branches": [], "chosen": None, "q": None, "reason": "out of reach by 10.0 mm", "note": None}
+        return IkReply([], None, None, "out of reach by 10.0 mm", None)
 
     def cancel(self):
         self.requests.append(("cancel", None))
-        return {"cancelled": "g3"}
+        return CancelReply("g3")
 
     def estop(self, action: str):
         self.requests.append(("estop", action))
-        return [{"service": "trajectory", "engaged": action == "engage"}, {"service": "gateway", "engaged": False}]
+        return [EstopReply("trajectory", action == "engage"), EstopReply("gateway", False)]
 
     def jog_press(self, joint: int, velocity: float) -> None:
         self.requests.append(("jog", (joint, velocity)))

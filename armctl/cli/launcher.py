@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import zenoh
 
@@ -231,8 +232,8 @@ def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[d
         if reply.ok is not None and (parsed := parse_alive(str(reply.ok.key_expr))):
             arms.setdefault(parsed[0], set()).add(parsed[1])
     every = ArmKeys("*")
-    devices = Watcher(session, every.device_status, DeviceStatus.from_message)
-    trajectories = Watcher(session, every.trajectory_status, TrajectoryStatus.from_message)
+    devices = Watcher(session, every.device_status, DeviceStatus)
+    trajectories = Watcher(session, every.trajectory_status, TrajectoryStatus)
     try:
         with_gateway = {arm for arm, services in arms.items() if "gateway" in services}
         with_trajectory = {arm for arm, services in arms.items() if "trajectory" in services}
@@ -261,8 +262,8 @@ def arm_status(
         "arm": arm,
         "services": [s for s in SERVICES if s in services],
         "missing": [s for s in SERVICES if s not in services],
-        "device": None if device is None else device.to_message(),
-        "trajectory": None if trajectory is None else trajectory.to_message(),
+        "device": msgspec.to_builtins(device),
+        "trajectory": msgspec.to_builtins(trajectory),
         "estop": any(estops) if estops else None,
     }
 

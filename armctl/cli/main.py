@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "armctl.cli.tui",
     "armctl.cli.trajectory",
     "armctl.cli.teach",
+    "armctl.cli.echo",
 )
 
 

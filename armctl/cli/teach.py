@@ -32,6 +32,7 @@ from armctl.shared.calibration import pulses_to_angles
 from armctl.shared.config import ArmConfig, ConfigError
 from armctl.shared.errors import ArmError, NoReply
 from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.fields import joints
 from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
 from armctl.shared.trajectory import Limits, PlanError
 from armctl.signals import StopSignals
@@ -220,7 +221,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 def cmd_play(args: argparse.Namespace) -> int:
     try:
         path, _ = _file(args)
-        request = msg.GoalRequest("waypoints", waypoints=to_command(_load(path, missing_ok=False), args.speed))
+        request = to_command(_load(path, missing_ok=False), args.speed)
     except (ConfigError, ValueError) as exc:
         return _fail(args, str(exc))
     while True:
@@ -450,8 +451,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         f"(within {REPLAY_TOLERANCE_DEG:g}°), first to the recording's start",
         flush=True,
     )
-    status = send_goal(args, lambda arm: arm.send(msg.GoalRequest("joints", positions=recording.positions[0].copy())))
+    status = send_goal(args, lambda arm: arm.send(msg.JointsGoal(joints(recording.positions[0]))))
     if status != 0:
         return status
-    command = msg.WaypointsCommand(points=points, times=tuple(float(t) for t in times), stops=tuple(stops))
-    return send_goal(args, lambda arm: arm.send(msg.GoalRequest("waypoints", waypoints=command)))
+    command = msg.WaypointsGoal(points=[joints(p) for p in points], times=[float(t) for t in times], stops=list(stops))
+    return send_goal(args, lambda arm: arm.send(command))

@@ -31,11 +31,24 @@ import zenoh
 from armctl.client import transport
 from armctl.client.jog import JogKeepAlive
 from armctl.client.watch import Watcher, first_sample
+from armctl.shared.codec import Message
 from armctl.shared.config import ArmConfig, DHRow, ServoCalibration
 from armctl.shared.errors import ArmError, NoReply, Refused
+from armctl.shared.messages import kinematics as km
 from armctl.shared.messages import trajectory as msg
-from armctl.shared.messages.joints import JOINTS, DeviceStatus, JointCommand, JointState, servo_request
-from armctl.shared.messages.kinematics import Pose, dh_rows_message
+from armctl.shared.messages.fields import joints
+from armctl.shared.messages.joints import (
+    JOINTS,
+    DeviceStatus,
+    EstopAction,
+    EstopReply,
+    EstopRequest,
+    JointCommand,
+    JointState,
+    ServoReply,
+    servo_request,
+)
+from armctl.shared.messages.kinematics import Pose
 from armctl.shared.trajectory import JOG_AXES
 
 log = logging.getLogger(__name__)
@@ -74,10 +87,6 @@ class State:
 
     def __str__(self) -> str:
         return "q = (" + ", ".join(f"{v:.4f}" for v in self.q) + ") rad"
-
-
-def _state(message: dict[str, Any]) -> State:
-    return State.of(JointState.from_message(message))
 
 
 @dataclass(frozen=True)
@@ -185,12 +194,12 @@ class Arm:
         self._closed = False
         self.session = transport.open_client(self.endpoints)
         try:
-            self._joints = Watcher(self.session, self.keys.joints_state, _state)
-            self._device = Watcher(self.session, self.keys.device_status, DeviceStatus.from_message)
-            self._status = Watcher(
-                self.session, self.keys.trajectory_status, msg.TrajectoryStatus.from_message, self._on_trajectory
+            self._joints: Watcher[State] = Watcher(self.session, self.keys.joints_state, JointState, convert=State.of)
+            self._device: Watcher[DeviceStatus] = Watcher(self.session, self.keys.device_status, DeviceStatus)
+            self._status: Watcher[msg.TrajectoryStatus] = Watcher(
+                self.session, self.keys.trajectory_status, msg.TrajectoryStatus, self._on_trajectory
             )
-            self._pose = Watcher(self.session, self.keys.pose, Pose.from_message)
+            self._pose: Watcher[Pose] = Watcher(self.session, self.keys.pose, Pose)
         except BaseException:
             self.session.close()
             raise
@@ -240,19 +249,19 @@ class Arm:
     def setpoint(self, timeout: float = STATE_TIMEOUT_S) -> tuple[float, ...] | None:
         """Where the trajectory stream holds the arm now: its latest setpoint (rad), exact even
         while the servos settle; None when nothing streams within `timeout`."""
-        command = first_sample(self.session, self.keys.joints_command, JointCommand.from_message, timeout)
+        command = first_sample(self.session, self.keys.joints_command, JointCommand, timeout)
         return None if command is None else tuple(float(v) for v in command.positions)
 
     def watch(self, callback: Callable[[State], None] | None = None) -> Watch[State]:
         """Every measured state from now on: iterate it (`for state in arm.watch(): ...`), or give
         a callback (it runs on zenoh's thread). Close the watch (or leave its `with`) to stop."""
-        return Watch(self.session, self.keys.joints_state, _state, callback)
+        return Watch(self.session, self.keys.joints_state, JointState, callback, State.of)
 
     def watch_trajectory(
         self, callback: Callable[[msg.TrajectoryStatus], None] | None = None
     ) -> Watch[msg.TrajectoryStatus]:
         """Every trajectory/status from now on (the active goal, its progress, the last outcome)."""
-        return Watch(self.session, self.keys.trajectory_status, msg.TrajectoryStatus.from_message, callback)
+        return Watch(self.session, self.keys.trajectory_status, msg.TrajectoryStatus, callback)
 
     def pose(self, timeout: float = STATE_TIMEOUT_S) -> ToolPose:
         """The tool's pose from the latest measured state, as the kinematics service computes it."""
@@ -283,7 +292,7 @@ class Arm:
             raise ArmError("malformed", f"q must be {JOINTS} joint angles (rad), got shape {positions.shape}")
         if not np.all(np.isfinite(positions)):
             raise ArmError("malformed", f"q must be finite joint angles (rad), got {q}")
-        return self._goal(msg.GoalRequest("joints", positions=positions, duration=duration, profile=profile))
+        return self._goal(msg.JointsGoal(joints(positions), duration=duration, profile=profile))
 
     def move_to(
         self,
@@ -300,12 +309,11 @@ class Arm:
         `line=True` along a straight line at `speed` m/s (checked before anything moves)."""
         if speed is not None and not line:
             raise ArmError("malformed", "speed applies to a straight line only (line=True)")
-        pose = (float(x), float(y), float(z), float(phi))
-        kind = "line" if line else "pose"
-        request = msg.GoalRequest(
-            kind, pose=pose, duration=duration, profile=profile, speed=msg.DEFAULT_SPEED if speed is None else speed
-        )
-        return self._goal(request)
+        pose = msg.PoseTarget(float(x), float(y), float(z), float(phi))
+        if not line:
+            return self._goal(msg.PoseGoal(pose, duration=duration, profile=profile))
+        speed = msg.DEFAULT_SPEED if speed is None else float(speed)
+        return self._goal(msg.LineGoal(pose, duration=duration, profile=profile, speed=speed))
 
     def home(self, duration: float | None = None) -> Goal:
         """To the arm file's home angles (the file given to connect, the seed arm's by default)."""
@@ -319,7 +327,7 @@ class Arm:
         if (joint is None) == (axis is None):
             raise ArmError("malformed", f"jog either a joint (1-{JOINTS}) or an axis ({', '.join(JOG_AXES)})")
         command = msg.JogCommand(joint, axis, float(velocity))
-        goal = self._goal(msg.GoalRequest("jog", jog=command))
+        goal = self._goal(msg.JogGoal(command))
         with self._lock:
             self._jogs[goal.id] = None
         self._keepalive.hold(command, duration)
@@ -334,7 +342,7 @@ class Arm:
     def cancel(self) -> str | None:
         """Stop whatever goal runs, with a smooth ramp down; the id of the goal cancelled, or None."""
         self._keepalive.release()
-        return self._call(self.keys.trajectory_cancel, {}).get("cancelled")
+        return self._call(self.keys.trajectory_cancel, msg.CancelRequest(), msg.CancelReply).cancelled
 
     def estop(self) -> dict[str, bool]:
         """Engage the e-stop at every e-stop queryable (the trajectory service and the gateway's
@@ -348,59 +356,54 @@ class Arm:
     # ---------------------------------------------------------------- kinematics and DH (the service's)
 
     def fk(self, q: Sequence[float]) -> ToolPose:
-        reply = self._call(self.keys.fk, {"q": [float(v) for v in q]})
-        x, y, z = (float(v) for v in reply["position"])
-        return ToolPose(x, y, z, float(reply["phi"]))
+        reply = self._call(self.keys.fk, km.JointsRequest(joints(q)), km.FkReply)
+        x, y, z = reply.position
+        return ToolPose(x, y, z, reply.phi)
 
     def ik(self, x: float, y: float, z: float, phi: float, current: Sequence[float] | None = None) -> np.ndarray:
         """The joint angles (rad) of a pose, the branch nearest `current` (default: the measured
         joints); Unreachable, with the service's reason, when no branch is valid."""
         if current is None:
             current = self.state().q
-        request = {
-            "x": float(x),
-            "y": float(y),
-            "z": float(z),
-            "phi": float(phi),
-            "current": [float(v) for v in current],
-        }
-        reply = self._call(self.keys.ik, request)
-        if reply.get("q") is None:
-            raise ArmError("unreachable", str(reply.get("reason") or "no IK solution"))
-        return np.asarray(reply["q"], dtype=float)
+        request = km.IkRequest(float(x), float(y), float(z), float(phi), joints(current))
+        reply = self._call(self.keys.ik, request, km.IkReply)
+        if reply.q is None:
+            raise ArmError("unreachable", reply.reason or "no IK solution")
+        return np.asarray(reply.q, dtype=float)
 
     def jacobian(self, q: Sequence[float]) -> np.ndarray:
         """6×4: rows vx, vy, vz (m/s) and ωx, ωy, ωz (rad/s) per rad/s of each joint."""
-        return np.asarray(self._call(self.keys.jacobian, {"q": [float(v) for v in q]})["J"], dtype=float)
+        return np.asarray(self._call(self.keys.jacobian, km.JointsRequest(joints(q)), km.JacobianReply).J, dtype=float)
 
     def set_servo(self, joint: int, servo: ServoCalibration, limits: tuple[float, float]) -> None:
         """A joint's (0-based) servo calibration and limits (rad) to the running gateway, which
         converts with it from its next frame on (refused whole, `invalid_calibration`, or taken whole)."""
-        self._call(self.keys.config_servo, servo_request(joint, servo, limits))
+        self._call(self.keys.config_servo, servo_request(joint, servo, limits), ServoReply)
 
     def dh(self) -> tuple[DHRow, ...]:
         """The DH table the kinematics service uses now (SI)."""
-        rows, _ = msg.decode_dh_change(self._call(self.keys.config_dh, {}))
-        return tuple(rows)
+        return tuple(self._call(self.keys.config_dh, km.DhRequest(), km.DhTable).rows())
 
     def set_dh(self, rows: Sequence[DHRow]) -> tuple[DHRow, ...]:
         """A new DH table for the kinematics service (validated there; refused whole or taken whole)."""
-        rows_, _ = msg.decode_dh_change(self._call(self.keys.config_dh, {"dh": dh_rows_message(list(rows))}))
-        return tuple(rows_)
+        request = km.DhRequest(km.dh_rows_message(list(rows)))
+        return tuple(self._call(self.keys.config_dh, request, km.DhTable).rows())
 
     # ---------------------------------------------------------------- inside
 
-    def _call(self, key: str, request: dict[str, Any], timeout: float = transport.DEFAULT_QUERY_TIMEOUT_S) -> dict:
+    def _call(
+        self, key: str, request: Message, schema: type[T], timeout: float = transport.DEFAULT_QUERY_TIMEOUT_S
+    ) -> T:
         if self._closed:
             raise ArmError("disconnected", "this arm's connection is closed")
-        return transport.call(self.session, key, request, timeout)
+        return transport.call(self.session, key, request, schema, timeout)
 
     def _goal(self, request: msg.GoalRequest) -> Goal:
         """Send a goal; while no gateway can move the arm, retry until its link is up (bounded)."""
         deadline: float | None = None
         while True:
             try:
-                reply = self._call(self.keys.trajectory_goal, request.to_message())
+                reply = self._call(self.keys.trajectory_goal, request, msg.GoalReply)
                 break
             except Refused as exc:
                 if exc.code != "no_gateway":
@@ -415,11 +418,10 @@ class Arm:
                         f"{exc.message} (waited {self.link_timeout:g} s for the gateway's link to the device)",
                     ) from None
                 self._joints.wait_next(LINK_RETRY_S)
-        goal_id, duration = msg.decode_goal_reply(reply)
-        return Goal(self, goal_id, request.kind, duration)
+        return Goal(self, reply.goal, request.kind, reply.duration)
 
     def _send_jog(self, command: msg.JogCommand) -> None:
-        self._call(self.keys.trajectory_goal, msg.GoalRequest("jog", jog=command).to_message(), JOG_TIMEOUT_S)
+        self._call(self.keys.trajectory_goal, msg.JogGoal(command), msg.GoalReply, JOG_TIMEOUT_S)
 
     def _jog_refused(self, command: msg.JogCommand, error: ArmError) -> None:
         self._notify(f"jog {command.joint or command.axis}: refresh refused ({error.code}): {error.message}")
@@ -479,7 +481,7 @@ class Arm:
             self._keepalive.release()
             self._let_go()
         elif not goal.done():
-            self._call(self.keys.trajectory_cancel, {"goal": goal.id})
+            self._call(self.keys.trajectory_cancel, msg.CancelRequest(goal.id), msg.CancelReply)
 
     def _cancel_running(self) -> None:
         """After Ctrl-C outside `wait()`: stop the goal that runs now, if any."""
@@ -488,19 +490,19 @@ class Arm:
             running = self._trajectory.goal if self._trajectory is not None else None
         if running is not None:
             try:
-                self._call(self.keys.trajectory_cancel, {"goal": running})
+                self._call(self.keys.trajectory_cancel, msg.CancelRequest(running), msg.CancelReply)
             except ArmError as exc:
                 log.warning("cancel after Ctrl-C: %s", exc)
 
-    def _estop(self, action: str) -> dict[str, bool]:
+    def _estop(self, action: EstopAction) -> dict[str, bool]:
         if self._closed:
             raise ArmError("disconnected", "this arm's connection is closed")
         self._keepalive.release()
-        replies = transport.call_all(self.session, self.keys.estop, {"action": action})
+        replies = transport.call_all(self.session, self.keys.estop, EstopRequest(action), EstopReply)
         errors = [r for r in replies if isinstance(r, ArmError)]
         if errors:
             raise errors[0]
-        answered = {str(r.get("service")): bool(r.get("engaged")) for r in replies if isinstance(r, dict)}
+        answered = {r.service: r.engaged for r in replies if isinstance(r, EstopReply)}
         expected = transport.alive_services(self.session, self.keys) & set(ESTOP_SERVICES)
         missing = sorted(expected - answered.keys())
         if not answered or missing:
@@ -520,11 +522,12 @@ class Watch(Generic[T]):
         self,
         session: zenoh.Session,
         key: str,
-        decode: Callable[[dict[str, Any]], T],
+        schema: type[Any],
         callback: Callable[[T], None] | None,
+        convert: Callable[[Any], T] | None = None,
     ) -> None:
         on_sample = None if callback is None else (lambda value, _key: callback(value))
-        self._watcher = Watcher(session, key, decode, on_sample)
+        self._watcher: Watcher[T] = Watcher(session, key, schema, on_sample, convert=convert)
 
     def __iter__(self) -> Iterator[T]:
         return iter(self._watcher)

@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from contextlib import ExitStack
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -25,6 +25,7 @@ from armctl.shared.keys import ArmKeys
 DEFAULT_QUERY_TIMEOUT_S = 2.0
 ZENOH_CONFIG_ENV = "ARMCTL_ZENOH_CONFIG"
 TLS = "transport/link/tls"
+T = TypeVar("T")
 
 
 def tls_endpoints(endpoints: Sequence[str]) -> list[str]:
@@ -119,39 +120,58 @@ def resolve(args: argparse.Namespace) -> tuple[ArmConfig, ArmKeys, list[str]]:
     return resolve_endpoints(args.config, args.arm, args.connect)
 
 
-def _replies(session: zenoh.Session, key: str, request: dict[str, Any] | None, timeout: float, target: Any):
+Request = codec.Message | Mapping[str, Any] | None  # a Mapping: a raw map, for probing the wire in tests and tools
+
+
+def _replies(session: zenoh.Session, key: str, request: Request, timeout: float, target: Any):
     payload = codec.encode(request) if request is not None else None
     # No consolidation: several queryables answer on the same key (e-stop), and AUTO keeps only one.
-    return session.get(key, payload=payload, timeout=timeout, target=target, consolidation=zenoh.ConsolidationMode.NONE)
+    return session.get(
+        key,
+        payload=payload,
+        encoding=codec.ENCODING if payload is not None else None,
+        timeout=timeout,
+        target=target,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
 
 
-def _decode_reply(reply: zenoh.Reply) -> dict[str, Any]:
+def _decode_reply(reply: zenoh.Reply, schema: type[T]) -> T:
     if reply.ok is not None:
-        return codec.decode(reply.ok.payload.to_bytes())
+        return codec.decode(reply.ok.payload.to_bytes(), schema)
     try:
-        error = codec.decode(reply.err.payload.to_bytes())
-    except ValueError as exc:  # the codec's own error: not even a map
+        error = codec.decode(reply.err.payload.to_bytes(), codec.ErrorReply)
+    except ValueError as exc:  # the codec's own error: not an error reply at all
         raise ArmError("error", reply.err.payload.to_string()) from exc
-    raise ArmError(str(error.get("code", "error")), str(error.get("message", "")))
+    raise ArmError(error.code, error.message)
 
 
 def call(
-    session: zenoh.Session, key: str, request: dict[str, Any] | None = None, timeout: float = DEFAULT_QUERY_TIMEOUT_S
-) -> dict[str, Any]:
-    """One request to one service: its reply map, or ArmError (its error reply; NoReply for none)."""
+    session: zenoh.Session,
+    key: str,
+    request: Request = None,
+    schema: type[T] = Any,  # type: ignore[assignment]
+    timeout: float = DEFAULT_QUERY_TIMEOUT_S,
+) -> T:
+    """One request to one service: its reply decoded into `schema`, or ArmError (its error reply;
+    NoReply for none). Without a schema the reply is plain values (tests and `armctl echo`)."""
     for reply in _replies(session, key, request, timeout, zenoh.QueryTarget.BEST_MATCHING):
-        return _decode_reply(reply)
+        return _decode_reply(reply, schema)
     raise ArmError("no_reply", f"no service answered on {key} within {timeout:g} s")
 
 
 def call_all(
-    session: zenoh.Session, key: str, request: dict[str, Any] | None = None, timeout: float = DEFAULT_QUERY_TIMEOUT_S
-) -> list[dict[str, Any] | ArmError]:
+    session: zenoh.Session,
+    key: str,
+    request: Request = None,
+    schema: type[T] = Any,  # type: ignore[assignment]
+    timeout: float = DEFAULT_QUERY_TIMEOUT_S,
+) -> list[T | ArmError]:
     """A request to every queryable on the key (e-stop reaches trajectory and gateway alike)."""
-    results: list[dict[str, Any] | ArmError] = []
+    results: list[T | ArmError] = []
     for reply in _replies(session, key, request, timeout, zenoh.QueryTarget.ALL):
         try:
-            results.append(_decode_reply(reply))
+            results.append(_decode_reply(reply, schema))
         except ArmError as exc:
             results.append(exc)
     return results

@@ -27,7 +27,8 @@ _CLOSED = object()
 
 
 class Watcher(Generic[T]):
-    """A subscriber on `key` (wildcards allowed) whose samples become `decode(map)`.
+    """A subscriber on `key` (wildcards allowed) whose samples are decoded into `schema` (and
+    become `convert(message)` when given).
 
     `on_sample(value, key)` runs on zenoh's thread for each good sample; `on_error(key, words)` for
     each dropped one. `latest` is the newest value (per key in `by_key`)."""
@@ -36,16 +37,18 @@ class Watcher(Generic[T]):
         self,
         session: zenoh.Session,
         key: str,
-        decode: Callable[[dict[str, Any]], T],
+        schema: type[Any],
         on_sample: Callable[[T, str], None] | None = None,
         on_error: Callable[[str, str], None] | None = None,
+        convert: Callable[[Any], T] | None = None,
     ) -> None:
         self.key = key
         self.latest: T | None = None
         self.received_at = 0.0  # time.monotonic() of the latest
         self.count = 0
         self.by_key: dict[str, T] = {}  # read it through per_key()
-        self._decode = decode
+        self._schema = schema
+        self._convert = convert
         self._on_sample = on_sample
         self._on_error = on_error
         self._cond = threading.Condition()
@@ -56,7 +59,9 @@ class Watcher(Generic[T]):
     def _on(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            value = self._decode(codec.decode(sample.payload.to_bytes()))
+            value = codec.decode(sample.payload.to_bytes(), self._schema)
+            if self._convert is not None:
+                value = self._convert(value)
         except ValueError as exc:  # an ArmError('malformed') or a ConfigError: a bad message
             self._dropped(key, str(exc))
             return
@@ -144,9 +149,9 @@ def _put_dropping_oldest(q: queue.Queue[Any], item: Any) -> None:
                 q.get_nowait()
 
 
-def first_sample(session: zenoh.Session, key: str, decode: Callable[[dict[str, Any]], T], timeout: float) -> T | None:
+def first_sample(session: zenoh.Session, key: str, schema: type[T], timeout: float) -> T | None:
     """The next valid sample on `key`, decoded, or None within `timeout`."""
-    watcher = Watcher(session, key, decode)
+    watcher: Watcher[T] = Watcher(session, key, schema)
     try:
         return watcher.wait_for(lambda _: True, timeout)
     finally:

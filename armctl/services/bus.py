@@ -12,7 +12,7 @@ import os
 import sys
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -24,29 +24,34 @@ from armctl.shared.keys import ArmKeys
 REALTIME_PRIORITY = 10  # SCHED_FIFO priority of a timing-critical process, when the system grants it
 GIL_SWITCH_INTERVAL_S = 0.0005  # a thread waits at most this long for another thread's GIL
 
+T = TypeVar("T")
 
-def reply_ok(query: zenoh.Query, message: dict[str, Any]) -> None:
-    query.reply(query.key_expr, codec.encode(message))
+
+def reply_ok(query: zenoh.Query, message: codec.Message) -> None:
+    query.reply(query.key_expr, codec.encode(message), encoding=codec.ENCODING)
 
 
 def reply_error(query: zenoh.Query, error: ArmError) -> None:
-    query.reply_err(codec.encode({"code": error.code, "message": logs.bounded(error.message)}))
+    error_reply = codec.ErrorReply(error.code, logs.bounded(error.message))
+    query.reply_err(codec.encode(error_reply), encoding=codec.ENCODING)
 
 
-def request_payload(query: zenoh.Query) -> dict[str, Any]:
-    """The decoded request map of a query (empty when it carries no payload)."""
-    return codec.decode(query.payload.to_bytes()) if query.payload is not None else {}
+def request_payload(query: zenoh.Query, schema: type[T]) -> T:
+    """The validated request of a query (no payload is an empty map)."""
+    return codec.decode(query.payload.to_bytes() if query.payload is not None else b"", schema)
 
 
-def serve(handler: Callable[[dict[str, Any]], dict[str, Any]], name: str, log: Callable[[str], None]):
-    """A queryable callback around `handler(request) -> reply`: bad requests get an error reply
-    and a log line (bounded, and rate-limited with a count); nothing a client sends can raise out
-    of the callback."""
+def serve(
+    handler: Callable[[T], codec.Message], schema: type[T], name: str, log: Callable[[str], None]
+) -> Callable[[zenoh.Query], None]:
+    """A queryable callback around `handler(request) -> reply`, the request decoded into `schema`:
+    bad requests get an error reply and a log line (bounded, and rate-limited with a count);
+    nothing a client sends can raise out of the callback."""
     limited = logs.RateLimitedLog(log)
 
     def callback(query: zenoh.Query) -> None:
         try:
-            reply_ok(query, handler(request_payload(query)))
+            reply_ok(query, handler(request_payload(query, schema)))
         except ArmError as exc:
             limited(f"{name}: rejected request", f"{name}: rejected request: {exc}")
             reply_error(query, exc)
@@ -58,11 +63,15 @@ def serve(handler: Callable[[dict[str, Any]], dict[str, Any]], name: str, log: C
 
 
 def subscriber_callback(
-    name: str, handle: Callable[[dict[str, Any]], None], log: Callable[[str], None], peer: PeerFilter | None = None
+    name: str,
+    schema: type[T],
+    handle: Callable[[T], None],
+    log: Callable[[str], None],
+    peer: PeerFilter | None = None,
 ) -> Callable[[zenoh.Sample], None]:
-    """A subscriber callback around `handle(message)`: it drops what is not from `peer` (the owner
-    of the key) or does not decode, with a bounded, rate-limited log line; nothing a publisher
-    sends can raise out of the callback."""
+    """A subscriber callback around `handle(message)`, the sample decoded into `schema`: it drops
+    what is not from `peer` (the owner of the key) or does not decode, with a bounded,
+    rate-limited log line; nothing a publisher sends can raise out of the callback."""
     limited = logs.RateLimitedLog(log)
 
     def callback(sample: zenoh.Sample) -> None:
@@ -70,7 +79,7 @@ def subscriber_callback(
             limited(f"{name}: ignored a sample", f"{name}: ignored a sample {why}")
             return
         try:
-            handle(codec.decode(sample.payload.to_bytes()))
+            handle(codec.decode(sample.payload.to_bytes(), schema))
         except ValueError as exc:  # codec.MessageError, ConfigError: a bad message
             limited(f"{name}: ignored a bad message", f"{name}: ignored a bad message: {exc}")
         except Exception as exc:  # a bug must not silence the subscriber
@@ -104,11 +113,12 @@ class SourcedPublisher:
     which session sent them (PeerFilter)."""
 
     def __init__(self, session: zenoh.Session, key: str, **options: Any) -> None:
-        self._publisher = session.declare_publisher(key, **options)
+        self._publisher = session.declare_publisher(key, encoding=codec.ENCODING, **options)
         self._sequence = itertools.count()
 
-    def put(self, payload: bytes) -> None:
-        self._publisher.put(payload, source_info=zenoh.SourceInfo(self._publisher.id, next(self._sequence)))
+    def put(self, message: codec.Message) -> None:
+        source = zenoh.SourceInfo(self._publisher.id, next(self._sequence))
+        self._publisher.put(codec.encode(message), source_info=source)
 
     def undeclare(self) -> None:
         self._publisher.undeclare()

@@ -48,14 +48,19 @@ from armctl.shared.clocksync import ClockSync, Fit
 from armctl.shared.config import ArmConfig, ConfigError
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
+from armctl.shared.messages.fields import joints
 from armctl.shared.messages.joints import (
+    ClockReport,
     DeviceStatus,
+    EstopReply,
+    EstopRequest,
+    FirmwareInfo,
     JointCommand,
     JointState,
-    decode_estop_request,
-    decode_servo_request,
-    estop_reply,
-    servo_message,
+    ServoReply,
+    ServoRequest,
+    apply_servo_request,
+    servo_reply,
 )
 from armctl.shared.schedule import FrameScheduler, earliest_frame
 from armctl.shared.setpoints import STALE_S, SetpointPolicy
@@ -125,7 +130,7 @@ class Gateway:
         self._last_command_at: float | None = None  # monotonic, while the stream is live
         self._state_seq = 0
         self._device = port_spec
-        self._firmware: dict[str, Any] | None = None
+        self._firmware: FirmwareInfo | None = None
         self._message = "starting"
         self._limited = logs.RateLimitedLog(log)  # a bad stream runs at 50 Hz: one line and a count
         self._threads: list[threading.Thread] = []
@@ -155,7 +160,7 @@ class Gateway:
 
     def on_command(self, payload: bytes) -> None:
         try:
-            cmd = JointCommand.from_message(codec.decode(payload))
+            cmd = codec.decode(payload, JointCommand)
         except codec.MessageError as exc:
             self.reject(None, f"malformed: {exc.message}")
             return
@@ -167,8 +172,9 @@ class Gateway:
             if reason is None and not (self._up and self.clock.ready):
                 return  # no link: nothing to refuse, the stream goes on without us
             if reason is None:
-                at = angles_to_pulses(self.joints, cmd.positions)
-                rate = angles_to_pulses(self.joints, cmd.positions + cmd.velocities) - at  # µs/s (affine map)
+                positions = np.asarray(cmd.positions)
+                at = angles_to_pulses(self.joints, positions)
+                rate = angles_to_pulses(self.joints, positions + cmd.velocities) - at  # µs/s (affine map)
                 pulses = np.clip(at, self.pulse_lo, self.pulse_hi)
                 fit = self.clock.fit
                 assert fit is not None
@@ -209,8 +215,8 @@ class Gateway:
             self._notify()
         self.log("trajectory service " + ("is alive" if alive else "is gone: not sending targets"))
 
-    def on_estop(self, request: dict[str, Any]) -> dict[str, Any]:
-        if decode_estop_request(request) == "engage":
+    def on_estop(self, request: EstopRequest) -> EstopReply:
+        if request.action == "engage":
             with self._lock:
                 self.policy.engage()
                 self.scheduler.clear()
@@ -221,7 +227,7 @@ class Gateway:
                 with contextlib.suppress(LinkError):  # the link thread reports it; link up re-sends
                     link.write(wire.Estop())
             self.log("e-stop engaged")
-            return estop_reply(SERVICE, True)
+            return EstopReply(SERVICE, True)
         with self._lock:
             link = self._link if self._up else None
             configured = self._configured
@@ -241,9 +247,9 @@ class Gateway:
             self._message = "e-stop reset"
             self._notify()
         self.log("e-stop reset")
-        return estop_reply(SERVICE, False)
+        return EstopReply(SERVICE, False)
 
-    def on_servo(self, request: dict[str, Any]) -> dict[str, Any]:
+    def on_servo(self, request: ServoRequest) -> ServoReply:
         """config/servo: a get answers the calibration in use; a set, validated as `armctl up`
         validates an arm file, is CONFIGUREd first (the firmware then clamps everything it plays,
         queued frames too, to the new limits' pulses), then converts every frame planned from now
@@ -251,9 +257,9 @@ class Gateway:
         A refusal (bad calibration, no link, latched e-stop, the firmware's no) changes nothing."""
         with self._calibrating:
             with self._lock:
-                changed = decode_servo_request(request, self.config)
+                changed = apply_servo_request(request, self.config)
                 if changed is None:
-                    return servo_message(self.config)
+                    return servo_reply(self.config)
                 link, configured = (self._link, self._configured) if self._up else (None, False)
             if link is None:
                 raise ArmError("link_down", "the device is not connected; nothing changed")
@@ -276,7 +282,7 @@ class Gateway:
                 self._message = "servo calibration changed"
                 self._notify()
         self.log(f"servo calibration in use: pulse ranges {list(zip(frame.min_us, frame.max_us, strict=True))} µs")
-        return servo_message(changed)
+        return servo_reply(changed)
 
     # ---- the device (the link's reader thread) -------------------------------------------------
 
@@ -315,7 +321,7 @@ class Gateway:
                     seq=self._state_seq,
                     stamp=self.clock.local(frame * FRAME_S) + time.time() - time.monotonic(),
                     frame=frame,
-                    positions=pulses_to_angles(self.joints, np.array(state.pulses_us)),
+                    positions=joints(pulses_to_angles(self.joints, np.array(state.pulses_us))),
                     pulses_us=state.pulses_us,
                     command_seq=None if planned is None else planned.command_seq,
                     firmware_seq=state.last_seq,
@@ -389,16 +395,12 @@ class Gateway:
             clock=None if fit is None or not self._up or self._frame is None else self._clock_report(fit),
         )
 
-    def _clock_report(self, fit: Fit) -> dict[str, float]:
+    def _clock_report(self, fit: Fit) -> ClockReport:
         """The clock sync for device/status: host minus device time at the device's latest frame (it
         moves as the device lags or gains), the device's rate against the host's, the samples taken."""
         assert self._frame is not None
         now = self._frame * FRAME_S
-        return {
-            "offset_s": fit.local(now) - now,
-            "drift_ppm": (1.0 / fit.rate - 1.0) * 1e6,
-            "samples": self.clock.count,
-        }
+        return ClockReport(fit.local(now) - now, (1.0 / fit.rate - 1.0) * 1e6, self.clock.count)
 
     # ---- the link -----------------------------------------------------------------------------
 
@@ -439,12 +441,7 @@ class Gateway:
             raise LinkError(f"the firmware refused CONFIGURE ({error_name(refused)})")
         queue_len = hello.queue_len or wire.QUEUE_LEN
         with self._lock:
-            self._firmware = {
-                "protocol": hello.protocol_version,
-                "build": hello.build_id,
-                "joints": hello.joint_count,
-                "queue": queue_len,
-            }
+            self._firmware = FirmwareInfo(hello.protocol_version, hello.build_id, hello.joint_count, queue_len)
             self.scheduler = FrameScheduler(FRAME_S, wire.BATCH_MAX, queue_len)
             self.policy.restart(time.time())
             self._configured = refused is None
@@ -498,8 +495,8 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str
         config,
         port_spec,
         _log,
-        lambda s: states.put(codec.encode(s.to_message())),
-        lambda s: statuses.put(codec.encode(s.to_message())),
+        states.put,
+        statuses.put,
     )
 
     def on_command(sample: zenoh.Sample) -> None:
@@ -515,8 +512,8 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], port_spec: str
         session.liveliness().declare_subscriber(
             keys.alive("trajectory"), lambda s: gateway.on_trajectory(s.kind == zenoh.SampleKind.PUT), history=True
         ),
-        session.declare_queryable(keys.estop, bus.serve(gateway.on_estop, "estop", _log)),
-        session.declare_queryable(keys.config_servo, bus.serve(gateway.on_servo, "config/servo", _log)),
+        session.declare_queryable(keys.estop, bus.serve(gateway.on_estop, EstopRequest, "estop", _log)),
+        session.declare_queryable(keys.config_servo, bus.serve(gateway.on_servo, ServoRequest, "config/servo", _log)),
         states,
         statuses,
     ]

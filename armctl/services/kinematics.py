@@ -14,9 +14,10 @@ import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
+
 from armctl.client import transport
 from armctl.services import bus
-from armctl.shared import codec
 from armctl.shared.arm import ArmModel
 from armctl.shared.config import ArmConfig, ConfigError
 from armctl.shared.keys import ArmKeys
@@ -25,7 +26,6 @@ from armctl.shared.messages.joints import JointState
 from armctl.signals import wait_for_stop
 
 SERVICE = "kinematics"
-Publish = Callable[[dict[str, Any]], None]
 
 
 def log(text: str) -> None:
@@ -33,9 +33,11 @@ def log(text: str) -> None:
 
 
 class KinematicsService:
-    """The request handlers; `announce(map)` publishes a DH change, `publish_pose(map)` a pose."""
+    """The request handlers; `announce(table)` publishes a DH change, `publish_pose(pose)` a pose."""
 
-    def __init__(self, config: ArmConfig, announce: Publish, publish_pose: Publish) -> None:
+    def __init__(
+        self, config: ArmConfig, announce: Callable[[msg.DhTable], None], publish_pose: Callable[[msg.Pose], None]
+    ) -> None:
         self.config = config
         self.model = ArmModel.from_config(config)
         self.version = 1  # the arm file's table; each accepted set adds one
@@ -43,71 +45,66 @@ class KinematicsService:
         self._publish_pose = publish_pose
         self._lock = threading.Lock()  # orders DH changes; readers take self.model once per request
 
-    def fk(self, request: dict[str, Any]) -> dict[str, Any]:
-        q = msg.decode_joint_request(request)
+    def fk(self, request: msg.JointsRequest) -> msg.FkReply:
         model = self.model
-        transform = model.fk(q)
+        transform = model.fk(np.asarray(request.q))
         return msg.fk_reply(transform, model.pose_of(transform))
 
-    def jacobian(self, request: dict[str, Any]) -> dict[str, Any]:
-        q = msg.decode_joint_request(request)
+    def jacobian(self, request: msg.JointsRequest) -> msg.JacobianReply:
+        q = np.asarray(request.q)
         model = self.model
         return msg.jacobian_reply(model.jacobian(q), model.manipulability(q))
 
-    def ik(self, request: dict[str, Any]) -> dict[str, Any]:
+    def ik(self, request: msg.IkRequest) -> msg.IkReply:
         """An unreachable pose is a success: the reply says why nothing was chosen."""
-        decoded = msg.decode_ik_request(request)
-        model = self.model
-        if isinstance(decoded, msg.IkBatchRequest):
-            return msg.ik_batch_reply(model.ik_batch(decoded.poses, decoded.current))
-        return msg.ik_reply(model.ik(decoded.x, decoded.y, decoded.z, decoded.phi, decoded.current))
+        current = None if request.current is None else np.asarray(request.current)
+        return msg.ik_reply(self.model.ik(request.x, request.y, request.z, request.phi, current))
+
+    def ik_batch(self, request: msg.IkBatchRequest) -> msg.IkBatchReply:
+        return msg.ik_batch_reply(self.model.ik_batch(np.asarray(request.poses), request.current_array()))
 
     def announce(self) -> None:
         """Publish the table in use: after a (re)start too, so a client left on a runtime table
         that this process no longer has hears of it."""
         with self._lock:
-            self._announce(msg.dh_message(self.config.dh, self.version))
+            self._announce(msg.dh_table(self.config.dh, self.version))
 
-    def config_dh(self, request: dict[str, Any]) -> dict[str, Any]:
+    def config_dh(self, request: msg.DhRequest) -> msg.DhTable:
         with self._lock:
-            changed = msg.decode_dh_request(request, self.config)
+            changed = msg.apply_dh_request(request, self.config)
             if changed is None:
-                return msg.dh_message(self.config.dh, self.version)
+                return msg.dh_table(self.config.dh, self.version)
             self.config, self.model, self.version = changed, ArmModel.from_config(changed), self.version + 1
-            reply = msg.dh_message(changed.dh, self.version)
+            reply = msg.dh_table(changed.dh, self.version)
             self._announce(reply)  # under the lock: announcements go out in version order
         log(f"DH table version {self.version} in use and announced")
         return reply
 
-    def on_joint_state(self, message: dict[str, Any]) -> None:
-        state = JointState.from_message(message)
-        pose = self.model.pose(state.positions)
-        self._publish_pose(msg.Pose(state.stamp, pose[:3], float(pose[3]), state.positions).to_message())
+    def on_joint_state(self, state: JointState) -> None:
+        pose = self.model.pose(np.asarray(state.positions))
+        x, y, z, phi = pose.tolist()
+        self._publish_pose(msg.Pose(state.stamp, (x, y, z), phi, state.positions))
 
 
 def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str]) -> None:
     session = transport.open_session(connect)
     poses = bus.SourcedPublisher(session, keys.pose)
     announcements = bus.SourcedPublisher(session, keys.config_dh)
-    service = KinematicsService(
-        config,
-        announce=lambda m: announcements.put(codec.encode(m)),
-        publish_pose=lambda m: poses.put(codec.encode(m)),
-    )
+    service = KinematicsService(config, announce=announcements.put, publish_pose=poses.put)
     gateway = bus.PeerFilter(session, keys, "gateway")  # joints/state: from it only
-
-    def on_state(message: dict[str, Any]) -> None:
-        service.on_joint_state(message)
-
     declared: list[Any] = [
         poses,
         announcements,
-        session.declare_queryable(keys.fk, bus.serve(service.fk, "fk", log)),
-        session.declare_queryable(keys.ik, bus.serve(service.ik, "ik", log)),
-        session.declare_queryable(keys.jacobian, bus.serve(service.jacobian, "jacobian", log)),
-        session.declare_queryable(keys.config_dh, bus.serve(service.config_dh, "config/dh", log)),
+        session.declare_queryable(keys.fk, bus.serve(service.fk, msg.JointsRequest, "fk", log)),
+        session.declare_queryable(keys.ik, bus.serve(service.ik, msg.IkRequest, "ik", log)),
+        session.declare_queryable(keys.ik_batch, bus.serve(service.ik_batch, msg.IkBatchRequest, "ik_batch", log)),
+        session.declare_queryable(keys.jacobian, bus.serve(service.jacobian, msg.JointsRequest, "jacobian", log)),
+        session.declare_queryable(keys.config_dh, bus.serve(service.config_dh, msg.DhRequest, "config/dh", log)),
         gateway.subscriber,
-        session.declare_subscriber(keys.joints_state, bus.subscriber_callback("joints/state", on_state, log, gateway)),
+        session.declare_subscriber(
+            keys.joints_state,
+            bus.subscriber_callback("joints/state", JointState, service.on_joint_state, log, gateway),
+        ),
     ]
     declared += bus.declare_alive(session, keys, SERVICE)
     service.announce()

@@ -427,8 +427,8 @@ class Stack:
         trajectory service's condition for taking a goal)."""
         assert self.session is not None
         keys = ArmKeys(self.opts.arm)
-        device = Watcher(self.session, keys.device_status, DeviceStatus.from_message)
-        joints = Watcher(self.session, keys.joints_state, JointState.from_message)
+        device = Watcher(self.session, keys.device_status, DeviceStatus)
+        joints = Watcher(self.session, keys.joints_state, JointState)
         try:
             while not (device.latest is not None and device.latest.link == "up" and joints.latest is not None):
                 dead = self.sup.first_dead()

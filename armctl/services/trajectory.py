@@ -49,11 +49,12 @@ from armctl.shared.clocksync import ClockSync
 from armctl.shared.config import MAX_RATE_HZ, ArmConfig, ConfigError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
-from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState, decode_estop_request, estop_reply
+from armctl.shared.messages.fields import MAX_DURATION_S, joints
+from armctl.shared.messages.joints import DeviceStatus, EstopReply, EstopRequest, JointCommand, JointState
+from armctl.shared.messages.kinematics import DhTable
 from armctl.signals import wait_for_stop
 
 SERVICE = "trajectory"
-FROM_REST = ("line", "waypoints")  # goal kinds planned from rest (a goal arriving in motion brakes first)
 SETTLE_TIMEOUT_S = 1.0  # after the plan ends, the measured state has this long to come within tolerance
 COMMAND_HISTORY = 512  # recent setpoints kept to compare the measured state with what it answers
 MAX_CATCH_UP_PERIODS = 2  # a late tick integrates at most this many periods of a jog (or the lead)
@@ -117,7 +118,7 @@ class TrajectoryService:
         self.ramp: tuple[tr.Motion, float] | None = None  # a brake to rest outside any goal, and its start
         self.last: msg.LastOutcome | None = None
         self.history: OrderedDict[int, np.ndarray] = OrderedDict()
-        self.status_at = -math.inf
+        self.status_due = -math.inf  # monotonic s of the next periodic status
         self.status_key: tuple[Any, ...] | None = None
 
     # ---------------------------------------------------------------- state
@@ -162,10 +163,13 @@ class TrajectoryService:
             progress = min(1.0, max(0.0, elapsed / goal.duration))
             left = max(0.0, goal.duration - elapsed)
         key = (self.state_name(), None if goal is None else goal.id, self.last)
-        if not force and key == self.status_key and now - self.status_at < 1.0 / msg.STATUS_RATE_HZ:
+        due = now >= self.status_due
+        if not (force or due or key != self.status_key):
             return
+        if due:  # on a fixed grid of 1/STATUS_RATE_HZ, whatever the ticks' phase; far behind: from now
+            period = 1.0 / msg.STATUS_RATE_HZ
+            self.status_due = self.status_due + period if now - self.status_due < period else now + period
         self.status_key = key
-        self.status_at = now
         self.publish_status(
             msg.TrajectoryStatus(
                 stamp=time.time(),
@@ -208,15 +212,15 @@ class TrajectoryService:
                 self._stop_stream("the gateway went away", now)
                 self._status(now, force=True)
 
-    def on_dh(self, rows: Sequence[Any]) -> None:
-        config = self.config.with_dh(rows, source=self.keys.config_dh)
+    def on_dh(self, table: DhTable) -> None:
+        config = self.config.with_dh(table.rows(), source=self.keys.config_dh)
         with self.lock:
             self.config = config
             self.model = ArmModel.from_config(config)
         log("switched to the new DH table")
 
-    def on_estop(self, request: dict[str, Any]) -> dict[str, Any]:
-        action = decode_estop_request(request)
+    def on_estop(self, request: EstopRequest) -> EstopReply:
+        action = request.action
         now = self.clock()
         with self.lock:
             if action == "engage":
@@ -228,22 +232,22 @@ class TrajectoryService:
                 self.estop = False
                 log("e-stop reset: the stream restarts from the measured state")
             self._status(now, force=True)
-            return estop_reply(SERVICE, self.estop)
+            return EstopReply(SERVICE, self.estop)
 
-    def on_cancel(self, request: dict[str, Any]) -> dict[str, Any]:
-        wanted = msg.decode_cancel_request(request)
+    def on_cancel(self, request: msg.CancelRequest) -> msg.CancelReply:
+        wanted = request.goal
         now = self.clock()
         with self.lock:
             goal = self.goal
             if goal is None or (wanted is not None and wanted != goal.id):
-                return msg.cancel_reply(None)
+                return msg.CancelReply(None)
             self._finish("cancelled", "cancelled by request", now)
-            return msg.cancel_reply(goal.id)
+            return msg.CancelReply(goal.id)
 
-    def on_goal(self, request: dict[str, Any]) -> dict[str, Any]:
-        request_goal = msg.GoalRequest.from_message(request)
+    def on_goal(self, request_goal: msg.GoalRequest) -> msg.GoalReply:
         try:
-            reply = self._plan_from_rest(request_goal) if request_goal.kind in FROM_REST else None
+            from_rest = isinstance(request_goal, msg.LineGoal | msg.WaypointsGoal)
+            reply = self._plan_from_rest(request_goal) if from_rest else None
             if reply is None:
                 with self.lock:
                     reply = self._accept(request_goal, self.clock())
@@ -256,7 +260,7 @@ class TrajectoryService:
 
     # ---------------------------------------------------------------- goals
 
-    def _plan_from_rest(self, request: msg.GoalRequest) -> dict[str, Any] | None:
+    def _plan_from_rest(self, request: msg.LineGoal | msg.WaypointsGoal) -> msg.GoalReply | None:
         """A line or waypoints from an arm at rest, planned outside the lock (a slow line or a long
         spline takes tens of ms, which must not stall the stream). None when the arm moves, or
         anything changed while planning: then the goal is planned under the lock."""
@@ -266,6 +270,7 @@ class TrajectoryService:
                 return None
             q0, version, model = self.q.copy(), self.version, self.model
         path, target = self._plan_at_rest(request, q0, model)
+        _check_duration(path.duration)
         with self.lock:
             if self.version != version:
                 return None
@@ -275,16 +280,19 @@ class TrajectoryService:
             return msg.goal_reply(goal.id, path.duration)
 
     def _plan_at_rest(
-        self, request: msg.GoalRequest, start: np.ndarray, model: ArmModel
+        self, request: msg.LineGoal | msg.WaypointsGoal, start: np.ndarray, model: ArmModel
     ) -> tuple[tr.Motion, np.ndarray]:
         """A line or waypoints from `start` at rest, every point checked before anything moves."""
-        if request.kind == "line":
-            path = tr.line(model, start, request.pose, request.speed, self.limits, request.profile, request.duration)
+        if isinstance(request, msg.LineGoal):
+            pose = request.pose.as_tuple()
+            path = tr.line(model, start, pose, request.speed, self.limits, request.profile, request.duration)
             return path, path.q[-1]
-        command = request.waypoints
-        assert command is not None
-        points = command.points if command.points is not None else wp.solve_poses(model, command.poses, start)
-        spline, stretched = wp.plan(start, points, self.limits, command.times, command.stops)
+        if request.points is not None:
+            points = np.asarray(request.points, dtype=float)
+        else:
+            points = wp.solve_poses(model, np.asarray(request.poses, dtype=float), start)
+        times = None if request.times is None else tuple(request.times)
+        spline, stretched = wp.plan(start, points, self.limits, times, tuple(sorted(set(request.stops))))
         if stretched:
             log(f"waypoints: the times are too short for the limits, stretched to {spline.duration:.3f} s")
         return spline, points[-1]
@@ -305,35 +313,40 @@ class TrajectoryService:
         if not self.streaming:
             self._seed()
 
-    def _accept(self, request: msg.GoalRequest, now: float) -> dict[str, Any]:
+    def _accept(self, request: msg.GoalRequest, now: float) -> msg.GoalReply:
         self._ready(now)
         plan = now + self.lead  # a new goal starts at the first setpoint not yet sent
         q0, v0 = self._state_at(plan)
-        if request.kind == "jog":
+        if isinstance(request, msg.JogGoal):
             return self._accept_jog(request.jog, q0, v0, plan)
         goal_id = uuid.uuid4().hex[:12]
-        if request.kind in FROM_REST:
+        if isinstance(request, msg.LineGoal | msg.WaypointsGoal):
             motion, target = self._from_rest(request, q0, v0)
         else:
-            target = request.positions if request.kind == "joints" else self._solve(request.pose, q0)
+            if isinstance(request, msg.JointsGoal):
+                target = np.asarray(request.positions, dtype=float)
+            else:
+                target = self._solve(request.pose, q0)
             motion, stretched = tr.move(q0, target, self.limits, request.profile, request.duration, v0)
             if stretched:
                 log(
                     f"goal {goal_id}: {request.duration:g} s is too short for the limits, stretched to "
                     f"{motion.duration:.3f} s"
                 )
+        _check_duration(motion.duration)
         self._take_over(Goal(goal_id, request.kind, plan, motion.duration, motion, np.asarray(target)), now)
         return msg.goal_reply(goal_id, motion.duration)
 
-    def _solve(self, pose: tuple[float, float, float, float] | None, current: np.ndarray) -> np.ndarray:
-        assert pose is not None
-        result = self.model.ik(*pose, current=current)
+    def _solve(self, pose: msg.PoseTarget, current: np.ndarray) -> np.ndarray:
+        result = self.model.ik(*pose.as_tuple(), current=current)
         if result.q is None:
             code = "limit" if any(b.reachable for b in result.branches) else "unreachable"
             raise codec.MessageError(code, result.reason or "no IK solution")
         return np.asarray(result.q)
 
-    def _from_rest(self, request: msg.GoalRequest, q0: np.ndarray, v0: np.ndarray) -> tuple[tr.Motion, np.ndarray]:
+    def _from_rest(
+        self, request: msg.LineGoal | msg.WaypointsGoal, q0: np.ndarray, v0: np.ndarray
+    ) -> tuple[tr.Motion, np.ndarray]:
         """A line or waypoints start at rest: a goal arriving in motion brakes first, and the path is
         checked from where the brake ends."""
         pieces: list[tr.Motion] = []
@@ -347,11 +360,8 @@ class TrajectoryService:
         motion: tr.Motion = pieces[0] if len(pieces) == 1 else tr.Plan(tuple(pieces))
         return motion, target
 
-    def _accept_jog(
-        self, command: msg.JogCommand | None, q0: np.ndarray, v0: np.ndarray, plan: float
-    ) -> dict[str, Any]:
+    def _accept_jog(self, command: msg.JogCommand, q0: np.ndarray, v0: np.ndarray, plan: float) -> msg.GoalReply:
         """A jog runs on plan time (now + lead), its refreshes too."""
-        assert command is not None
         goal = self.goal
         if goal is not None and goal.jog is not None and goal.jog.same_target(command.joint, command.axis):
             goal.jog.refresh(command.velocity, plan)
@@ -508,7 +518,15 @@ class TrajectoryService:
         if len(self.history) > COMMAND_HISTORY:
             self.history.popitem(last=False)
         goal = None if self.goal is None else self.goal.id
-        self.publish_command(JointCommand(self.seq, self.arm_time(plan), positions, self.v.copy(), goal))
+        self.publish_command(JointCommand(self.seq, self.arm_time(plan), joints(positions), joints(self.v), goal))
+
+
+def _check_duration(duration: float) -> None:
+    """A plan longer than a goal may last is refused, not played for days."""
+    if duration > MAX_DURATION_S:
+        raise codec.MessageError(
+            "too_long", f"the motion would take {duration:.0f} s, more than {MAX_DURATION_S:g} s: split it up"
+        )
 
 
 def run_stream(service: TrajectoryService, stop: threading.Event) -> None:
@@ -546,22 +564,13 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     statuses = bus.SourcedPublisher(session, keys.trajectory_status)
     gateway = bus.PeerFilter(session, keys, "gateway")  # joints/state and device/status: from it only
     kinematics = bus.PeerFilter(session, keys, "kinematics")  # config/dh announcements: from it only
-    service = TrajectoryService(
-        config,
-        keys,
-        rate_hz,
-        lambda c: commands.put(codec.encode(c.to_message())),
-        lambda s: statuses.put(codec.encode(s.to_message())),
-    )
+    service = TrajectoryService(config, keys, rate_hz, commands.put, statuses.put)
 
-    def on_state(m: dict[str, Any]) -> None:
-        service.on_joint_state(JointState.from_message(m), time.monotonic())
+    def on_state(state: JointState) -> None:
+        service.on_joint_state(state, time.monotonic())
 
-    def on_device(m: dict[str, Any]) -> None:
-        service.on_device(DeviceStatus.from_message(m), time.monotonic())
-
-    def on_dh(m: dict[str, Any]) -> None:
-        service.on_dh(msg.decode_dh_change(m)[0])
+    def on_device(status: DeviceStatus) -> None:
+        service.on_device(status, time.monotonic())
 
     def on_alive(sample: zenoh.Sample) -> None:
         service.on_gateway(sample.kind == zenoh.SampleKind.PUT, time.monotonic())
@@ -569,15 +578,21 @@ def run(config: ArmConfig, keys: ArmKeys, connect: Sequence[str], rate_hz: float
     declared: list[Any] = [
         gateway.subscriber,
         kinematics.subscriber,
-        session.declare_subscriber(keys.joints_state, bus.subscriber_callback("joints/state", on_state, log, gateway)),
-        session.declare_subscriber(keys.config_dh, bus.subscriber_callback("config/dh", on_dh, log, kinematics)),
         session.declare_subscriber(
-            keys.device_status, bus.subscriber_callback("device/status", on_device, log, gateway)
+            keys.joints_state, bus.subscriber_callback("joints/state", JointState, on_state, log, gateway)
+        ),
+        session.declare_subscriber(
+            keys.config_dh, bus.subscriber_callback("config/dh", DhTable, service.on_dh, log, kinematics)
+        ),
+        session.declare_subscriber(
+            keys.device_status, bus.subscriber_callback("device/status", DeviceStatus, on_device, log, gateway)
         ),
         session.liveliness().declare_subscriber(keys.alive("gateway"), on_alive, history=True),
-        session.declare_queryable(keys.trajectory_goal, bus.serve(service.on_goal, "goal", log)),
-        session.declare_queryable(keys.trajectory_cancel, bus.serve(service.on_cancel, "cancel", log)),
-        session.declare_queryable(keys.estop, bus.serve(service.on_estop, "estop", log)),
+        session.declare_queryable(keys.trajectory_goal, bus.serve(service.on_goal, msg.GoalRequest, "goal", log)),
+        session.declare_queryable(
+            keys.trajectory_cancel, bus.serve(service.on_cancel, msg.CancelRequest, "cancel", log)
+        ),
+        session.declare_queryable(keys.estop, bus.serve(service.on_estop, EstopRequest, "estop", log)),
         commands,
         statuses,
     ]

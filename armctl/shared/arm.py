@@ -255,6 +255,7 @@ class ArmModel:
         """(x, y, z, φ) of end-effector transform(s): (4,) or (N, 4); φ in (−π, π]."""
         t = np.asarray(transform, dtype=float)
         phi = np.arctan2(t[..., 2, 0], t[..., 2, 1])
+        phi = np.where(phi <= -np.pi, np.pi, phi)  # atan2(-0.0, -1) is −π; the pitch lies in (−π, π]
         return np.concatenate([t[..., :3, 3], phi[..., None]], axis=-1)
 
     def pose(self, q: Any) -> np.ndarray:

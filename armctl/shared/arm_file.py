@@ -9,13 +9,12 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
-from typing import Any
 
 import tomlkit
 
 from armctl.shared.calibration import calibrate_servo, check_config, reachable_range
 from armctl.shared.config import ArmConfig, ServoCalibration, parse_config
-from armctl.shared.messages.joints import servo_request
+from armctl.shared.messages.joints import ServoRequest, servo_request
 
 
 def with_servo_calibration(
@@ -65,7 +64,7 @@ class Calibration:
             lines.append(f"limits shrink to {lo:.1f}°..{hi:.1f}° (the servo cannot go beyond)")
         return lines
 
-    def request(self) -> dict[str, Any]:
+    def request(self) -> ServoRequest:
         """What config/servo takes to apply it to the running gateway."""
         return servo_request(self.joint, self.servo, self.limits)
 

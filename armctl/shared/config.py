@@ -14,13 +14,21 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from armctl.shared.messages.fields import (
+    MAX_ANGLE,
+    MAX_JOINT_ACCEL,
+    MAX_JOINT_SPEED,
+    MAX_LINK_M,
+    MIN_LINK_M,
+    PULSE_US_RANGE,
+)
+
 SEED_ARM_FILE = Path(__file__).resolve().parent.parent / "config" / "seed-arm.toml"
 JOINT_COUNT = 4
 MAX_RATE_HZ = 200.0
 # How far ahead the trajectory stamps each setpoint (the time it is for): at least two servo frames
 # plus the link's latency, at most what the firmware's queue holds (32 frames of 20 ms) with room.
 LEAD_MS_RANGE = (40, 500)
-PULSE_US_RANGE = (100, 3000)  # what an arm file may give as a servo's pulse at 0° and 180°
 # The structure this project's closed-form IK solves: a yaw base (alpha1 = 90°) carrying a planar
 # shoulder-elbow-wrist chain (alpha = 0, d = 0). Lengths are free.
 STRUCTURE_ALPHA_DEG = (90.0, 0.0, 0.0, 0.0)
@@ -142,10 +150,15 @@ def validate_dh(rows: Sequence[DHRow], source: str) -> None:
             )
         if i > 0 and row.d != 0:
             raise ConfigError(source, f"joint[{i + 1}].d", "must be 0: the shoulder, elbow and wrist share a plane")
-        if i in (1, 2) and row.a <= 0:
-            raise ConfigError(source, f"joint[{i + 1}].a", "must be > 0: upper arm and forearm need a length")
+        if i in (1, 2) and row.a < MIN_LINK_M:
+            why = f"must be at least {MIN_LINK_M * 1000:g} mm: upper arm and forearm need a length"
+            raise ConfigError(source, f"joint[{i + 1}].a", why)
         if i in (0, 3) and row.a < 0:
             raise ConfigError(source, f"joint[{i + 1}].a", "must be >= 0")
+        for name in ("a", "d"):
+            if abs(getattr(row, name)) > MAX_LINK_M:
+                why = f"must be at most {MAX_LINK_M * 1000:g} mm: no servo holds a longer link"
+                raise ConfigError(source, f"joint[{i + 1}].{name}", why)
 
 
 class _Reader:
@@ -168,12 +181,15 @@ class _Reader:
             raise ConfigError(self.source, self._key(key), "is missing")
         return default
 
-    def number(self, key: str, default: Any = None, *, positive: bool = False) -> float:
+    def number(self, key: str, default: Any = None, *, positive: bool = False, within: float = math.inf) -> float:
+        """A finite number, > 0 when `positive`, at most `within` from 0 (the bounds the messages have too)."""
         value = self._get(key, _REQUIRED if default is None else default)
         if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
             raise ConfigError(self.source, self._key(key), f"must be a finite number, got {value!r}")
         if positive and value <= 0:
             raise ConfigError(self.source, self._key(key), f"must be > 0, got {value!r}")
+        if abs(value) > within:
+            raise ConfigError(self.source, self._key(key), f"must lie within ±{within:g}, got {value!r}")
         return float(value)
 
     def integer(self, key: str, default: Any = None, *, lo: int, hi: int) -> int:
@@ -218,21 +234,22 @@ def _joint(table: Any, source: str, index: int) -> JointConfig:
         raise ConfigError(source, where, "must be a table")
     r = _Reader(table, source, f"{where}.")
     name = r.string("name", f"joint{index + 1}")
+    angle = math.degrees(MAX_ANGLE)
     dh = DHRow(
         a=r.number("a_mm") / 1000.0,
-        alpha=math.radians(r.number("alpha_deg")),
+        alpha=math.radians(r.number("alpha_deg", within=angle)),
         d=r.number("d_mm") / 1000.0,
-        theta_offset=math.radians(r.number("theta_offset_deg", 0.0)),
+        theta_offset=math.radians(r.number("theta_offset_deg", 0.0, within=angle)),
     )
-    lo, hi = r.number("min_deg"), r.number("max_deg")
-    home = r.number("home_deg", (lo + hi) / 2)
-    speed = r.number("max_speed_deg_s", positive=True)
-    accel = r.number("max_accel_deg_s2", positive=True)
+    lo, hi = r.number("min_deg", within=angle), r.number("max_deg", within=angle)
+    home = r.number("home_deg", (lo + hi) / 2, within=angle)
+    speed = r.number("max_speed_deg_s", positive=True, within=math.degrees(MAX_JOINT_SPEED))
+    accel = r.number("max_accel_deg_s2", positive=True, within=math.degrees(MAX_JOINT_ACCEL))
     s = r.table_of("servo")
     servo = ServoCalibration(
         pin=s.integer("pin", lo=0, hi=19),
         direction=s.integer("direction", 1, lo=-1, hi=1),
-        offset=math.radians(s.number("offset_deg", 0.0)),
+        offset=math.radians(s.number("offset_deg", 0.0, within=angle)),
         min_pulse_us=s.integer("min_pulse_us", 544, lo=PULSE_US_RANGE[0], hi=PULSE_US_RANGE[1]),
         max_pulse_us=s.integer("max_pulse_us", 2400, lo=PULSE_US_RANGE[0], hi=PULSE_US_RANGE[1]),
     )

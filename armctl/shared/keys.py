@@ -2,7 +2,7 @@
 
 The tree, for one arm (`<arm>` is the arm id from the arm file, `arm0` by default)::
 
-    armctl/<arm>/kinematics/fk | ik | jacobian   queryables          (kinematics)
+    armctl/<arm>/kinematics/fk | ik | ik_batch | jacobian   queryables (kinematics)
     armctl/<arm>/config/dh                       queryable get + put (kinematics); publication of changes
     armctl/<arm>/config/servo                    queryable get + set (gateway): its servo calibration
     armctl/<arm>/pose                            publication         (kinematics)
@@ -36,6 +36,11 @@ class ArmKeys:
     def _key(self, suffix: str) -> str:
         return f"{ROOT}/{self.arm}/{suffix}"
 
+    def named(self, key: str) -> str:
+        """A key as a person types it: a full key expression (`armctl/*/pose`) as it is, anything
+        else as a key of this arm (`pose` -> `armctl/<arm>/pose`)."""
+        return key if key == ROOT or key.startswith(f"{ROOT}/") else self._key(key)
+
     @property
     def fk(self) -> str:
         return self._key("kinematics/fk")
@@ -43,6 +48,10 @@ class ArmKeys:
     @property
     def ik(self) -> str:
         return self._key("kinematics/ik")
+
+    @property
+    def ik_batch(self) -> str:
+        return self._key("kinematics/ik_batch")
 
     @property
     def jacobian(self) -> str:

@@ -22,10 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from armctl.shared.config import JOINT_COUNT, ConfigError
-from armctl.shared.messages.trajectory import WaypointsCommand
+from armctl.shared.messages.fields import joints
+from armctl.shared.messages.trajectory import WaypointsGoal
 
 POSE_KEYS = ("x_mm", "y_mm", "z_mm", "phi_deg")
 FIELDS = frozenset({"name", "joints_deg", "pose", "stop", "time_s"})
@@ -140,12 +139,12 @@ def format_waypoints(waypoints: Sequence[Waypoint], arm_file: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def to_command(waypoints: Sequence[Waypoint], times_scale: float = 1.0) -> WaypointsCommand:
+def to_command(waypoints: Sequence[Waypoint], times_scale: float = 1.0) -> WaypointsGoal:
     """The waypoints goal that plays them once, in order (times divided by `times_scale`, a speed)."""
     if not waypoints:
         raise ValueError("no waypoints to play")
-    stops = tuple(i for i, w in enumerate(waypoints) if w.stop)
-    times = None if waypoints[0].time is None else tuple(w.time / times_scale for w in waypoints)
+    stops = [i for i, w in enumerate(waypoints) if w.stop]
+    times = None if waypoints[0].time is None else [w.time / times_scale for w in waypoints]
     if waypoints[0].joints is not None:
-        return WaypointsCommand(points=np.array([w.joints for w in waypoints]), times=times, stops=stops)
-    return WaypointsCommand(poses=np.array([w.pose for w in waypoints]), times=times, stops=stops)
+        return WaypointsGoal(points=[joints(w.joints) for w in waypoints], times=times, stops=stops)
+    return WaypointsGoal(poses=[w.pose for w in waypoints if w.pose is not None], times=times, stops=stops)

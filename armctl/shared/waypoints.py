@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 
 from armctl.shared.arm import ArmModel
+from armctl.shared.messages.fields import MAX_WAYPOINTS, MIN_DURATION_S
 from armctl.shared.trajectory import JUMP_FACTOR, PEAK_ACCEL, PEAK_SPEED, Limits, PlanError
 
-MAX_WAYPOINTS = 2000
-MIN_INTERVAL_S = 1e-3  # the shortest interval between two waypoints (duplicate points included)
+MIN_INTERVAL_S = MIN_DURATION_S  # the shortest interval between two waypoints (duplicate points included)
 TIMING_ROUNDS = 4  # rounds of per-interval stretching before the last, exact, uniform factor
 ROUND_STEP = (0.5, 2.0)  # how far one round may shrink or stretch an interval
 FIT_SPACING_S = 0.15  # s: a replay's waypoints are at least this far apart in the recording

@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
+import msgspec
 import numpy as np
 from textual import on, work
 from textual.app import App, ComposeResult, SystemCommand
@@ -31,7 +32,10 @@ from armctl.shared.calibration import pulses_to_angles
 from armctl.shared.config import ArmConfig, DHRow
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import SERVICES, ArmKeys
-from armctl.shared.messages.trajectory import GoalRequest, decode_goal_reply
+from armctl.shared.messages.fields import joints
+from armctl.shared.messages.joints import EstopReply, ServoReply, ServoRequest
+from armctl.shared.messages.kinematics import IkReply
+from armctl.shared.messages.trajectory import CancelReply, GoalReply, GoalRequest, JointsGoal, LineGoal, PoseTarget
 from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, to_command, waypoint_file
 from armctl.tui import client as ev
 from armctl.tui.widgets import (
@@ -68,12 +72,12 @@ class Client(Protocol):
 
     def start(self, sink: Callable[[Any], None]) -> None: ...
     def stop(self) -> None: ...
-    def ik(self, x: float, y: float, z: float, phi: float, current: Any) -> dict[str, Any]: ...
+    def ik(self, x: float, y: float, z: float, phi: float, current: Any) -> IkReply: ...
     def get_dh(self) -> tuple[tuple[DHRow, ...], Any]: ...
     def set_dh(self, rows: Any) -> tuple[tuple[DHRow, ...], Any]: ...
-    def set_servo(self, request: dict[str, Any]) -> dict[str, Any]: ...
-    def goal(self, request: GoalRequest) -> dict[str, Any]: ...
-    def cancel(self) -> dict[str, Any]: ...
+    def set_servo(self, request: ServoRequest) -> ServoReply: ...
+    def goal(self, request: GoalRequest) -> GoalReply: ...
+    def cancel(self) -> CancelReply: ...
     def estop(self, action: str) -> list[Any]: ...
     def jog_press(self, joint: int, velocity: float) -> None: ...
     def jog_release(self) -> None: ...
@@ -389,7 +393,7 @@ class ArmApp(App):
         self.run_call("E-stop", lambda: self.client.estop("engage"), self._estop_engaged)
 
     def _estop_engaged(self, replies: list[Any]) -> None:
-        self.estop_confirmed = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
+        self.estop_confirmed = sorted(r.service for r in replies if isinstance(r, EstopReply) and r.engaged)
         self._show_estop()
         confirmed = ", ".join(self.estop_confirmed) or "nobody"
         self.log_line(f"e-stop engaged; confirmed by {confirmed}", error=not self.estop_confirmed)
@@ -402,7 +406,7 @@ class ArmApp(App):
         self.push_screen(ConfirmReset(), answered)
 
     def _estop_reset(self, replies: list[Any]) -> None:
-        still = sorted(r["service"] for r in replies if isinstance(r, dict) and r.get("engaged"))
+        still = sorted(r.service for r in replies if isinstance(r, EstopReply) and r.engaged)
         errors = [r.message for r in replies if isinstance(r, ArmError)]
         if still or errors:
             self.log_line(f"e-stop reset refused: {', '.join(still + errors)}", error=True)
@@ -436,8 +440,8 @@ class ArmApp(App):
     def _send_goal(
         self, request: GoalRequest, target: np.ndarray | None, then: Callable[[str], None] | None = None
     ) -> None:
-        def accepted(reply: dict[str, Any]) -> None:
-            goal, duration = decode_goal_reply(reply)
+        def accepted(reply: GoalReply) -> None:
+            goal, duration = reply.goal, reply.duration
             if then is not None:
                 then(goal)
             self.target = target
@@ -458,7 +462,7 @@ class ArmApp(App):
             base = self.measured if self.measured is not None else self.model.home
             values = [self._number(f"#target-{i + 1}", f"{self.model.names[i]} target") for i in range(4)]
             target = np.array([base[i] if v is None else math.radians(v) for i, v in enumerate(values)])
-            request = GoalRequest("joints", positions=target, **self._motion_options())
+            request = JointsGoal(joints(target), **self._motion_options())
         except ValueError as exc:
             self._refuse(str(exc))
             return
@@ -466,7 +470,7 @@ class ArmApp(App):
 
     def action_home(self) -> None:
         try:
-            request = GoalRequest("joints", positions=self.model.home.copy(), **self._motion_options())
+            request = JointsGoal(joints(self.model.home), **self._motion_options())
         except ValueError as exc:
             self._refuse(str(exc))
             return
@@ -546,29 +550,29 @@ class ArmApp(App):
             return
         measured = self.measured
 
-        def solved(reply: dict[str, Any]) -> None:
+        def solved(reply: IkReply) -> None:
             why = "valid and nearest the measured angles"
-            if line and reply.get("q") is not None and measured is not None:
+            if line and reply.q is not None and measured is not None:
                 reply, why = self._line_branch(reply, measured)
             self.main.query_one(PoseEntry).show_solution(reply, why)
-            q = reply.get("q")
-            self.pose_solution = None if q is None else np.asarray(q, dtype=float)
+            self.pose_solution = None if reply.q is None else np.asarray(reply.q, dtype=float)
             self._redraw()
             if then is not None and self.pose_solution is not None:
                 then(self.pose_solution)
 
         self.run_call("pose solve", lambda: self.client.ik(x, y, z, phi, measured), solved)
 
-    def _line_branch(self, reply: dict[str, Any], measured: np.ndarray) -> tuple[dict[str, Any], str]:
+    def _line_branch(self, reply: IkReply, measured: np.ndarray) -> tuple[IkReply, str]:
         """The IK reply with the branch of the measured configuration chosen (a line keeps it), or
         nothing chosen and the reason when the target lies off that branch."""
         here = self.model.ik(*(float(c) for c in self.model.pose(measured)), current=measured).branches
         own = min((b for b in here if b.q is not None), key=lambda b: float(np.sum((np.asarray(b.q) - measured) ** 2)))
-        branch = reply["branches"][own.index]
-        if branch.get("valid"):
-            return {**reply, "chosen": own.index, "q": branch["q"]}, f"a line keeps the arm's branch ({own.name})"
+        branch = reply.branches[own.index]
+        if branch.valid:
+            kept = msgspec.structs.replace(reply, chosen=own.index, q=branch.q)
+            return kept, f"a line keeps the arm's branch ({own.name})"
         reason = f"a line cannot change IK branch, and the target is not reachable on the arm's ({own.name}): use Move"
-        return {**reply, "chosen": None, "q": None, "reason": reason}, ""
+        return msgspec.structs.replace(reply, chosen=None, q=None, reason=reason), ""
 
     def action_solve(self) -> None:
         self._solve_then(None)
@@ -581,7 +585,7 @@ class ArmApp(App):
         except ValueError as exc:
             self.main.query_one(PoseEntry).show_reason(str(exc))
             return
-        self._solve_then(lambda q: self._send_goal(GoalRequest("joints", positions=q, **options), q))
+        self._solve_then(lambda q: self._send_goal(JointsGoal(joints(q), **options), q))
 
     def action_move_line(self) -> None:
         """Solve on the arm's own branch (the one a line keeps) and ghost it, then run the line."""
@@ -594,7 +598,7 @@ class ArmApp(App):
         except ValueError as exc:
             self.main.query_one(PoseEntry).show_reason(str(exc))
             return
-        request = GoalRequest("line", pose=pose, profile=profile, speed=speed / 1000.0)
+        request = LineGoal(PoseTarget(*pose), profile=profile, speed=speed / 1000.0)
         self._solve_then(lambda q: self._send_goal(request, q), line=True)
 
     # -------------------------------------------------------------- teach-in
@@ -661,7 +665,7 @@ class ArmApp(App):
     def action_play_waypoints(self, loop: bool = False) -> None:
         """Play the waypoints once (or looped until c cancels) as one waypoints goal."""
         try:
-            request = GoalRequest("waypoints", waypoints=to_command(self.waypoints))
+            request = to_command(self.waypoints)
         except ValueError as exc:
             self._refuse(str(exc))
             return
@@ -692,7 +696,7 @@ class ArmApp(App):
         target = base.copy()
         j = joint - 1
         target[j] = min(max(target[j] + sign * math.radians(abs(step)), self.model.lower[j]), self.model.upper[j])
-        self._send_goal(GoalRequest("joints", positions=target), target)
+        self._send_goal(JointsGoal(joints(target)), target)
 
     # -------------------------------------------------------------- calibration
 
@@ -717,7 +721,7 @@ class ArmApp(App):
         target = (self.target if self.target is not None else self.measured).copy()
         target[j] = angle
         self.calibration_pulse = pulse
-        self._send_goal(GoalRequest("joints", positions=target), target)
+        self._send_goal(JointsGoal(joints(target)), target)
 
     def calibration_take(self, text: str) -> None:
         """The link sits at `text` degrees now: a reference at the measured pulse; two make a calibration."""

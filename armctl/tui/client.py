@@ -18,19 +18,37 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 
 from armctl.client import transport
 from armctl.client.jog import JogKeepAlive
 from armctl.client.watch import Watcher
+from armctl.shared.codec import Message
 from armctl.shared.config import DHRow
 from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys, parse_alive
-from armctl.shared.messages.joints import DeviceStatus, JointState
-from armctl.shared.messages.kinematics import Pose, dh_rows_message
-from armctl.shared.messages.trajectory import GoalRequest, JogCommand, TrajectoryStatus, decode_dh_change
+from armctl.shared.messages.fields import joints
+from armctl.shared.messages.joints import (
+    DeviceStatus,
+    EstopAction,
+    EstopReply,
+    EstopRequest,
+    JointState,
+    ServoReply,
+    ServoRequest,
+)
+from armctl.shared.messages.kinematics import DhRequest, DhTable, IkReply, IkRequest, Pose, dh_rows_message
+from armctl.shared.messages.trajectory import (
+    CancelReply,
+    CancelRequest,
+    GoalReply,
+    GoalRequest,
+    JogCommand,
+    JogGoal,
+    TrajectoryStatus,
+)
 from armctl.tui.jog import JogHold
 
 OPEN_TIMEOUT_MS = 1000
@@ -107,15 +125,15 @@ Event = (
     | JogProblem
 )
 Sink = Callable[[Event], None]
+T = TypeVar("T")
 
 
 # ------------------------------------------------------------------ payload decoding
 
 
-def decode_dh(message: dict[str, Any]) -> tuple[tuple[DHRow, ...], Any]:
+def decode_dh(table: DhTable) -> tuple[tuple[DHRow, ...], int]:
     """The DH table of a config/dh reply or publication: rows in SI, and the version."""
-    rows, version = decode_dh_change(message)
-    return tuple(rows), version
+    return tuple(table.rows()), table.version
 
 
 # ------------------------------------------------------------------ the client
@@ -182,16 +200,16 @@ class ArmClient:
         with self._lock:
             self._session = session
         self._set_connected(True)
-        subscriptions = (
-            (self.keys.joints_state, self._joints),
-            (self.keys.device_status, self._device),
-            (self.keys.trajectory_status, self._traj),
-            (self.keys.pose, self._pose),
-            (self.keys.config_dh, self._dh),
+        subscriptions: tuple[tuple[str, type[Any], Callable[[Any], Event]], ...] = (
+            (self.keys.joints_state, JointState, JointsUpdate),
+            (self.keys.device_status, DeviceStatus, self._device),
+            (self.keys.trajectory_status, TrajectoryStatus, TrajectoryUpdate),
+            (self.keys.pose, Pose, self._pose),
+            (self.keys.config_dh, DhTable, self._dh),
         )
         declared: list[Any] = [
-            Watcher(session, key, handle, lambda event, _key: self._emit(event), self._bad)
-            for key, handle in subscriptions
+            Watcher(session, key, schema, lambda event, _key: self._emit(event), self._bad, convert=handle)
+            for key, schema, handle in subscriptions
         ]
         declared.append(session.liveliness().declare_subscriber(self.keys.alive_any, self._alive, history=True))
         with self._lock:
@@ -227,24 +245,16 @@ class ArmClient:
     def _bad(self, key: str, words: str) -> None:
         self._emit(BadMessage(key, words))
 
-    def _joints(self, message: dict[str, Any]) -> JointsUpdate:
-        return JointsUpdate(JointState.from_message(message))
-
-    def _device(self, message: dict[str, Any]) -> DeviceUpdate:
-        status = DeviceStatus.from_message(message)
+    def _device(self, status: DeviceStatus) -> DeviceUpdate:
         self._device_seen = time.monotonic()
         self._device_stale = False
         return DeviceUpdate(status)
 
-    def _traj(self, message: dict[str, Any]) -> TrajectoryUpdate:
-        return TrajectoryUpdate(TrajectoryStatus.from_message(message))
+    def _pose(self, pose: Pose) -> PoseUpdate:
+        return PoseUpdate(pose.stamp, pose.position, pose.phi)
 
-    def _pose(self, message: dict[str, Any]) -> PoseUpdate:
-        pose = Pose.from_message(message)
-        return PoseUpdate(pose.stamp, tuple(pose.position.tolist()), pose.phi)
-
-    def _dh(self, message: dict[str, Any]) -> DhUpdate:
-        return DhUpdate(*decode_dh(message))
+    def _dh(self, table: DhTable) -> DhUpdate:
+        return DhUpdate(*decode_dh(table))
 
     def _alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -262,34 +272,32 @@ class ArmClient:
             raise ArmError("disconnected", f"not connected to the router ({', '.join(self.endpoints)})")
         return session
 
-    def call(self, key: str, request: dict[str, Any], timeout: float = QUERY_TIMEOUT_S) -> dict[str, Any]:
-        return transport.call(self._require(), key, request, timeout)
+    def call(self, key: str, request: Message, schema: type[T], timeout: float = QUERY_TIMEOUT_S) -> T:
+        return transport.call(self._require(), key, request, schema, timeout)
 
-    def ik(self, x: float, y: float, z: float, phi: float, current: Sequence[float] | None) -> dict[str, Any]:
-        request: dict[str, Any] = {"x": x, "y": y, "z": z, "phi": phi}
-        if current is not None:
-            request["current"] = [float(v) for v in current]
-        return self.call(self.keys.ik, request)
+    def ik(self, x: float, y: float, z: float, phi: float, current: Sequence[float] | None) -> IkReply:
+        request = IkRequest(x, y, z, phi, None if current is None else joints(current))
+        return self.call(self.keys.ik, request, IkReply)
 
-    def set_servo(self, request: dict[str, Any]) -> dict[str, Any]:
+    def set_servo(self, request: ServoRequest) -> ServoReply:
         """A joint's servo calibration to the running gateway (armctl/shared/arm_file.Calibration.request)."""
-        return self.call(self.keys.config_servo, request)
+        return self.call(self.keys.config_servo, request, ServoReply)
 
-    def get_dh(self) -> tuple[tuple[DHRow, ...], Any]:
-        return decode_dh(self.call(self.keys.config_dh, {}))
+    def get_dh(self) -> tuple[tuple[DHRow, ...], int]:
+        return decode_dh(self.call(self.keys.config_dh, DhRequest(), DhTable))
 
-    def set_dh(self, rows: Sequence[DHRow]) -> tuple[tuple[DHRow, ...], Any]:
-        return decode_dh(self.call(self.keys.config_dh, {"dh": dh_rows_message(rows)}))
+    def set_dh(self, rows: Sequence[DHRow]) -> tuple[tuple[DHRow, ...], int]:
+        return decode_dh(self.call(self.keys.config_dh, DhRequest(dh_rows_message(list(rows))), DhTable))
 
-    def goal(self, request: GoalRequest) -> dict[str, Any]:
-        return self.call(self.keys.trajectory_goal, request.to_message())
+    def goal(self, request: GoalRequest) -> GoalReply:
+        return self.call(self.keys.trajectory_goal, request, GoalReply)
 
-    def cancel(self) -> dict[str, Any]:
-        return self.call(self.keys.trajectory_cancel, {})
+    def cancel(self) -> CancelReply:
+        return self.call(self.keys.trajectory_cancel, CancelRequest(), CancelReply)
 
-    def estop(self, action: str) -> list[dict[str, Any] | ArmError]:
+    def estop(self, action: EstopAction) -> list[EstopReply | ArmError]:
         """Engage or reset at every e-stop queryable (trajectory and gateway)."""
-        return transport.call_all(self._require(), self.keys.estop, {"action": action}, QUERY_TIMEOUT_S)
+        return transport.call_all(self._require(), self.keys.estop, EstopRequest(action), EstopReply, QUERY_TIMEOUT_S)
 
     # -------------------------------------------------------------- jogging
 
@@ -307,7 +315,7 @@ class ArmClient:
             return self._jog.held(time.monotonic())
 
     def _send_jog(self, command: JogCommand) -> None:
-        self.call(self.keys.trajectory_goal, GoalRequest("jog", jog=command).to_message(), JOG_TIMEOUT_S)
+        self.call(self.keys.trajectory_goal, JogGoal(command), GoalReply, JOG_TIMEOUT_S)
 
     def _jog_refused(self, command: JogCommand, error: ArmError) -> None:
         with self._jog_lock:

@@ -24,6 +24,7 @@ from textual.widgets import Button, Checkbox, DataTable, Input, Label, ProgressB
 from armctl.shared.arm import ArmModel
 from armctl.shared.keys import SERVICES
 from armctl.shared.messages.joints import DeviceStatus
+from armctl.shared.messages.kinematics import IkReply
 from armctl.shared.messages.trajectory import TrajectoryStatus
 from armctl.shared.teach import Waypoint
 from armctl.tui.canvas import BrailleCanvas
@@ -84,8 +85,8 @@ class StatusBar(Horizontal):
             flags.set_classes("")
             return
         up = status.link == "up"
-        firmware = status.firmware or {}
-        version = f" fw{firmware.get('protocol', '?')} {firmware.get('build', '?')}" if firmware else ""
+        firmware = status.firmware
+        version = f" fw{firmware.protocol} {firmware.build}" if firmware else ""
         device.update(f"dev {'up' if up else 'down'}{version}")
         device.set_classes("-ok" if up else "-bad")
         device.tooltip = status.message or None
@@ -400,30 +401,27 @@ class PoseEntry(Vertical):
         table = self.query_one("#branches", DataTable)
         table.add_columns("branch", "ok", "θ1°", "θ2°", "θ3°", "θ4°")
 
-    def show_solution(self, reply: dict, why: str = "valid and nearest the measured angles") -> None:
+    def show_solution(self, reply: IkReply, why: str = "valid and nearest the measured angles") -> None:
         table = self.query_one("#branches", DataTable)
         table.clear()
         why_not = []
-        for index, branch in enumerate(reply.get("branches", [])):
-            q = branch.get("q")
-            angles = [fmt(math.degrees(v)) for v in q] if q else ["—"] * 4
-            name = branch.get("name", "")
-            if not branch.get("reachable"):
-                why_not.append(f"{name}: out of reach")
-            for v in branch.get("violations", []):
+        for index, branch in enumerate(reply.branches):
+            angles = [fmt(math.degrees(v)) for v in branch.q] if branch.q else ["—"] * 4
+            if not branch.reachable:
+                why_not.append(f"{branch.name}: out of reach")
+            for v in branch.violations:
                 why_not.append(
-                    f"{name}: {v['name']} {math.degrees(v['value']):.0f}° outside "
-                    f"[{math.degrees(v['lower']):.0f}°, {math.degrees(v['upper']):.0f}°]"
+                    f"{branch.name}: {v.name} {math.degrees(v.value):.0f}° outside "
+                    f"[{math.degrees(v.lower):.0f}°, {math.degrees(v.upper):.0f}°]"
                 )
-            mark = "▶ " if index == reply.get("chosen") else "  "
-            table.add_row(mark + name, "✓" if branch.get("valid") else "✗", *angles)
-        chosen = reply.get("chosen")
-        lines = [reply["reason"]] if reply.get("reason") else []
-        if chosen is not None:
+            mark = "▶ " if index == reply.chosen else "  "
+            table.add_row(mark + branch.name, "✓" if branch.valid else "✗", *angles)
+        lines = [reply.reason] if reply.reason else []
+        if reply.chosen is not None:
             lines.append(f"▶ chosen: {why}")
-        if reply.get("note"):
-            lines.append(reply["note"])
-        self.show_reason("\n".join(lines + why_not), bad=bool(reply.get("reason")))
+        if reply.note:
+            lines.append(reply.note)
+        self.show_reason("\n".join(lines + why_not), bad=bool(reply.reason))
 
     def show_reason(self, words: str, bad: bool = True) -> None:
         label = self.query_one("#ik-reason", Label)

@@ -36,7 +36,7 @@ from armctl.shared.calibration import pulses_to_angles
 from armctl.shared.config import SEED_ARM_FILE, ArmConfig, load_config
 from armctl.shared.keys import SERVICES, ArmKeys, parse_alive
 from armctl.shared.messages.joints import DeviceStatus, JointCommand, JointState
-from armctl.shared.messages.trajectory import GoalRequest, TrajectoryStatus
+from armctl.shared.messages.trajectory import JointsGoal, TrajectoryStatus
 from tests.conftest import ROOT, free_port, wait_for_port, wait_until
 from tests.instruments.serial_mitm import TO_DEVICE, TO_HOST, Mitm
 
@@ -217,7 +217,7 @@ class Recorder:
 
     def _sink(self, into: list[Stamped], kind: Any) -> Callable[[zenoh.Sample], None]:
         def on(sample: zenoh.Sample) -> None:
-            value = kind.from_message(codec.decode(sample.payload.to_bytes()))
+            value = codec.decode(sample.payload.to_bytes(), kind)
             with self.lock:
                 into.append(Stamped(time.time(), value))
 
@@ -361,8 +361,8 @@ class Stack:
 
     def goal(self, deg: tuple[float, ...], duration: float | None = None, session: zenoh.Session | None = None):
         """Send a joint goal (degrees); the reply map (raises ArmError on refusal)."""
-        request = GoalRequest("joints", positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
-        return transport.call(session or self.session, KEYS.trajectory_goal, request.to_message(), timeout=3.0)
+        request = JointsGoal(positions=np.radians(np.asarray(deg, dtype=float)), duration=duration)
+        return transport.call(session or self.session, KEYS.trajectory_goal, request, timeout=3.0)
 
     def under_way(self, goal_id: str, progress: float) -> None:
         """Wait until the trajectory's status says the goal is `progress` (0..1) through its plan."""

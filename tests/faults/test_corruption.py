@@ -65,7 +65,7 @@ class Streamer:
             pose = np.radians(POSES_DEG[(self.seq // PER_POSE) % len(POSES_DEG)])
             self.seq += 1
             stamp = time.time() + LEAD_S  # for a lead ahead, as the trajectory stamps
-            self.publisher.put(codec.encode(JointCommand(self.seq, stamp, pose, np.zeros(4)).to_message()))
+            self.publisher.put(codec.encode(JointCommand(self.seq, stamp, pose, np.zeros(4))))
             self.sent.append(tuple(pose))
             time.sleep(PERIOD_S)
 

@@ -78,7 +78,7 @@ def _estop_mid_move(stack: Stack) -> None:
     home = np.radians(HOME_DEG)
     for seq in range(10):
         stamp = time.time() + config.trajectory.lead  # for a lead ahead, as the trajectory stamps
-        publisher.put(codec.encode(JointCommand(10_000 + seq, stamp, home, np.zeros(4)).to_message()))
+        publisher.put(codec.encode(JointCommand(10_000 + seq, stamp, home, np.zeros(4))))
         time.sleep(1.0 / config.trajectory.rate_hz)
     publisher.undeclare()
     pulses = tuple(int(p) for p in angles_to_pulses(config.joints, home))

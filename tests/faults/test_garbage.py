@@ -9,7 +9,6 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
-import msgpack
 import numpy as np
 import zenoh
 
@@ -20,10 +19,11 @@ from armctl.shared.config import ConfigError
 from armctl.shared.messages import kinematics as kin
 from armctl.shared.messages import trajectory as traj
 from armctl.shared.messages.joints import (
+    EstopRequest,
     JointCommand,
     JointState,
-    decode_estop_request,
-    decode_servo_request,
+    ServoRequest,
+    apply_servo_request,
     servo_request,
 )
 from tests.conftest import wait_until
@@ -32,7 +32,7 @@ from tests.faults.conftest import HAVE_KINEMATICS, HOME_DEG, KEYS, Stack, record
 SEED = 7
 HOME = [math.radians(v) for v in HOME_DEG]
 HUGE = 100_000  # the codec's array limit: a 100 000-element array still decodes, then fails its shape
-Check = Callable[[dict[str, Any]], Any]
+Check = Callable[[bytes], Any]  # the service's own decoding (and checks) of a payload
 
 
 def mutations(template: dict[str, Any]) -> Iterator[dict[str, Any]]:
@@ -63,36 +63,40 @@ def generic(rng: random.Random) -> Iterator[bytes]:
     while found < 4:
         blob = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))
         try:
-            codec.decode(blob)
+            codec.decode_untyped(blob)
         except codec.MessageError:
             found += 1
             yield blob
     for value in ([1, 2, 3], "goal", 3.5, None, True, [math.nan] * 4):
-        yield msgpack.packb(value)
+        yield codec.encode(value)  # type: ignore[arg-type]
     yield bytes(rng.randrange(256) for _ in range(1_500_000))
+
+
+def schema(of: Any) -> Check:
+    return lambda payload: codec.decode(payload, of)
 
 
 def refused(check: Check, payload: bytes) -> bool:
     """Whether the service's own decoder refuses the payload (so it can never act on it)."""
     try:
-        check(codec.decode(payload))
+        check(payload)
     except (codec.MessageError, ConfigError, ValueError):
         return True
     return False
 
 
 def catalogue(template: dict[str, Any], check: Check, rng: random.Random) -> list[bytes]:
-    template = codec.decode(codec.encode(template))  # plain lists, as on the wire
-    payloads = list(generic(rng)) + [msgpack.packb(m, use_bin_type=True) for m in mutations(template)]
-    assert not refused(check, msgpack.packb(template)), "the template itself must be valid"
+    template = codec.decode_untyped(codec.encode(template))  # plain lists, as on the wire
+    payloads = list(generic(rng)) + [codec.encode(m) for m in mutations(template)]
+    assert not refused(check, codec.encode(template)), "the template itself must be valid"
     good = [p for p in payloads if refused(check, p)]
     assert len(good) >= 15, len(good)
     return good
 
 
 def command_check(stack: Stack) -> Check:
-    def check(m: dict[str, Any]) -> None:
-        cmd = JointCommand.from_message(m)
+    def check(payload: bytes) -> None:
+        cmd = codec.decode(payload, JointCommand)
         if limit_violations(stack.config.joints, cmd.positions) or time.time() - cmd.stamp > STALE_S:
             raise ValueError("refused by the gateway")
 
@@ -128,18 +132,19 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
     base = stack.config.joints[0]
     queries: list[tuple[str, dict[str, Any], Check, int]] = [
         (KEYS.trajectory_goal, {"kind": "joints", "positions": HOME, "duration": 0.5, "profile": "cubic"},
-         traj.GoalRequest.from_message, 1),
-        (KEYS.trajectory_cancel, {"goal": "nosuchgoal"}, traj.decode_cancel_request, 1),
-        (KEYS.estop, {"action": "engage"}, decode_estop_request, 2),
+         schema(traj.GoalRequest), 1),
+        (KEYS.trajectory_cancel, {"goal": "nosuchgoal"}, schema(traj.CancelRequest), 1),
+        (KEYS.estop, {"action": "engage"}, schema(EstopRequest), 2),
         (KEYS.config_servo, servo_request(0, base.servo, (base.min, base.max)),
-         lambda m: decode_servo_request(m, stack.config), 1),
+         lambda p: apply_servo_request(codec.decode(p, ServoRequest), stack.config), 1),
     ]  # fmt: skip
     if HAVE_KINEMATICS:
         queries += [
-            (KEYS.fk, {"q": HOME}, kin.decode_joint_request, 1),
-            (KEYS.jacobian, {"q": HOME}, kin.decode_joint_request, 1),
-            (KEYS.ik, {"x": 0.2, "y": 0.0, "z": 0.15, "phi": 0.0}, kin.decode_ik_request, 1),
-            (KEYS.config_dh, {"dh": rows}, lambda m: kin.decode_dh_request(m, stack.config), 1),
+            (KEYS.fk, {"q": HOME}, schema(kin.JointsRequest), 1),
+            (KEYS.jacobian, {"q": HOME}, schema(kin.JointsRequest), 1),
+            (KEYS.ik, {"x": 0.2, "y": 0.0, "z": 0.15, "phi": 0.0}, schema(kin.IkRequest), 1),
+            (KEYS.ik_batch, {"poses": [[0.2, 0.0, 0.15, 0.0]]}, schema(kin.IkBatchRequest), 1),
+            (KEYS.config_dh, {"dh": rows}, lambda p: kin.apply_dh_request(schema(kin.DhRequest)(p), stack.config), 1),
         ]
     t0 = time.time()
     mark = stack.log.mark()
@@ -155,16 +160,16 @@ def test_garbage_on_every_key_is_refused_logged_and_survived(stack: Stack) -> No
             assert len(replies) == repliers, f"{key}: {len(replies)} replies to {payload[:40]!r}"
             for reply in replies:
                 assert reply.ok is None, f"{key} accepted {payload[:60]!r}"
-                error = codec.decode(reply.err.payload.to_bytes())
+                error = codec.decode_untyped(reply.err.payload.to_bytes())
                 assert isinstance(error.get("code"), str) and isinstance(error.get("message"), str), error
         figures[key.split("/", 2)[2]] = len(payloads)
 
-    state = JointState(1, time.time(), np.array(HOME), (1472, 1472, 1008, 1472), 1, 1, 1).to_message()
-    command = JointCommand(1, time.time() + 5.0, np.array(HOME), np.zeros(4)).to_message()  # fresh for a while
+    state = JointState(1, time.time(), np.array(HOME), (1472, 1472, 1008, 1472), 1, 1, 1)
+    command = JointCommand(1, time.time() + 5.0, np.array(HOME), np.zeros(4))  # fresh for a while
     puts: list[tuple[str, dict[str, Any], Check]] = [
         (KEYS.joints_command, command, command_check(stack)),
-        (KEYS.joints_state, state, JointState.from_message),
-        (KEYS.config_dh, {"dh": rows, "version": 1}, lambda m: stack.config.with_dh(traj.decode_dh_change(m)[0])),
+        (KEYS.joints_state, state, schema(JointState)),
+        (KEYS.config_dh, {"dh": rows, "version": 1}, lambda p: stack.config.with_dh(schema(kin.DhTable)(p).rows())),
     ]
     counts: dict[str, int] = {}
     for key, template, check in puts:

@@ -47,7 +47,7 @@ def test_back_to_back_setpoints_each_reach_their_frames(
                 for _ in range(PER_BURST):
                     q = home + np.radians([RAMP_DEG_S * PERIOD_S * seq, 0.0, 0.0, 0.0])
                     stamp = start + PERIOD_S * seq
-                    publisher.put(codec.encode(JointCommand(seq + 1, stamp, q, np.zeros(4)).to_message()))
+                    publisher.put(codec.encode(JointCommand(seq + 1, stamp, q, np.zeros(4))))
                     published.append(angles_to_pulses(config.joints, q))
                     seq += 1
                 # on a fixed schedule: on a loaded host a sleep overshoots, and 20 overshoots added up

@@ -10,89 +10,51 @@ config/servo    queryable of the gateway: the servo calibration it converts with
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import replace
+from typing import Annotated, Literal
 
-import numpy as np
+import msgspec
 
-from armctl.shared import codec
 from armctl.shared.calibration import check_config
+from armctl.shared.codec import Message, MessageError
 from armctl.shared.config import ArmConfig, ConfigError, ServoCalibration
+from armctl.shared.messages.fields import (
+    JOINT_COUNT,
+    Angle,
+    CalibrationPulseUs,
+    Count,
+    GoalId,
+    JointNumber,
+    Joints,
+    JointSpeeds,
+    Pulses,
+    Stamp,
+    Text,
+)
 
-JOINTS = 4
-
-
-@dataclass(frozen=True)
-class JointCommand:
-    seq: int  # increases by one per setpoint of one publisher run
-    stamp: float  # s since the epoch on the arm clock (the gateway host's): when the arm is to be there
-    positions: np.ndarray  # (4,) rad
-    velocities: np.ndarray  # (4,) rad/s
-    goal: str | None = None  # id of the goal this setpoint belongs to; None while holding
-
-    FIELDS = frozenset({"seq", "stamp", "positions", "velocities", "goal"})
-
-    def to_message(self) -> dict[str, Any]:
-        return {
-            "seq": self.seq,
-            "stamp": self.stamp,
-            "positions": self.positions,
-            "velocities": self.velocities,
-            "goal": self.goal,
-        }
-
-    @classmethod
-    def from_message(cls, m: dict[str, Any]) -> JointCommand:
-        codec.check_fields(m, cls.FIELDS)
-        goal = m.get("goal")
-        if goal is not None and not isinstance(goal, str):
-            raise codec.MessageError("malformed", "field 'goal' must be a string or nil")
-        return cls(
-            seq=codec.integer(m, "seq"),
-            stamp=codec.number(m, "stamp"),
-            positions=codec.array(m, "positions", (JOINTS,)),
-            velocities=codec.array(m, "velocities", (JOINTS,)),
-            goal=goal,
-        )
+JOINTS = JOINT_COUNT
 
 
-@dataclass(frozen=True)
-class JointState:
-    seq: int  # the gateway's own count of state reports
-    stamp: float  # s since the epoch on the gateway host's clock: when the device frame started
-    positions: np.ndarray  # (4,) rad, measured (converted back from the firmware's pulses)
-    pulses_us: tuple[int, ...]  # the firmware's pulse per joint in that frame
-    command_seq: int | None  # seq of the joints/command that completed that frame's pulses
-    firmware_seq: int  # the wire sequence number of the last QUEUE_TARGETS the firmware took
-    frame: int  # the device's servo frame this state describes
+class JointCommand(Message):
+    """One setpoint of the stream."""
 
-    FIELDS = frozenset({"seq", "stamp", "frame", "positions", "pulses_us", "command_seq", "firmware_seq"})
+    seq: Count  # +1 per setpoint of one service run
+    stamp: Stamp  # the arm-clock time it is for: when the arm is to be at `positions` (now + lead_ms)
+    positions: Joints  # inside the joint limits
+    velocities: JointSpeeds  # the plan's; the gateway fills a frame whose setpoint is late from them
+    goal: GoalId | None = None  # the active goal's id; nil while holding or ramping down
 
-    def to_message(self) -> dict[str, Any]:
-        return {
-            "seq": self.seq,
-            "stamp": self.stamp,
-            "frame": self.frame,
-            "positions": self.positions,
-            "pulses_us": list(self.pulses_us),
-            "command_seq": self.command_seq,
-            "firmware_seq": self.firmware_seq,
-        }
 
-    @classmethod
-    def from_message(cls, m: dict[str, Any]) -> JointState:
-        codec.check_fields(m, cls.FIELDS)
-        pulses = codec.array(m, "pulses_us", (JOINTS,))
-        command_seq = m.get("command_seq")
-        return cls(
-            seq=codec.integer(m, "seq"),
-            stamp=codec.number(m, "stamp"),
-            frame=codec.integer(m, "frame"),
-            positions=codec.array(m, "positions", (JOINTS,)),
-            pulses_us=tuple(int(p) for p in pulses),
-            command_seq=None if command_seq is None else codec.integer(m, "command_seq"),
-            firmware_seq=codec.integer(m, "firmware_seq"),
-        )
+class JointState(Message):
+    """The measured joints of one device frame."""
+
+    seq: Count  # the gateway's count of state reports (since it started)
+    stamp: Stamp  # the arm-clock time the device frame `frame` started (via the clock sync)
+    positions: Joints  # joint angles converted back from `pulses_us`
+    pulses_us: Pulses  # what the firmware output in that frame per joint
+    command_seq: Count | None  # seq of the joints/command that completed the frame's pulses; nil: a hold
+    firmware_seq: Count  # the wire `last_seq`: the last QUEUE_TARGETS the firmware took an entry of
+    frame: Count  # the device's servo frame the state describes (20 ms frames since power-up)
 
 
 COUNTER_NAMES = (
@@ -110,147 +72,127 @@ COUNTER_NAMES = (
     "late_setpoints",  # gateway: setpoints that came too late for a frame they were for (dropped, never late)
     "extrapolated_frames",  # gateway: frames due before their setpoint came, from the previous one's velocity
 )
-CLOCK_FIELDS = frozenset({"offset_s", "drift_ppm", "samples"})
+CounterName = Literal[COUNTER_NAMES]  # type: ignore[valid-type]
 
 
-@dataclass(frozen=True)
-class DeviceStatus:
-    stamp: float
-    link: str  # "up" or "down"
-    port: str
-    firmware: dict[str, Any] | None  # {"protocol": int, "build": str, "joints": int} once said hello
-    estop: bool  # e-stop latched in the firmware
-    watchdog: bool  # the firmware's watchdog tripped (no valid frame within its timeout)
-    armed: bool  # the firmware drives the servos (it has had a first target)
-    counters: dict[str, int] = field(default_factory=dict)
-    message: str = ""  # the latest event in words (e.g. why the link is down)
-    # the clock sync while the link is up: host monotonic minus device time at its latest frame, s
-    # (offset_s), how much faster the device's clock runs than the host's (drift_ppm), samples taken
-    # since link up; nil while down
-    clock: dict[str, float] | None = None
+class FirmwareInfo(Message):
+    """What the firmware said in its latest HELLO."""
 
-    FIELDS = frozenset(
-        {"stamp", "link", "port", "firmware", "estop", "watchdog", "armed", "counters", "message", "clock"}
-    )
-
-    def to_message(self) -> dict[str, Any]:
-        return {
-            "stamp": self.stamp,
-            "link": self.link,
-            "port": self.port,
-            "firmware": self.firmware,
-            "estop": self.estop,
-            "watchdog": self.watchdog,
-            "armed": self.armed,
-            "counters": dict(self.counters),
-            "message": self.message,
-            "clock": None if self.clock is None else dict(self.clock),
-        }
-
-    @classmethod
-    def from_message(cls, m: dict[str, Any]) -> DeviceStatus:
-        codec.check_fields(m, cls.FIELDS)
-        firmware = m.get("firmware")
-        counters = m.get("counters", {})
-        if firmware is not None and not isinstance(firmware, dict):
-            raise codec.MessageError("malformed", "field 'firmware' must be a map or nil")
-        if not isinstance(counters, dict) or not all(
-            isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) for k, v in counters.items()
-        ):
-            raise codec.MessageError("malformed", "field 'counters' must map names to integers")
-        clock = m.get("clock")
-        if clock is not None and not (
-            isinstance(clock, dict)
-            and set(clock) == CLOCK_FIELDS
-            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in clock.values())
-        ):
-            raise codec.MessageError("malformed", f"field 'clock' must be nil or map {sorted(CLOCK_FIELDS)} to numbers")
-        flags = {}
-        for name in ("estop", "watchdog", "armed"):
-            if not isinstance(m.get(name), bool):
-                raise codec.MessageError("malformed", f"field {name!r} must be a boolean")
-            flags[name] = m[name]
-        return cls(
-            stamp=codec.number(m, "stamp"),
-            link=codec.string(m, "link", choices=("up", "down")),
-            port=codec.string(m, "port"),
-            firmware=firmware,
-            counters=counters,
-            message=codec.string(m, "message", ""),
-            clock=clock,
-            **flags,
-        )
+    protocol: Count  # its protocol version
+    build: Text  # its build id
+    joints: Count  # how many servos it drives
+    queue: Count  # its timed-target queue, frames
 
 
-ESTOP_ACTIONS = ("engage", "reset")
+class ClockReport(Message):
+    """The gateway's clock sync while the link is up."""
+
+    offset_s: Annotated[float, msgspec.Meta(ge=-1e10, le=1e10, extra={"unit": "s"})]  # host − device time
+    drift_ppm: Annotated[float, msgspec.Meta(ge=-1e6, le=1e6, extra={"unit": "ppm"})]  # device runs faster by
+    samples: Count  # taken since link up
 
 
-def decode_estop_request(m: dict[str, Any]) -> str:
-    """The action of an e-stop query: "engage" (the default, so an empty query stops) or "reset"."""
-    codec.check_fields(m, {"action"})
-    return codec.string(m, "action", "engage", choices=ESTOP_ACTIONS)
+class DeviceStatus(Message):
+    """The gateway's link to the device and what the firmware reports."""
+
+    stamp: Stamp  # when published (arm clock)
+    link: Literal["up", "down"]  # up: said hello, configured, reported a STATE
+    port: Text  # the port as given, `auto -> /dev/ttyACM0` when found by USB id
+    firmware: FirmwareInfo | None  # from the latest HELLO
+    estop: bool  # latched in the firmware, or engaged here while the link is down (sent on its return)
+    watchdog: bool  # the firmware's watchdog tripped: no valid frame within its timeout, servos holding
+    armed: bool  # the firmware pulses the servos (it has played a first target since power-up)
+    counters: dict[CounterName, Count] = msgspec.field(default_factory=dict)  # the counters below
+    message: Text = ""  # the latest event in words: why the link is down, a refused or late setpoint
+    clock: ClockReport | None = None  # the clock sync while the link is up; nil while down
 
 
-def estop_reply(service: str, engaged: bool) -> dict[str, Any]:
-    """Each e-stop queryable answers {"service": name, "engaged": bool}."""
-    return {"service": service, "engaged": engaged}
+EstopAction = Literal["engage", "reset"]
 
 
-SERVO_FIELDS = ("direction", "offset", "min_pulse_us", "max_pulse_us", "min", "max")
+class EstopRequest(Message):
+    """An e-stop query: "engage" (the default, so an empty query stops) or "reset"."""
+
+    action: EstopAction = "engage"  # engage latches at once; reset restarts from the measured state
 
 
-def servo_message(config: ArmConfig) -> dict[str, Any]:
-    """{"servo": 4 × {"direction" ±1, "offset" rad, "min_pulse_us", "max_pulse_us" µs, "min", "max"
-    rad}}: the calibration the gateway converts with, the reply to a get or a set of config/servo."""
-    return {
-        "servo": [
-            {
-                "direction": j.servo.direction,
-                "offset": j.servo.offset,
-                "min_pulse_us": j.servo.min_pulse_us,
-                "max_pulse_us": j.servo.max_pulse_us,
-                "min": j.min,
-                "max": j.max,
-            }
+class EstopReply(Message):
+    """Each e-stop queryable answers with its name and whether its e-stop is engaged."""
+
+    service: Literal["trajectory", "gateway"]  # which queryable answers
+    engaged: bool  # its e-stop after the request
+
+
+class ServoJoint(Message):
+    """One joint's calibration as the gateway converts with it."""
+
+    direction: Literal[1, -1]  # servo angle s = direction·θ + offset
+    offset: Angle  # the servo angle at joint angle 0
+    min_pulse_us: CalibrationPulseUs  # the pulse at servo 0°
+    max_pulse_us: CalibrationPulseUs  # the pulse at servo 180°
+    min: Angle  # the joint's lower limit
+    max: Angle  # the joint's upper limit
+
+
+class ServoReply(Message):
+    """The calibration in use, the reply to a get or a set of config/servo."""
+
+    servo: Annotated[list[ServoJoint], msgspec.Meta(min_length=JOINTS, max_length=JOINTS)]  # per joint, base first
+
+
+class ServoRequest(Message, omit_defaults=True):
+    """Empty: a get. A set names one joint and gives every field of its calibration."""
+
+    joint: JointNumber | None = None  # the joint to set, base first
+    direction: Literal[1, -1] | None = None  # servo angle s = direction·θ + offset
+    offset: Angle | None = None  # the servo angle at joint angle 0
+    min_pulse_us: CalibrationPulseUs | None = None  # the pulse at servo 0°
+    max_pulse_us: CalibrationPulseUs | None = None  # the pulse at servo 180°
+    min: Angle | None = None  # the joint's lower limit
+    max: Angle | None = None  # the joint's upper limit
+
+    def __post_init__(self) -> None:
+        given = [name for name in self.__struct_fields__ if getattr(self, name) is not None]
+        if given and len(given) != len(self.__struct_fields__):
+            missing = [name for name in self.__struct_fields__ if name not in given]
+            raise ValueError(f"a set needs every field: missing {', '.join(missing)}")
+
+
+def servo_reply(config: ArmConfig) -> ServoReply:
+    return ServoReply(
+        [
+            ServoJoint(j.servo.direction, j.servo.offset, j.servo.min_pulse_us, j.servo.max_pulse_us, j.min, j.max)
             for j in config.joints
         ]
-    }
+    )
 
 
-def decode_servo_request(m: dict[str, Any], config: ArmConfig) -> ArmConfig | None:
-    """None for a get (an empty request); for a set ({"joint": 1-4} and every field of
-    SERVO_FIELDS), the arm with that joint's servo calibration and limits replaced, validated as
-    `armctl up` validates an arm file (`invalid_calibration` naming the key and the problem)."""
-    codec.check_fields(m, {"joint", *SERVO_FIELDS})
-    if not m:
+def apply_servo_request(request: ServoRequest, config: ArmConfig) -> ArmConfig | None:
+    """None for a get; for a set, the arm with that joint's servo calibration and limits replaced,
+    validated as `armctl up` validates an arm file (`invalid_calibration` naming the key and the
+    problem)."""
+    if request.joint is None:
         return None
-    joint = codec.integer(m, "joint")
-    if not 1 <= joint <= JOINTS:
-        raise codec.MessageError("malformed", f"field 'joint' must be 1..{JOINTS}, got {joint}")
-    old = config.joints[joint - 1].servo
+    assert request.direction is not None and request.offset is not None
+    assert request.min_pulse_us is not None and request.max_pulse_us is not None
+    assert request.min is not None and request.max is not None
     servo = replace(
-        old,
-        direction=codec.integer(m, "direction"),
-        offset=codec.number(m, "offset"),
-        min_pulse_us=codec.integer(m, "min_pulse_us"),
-        max_pulse_us=codec.integer(m, "max_pulse_us"),
+        config.joints[request.joint - 1].servo,
+        direction=request.direction,
+        offset=request.offset,
+        min_pulse_us=request.min_pulse_us,
+        max_pulse_us=request.max_pulse_us,
     )
     try:
-        changed = config.with_servo(joint - 1, servo, (codec.number(m, "min"), codec.number(m, "max")))
+        changed = config.with_servo(request.joint - 1, servo, (request.min, request.max))
         check_config(changed)
     except ConfigError as exc:
-        raise codec.MessageError("invalid_calibration", f"{exc.key}: {exc.problem}; nothing changed") from None
+        raise MessageError("invalid_calibration", f"{exc.key}: {exc.problem}; nothing changed") from None
     return changed
 
 
-def servo_request(joint: int, servo: ServoCalibration, limits: tuple[float, float]) -> dict[str, Any]:
+def servo_request(joint: int, servo: ServoCalibration, limits: tuple[float, float]) -> ServoRequest:
     """The set request of joint `joint`'s (0-based) calibration and limits (rad)."""
-    return {
-        "joint": joint + 1,
-        "direction": servo.direction,
-        "offset": servo.offset,
-        "min_pulse_us": servo.min_pulse_us,
-        "max_pulse_us": servo.max_pulse_us,
-        "min": limits[0],
-        "max": limits[1],
-    }
+    return ServoRequest(
+        joint + 1, servo.direction, servo.offset, servo.min_pulse_us, servo.max_pulse_us, limits[0], limits[1]
+    )

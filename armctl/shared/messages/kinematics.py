@@ -1,205 +1,253 @@
 """Payloads of the kinematics service (see docs/protocol.md, section "Kinematics").
 
-kinematics/fk        query {"q"}                                    -> transform, position, pitch
-kinematics/ik        query {"x","y","z","phi","current"?}            -> every branch and the chosen one
-                     query {"poses","current"?}                      -> the same for many poses at once
-kinematics/jacobian  query {"q"}                                    -> 6×4 Jacobian and manipulability
-config/dh            query {} (get) or {"dh"} (set)                 -> {"dh", "version"}; a set is announced
-                     by a put of the same map on the same key
-pose                 publication, one per joints/state sample       {"stamp","position","phi","q"}
+kinematics/fk        query JointsRequest                -> FkReply: transform, position, pitch
+kinematics/ik        query IkRequest (one pose)         -> IkReply: every branch and the chosen one
+kinematics/ik_batch  query IkBatchRequest (many poses)  -> IkBatchReply: the same, as arrays
+kinematics/jacobian  query JointsRequest                -> JacobianReply: 6×4 Jacobian and manipulability
+config/dh            query DhRequest (empty: get)       -> DhTable; a set is announced by a put of it
+pose                 publication, one per joints/state sample
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Literal
 
+import msgspec
 import numpy as np
 
-from armctl.shared import codec
 from armctl.shared.arm import IkBatch, IkBranch, IkResult
+from armctl.shared.codec import Message, MessageError
 from armctl.shared.config import ArmConfig, ConfigError, DHRow
+from armctl.shared.messages.fields import (
+    JOINT_COUNT,
+    MAX_BATCH_POSES,
+    Angle,
+    Coordinate,
+    Count,
+    Joints,
+    JointsOut,
+    LinkLength,
+    LinkOffset,
+    Meters,
+    Pitch,
+    PoseRow,
+    Radians,
+    Stamp,
+    Text,
+    joints,
+)
 
-JOINTS = 4
+JOINTS = JOINT_COUNT
 DH_FIELDS = ("a", "alpha", "d", "theta_offset")
-FK_FIELDS = frozenset({"q"})
-IK_FIELDS = frozenset({"x", "y", "z", "phi", "current"})
-IK_BATCH_FIELDS = frozenset({"poses", "current"})
-MAX_BATCH_POSES = 4096  # the reply (about 210 bytes a pose) stays under the codec's 1 MiB limit
-
 
 # ------------------------------------------------------------------ fk and jacobian
 
 
-def decode_joint_request(m: dict[str, Any]) -> np.ndarray:
-    """The q (4,) rad of an fk or jacobian request."""
-    codec.check_fields(m, FK_FIELDS)
-    return codec.array(m, "q", (JOINTS,))
+class JointsRequest(Message):
+    """The joint angles of an fk or jacobian request (they need not be inside the limits)."""
+
+    q: Joints  # joint angles, base first (need not be inside the limits)
 
 
-def fk_reply(transform: np.ndarray, pose: np.ndarray) -> dict[str, Any]:
-    """{"T": 4×4 base-frame transform (m), "position": [x, y, z] m, "phi": pitch rad}."""
-    return {"T": transform.tolist(), "position": pose[:3].tolist(), "phi": float(pose[3])}
+class FkReply(Message):
+    """The tool frame of the joint angles."""
+
+    T: list[list[Meters]]  # 4×4 homogeneous transform of the tool frame in the base frame, row-major
+    position: tuple[Meters, Meters, Meters]  # x, y, z of the tool point, base frame
+    phi: Pitch  # pitch: the tool's angle in the arm's plane
 
 
-def jacobian_reply(jacobian: np.ndarray, manipulability: float) -> dict[str, Any]:
-    """{"J": 6×4 (rows vx, vy, vz in m/s and ωx, ωy, ωz in rad/s, per rad/s of each joint),
-    "manipulability": m³}."""
-    return {"J": jacobian.tolist(), "manipulability": float(manipulability)}
+class JacobianReply(Message):
+    """The geometric Jacobian in the base frame."""
+
+    J: list[list[float]]  # 6×4: rows vx, vy, vz (m/s) and ωx, ωy, ωz (rad/s), per rad/s of each joint
+    manipulability: Annotated[float, msgspec.Meta(extra={"unit": "m³"})]  # |det| of the task Jacobian; 0: singular
+
+
+def fk_reply(transform: np.ndarray, pose: np.ndarray) -> FkReply:
+    x, y, z = pose[:3].tolist()
+    return FkReply(transform.tolist(), (x, y, z), float(pose[3]))
+
+
+def jacobian_reply(jacobian: np.ndarray, manipulability: float) -> JacobianReply:
+    return JacobianReply(jacobian.tolist(), float(manipulability))
 
 
 # ------------------------------------------------------------------ ik
 
 
-@dataclass(frozen=True)
-class IkRequest:
-    x: float  # m
-    y: float
-    z: float
-    phi: float  # rad
-    current: np.ndarray | None  # (4,) rad; None: the arm's home
+class IkRequest(Message):
+    """One target pose; the valid branch nearest `current` is chosen."""
+
+    x: Coordinate  # target tool point, base frame
+    y: Coordinate  # target tool point, base frame
+    z: Coordinate  # target tool point, base frame
+    phi: Angle  # target pitch
+    current: Joints | None = None  # the arm's present angles: the valid branch nearest them is chosen; nil: home
 
 
-@dataclass(frozen=True)
-class IkBatchRequest:
-    poses: np.ndarray  # (N, 4): x, y, z m, phi rad
-    current: np.ndarray | None  # (4,) or (N, 4) rad; None: the arm's home
+class IkBatchRequest(Message):
+    """Many target poses at once."""
+
+    poses: Annotated[list[PoseRow], msgspec.Meta(min_length=1, max_length=MAX_BATCH_POSES)]  # x, y, z, φ per pose
+    current: list[Joints] | None = None  # one row for every pose, or one per pose; nil: home
+
+    def __post_init__(self) -> None:
+        if self.current is not None and len(self.current) not in (1, len(self.poses)):
+            raise ValueError(f"`current` must hold 1 or {len(self.poses)} rows (one per pose), got {len(self.current)}")
+
+    def current_array(self) -> np.ndarray | None:
+        if self.current is None:
+            return None
+        rows = np.asarray(self.current, dtype=float)
+        return rows[0] if len(rows) == 1 else rows
 
 
-def _current(m: dict[str, Any], rows: int | None) -> np.ndarray | None:
-    value = m.get("current")
-    if value is None:
-        return None
-    if rows is not None and isinstance(value, list | tuple) and value and isinstance(value[0], list | tuple):
-        return codec.to_array(value, "current", (rows, JOINTS))
-    return codec.to_array(value, "current", (JOINTS,))
+class LimitViolationMessage(Message):
+    """A joint of a branch outside its limits."""
+
+    joint: Count  # 1-based
+    name: Text  # the joint's name in the arm file
+    value: Radians  # its angle, the 2π-equivalent nearest its range
+    lower: Radians  # its limits
+    upper: Radians  # its limits
 
 
-def decode_ik_request(m: dict[str, Any]) -> IkRequest | IkBatchRequest:
-    """One pose (x, y, z, phi) or many ("poses"), each with an optional current configuration."""
-    if "poses" in m:
-        codec.check_fields(m, IK_BATCH_FIELDS)
-        poses = codec.array(m, "poses", (None, 4))
-        if len(poses) > MAX_BATCH_POSES:
-            raise codec.MessageError("malformed", f"at most {MAX_BATCH_POSES} poses per request, got {len(poses)}")
-        return IkBatchRequest(poses, _current(m, len(poses)))
-    codec.check_fields(m, IK_FIELDS)
-    values = [codec.number(m, key) for key in ("x", "y", "z", "phi")]
-    return IkRequest(*values, current=_current(m, None))
+class IkBranchMessage(Message):
+    """One of the four IK branches."""
+
+    index: Count  # 0 facing/elbow a (sin θ3 ≤ 0), 1 facing/elbow b, 2 away/elbow a, 3 away/elbow b
+    name: Text  # `<base>/elbow <elbow>`, e.g. `facing/elbow up`
+    base: Literal["facing", "away"]  # θ1 = atan2(y, x), or atan2(y, x) − π
+    elbow: Literal["up", "down"]  # the elbow above or below the line from shoulder to wrist
+    reachable: bool  # the wrist point lies within the shoulder's reach for this base
+    valid: bool  # reachable and every joint within its limits (tolerance 1e-10 rad, clamped onto the limit)
+    q: JointsOut | None  # the branch's angles, each the 2π-equivalent inside its limits; nil when unreachable
+    violations: list[LimitViolationMessage]  # one per joint outside its limits
 
 
-def branch_message(branch: IkBranch) -> dict[str, Any]:
-    return {
-        "index": branch.index,
-        "name": branch.name,
-        "base": branch.base,
-        "elbow": branch.elbow,
-        "reachable": branch.reachable,
-        "valid": branch.valid,
-        "q": None if branch.q is None else list(branch.q),
-        "violations": [
-            {"joint": v.joint, "name": v.name, "value": v.value, "lower": v.lower, "upper": v.upper}
-            for v in branch.violations
-        ],
-    }
+class IkReply(Message):
+    """Every branch and the chosen one; an unreachable pose is a success with `chosen` nil."""
+
+    branches: list[IkBranchMessage]  # every branch, always in index order
+    chosen: Count | None  # the chosen branch; nil when none is valid
+    q: JointsOut | None  # the chosen branch's angles
+    reason: Text | None  # why nothing was chosen: `out of reach by N mm`, or the joints and limits each branch breaks
+    note: Text | None  # what was assumed, e.g. `directly above the base: θ1 is undefined, kept at the current N°`
 
 
-def ik_reply(result: IkResult) -> dict[str, Any]:
-    """Every branch, the chosen index (or nil), its q, and in words why nothing was chosen (reason)
-    or what was assumed (note)."""
-    return {
-        "branches": [branch_message(b) for b in result.branches],
-        "chosen": result.chosen,
-        "q": None if result.q is None else list(result.q),
-        "reason": result.reason,
-        "note": result.note,
-    }
+class IkBatchReply(Message):
+    """The same as IkReply for each pose, as arrays."""
+
+    chosen: list[Count | None]  # the chosen branch per pose
+    q: list[JointsOut | None]  # the chosen angles per pose
+    reachable: list[list[bool]]  # per pose and branch
+    valid: list[list[bool]]  # per pose and branch
+    violations: list[list[list[bool]]]  # per pose, branch and joint: outside its limits
+    branches: list[list[JointsOut | None]]  # every branch's angles per pose, as for one pose
 
 
-def _rows_or_nil(values: np.ndarray, present: np.ndarray) -> list[Any]:
-    return [row if ok else None for row, ok in zip(values.tolist(), present.tolist(), strict=True)]
+def branch_message(branch: IkBranch) -> IkBranchMessage:
+    return IkBranchMessage(
+        index=branch.index,
+        name=branch.name,
+        base=branch.base,  # type: ignore[arg-type]
+        elbow=branch.elbow,  # type: ignore[arg-type]
+        reachable=branch.reachable,
+        valid=branch.valid,
+        q=None if branch.q is None else joints(branch.q),
+        violations=[LimitViolationMessage(v.joint, v.name, v.value, v.lower, v.upper) for v in branch.violations],
+    )
 
 
-def ik_batch_reply(batch: IkBatch) -> dict[str, Any]:
-    """Per pose: chosen branch (nil: none), its q (nil: none), and per branch reachable, valid,
-    which joints violate their limits and the branch's q (nil where unreachable)."""
+def ik_reply(result: IkResult) -> IkReply:
+    return IkReply(
+        branches=[branch_message(b) for b in result.branches],
+        chosen=result.chosen,
+        q=None if result.q is None else joints(result.q),
+        reason=result.reason,
+        note=result.note,
+    )
+
+
+def _rows_or_nil(values: np.ndarray, present: np.ndarray) -> list[tuple[float, float, float, float] | None]:
+    return [joints(row) if ok else None for row, ok in zip(values.tolist(), present.tolist(), strict=True)]
+
+
+def ik_batch_reply(batch: IkBatch) -> IkBatchReply:
     chosen = batch.chosen >= 0
-    return {
-        "chosen": [int(c) if ok else None for c, ok in zip(batch.chosen.tolist(), chosen.tolist(), strict=True)],
-        "q": _rows_or_nil(batch.solution, chosen),
-        "reachable": batch.reachable.tolist(),
-        "valid": batch.valid.tolist(),
-        "violations": batch.violations.tolist(),
-        "branches": [_rows_or_nil(q, r) for q, r in zip(batch.q, batch.reachable, strict=True)],
-    }
+    return IkBatchReply(
+        chosen=[int(c) if ok else None for c, ok in zip(batch.chosen.tolist(), chosen.tolist(), strict=True)],
+        q=_rows_or_nil(batch.solution, chosen),
+        reachable=batch.reachable.tolist(),
+        valid=batch.valid.tolist(),
+        violations=batch.violations.tolist(),
+        branches=[_rows_or_nil(q, r) for q, r in zip(batch.q, batch.reachable, strict=True)],
+    )
 
 
 # ------------------------------------------------------------------ config/dh
 
 
-def dh_rows_message(rows: tuple[DHRow, ...] | list[DHRow]) -> list[dict[str, float]]:
-    return [{name: getattr(row, name) for name in DH_FIELDS} for row in rows]
+class DhRowMessage(Message):
+    """One standard DH row, SI. The arm's structure rules (α, d, a > 0) are the arm file's:
+    a table that breaks one is `invalid_dh`."""
+
+    a: LinkLength  # link length
+    alpha: Angle  # link twist: 90° for row 1, 0 for rows 2-4
+    d: LinkOffset  # link offset: 0 for rows 2-4
+    theta_offset: Angle  # joint angle q = θ − theta_offset
 
 
-def dh_message(rows: tuple[DHRow, ...] | list[DHRow], version: int) -> dict[str, Any]:
-    """{"dh": 4 × {"a" m, "alpha" rad, "d" m, "theta_offset" rad}, "version": int}: the reply to a
-    get or a set, and the announcement of every change."""
-    return {"dh": dh_rows_message(rows), "version": version}
+DhRows = Annotated[list[DhRowMessage], msgspec.Meta(min_length=JOINTS, max_length=JOINTS)]
 
 
-def decode_dh_request(m: dict[str, Any], config: ArmConfig) -> ArmConfig | None:
-    """None for a get (an empty request); for a set, the arm with the new table, validated with the
-    arm file's rules (`invalid_dh` naming the row and parameter when it breaks one)."""
-    codec.check_fields(m, {"dh"})
-    if "dh" not in m:
+class DhRequest(Message, omit_defaults=True):
+    """Empty: a get; with `dh`: a set."""
+
+    dh: DhRows | None = None  # the new table, base first; nil: a get
+
+
+class DhTable(Message):
+    """The table in use: the reply to a get or a set, and the announcement of every change."""
+
+    dh: DhRows  # the table in use, base first
+    version: Count  # 1 for the arm file's table at start, +1 for each accepted set
+
+    def rows(self) -> list[DHRow]:
+        return dh_rows(self.dh)
+
+
+def dh_rows(rows: list[DhRowMessage]) -> list[DHRow]:
+    return [DHRow(r.a, r.alpha, r.d, r.theta_offset) for r in rows]
+
+
+def dh_rows_message(rows: tuple[DHRow, ...] | list[DHRow]) -> list[DhRowMessage]:
+    return [DhRowMessage(r.a, r.alpha, r.d, r.theta_offset) for r in rows]
+
+
+def dh_table(rows: tuple[DHRow, ...] | list[DHRow], version: int) -> DhTable:
+    return DhTable(dh_rows_message(rows), version)
+
+
+def apply_dh_request(request: DhRequest, config: ArmConfig) -> ArmConfig | None:
+    """None for a get; for a set, the arm with the new table, validated with the arm file's rules
+    (`invalid_dh` naming the row and parameter when it breaks one)."""
+    if request.dh is None:
         return None
-    rows = decode_dh_rows(m["dh"])
     try:
-        return config.with_dh(rows, source="DH table")
+        return config.with_dh(dh_rows(request.dh), source="DH table")
     except ConfigError as exc:
-        raise codec.MessageError("invalid_dh", f"{exc.key}: {exc.problem}") from None
-
-
-def decode_dh_rows(table: Any) -> list[DHRow]:
-    """The 4 rows of a "dh" field, SI, each a map of a, alpha, d, theta_offset (not yet validated)."""
-    if not isinstance(table, list) or len(table) != JOINTS:
-        raise codec.MessageError("malformed", f"field 'dh' must be a list of {JOINTS} rows (base first)")
-    rows = []
-    for i, row in enumerate(table):
-        where = f"dh row {i + 1} (joint[{i + 1}])"
-        if not isinstance(row, dict):
-            raise codec.MessageError("malformed", f"{where} must be a map of {', '.join(DH_FIELDS)}")
-        try:
-            codec.check_fields(row, set(DH_FIELDS))
-            rows.append(DHRow(*(codec.number(row, name) for name in DH_FIELDS)))
-        except codec.MessageError as exc:
-            raise codec.MessageError(exc.code, f"{where}: {exc.message}") from None
-    return rows
+        raise MessageError("invalid_dh", f"{exc.key}: {exc.problem}") from None
 
 
 # ------------------------------------------------------------------ pose
 
 
-@dataclass(frozen=True)
-class Pose:
+class Pose(Message):
     """The end effector's pose from one measured joint state."""
 
-    stamp: float  # s since the epoch: the stamp of the joints/state sample it was computed from
-    position: np.ndarray  # (3,) m, base frame
-    phi: float  # rad, pitch in the arm's plane, (−π, π]
-    q: np.ndarray  # (4,) rad, the measured joint angles
-
-    FIELDS = frozenset({"stamp", "position", "phi", "q"})
-
-    def to_message(self) -> dict[str, Any]:
-        return {"stamp": self.stamp, "position": self.position.tolist(), "phi": self.phi, "q": self.q.tolist()}
-
-    @classmethod
-    def from_message(cls, m: dict[str, Any]) -> Pose:
-        codec.check_fields(m, cls.FIELDS)
-        return cls(
-            stamp=codec.number(m, "stamp"),
-            position=codec.array(m, "position", (3,)),
-            phi=codec.number(m, "phi"),
-            q=codec.array(m, "q", (JOINTS,)),
-        )
+    stamp: Stamp  # the stamp of the joints/state sample it was computed from
+    position: tuple[Coordinate, Coordinate, Coordinate]  # tool point x, y, z, base frame
+    phi: Pitch  # pitch in the arm's plane
+    q: Joints  # the measured joint angles (the sample's positions)
