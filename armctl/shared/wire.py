@@ -27,7 +27,7 @@ BUILD_ID_LEN = 8
 # Protocol v2's device clock and timed-target queue (docs/serial-protocol.md "Frame clock").
 FRAME_US = 20000  # one servo frame
 QUEUE_LEN = 32  # the firmware's queue capacity in frames; a device reports its own in HELLO
-PLAYED_LEN = 8  # a late entry equal to what its frame played this many frames back is a copy, not late
+PLAYED_LEN = 2  # a late entry equal to what its frame played, this many frames back at most, is a copy, not late
 BATCH_MAX = 5  # entries per QUEUE_TARGETS
 FRAME_MODULUS = 1 << 32  # frame numbers are u32 and wrap
 

@@ -26,8 +26,10 @@ extern "C" {
 
 #define ARMCTL_JOINTS 4
 #define ARMCTL_QUEUE_LEN 32 /* entries (640 ms of frames); a power of two */
-/* Entries played, kept to tell a re-sent copy of one from a late new target (160 ms); a power of two. */
-#define ARMCTL_PLAYED_LEN 8
+/* Entries played, kept to tell a re-sent copy of one from a late new target (the latched frame and
+ * the one before: a re-send comes at most a frame or two late; the Uno's RAM has room for no more
+ * beside a 1 KB stack); a power of two. */
+#define ARMCTL_PLAYED_LEN 2
 
 typedef struct {
     uint32_t frame;
