@@ -47,9 +47,9 @@ random joint goals (most preempted mid-move) and follows every device frame the 
 (QUEUE_TARGETS on the serial line, protocol v2) to the STATE the device sends for it with the pulses it
 played. No frame may be lost (firmware: its STATE shows other pulses than queued) or missing from the
 stream, and the device may count no underrun and no late entry (a re-sent copy of an entry already
-played is not late), over a clean link. The firmware's soak depends on the shared host's load: the run below
-held at load 2.6 (as did one at 2.4); one at load 3.9 the same day (19:14 UTC) did not (41 underruns, 52 frames lost, 227 late
-entries: simavr and the stack starved longer than the lead).
+played is not late), over a clean link. The firmware's soak depends on the shared host's load: the
+run below held at load 2.6 (as did one at 2.4); one at load 3.9 the same day (19:14 UTC) did not (41
+underruns, 52 frames lost, 227 late entries: simavr and the stack starved longer than the lead).
 """
 
 SOAK_ROWS = (
