@@ -176,16 +176,12 @@ def test_calibrate_steps_the_servo_live_takes_two_references_and_writes_the_arm_
         base_deg: list[float] = []
         states = session.declare_subscriber(
             KEYS.joints_state,
-            lambda s: base_deg.append(
-                math.degrees(codec.decode(s.payload.to_bytes(), JointState).positions[0])
-            ),
+            lambda s: base_deg.append(math.degrees(codec.decode(s.payload.to_bytes(), JointState).positions[0])),
         )
         status = Latest(session, KEYS.device_status)
         target = np.array(held.positions, dtype=float)
         target[0] = math.radians(178.0)
-        assert transport.call(
-            session, KEYS.trajectory_goal, JointsGoal(positions=target, duration=0.5)
-        )
+        assert transport.call(session, KEYS.trajectory_goal, JointsGoal(positions=target, duration=0.5))
         wait_until(
             "the gateway refusing setpoints beyond the new limit",
             status.get,

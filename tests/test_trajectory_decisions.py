@@ -21,6 +21,7 @@ from armctl.shared import codec
 from armctl.shared import trajectory as tr
 from armctl.shared.arm import ArmModel
 from armctl.shared.config import DHRow, load_config
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
 from armctl.shared.messages.joints import DeviceStatus, EstopRequest, JointCommand, JointState
@@ -127,7 +128,7 @@ class Rig:
         return self.goal(kind="joints", positions=np.asarray(q).tolist(), **extra)
 
     def refused(self, **request: Any) -> str:
-        with pytest.raises(codec.MessageError) as refusal:
+        with pytest.raises(ArmError) as refusal:
             self.goal(**request)
         return refusal.value.code
 

@@ -23,7 +23,7 @@ from armctl.cli.main import positive_number
 from armctl.client import transport
 from armctl.shared import codec
 from armctl.shared.config import ConfigError
-from armctl.shared.errors import ArmError, NotConnected
+from armctl.shared.errors import ArmError, Malformed, NotConnected
 from armctl.signals import StopSignals
 
 POLL_S = 0.1  # how often the loop looks at Ctrl-C, --count and --for
@@ -48,7 +48,7 @@ def line(key: str, value: Any, with_key: bool) -> str:
 def _decoded(payload: bytes) -> Any:
     try:
         return codec.decode_untyped(payload)
-    except codec.MessageError as exc:
+    except Malformed as exc:
         return {"undecodable": exc.message}
 
 

@@ -80,7 +80,7 @@ def subscriber_callback(
             return
         try:
             handle(codec.decode(sample.payload.to_bytes(), schema))
-        except ValueError as exc:  # codec.MessageError, ConfigError: a bad message
+        except ValueError as exc:  # Malformed (the codec's), ConfigError: a bad message
             limited(f"{name}: ignored a bad message", f"{name}: ignored a bad message: {exc}")
         except Exception as exc:  # a bug must not silence the subscriber
             limited(f"{name}: internal error", f"{name}: internal error: {type(exc).__name__}: {exc}")

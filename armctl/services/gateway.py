@@ -46,7 +46,7 @@ from armctl.shared import codec, wire
 from armctl.shared.calibration import angles_to_pulses, check_config, pulses_to_angles
 from armctl.shared.clocksync import ClockSync, Fit
 from armctl.shared.config import ArmConfig, ConfigError
-from armctl.shared.errors import ArmError
+from armctl.shared.errors import ArmError, Malformed
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.fields import joints
 from armctl.shared.messages.joints import (
@@ -161,7 +161,7 @@ class Gateway:
     def on_command(self, payload: bytes) -> None:
         try:
             cmd = codec.decode(payload, JointCommand)
-        except codec.MessageError as exc:
+        except Malformed as exc:
             self.reject(None, f"malformed: {exc.message}")
             return
         wall, mono = time.time(), time.monotonic()

@@ -41,12 +41,12 @@ import zenoh
 
 from armctl.client import transport
 from armctl.services import bus
-from armctl.shared import codec
 from armctl.shared import trajectory as tr
 from armctl.shared import waypoints as wp
 from armctl.shared.arm import ArmModel
 from armctl.shared.clocksync import ClockSync
 from armctl.shared.config import MAX_RATE_HZ, ArmConfig, ConfigError
+from armctl.shared.errors import ArmError
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
 from armctl.shared.messages.fields import MAX_DURATION_S, joints
@@ -251,7 +251,7 @@ class TrajectoryService:
             if reply is None:
                 with self.lock:
                     reply = self._accept(request_goal, self.clock())
-        except codec.MessageError as exc:  # a PlanError too
+        except ArmError as exc:  # a PlanError too
             with self.lock:
                 self.last = msg.LastOutcome(uuid.uuid4().hex[:12], "rejected", f"{exc.code}: {exc.message}")
                 self._status(self.clock(), force=True)
@@ -300,14 +300,12 @@ class TrajectoryService:
     def _ready(self, now: float) -> None:
         """Refuse a goal while nothing may move; start the stream if it waits for a first goal."""
         if self.estop:
-            raise codec.MessageError("estop", "the e-stop is engaged: reset it first (armctl reset)")
+            raise ArmError("estop", "the e-stop is engaged: reset it first (armctl reset)")
         if not self.gateway_alive or self.measured is None:
-            raise codec.MessageError(
-                "no_gateway", "no gateway is alive with a joint state from its device: nothing to move"
-            )
+            raise ArmError("no_gateway", "no gateway is alive with a joint state from its device: nothing to move")
         if not self.fresh(now):
             age, timeout = now - self.measured_at, self.tolerances.state_timeout
-            raise codec.MessageError(
+            raise ArmError(
                 "stale_state", f"the gateway's joint state is {age * 1000:.0f} ms old (timeout {timeout * 1000:.0f} ms)"
             )
         if not self.streaming:
@@ -341,7 +339,7 @@ class TrajectoryService:
         result = self.model.ik(*pose.as_tuple(), current=current)
         if result.q is None:
             code = "limit" if any(b.reachable for b in result.branches) else "unreachable"
-            raise codec.MessageError(code, result.reason or "no IK solution")
+            raise ArmError(code, result.reason or "no IK solution")
         return np.asarray(result.q)
 
     def _from_rest(
@@ -524,7 +522,7 @@ class TrajectoryService:
 def _check_duration(duration: float) -> None:
     """A plan longer than a goal may last is refused, not played for days."""
     if duration > MAX_DURATION_S:
-        raise codec.MessageError(
+        raise ArmError(
             "too_long", f"the motion would take {duration:.0f} s, more than {MAX_DURATION_S:g} s: split it up"
         )
 

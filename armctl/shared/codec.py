@@ -3,8 +3,8 @@
 Every payload is a msgpack map declared on the wire as `application/msgpack` (ENCODING), so any
 zenoh tool can tell what it holds. Decoding validates as it goes (msgspec: exact types — a bool or a
 string is never a number — the bounds of messages/fields.py, no unknown field) and raises
-`MessageError` with a stable `code` and a message naming the field (`$.pose.x`), so a service can
-answer a bad request with an error reply and carry on.
+`Malformed` (armctl/shared/errors.py: the one ArmError, code "malformed") with a message naming the
+field (`$.pose.x`), so a service can answer a bad request with an error reply and carry on.
 """
 
 from __future__ import annotations
@@ -35,10 +35,6 @@ class ErrorReply(Message):
     message: str  # for people
 
 
-class MessageError(Malformed):
-    """What the decoders raise: an ArmError (armctl/shared/errors.py) with the code they give."""
-
-
 def _plain(value: Any) -> Any:
     """numpy arrays and scalars become msgpack-native types (a float64 already is one)."""
     if isinstance(value, np.ndarray):
@@ -66,16 +62,16 @@ def _decoder(schema: Any) -> msgspec.msgpack.Decoder[Any]:
 
 def decode(payload: bytes | bytearray | memoryview, schema: type[T]) -> T:
     """Bytes to a validated `schema` (a Message, or a union of tagged ones), or
-    `MessageError('malformed', …)` naming the field and what is wrong. No payload is an empty map."""
+    `Malformed` (an ArmError, code 'malformed') naming the field and what is wrong. No payload is an empty map."""
     data = bytes(payload)
     if len(data) > MAX_PAYLOAD_BYTES:
-        raise MessageError("malformed", f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        raise Malformed("malformed", f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
         return _decoder(schema).decode(data or EMPTY_MAP)
     except msgspec.ValidationError as exc:
-        raise MessageError("malformed", str(exc)) from None
+        raise Malformed("malformed", str(exc)) from None
     except msgspec.DecodeError as exc:
-        raise MessageError("malformed", f"not a msgpack payload ({exc})") from None
+        raise Malformed("malformed", f"not a msgpack payload ({exc})") from None
 
 
 def decode_untyped(payload: bytes | bytearray | memoryview) -> Any:

@@ -28,8 +28,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from armctl.shared.arm import ArmModel
-from armctl.shared.codec import MessageError
 from armctl.shared.config import ArmConfig
+from armctl.shared.errors import ArmError
 
 PROFILES = ("cubic", "quintic")
 PEAK_SPEED = {"cubic": 1.5, "quintic": 1.875}  # × Δ/T, rest to rest
@@ -47,9 +47,9 @@ PITCH_ACCEL = 2.0  # rad/s²: the same for φ
 JOG_AXES = ("x", "y", "z", "phi")
 
 
-class PlanError(MessageError):
+class PlanError(ArmError):
     """A motion that cannot be planned: a protocol error `code`, a message and the first bad point
-    (x, y, z mm, φ deg) of a line. A MessageError, so it is answered like any refused request."""
+    (x, y, z mm, φ deg) of a line. An ArmError, so it is answered like any refused request."""
 
     def __init__(self, code: str, message: str, point_mm: tuple[float, ...] | None = None) -> None:
         super().__init__(code, message)

@@ -16,6 +16,7 @@ from armctl.services.gateway import STALE_S
 from armctl.shared import codec
 from armctl.shared.calibration import limit_violations
 from armctl.shared.config import ConfigError
+from armctl.shared.errors import ArmError, Malformed
 from armctl.shared.messages import kinematics as kin
 from armctl.shared.messages import trajectory as traj
 from armctl.shared.messages.joints import (
@@ -64,7 +65,7 @@ def generic(rng: random.Random) -> Iterator[bytes]:
         blob = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))
         try:
             codec.decode_untyped(blob)
-        except codec.MessageError:
+        except Malformed:
             found += 1
             yield blob
     for value in ([1, 2, 3], "goal", 3.5, None, True, [math.nan] * 4):
@@ -80,7 +81,7 @@ def refused(check: Check, payload: bytes) -> bool:
     """Whether the service's own decoder refuses the payload (so it can never act on it)."""
     try:
         check(payload)
-    except (codec.MessageError, ConfigError, ValueError):
+    except (ArmError, ConfigError, ValueError):
         return True
     return False
 

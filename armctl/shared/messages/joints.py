@@ -16,8 +16,9 @@ from typing import Annotated, Literal
 import msgspec
 
 from armctl.shared.calibration import check_config
-from armctl.shared.codec import Message, MessageError
+from armctl.shared.codec import Message
 from armctl.shared.config import ArmConfig, ConfigError, ServoCalibration
+from armctl.shared.errors import ArmError
 from armctl.shared.messages.fields import (
     JOINT_COUNT,
     Angle,
@@ -187,7 +188,7 @@ def apply_servo_request(request: ServoRequest, config: ArmConfig) -> ArmConfig |
         changed = config.with_servo(request.joint - 1, servo, (request.min, request.max))
         check_config(changed)
     except ConfigError as exc:
-        raise MessageError("invalid_calibration", f"{exc.key}: {exc.problem}; nothing changed") from None
+        raise ArmError("invalid_calibration", f"{exc.key}: {exc.problem}; nothing changed") from None
     return changed
 
 

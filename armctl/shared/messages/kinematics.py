@@ -16,8 +16,9 @@ import msgspec
 import numpy as np
 
 from armctl.shared.arm import IkBatch, IkBranch, IkResult
-from armctl.shared.codec import Message, MessageError
+from armctl.shared.codec import Message
 from armctl.shared.config import ArmConfig, ConfigError, DHRow
+from armctl.shared.errors import ArmError
 from armctl.shared.messages.fields import (
     JOINT_COUNT,
     MAX_BATCH_POSES,
@@ -238,7 +239,7 @@ def apply_dh_request(request: DhRequest, config: ArmConfig) -> ArmConfig | None:
     try:
         return config.with_dh(dh_rows(request.dh), source="DH table")
     except ConfigError as exc:
-        raise MessageError("invalid_dh", f"{exc.key}: {exc.problem}") from None
+        raise ArmError("invalid_dh", f"{exc.key}: {exc.problem}") from None
 
 
 # ------------------------------------------------------------------ pose

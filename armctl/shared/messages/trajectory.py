@@ -128,8 +128,7 @@ class WaypointsGoal(Message, tag_field="kind", tag="waypoints", omit_defaults=Tr
             raise ValueError("a waypoints goal has either `points` (rad) or `poses` (m, rad)")
         rows = self.rows()
         if self.times is not None and (
-            len(self.times) != len(rows)
-            or not np.all(np.diff(np.concatenate([[0.0], self.times])) >= MIN_DURATION_S)
+            len(self.times) != len(rows) or not np.all(np.diff(np.concatenate([[0.0], self.times])) >= MIN_DURATION_S)
         ):
             raise ValueError(
                 f"`times` must be one per point ({len(rows)}), increasing from 0 by {MIN_DURATION_S:g} s or "
@@ -188,4 +187,3 @@ class TrajectoryStatus(Message):
     progress: Fraction  # elapsed share of its duration (0 for a jog)
     time_left: Annotated[float, msgspec.Meta(ge=0.0, le=2 * MAX_DURATION_S, extra={"unit": "s"})]  # lead included
     last: LastOutcome | None  # how the latest finished goal ended
-
