@@ -327,4 +327,4 @@ def test_a_bad_arm_file_stops_the_service_with_a_one_line_error(processes, tmp_p
     proc = processes.start("armctl.services.kinematics", "--config", str(bad), "--connect", "tcp/127.0.0.1:1")
     out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 2
-    assert out.strip() == f"kinematics: {bad}: joint: needs exactly 4 [[joint]] tables, got 0"
+    assert out.strip() == f"kinematics: {bad}: joint: is missing"

@@ -403,4 +403,4 @@ def test_a_bad_arm_file_is_one_line_and_status_2(tmp_path: Path) -> None:
     for command in ("up", "status", "state"):
         done = armctl(command, "--config", str(bad))
         assert done.returncode == 2, done.stderr
-        assert done.stderr.strip() == f"armctl {command}: error: {bad}: arm_id: must be a non-empty string, got 5"
+        assert done.stderr.strip() == f"armctl {command}: error: {bad}: arm_id: Expected `str`, got `int`"

@@ -8,11 +8,14 @@ the key and what is wrong, so a typo never becomes a silently wrong arm.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+import msgspec
 
 from armctl.shared.messages.fields import (
     MAX_ANGLE,
@@ -161,112 +164,117 @@ def validate_dh(rows: Sequence[DHRow], source: str) -> None:
                 raise ConfigError(source, f"joint[{i + 1}].{name}", why)
 
 
-class _Reader:
-    """Typed access to one TOML table that names the key in every error and refuses unknown keys."""
-
-    def __init__(self, table: Mapping[str, Any], source: str, prefix: str) -> None:
-        self.table = table
-        self.source = source
-        self.prefix = prefix
-        self.used: set[str] = set()
-
-    def _key(self, key: str) -> str:
-        return f"{self.prefix}{key}"
-
-    def _get(self, key: str, default: Any) -> Any:
-        self.used.add(key)
-        if key in self.table:
-            return self.table[key]
-        if default is _REQUIRED:
-            raise ConfigError(self.source, self._key(key), "is missing")
-        return default
-
-    def number(self, key: str, default: Any = None, *, positive: bool = False, within: float = math.inf) -> float:
-        """A finite number, > 0 when `positive`, at most `within` from 0 (the bounds the messages have too)."""
-        value = self._get(key, _REQUIRED if default is None else default)
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise ConfigError(self.source, self._key(key), f"must be a finite number, got {value!r}")
-        if positive and value <= 0:
-            raise ConfigError(self.source, self._key(key), f"must be > 0, got {value!r}")
-        if abs(value) > within:
-            raise ConfigError(self.source, self._key(key), f"must lie within ±{within:g}, got {value!r}")
-        return float(value)
-
-    def integer(self, key: str, default: Any = None, *, lo: int, hi: int) -> int:
-        value = self._get(key, _REQUIRED if default is None else default)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(self.source, self._key(key), f"must be a whole number, got {value!r}")
-        if not lo <= value <= hi:
-            raise ConfigError(self.source, self._key(key), f"must be between {lo} and {hi}, got {value}")
-        return value
-
-    def string(self, key: str, default: Any = None) -> str:
-        value = self._get(key, _REQUIRED if default is None else default)
-        if not isinstance(value, str) or not value:
-            raise ConfigError(self.source, self._key(key), f"must be a non-empty string, got {value!r}")
-        return value
-
-    def strings(self, key: str, default: Sequence[str]) -> tuple[str, ...]:
-        value = self._get(key, list(default))
-        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-            raise ConfigError(self.source, self._key(key), f"must be a list of strings, got {value!r}")
-        return tuple(value)
-
-    def table_of(self, key: str) -> _Reader:
-        value = self._get(key, {})
-        if not isinstance(value, dict):
-            raise ConfigError(self.source, self._key(key), "must be a table")
-        return _Reader(value, self.source, f"{self._key(key)}.")
-
-    def done(self) -> None:
-        unknown = sorted(set(self.table) - self.used)
-        if unknown:
-            raise ConfigError(self.source, self._key(unknown[0]), "is not a known key (a typo?)")
+def _bounded(unit: str, **bounds: float) -> Any:
+    return Annotated[float, msgspec.Meta(extra={"unit": unit}, **bounds)]
 
 
-_REQUIRED = object()
+ANGLE_DEG = math.degrees(MAX_ANGLE)  # an angle in the file: ±360°, the messages' ±2π
+Degrees = _bounded("°", ge=-ANGLE_DEG, le=ANGLE_DEG)
+LinkMm = _bounded("mm", ge=0.0, le=MAX_LINK_M * 1000)
+OffsetMm = _bounded("mm", ge=-MAX_LINK_M * 1000, le=MAX_LINK_M * 1000)
+PulseUs = Annotated[int, msgspec.Meta(ge=PULSE_US_RANGE[0], le=PULSE_US_RANGE[1])]
+Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+Endpoint = Annotated[str, msgspec.Meta(min_length=1)]
+LOOPBACK = ("tcp/127.0.0.1:7447",)
+
+
+class _Table(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """A table of the arm file: a key nobody declared is refused (a typo never goes unnoticed)."""
+
+
+class ServoTable(_Table):
+    pin: Annotated[int, msgspec.Meta(ge=0, le=19)]  # the Uno's digital pin
+    direction: Literal[1, -1] = 1  # servo angle s = direction·θ + offset
+    offset_deg: Degrees = 0.0  # the servo angle at joint angle 0
+    min_pulse_us: PulseUs = 544  # the pulse at servo 0°
+    max_pulse_us: PulseUs = 2400  # the pulse at servo 180°
+
+
+class JointTable(_Table, kw_only=True):
+    name: Name | None = None  # default joint1..joint4
+    a_mm: LinkMm  # DH link length
+    alpha_deg: Degrees  # DH link twist: 90 for the base, 0 for the others
+    d_mm: OffsetMm  # DH link offset: 0 but for the base
+    theta_offset_deg: Degrees = 0.0  # joint angle q = θ − theta_offset
+    min_deg: Degrees  # the joint's limits
+    max_deg: Degrees
+    home_deg: Degrees | None = None  # default: the middle of the limits
+    max_speed_deg_s: _bounded("°/s", gt=0.0, le=math.degrees(MAX_JOINT_SPEED))  # type: ignore[valid-type]
+    max_accel_deg_s2: _bounded("°/s²", gt=0.0, le=math.degrees(MAX_JOINT_ACCEL))  # type: ignore[valid-type]
+    servo: ServoTable
+
+
+class SerialTable(_Table):
+    port: Name = "auto"  # a device path, a pty, socket://HOST:PORT, auto or sim
+    baud: Annotated[int, msgspec.Meta(ge=1200, le=2_000_000)] = 115200
+    watchdog_ms: Annotated[int, msgspec.Meta(ge=20, le=60_000)] = 500
+
+
+class ZenohTable(_Table):
+    connect: list[Endpoint] = msgspec.field(default_factory=lambda: list(LOOPBACK))
+    listen: list[Endpoint] = msgspec.field(default_factory=lambda: list(LOOPBACK))
+
+
+class TrajectoryTable(_Table):
+    rate_hz: _bounded("Hz", gt=0.0, le=MAX_RATE_HZ) = 50.0  # type: ignore[valid-type]
+    goal_tolerance_deg: _bounded("°", gt=0.0, le=360.0) = 2.0  # type: ignore[valid-type]
+    path_tolerance_deg: _bounded("°", gt=0.0, le=360.0) = 20.0  # type: ignore[valid-type]
+    state_timeout_ms: _bounded("ms", gt=0.0, le=60_000.0) = 500.0  # type: ignore[valid-type]
+    lead_ms: Annotated[int, msgspec.Meta(ge=LEAD_MS_RANGE[0], le=LEAD_MS_RANGE[1])] = 100
+
+
+class ArmFile(_Table, kw_only=True):
+    """The arm file as written (units in the key names); ArmConfig is it in SI."""
+
+    arm_id: Annotated[str, msgspec.Meta(pattern="^[A-Za-z0-9_-]+$")] = "arm0"
+    serial: SerialTable = msgspec.field(default_factory=SerialTable)
+    zenoh: ZenohTable = msgspec.field(default_factory=ZenohTable)
+    trajectory: TrajectoryTable = msgspec.field(default_factory=TrajectoryTable)
+    joint: Annotated[list[JointTable], msgspec.Meta(min_length=JOINT_COUNT, max_length=JOINT_COUNT)]
+
+
 _FILE_DH_KEYS = {"a": "a_mm", "alpha": "alpha_deg", "d": "d_mm", "theta_offset": "theta_offset_deg"}
+_WHERE = re.compile(r"^(?P<what>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.S)
+_FIELD = re.compile(r"^Object (?P<kind>missing required|contains unknown) field `(?P<name>[^`]*)`$")
 
 
-def _joint(table: Any, source: str, index: int) -> JointConfig:
-    where = f"joint[{index + 1}]"
-    if not isinstance(table, dict):
-        raise ConfigError(source, where, "must be a table")
-    r = _Reader(table, source, f"{where}.")
-    name = r.string("name", f"joint{index + 1}")
-    angle = math.degrees(MAX_ANGLE)
-    dh = DHRow(
-        a=r.number("a_mm") / 1000.0,
-        alpha=math.radians(r.number("alpha_deg", within=angle)),
-        d=r.number("d_mm") / 1000.0,
-        theta_offset=math.radians(r.number("theta_offset_deg", 0.0, within=angle)),
-    )
-    lo, hi = r.number("min_deg", within=angle), r.number("max_deg", within=angle)
-    home = r.number("home_deg", (lo + hi) / 2, within=angle)
-    speed = r.number("max_speed_deg_s", positive=True, within=math.degrees(MAX_JOINT_SPEED))
-    accel = r.number("max_accel_deg_s2", positive=True, within=math.degrees(MAX_JOINT_ACCEL))
-    s = r.table_of("servo")
-    servo = ServoCalibration(
-        pin=s.integer("pin", lo=0, hi=19),
-        direction=s.integer("direction", 1, lo=-1, hi=1),
-        offset=math.radians(s.number("offset_deg", 0.0, within=angle)),
-        min_pulse_us=s.integer("min_pulse_us", 544, lo=PULSE_US_RANGE[0], hi=PULSE_US_RANGE[1]),
-        max_pulse_us=s.integer("max_pulse_us", 2400, lo=PULSE_US_RANGE[0], hi=PULSE_US_RANGE[1]),
-    )
-    s.done()
-    r.done()
-    joint = JointConfig(
-        name=name,
-        dh=dh,
+def _file_key(path: str) -> str:
+    """`$.joint[1].servo` as the file's people count: `joint[2].servo`."""
+    key = re.sub(r"\[(\d+)\]", lambda m: f"[{int(m.group(1)) + 1}]", path)
+    return key.removeprefix(".")
+
+
+def _refusal(exc: msgspec.ValidationError, source: str) -> ConfigError:
+    """msgspec's words, with the key as the file spells it."""
+    m = _WHERE.match(str(exc))
+    assert m is not None
+    what, key = m.group("what"), _file_key(m.group("path") or "")
+    field = _FIELD.match(what)
+    if field is not None:
+        key = f"{key}.{field.group('name')}".removeprefix(".")
+        what = "is missing" if field.group("kind") == "missing required" else "is not a known key (a typo?)"
+    return ConfigError(source, key or "(file)", what)
+
+
+def _joint(table: JointTable, index: int) -> JointConfig:
+    lo, hi = table.min_deg, table.max_deg
+    home = (lo + hi) / 2 if table.home_deg is None else table.home_deg
+    s = table.servo
+    return JointConfig(
+        name=table.name or f"joint{index + 1}",
+        dh=DHRow(
+            a=table.a_mm / 1000.0,
+            alpha=math.radians(table.alpha_deg),
+            d=table.d_mm / 1000.0,
+            theta_offset=math.radians(table.theta_offset_deg),
+        ),
         min=math.radians(lo),
         max=math.radians(hi),
         home=math.radians(home),
-        max_speed=math.radians(speed),
-        max_accel=math.radians(accel),
-        servo=servo,
+        max_speed=math.radians(table.max_speed_deg_s),
+        max_accel=math.radians(table.max_accel_deg_s2),
+        servo=ServoCalibration(s.pin, s.direction, math.radians(s.offset_deg), s.min_pulse_us, s.max_pulse_us),
     )
-    check_joint(joint, source, index)
-    return joint
 
 
 def check_joint(joint: JointConfig, source: str, index: int) -> None:
@@ -296,17 +304,14 @@ def check_joint(joint: JointConfig, source: str, index: int) -> None:
 
 
 def parse_config(data: Mapping[str, Any], source: str) -> ArmConfig:
-    """Validate a parsed arm file and convert it to SI."""
-    r = _Reader(data, source, "")
-    arm_id = r.string("arm_id", "arm0")
-    if not all(c.isalnum() or c in "-_" for c in arm_id):
-        raise ConfigError(source, "arm_id", f"may hold only letters, digits, '-' and '_', got {arm_id!r}")
-    r.used.add("joint")
-    raw_joints = data.get("joint")
-    if not isinstance(raw_joints, list) or len(raw_joints) != JOINT_COUNT:
-        count = len(raw_joints) if isinstance(raw_joints, list) else 0
-        raise ConfigError(source, "joint", f"needs exactly {JOINT_COUNT} [[joint]] tables, got {count}")
-    joints = tuple(_joint(t, source, i) for i, t in enumerate(raw_joints))
+    """Validate a parsed arm file (the ArmFile schema, then the structure's rules) and convert it to SI."""
+    try:
+        file = msgspec.convert(data, ArmFile, strict=True)
+    except msgspec.ValidationError as exc:
+        raise _refusal(exc, source) from None
+    joints = tuple(_joint(t, i) for i, t in enumerate(file.joint))
+    for i, joint in enumerate(joints):
+        check_joint(joint, source, i)
     try:
         validate_dh([j.dh for j in joints], source)
     except ConfigError as exc:  # name the key as the file spells it
@@ -315,34 +320,21 @@ def parse_config(data: Mapping[str, Any], source: str) -> ArmConfig:
     pins = [j.servo.pin for j in joints]
     if len(set(pins)) != len(pins):
         raise ConfigError(source, "joint.servo.pin", f"every joint needs its own pin, got {pins}")
-
-    s = r.table_of("serial")
-    serial = SerialConfig(
-        port=s.string("port", "auto"),
-        baud=s.integer("baud", 115200, lo=1200, hi=2_000_000),
-        watchdog=s.integer("watchdog_ms", 500, lo=20, hi=60_000) / 1000.0,
+    t = file.trajectory
+    return ArmConfig(
+        file.arm_id,
+        joints,
+        SerialConfig(file.serial.port, file.serial.baud, file.serial.watchdog_ms / 1000.0),
+        ZenohConfig(tuple(file.zenoh.connect), tuple(file.zenoh.listen)),
+        TrajectoryConfig(
+            rate_hz=t.rate_hz,
+            goal_tolerance=math.radians(t.goal_tolerance_deg),
+            path_tolerance=math.radians(t.path_tolerance_deg),
+            state_timeout=t.state_timeout_ms / 1000.0,
+            lead=t.lead_ms / 1000.0,
+        ),
+        source,
     )
-    s.done()
-    z = r.table_of("zenoh")
-    zenoh = ZenohConfig(
-        connect=z.strings("connect", ["tcp/127.0.0.1:7447"]),
-        listen=z.strings("listen", ["tcp/127.0.0.1:7447"]),
-    )
-    z.done()
-    t = r.table_of("trajectory")
-    rate = t.number("rate_hz", 50.0, positive=True)
-    if rate > MAX_RATE_HZ:
-        raise ConfigError(source, "trajectory.rate_hz", f"must be at most {MAX_RATE_HZ:g}, got {rate:g}")
-    trajectory = TrajectoryConfig(
-        rate_hz=rate,
-        goal_tolerance=math.radians(t.number("goal_tolerance_deg", 2.0, positive=True)),
-        path_tolerance=math.radians(t.number("path_tolerance_deg", 20.0, positive=True)),
-        state_timeout=t.number("state_timeout_ms", 500.0, positive=True) / 1000.0,
-        lead=t.integer("lead_ms", 100, lo=LEAD_MS_RANGE[0], hi=LEAD_MS_RANGE[1]) / 1000.0,
-    )
-    t.done()
-    r.done()
-    return ArmConfig(arm_id, joints, serial, zenoh, trajectory, source)
 
 
 def load_config(path: str | Path | None = None) -> ArmConfig:
