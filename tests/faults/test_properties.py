@@ -21,6 +21,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from armctl.shared import codec
+from armctl.shared.errors import Malformed
 from armctl.shared.messages import joints as jm
 from armctl.shared.messages import kinematics as km
 from armctl.shared.messages import trajectory as tm
@@ -149,7 +150,7 @@ def accepted_locally(queryable: Queryable, payload: bytes) -> Any | None:
     """The request as the schema decodes it, or None when it refuses it."""
     try:
         return codec.decode(payload, queryable.request)
-    except codec.MessageError:
+    except Malformed:
         return None
 
 
