@@ -8,30 +8,21 @@ import importlib
 import json
 import math
 import sys
-import threading
-import time
 from pathlib import Path
 from typing import Any
 
-import msgspec
 import numpy as np
-import zenoh
 
 from armctl.cli.main import run_on_arm, say
-from armctl.client import transport
+from armctl.client import network, transport
 from armctl.client.arm import Arm, State, ToolPose
-from armctl.client.watch import Watcher
 from armctl.services import launcher, router, security, seriallink
 from armctl.shared.arm import ArmModel
 from armctl.shared.calibration import load_checked_config
 from armctl.shared.config import ConfigError
 from armctl.shared.errors import NoReply, NotConnected
-from armctl.shared.keys import ALL_ARMS_ALIVE, SERVICES, ArmKeys, parse_alive
-from armctl.shared.messages.joints import DeviceStatus
-from armctl.shared.messages.trajectory import TrajectoryStatus
+from armctl.shared.keys import SERVICES
 
-SCOUT_TIMEOUT_S = 3.0
-STATUS_WAIT_S = 1.5  # the gateway publishes device/status at least once a second
 POSE_WAIT_S = 0.5  # kinematics publishes a pose for every joints/state sample
 
 
@@ -174,38 +165,19 @@ def cmd_router(args: argparse.Namespace) -> int:
             print(f"armctl router: error: {exc}", file=sys.stderr)
             return 2
         base, listen = secure.config(security.ROUTER), transport.tls_endpoints(listen)
-    if security.beyond_loopback(listen):
+    if transport.beyond_loopback(listen):
         extra["scouting/multicast/enabled"] = True  # answer `armctl service`'s scouting on the network
-    if args.insecure and security.beyond_loopback(listen):
+    if args.insecure and transport.beyond_loopback(listen):
         print(f"router: {security.insecure_warning(listen)}", file=sys.stderr, flush=True)
     router.run(listen, extra, base)
     return 0
-
-
-def scout_router(timeout: float = SCOUT_TIMEOUT_S) -> list[str]:
-    """The endpoints of the first zenoh router that answers multicast scouting (empty: none).
-    Its loopback endpoints are left out when it has others: on another host they would name
-    whatever listens on this host's loopback."""
-    found: list[str] = []
-    done = threading.Event()
-
-    def hello(h: zenoh.Hello) -> None:
-        if not done.is_set():
-            found.extend(h.locators)
-            done.set()
-
-    scout = zenoh.scout(hello, what="router", config=transport.zenoh_config(mode="client"))
-    done.wait(timeout)
-    scout.stop()
-    reachable = security.beyond_loopback(found)
-    return reachable or found
 
 
 def cmd_service(args: argparse.Namespace) -> int:
     rest = list(args.args)
     asks_help = any(a in ("-h", "--help") for a in rest)
     if not asks_help and "--connect" not in rest and not any(a.startswith("--connect=") for a in rest):
-        endpoints = scout_router()
+        endpoints = network.scout_router()
         if endpoints:
             print(f"{args.name}: router found by scouting at {', '.join(endpoints)}", file=sys.stderr, flush=True)
             for endpoint in endpoints:
@@ -213,59 +185,6 @@ def cmd_service(args: argparse.Namespace) -> int:
         else:
             print(f"{args.name}: no router answered scouting; using the arm file's endpoints", file=sys.stderr)
     return int(importlib.import_module(f"armctl.services.{args.name}").main(rest) or 0)
-
-
-def _by_arm(watcher: Watcher[Any]) -> dict[str, Any]:
-    """The latest value per arm of a watcher on `armctl/*/...`."""
-    return {key.split("/")[1]: value for key, value in watcher.per_key().items()}
-
-
-def _arms(watcher: Watcher[Any]) -> set[str]:
-    return set(_by_arm(watcher))
-
-
-def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[dict[str, Any]]:
-    """Every arm with a liveliness token up: its services, its gateway's latest device status and
-    its trajectory service's latest status (None when none came within `wait`)."""
-    arms: dict[str, set[str]] = {}
-    for reply in session.liveliness().get(ALL_ARMS_ALIVE, timeout=1.0):
-        if reply.ok is not None and (parsed := parse_alive(str(reply.ok.key_expr))):
-            arms.setdefault(parsed[0], set()).add(parsed[1])
-    every = ArmKeys("*")
-    devices = Watcher(session, every.device_status, DeviceStatus)
-    trajectories = Watcher(session, every.trajectory_status, TrajectoryStatus)
-    try:
-        with_gateway = {arm for arm, services in arms.items() if "gateway" in services}
-        with_trajectory = {arm for arm, services in arms.items() if "trajectory" in services}
-        deadline = time.monotonic() + wait
-        while time.monotonic() < deadline and not (
-            with_gateway <= _arms(devices) and with_trajectory <= _arms(trajectories)
-        ):
-            time.sleep(0.02)
-    finally:
-        devices.undeclare()
-        trajectories.undeclare()
-    device, trajectory = _by_arm(devices), _by_arm(trajectories)
-    return [
-        arm_status(arm, arms.get(arm, set()), device.get(arm), trajectory.get(arm))
-        for arm in sorted(arms.keys() | device.keys())
-    ]
-
-
-def arm_status(
-    arm: str, services: set[str], device: DeviceStatus | None, trajectory: TrajectoryStatus | None
-) -> dict[str, Any]:
-    """One arm's status as a map (the `--json` form); e-stop is engaged when the firmware latched
-    it or the trajectory service holds on it, None when neither is known."""
-    estops = [s for s in (device and device.estop, trajectory and trajectory.state == "estop") if s is not None]
-    return {
-        "arm": arm,
-        "services": [s for s in SERVICES if s in services],
-        "missing": [s for s in SERVICES if s not in services],
-        "device": msgspec.to_builtins(device),
-        "trajectory": msgspec.to_builtins(trajectory),
-        "estop": any(estops) if estops else None,
-    }
 
 
 def format_status(arms: list[dict[str, Any]]) -> str:
@@ -301,17 +220,13 @@ def format_status(arms: list[dict[str, Any]]) -> str:
 
 def cmd_status(args: argparse.Namespace) -> int:
     try:
-        session = transport.open_client(args.connect or list(load_checked_config(args.config).zenoh.connect))
+        arms = network.arms(args.connect or list(load_checked_config(args.config).zenoh.connect))
     except ConfigError as exc:
         print(f"armctl status: error: {exc}", file=sys.stderr)
         return 2
     except NotConnected as exc:
-        print(f"armctl status: {exc}", file=sys.stderr)
+        print(f"armctl status: {exc.message}", file=sys.stderr)
         return 1
-    try:
-        arms = gather_status(session)
-    finally:
-        session.close()
     print(json.dumps({"arms": arms}, indent=2) if args.json else format_status(arms))
     return 0 if arms else 1
 

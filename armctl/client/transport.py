@@ -28,6 +28,17 @@ TLS = "transport/link/tls"
 T = TypeVar("T")
 
 
+def is_loopback(endpoint: str) -> bool:
+    """True when a zenoh endpoint (`proto/host:port`) names this host's loopback only."""
+    host = endpoint.partition("/")[2].rpartition(":")[0]
+    return host.startswith("127.") or host in ("localhost", "[::1]")
+
+
+def beyond_loopback(endpoints: Sequence[str]) -> list[str]:
+    """The endpoints that other hosts can reach."""
+    return [e for e in endpoints if not is_loopback(e)]
+
+
 def tls_endpoints(endpoints: Sequence[str]) -> list[str]:
     """`tcp/HOST:PORT` becomes `tls/HOST:PORT`: a secured process speaks TLS only."""
     return [f"tls/{e.removeprefix('tcp/')}" if e.startswith("tcp/") else e for e in endpoints]

@@ -35,7 +35,6 @@ from armctl.services.security import (
     TUI_ROLE,
     SecureDir,
     SecurityError,
-    beyond_loopback,
     insecure_warning,
 )
 from armctl.shared.keys import SERVICES, ArmKeys, parse_alive
@@ -483,7 +482,7 @@ def run_up(opts: StackOptions, out: TextIO = sys.stdout) -> int:
     if log_path is not None:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         print(f"armctl: the services' logs go to {log_path}", file=out, flush=True)
-        if opts.insecure and beyond_loopback(opts.listen):  # the router says it in the log file; here too
+        if opts.insecure and transport.beyond_loopback(opts.listen):  # the router says it in the log file; here too
             print(f"armctl: {insecure_warning(opts.listen)}", file=out, flush=True)
     names = ("armctl", "router", "simdevice", "avrsim", *SERVICES, "tui")
     with contextlib.ExitStack() as files:

@@ -16,6 +16,8 @@ from typing import Any
 
 import zenoh
 
+from armctl.client.transport import beyond_loopback
+
 ROUTER = "router"
 GATEWAY, KINEMATICS, TRAJECTORY = "gateway", "kinematics", "trajectory"
 OPERATOR, VIEWER = "operator", "viewer"
@@ -27,17 +29,6 @@ TUI_ROLE = OPERATOR
 
 class SecurityError(RuntimeError):
     """A security set-up that cannot be made or used; the message says which file and why."""
-
-
-def is_loopback(endpoint: str) -> bool:
-    """True when a zenoh endpoint (`proto/host:port`) names this host's loopback only."""
-    host = endpoint.partition("/")[2].rpartition(":")[0]
-    return host.startswith("127.") or host in ("localhost", "[::1]")
-
-
-def beyond_loopback(endpoints: Sequence[str]) -> list[str]:
-    """The endpoints that other hosts can reach."""
-    return [e for e in endpoints if not is_loopback(e)]
 
 
 def insecure_refusal(command: str, endpoints: Sequence[str]) -> str | None:
