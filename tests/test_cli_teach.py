@@ -69,10 +69,42 @@ def test_a_missing_or_bad_waypoint_file_is_one_line_and_status_2(running, tmp_pa
     assert armctl(running, "waypoints", "play", "--file", str(bad)) == 2
     err = capsys.readouterr().err.splitlines()
     assert err[0].startswith("armctl waypoints play: error: ") and "cannot be read" in err[0]
-    assert (
-        err[1]
-        == f"armctl waypoints play: error: {bad}: waypoint[0].joints_deg: must be a list of 4 numbers, got [90, 90]"
-    )
+    assert err[1] == f"armctl waypoints play: error: {bad}: waypoint[0].joints_deg: Expected `array` of length 4, got 2"
+
+
+GOOD_WAYPOINT = '[[waypoint]]\nname = "a"\njoints_deg = [90.0, 90.0, -90.0, 0.0]\n'
+
+
+@pytest.mark.parametrize(
+    ("second", "refusal"),
+    [
+        ("joints_deg = [90, true, 0, 0]", "waypoint[1].joints_deg[1]: Expected `float`, got `bool`"),
+        ('joints_deg = [90, "90", 0, 0]', "waypoint[1].joints_deg[1]: Expected `float`, got `str`"),
+        ("joints_deg = [90, 90, 0, 0]\nspeed = 2.0", "waypoint[1].speed: is not a known key (a typo?)"),
+        ("joints_deg = [90, 90, 400, 0]", "waypoint[1].joints_deg[2]: Expected `float` <= 360.0"),
+        ("joints_deg = [90, 90, nan, 0]", "waypoint[1].joints_deg[2]: Expected `float` >= -360.0"),
+        ("joints_deg = [90, 90, 0, 0]\nstop = 1", "waypoint[1].stop: Expected `bool`, got `int`"),
+        ("pose = { x_mm = 1e9, y_mm = 0, z_mm = 0, phi_deg = 0 }", "waypoint[1].pose.x_mm: Expected `float` <= 5000.0"),
+    ],
+)
+def test_a_bad_waypoint_is_refused_by_the_schema_with_its_path(
+    second: str, refusal: str, tmp_path: Path
+) -> None:
+    bad = tmp_path / "bad.toml"
+    text = f'{GOOD_WAYPOINT}\n[[waypoint]]\nname = "b"\n{second}\n'
+    bad.write_text(text)
+    with pytest.raises(ConfigError) as refused:
+        load_waypoints(bad)
+    assert str(refused.value) == f"{bad}: {refusal}"
+
+
+def test_an_edit_of_a_bad_waypoint_file_is_refused_and_leaves_it_as_it_was(running, tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    text = f'{GOOD_WAYPOINT}\n[[waypoint]]\nname = "b"\njoints_deg = [90, true, 0, 0]\n'
+    bad.write_text(text)
+    assert armctl(running, "waypoints", "remove", "b", "--file", str(bad)) == 2
+    assert "waypoint[1].joints_deg[1]: Expected `float`, got `bool`" in capsys.readouterr().err
+    assert bad.read_text() == text
 
 
 def test_the_waypoint_file_reads_back_what_it_wrote_and_refuses_mixtures():

@@ -13,7 +13,7 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import msgspec
 
@@ -164,25 +164,33 @@ def validate_dh(rows: Sequence[DHRow], source: str) -> None:
                 raise ConfigError(source, f"joint[{i + 1}].{name}", why)
 
 
-def _bounded(unit: str, **bounds: float) -> Any:
+def bounded(unit: str, **bounds: float) -> Any:
     return Annotated[float, msgspec.Meta(extra={"unit": unit}, **bounds)]
 
 
 ANGLE_DEG = math.degrees(MAX_ANGLE)  # an angle in the file: ±360°, the messages' ±2π
-Degrees = _bounded("°", ge=-ANGLE_DEG, le=ANGLE_DEG)
-LinkMm = _bounded("mm", ge=0.0, le=MAX_LINK_M * 1000)
-OffsetMm = _bounded("mm", ge=-MAX_LINK_M * 1000, le=MAX_LINK_M * 1000)
+Degrees = bounded("°", ge=-ANGLE_DEG, le=ANGLE_DEG)
+LinkMm = bounded("mm", ge=0.0, le=MAX_LINK_M * 1000)
+OffsetMm = bounded("mm", ge=-MAX_LINK_M * 1000, le=MAX_LINK_M * 1000)
 PulseUs = Annotated[int, msgspec.Meta(ge=PULSE_US_RANGE[0], le=PULSE_US_RANGE[1])]
 Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
 Endpoint = Annotated[str, msgspec.Meta(min_length=1)]
+JointSpeedDeg = bounded("°/s", gt=0.0, le=math.degrees(MAX_JOINT_SPEED))
+JointAccelDeg = bounded("°/s²", gt=0.0, le=math.degrees(MAX_JOINT_ACCEL))
+ToleranceDeg = bounded("°", gt=0.0, le=360.0)
+ArmId = Annotated[str, msgspec.Meta(pattern="^[A-Za-z0-9_-]+$")]
+LeadMs = Annotated[int, msgspec.Meta(ge=LEAD_MS_RANGE[0], le=LEAD_MS_RANGE[1])]
 LOOPBACK = ("tcp/127.0.0.1:7447",)
+T = TypeVar("T")
 
 
-class _Table(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    """A table of the arm file: a key nobody declared is refused (a typo never goes unnoticed)."""
+class FileTable(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """A table of a file people write: a key nobody declared is refused (a typo never goes unnoticed)."""
 
 
-class ServoTable(_Table):
+class ServoTable(FileTable):
+    """`servo = { … }` of a `[[joint]]`: pulse = min + s·(max − min)/180 µs, the Arduino Servo library's mapping."""
+
     pin: Annotated[int, msgspec.Meta(ge=0, le=19)]  # the Uno's digital pin
     direction: Literal[1, -1] = 1  # servo angle s = direction·θ + offset
     offset_deg: Degrees = 0.0  # the servo angle at joint angle 0
@@ -190,47 +198,58 @@ class ServoTable(_Table):
     max_pulse_us: PulseUs = 2400  # the pulse at servo 180°
 
 
-class JointTable(_Table, kw_only=True):
-    name: Name | None = None  # default joint1..joint4
+class JointTable(FileTable, kw_only=True):
+    """`[[joint]]`, four of them, base first: the DH row (standard convention), limits and servo."""
+
+    name: Name | None = None  # the joint's name; left out: joint1..joint4
     a_mm: LinkMm  # DH link length
     alpha_deg: Degrees  # DH link twist: 90 for the base, 0 for the others
     d_mm: OffsetMm  # DH link offset: 0 but for the base
     theta_offset_deg: Degrees = 0.0  # joint angle q = θ − theta_offset
-    min_deg: Degrees  # the joint's limits
-    max_deg: Degrees
-    home_deg: Degrees | None = None  # default: the middle of the limits
-    max_speed_deg_s: _bounded("°/s", gt=0.0, le=math.degrees(MAX_JOINT_SPEED))  # type: ignore[valid-type]
-    max_accel_deg_s2: _bounded("°/s²", gt=0.0, le=math.degrees(MAX_JOINT_ACCEL))  # type: ignore[valid-type]
-    servo: ServoTable
+    min_deg: Degrees  # the lowest joint angle allowed
+    max_deg: Degrees  # the highest, at most 360° above min_deg
+    home_deg: Degrees | None = None  # IK's preference without a state, the first target; left out: mid-range
+    max_speed_deg_s: JointSpeedDeg  # the joint's speed limit
+    max_accel_deg_s2: JointAccelDeg  # the joint's acceleration limit
+    servo: ServoTable  # how the joint angle becomes a pulse
 
 
-class SerialTable(_Table):
+class SerialTable(FileTable):
+    """`[serial]`: the gateway's link to the firmware."""
+
     port: Name = "auto"  # a device path, a pty, socket://HOST:PORT, auto or sim
-    baud: Annotated[int, msgspec.Meta(ge=1200, le=2_000_000)] = 115200
-    watchdog_ms: Annotated[int, msgspec.Meta(ge=20, le=60_000)] = 500
+    baud: Annotated[int, msgspec.Meta(ge=1200, le=2_000_000)] = 115200  # the baud rate
+    watchdog_ms: Annotated[int, msgspec.Meta(ge=20, le=60_000)] = 500  # without a frame this long, it holds
 
 
-class ZenohTable(_Table):
-    connect: list[Endpoint] = msgspec.field(default_factory=lambda: list(LOOPBACK))
-    listen: list[Endpoint] = msgspec.field(default_factory=lambda: list(LOOPBACK))
+class ZenohTable(FileTable):
+    """`[zenoh]`: where the router is."""
+
+    connect: list[Endpoint] = msgspec.field(default_factory=lambda: list(LOOPBACK))  # what clients connect to
+    listen: list[Endpoint] = msgspec.field(default_factory=lambda: list(LOOPBACK))  # what the router listens on
 
 
-class TrajectoryTable(_Table):
-    rate_hz: _bounded("Hz", gt=0.0, le=MAX_RATE_HZ) = 50.0  # type: ignore[valid-type]
-    goal_tolerance_deg: _bounded("°", gt=0.0, le=360.0) = 2.0  # type: ignore[valid-type]
-    path_tolerance_deg: _bounded("°", gt=0.0, le=360.0) = 20.0  # type: ignore[valid-type]
-    state_timeout_ms: _bounded("ms", gt=0.0, le=60_000.0) = 500.0  # type: ignore[valid-type]
-    lead_ms: Annotated[int, msgspec.Meta(ge=LEAD_MS_RANGE[0], le=LEAD_MS_RANGE[1])] = 100
+class TrajectoryTable(FileTable):
+    """`[trajectory]`: the setpoint stream (see README, why motion stays smooth across a network)."""
+
+    rate_hz: bounded("Hz", gt=0.0, le=MAX_RATE_HZ) = 50.0  # the setpoint stream's rate
+    goal_tolerance_deg: ToleranceDeg = 2.0  # a goal succeeds within this of its end
+    path_tolerance_deg: ToleranceDeg = 20.0  # a goal aborts when the arm lags its plan by more
+    state_timeout_ms: bounded("ms", gt=0.0, le=60_000.0) = 500.0  # a joint state older than this is stale
+    lead_ms: LeadMs = 100  # each setpoint is for this long after it is sent
 
 
-class ArmFile(_Table, kw_only=True):
+Joints4 = Annotated[list[JointTable], msgspec.Meta(min_length=JOINT_COUNT, max_length=JOINT_COUNT)]
+
+
+class ArmFile(FileTable, kw_only=True):
     """The arm file as written (units in the key names); ArmConfig is it in SI."""
 
-    arm_id: Annotated[str, msgspec.Meta(pattern="^[A-Za-z0-9_-]+$")] = "arm0"
-    serial: SerialTable = msgspec.field(default_factory=SerialTable)
-    zenoh: ZenohTable = msgspec.field(default_factory=ZenohTable)
-    trajectory: TrajectoryTable = msgspec.field(default_factory=TrajectoryTable)
-    joint: Annotated[list[JointTable], msgspec.Meta(min_length=JOINT_COUNT, max_length=JOINT_COUNT)]
+    arm_id: ArmId = "arm0"  # the arm's id in every key (armctl/<arm_id>/…)
+    serial: SerialTable = msgspec.field(default_factory=SerialTable)  # the gateway's serial link
+    zenoh: ZenohTable = msgspec.field(default_factory=ZenohTable)  # the router's endpoints
+    trajectory: TrajectoryTable = msgspec.field(default_factory=TrajectoryTable)  # the setpoint stream
+    joint: Joints4  # the joints, base first
 
 
 _FILE_DH_KEYS = {"a": "a_mm", "alpha": "alpha_deg", "d": "d_mm", "theta_offset": "theta_offset_deg"}
@@ -238,17 +257,26 @@ _WHERE = re.compile(r"^(?P<what>.*?)(?: - at `\$(?P<path>[^`]*)`)?$", re.S)
 _FIELD = re.compile(r"^Object (?P<kind>missing required|contains unknown) field `(?P<name>[^`]*)`$")
 
 
-def _file_key(path: str) -> str:
-    """`$.joint[1].servo` as the file's people count: `joint[2].servo`."""
-    key = re.sub(r"\[(\d+)\]", lambda m: f"[{int(m.group(1)) + 1}]", path)
+def _file_key(path: str, first: int) -> str:
+    """`$.joint[1].servo` as the file's people count (first = 1): `joint[2].servo`."""
+    key = re.sub(r"\[(\d+)\]", lambda m: f"[{int(m.group(1)) + first}]", path)
     return key.removeprefix(".")
 
 
-def _refusal(exc: msgspec.ValidationError, source: str) -> ConfigError:
+def convert_file(data: Mapping[str, Any], schema: type[T], source: str, first: int = 1) -> T:
+    """A parsed file as its schema (exact types, no unknown key, bounds), or ConfigError naming the file
+    and the key as the file's people count its tables (from `first`)."""
+    try:
+        return msgspec.convert(data, schema, strict=True)
+    except msgspec.ValidationError as exc:
+        raise _refusal(exc, source, first) from None
+
+
+def _refusal(exc: msgspec.ValidationError, source: str, first: int) -> ConfigError:
     """msgspec's words, with the key as the file spells it."""
     m = _WHERE.match(str(exc))
     assert m is not None
-    what, key = m.group("what"), _file_key(m.group("path") or "")
+    what, key = m.group("what"), _file_key(m.group("path") or "", first)
     field = _FIELD.match(what)
     if field is not None:
         key = f"{key}.{field.group('name')}".removeprefix(".")
@@ -305,10 +333,7 @@ def check_joint(joint: JointConfig, source: str, index: int) -> None:
 
 def parse_config(data: Mapping[str, Any], source: str) -> ArmConfig:
     """Validate a parsed arm file (the ArmFile schema, then the structure's rules) and convert it to SI."""
-    try:
-        file = msgspec.convert(data, ArmFile, strict=True)
-    except msgspec.ValidationError as exc:
-        raise _refusal(exc, source) from None
+    file = convert_file(data, ArmFile, source)
     joints = tuple(_joint(t, i) for i, t in enumerate(file.joint))
     for i, joint in enumerate(joints):
         check_joint(joint, source, i)

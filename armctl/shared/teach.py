@@ -20,14 +20,43 @@ import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated
 
-from armctl.shared.config import JOINT_COUNT, ConfigError
-from armctl.shared.messages.fields import joints
+import msgspec
+
+from armctl.shared.config import ConfigError, Degrees, FileTable, Name, bounded, convert_file
+from armctl.shared.messages.fields import MAX_REACH_M, MAX_WAYPOINTS, Elapsed, joints
 from armctl.shared.messages.trajectory import WaypointsGoal
 
-POSE_KEYS = ("x_mm", "y_mm", "z_mm", "phi_deg")
-FIELDS = frozenset({"name", "joints_deg", "pose", "stop", "time_s"})
+CoordinateMm = bounded("mm", ge=-MAX_REACH_M * 1000, le=MAX_REACH_M * 1000)
+
+
+class PoseTable(FileTable):
+    """`pose = { … }` of a `[[waypoint]]`: where the tool is, in the arm's base frame."""
+
+    x_mm: CoordinateMm  # the tool's position
+    y_mm: CoordinateMm
+    z_mm: CoordinateMm
+    phi_deg: Degrees  # the tool's pitch
+
+
+class WaypointTable(FileTable):
+    """`[[waypoint]]`, in the order they are played: joints_deg or pose, one of the two."""
+
+    name: Name | None = None  # what the CLI and TUI call it; left out: "waypoint N"
+    joints_deg: tuple[Degrees, Degrees, Degrees, Degrees] | None = None  # the joint angles, base first
+    pose: PoseTable | None = None  # or the tool's pose (IK picks the joint angles)
+    stop: bool = False  # come to rest here (the last waypoint always does)
+    time_s: Elapsed | None = None  # when to be here, from the start (every waypoint or none)
+
+
+WaypointTables = Annotated[list[WaypointTable], msgspec.Meta(max_length=MAX_WAYPOINTS)]
+
+
+class WaypointFile(FileTable):
+    """The waypoint file as written (units in the key names); Waypoint is one of them in SI."""
+
+    waypoint: WaypointTables = msgspec.field(default_factory=list)  # the waypoints, played in this order
 
 
 @dataclass(frozen=True)
@@ -45,59 +74,24 @@ def waypoint_file(arm_file: str | Path) -> Path:
     return path.with_name(f"{path.stem}.waypoints.toml")
 
 
-def _numbers(value: Any, count: int, source: str, key: str) -> list[float]:
-    if not isinstance(value, list) or len(value) != count:
-        raise ConfigError(source, key, f"must be a list of {count} numbers, got {value!r}")
-    if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value):
-        raise ConfigError(source, key, f"must hold finite numbers only, got {value!r}")
-    return [float(v) for v in value]
-
-
-def _waypoint(table: Any, index: int, source: str) -> Waypoint:
-    where = f"waypoint[{index}]"
-    if not isinstance(table, dict):
-        raise ConfigError(source, where, "must be a table")
-    unknown = sorted(set(table) - FIELDS)
-    if unknown:
-        raise ConfigError(source, f"{where}.{unknown[0]}", f"unknown key (known: {', '.join(sorted(FIELDS))})")
-    name = table.get("name", f"waypoint {index}")
-    if not isinstance(name, str) or not name:
-        raise ConfigError(source, f"{where}.name", f"must be a non-empty string, got {name!r}")
-    if ("joints_deg" in table) == ("pose" in table):
-        raise ConfigError(source, where, "needs either joints_deg or pose")
-    joints = pose = None
-    if "joints_deg" in table:
-        joints = tuple(
-            math.radians(v) for v in _numbers(table["joints_deg"], JOINT_COUNT, source, f"{where}.joints_deg")
-        )
-    else:
-        p = table["pose"]
-        if not isinstance(p, dict) or set(p) != set(POSE_KEYS):
-            raise ConfigError(source, f"{where}.pose", f"must be {{ {', '.join(POSE_KEYS)} }}, got {p!r}")
-        x, y, z, phi = _numbers([p[k] for k in POSE_KEYS], 4, source, f"{where}.pose")
-        pose = (x / 1000.0, y / 1000.0, z / 1000.0, math.radians(phi))
-    stop = table.get("stop", False)
-    if not isinstance(stop, bool):
-        raise ConfigError(source, f"{where}.stop", f"must be true or false, got {stop!r}")
-    time = table.get("time_s")
-    if time is not None:
-        time = _numbers([time], 1, source, f"{where}.time_s")[0]
-    return Waypoint(name, joints, pose, stop, time)
+def _waypoint(table: WaypointTable, index: int, source: str) -> Waypoint:
+    if (table.joints_deg is None) == (table.pose is None):
+        raise ConfigError(source, f"waypoint[{index}]", "needs either joints_deg or pose")
+    q = None if table.joints_deg is None else tuple(math.radians(v) for v in table.joints_deg)
+    p = table.pose
+    pose = None if p is None else (p.x_mm / 1000.0, p.y_mm / 1000.0, p.z_mm / 1000.0, math.radians(p.phi_deg))
+    return Waypoint(table.name or f"waypoint {index}", q, pose, table.stop, table.time_s)
 
 
 def parse_waypoints(text: str, source: str) -> list[Waypoint]:
-    """The waypoints of a file's text; ConfigError naming the file, the waypoint and the key."""
+    """The waypoints of a file's text (the WaypointFile schema, then the rules across waypoints);
+    ConfigError naming the file, the waypoint (counted from 0, as the CLI's INDEX) and the key."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(source, "(syntax)", str(exc)) from exc
-    unknown = sorted(set(data) - {"waypoint"})
-    if unknown:
-        raise ConfigError(source, unknown[0], "unknown key (a waypoint file holds [[waypoint]] tables)")
-    tables = data.get("waypoint", [])
-    if not isinstance(tables, list):
-        raise ConfigError(source, "waypoint", "must be [[waypoint]] tables")
-    waypoints = [_waypoint(t, i, source) for i, t in enumerate(tables)]
+    file = convert_file(data, WaypointFile, source, first=0)
+    waypoints = [_waypoint(t, i, source) for i, t in enumerate(file.waypoint)]
     if len({w.joints is None for w in waypoints}) > 1:
         raise ConfigError(source, "waypoint", "holds joints_deg or pose waypoints, not both")
     if len({w.time is None for w in waypoints}) > 1:
