@@ -87,9 +87,7 @@ GOOD_WAYPOINT = '[[waypoint]]\nname = "a"\njoints_deg = [90.0, 90.0, -90.0, 0.0]
         ("pose = { x_mm = 1e9, y_mm = 0, z_mm = 0, phi_deg = 0 }", "waypoint[1].pose.x_mm: Expected `float` <= 5000.0"),
     ],
 )
-def test_a_bad_waypoint_is_refused_by_the_schema_with_its_path(
-    second: str, refusal: str, tmp_path: Path
-) -> None:
+def test_a_bad_waypoint_is_refused_by_the_schema_with_its_path(second: str, refusal: str, tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     text = f'{GOOD_WAYPOINT}\n[[waypoint]]\nname = "b"\n{second}\n'
     bad.write_text(text)

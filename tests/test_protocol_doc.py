@@ -1,4 +1,4 @@
-"""docs/protocol.md's tables are the schemas': generated from the source, never edited by hand."""
+"""docs/protocol.md's and docs/files.md's tables are the schemas': generated from the source, never edited by hand."""
 
 from __future__ import annotations
 
@@ -8,7 +8,9 @@ import pkgutil
 
 import armctl.shared.messages
 from armctl.shared import codec
-from tools.protocol_doc import DOC, documented, render
+from armctl.shared.config import ArmFile
+from armctl.shared.teach import WaypointFile
+from tools.protocol_doc import DOC, FILES_DOC, TOML, documented, render
 
 
 def test_the_committed_doc_is_what_the_schemas_generate() -> None:
@@ -27,3 +29,14 @@ def test_every_schema_is_in_the_doc() -> None:
     }
     missing = sorted(cls.__name__ for cls in schemas - documented(DOC.read_text(encoding="utf-8")))
     assert not missing, f"schemas docs/protocol.md does not show: {missing}"
+
+
+def test_the_committed_files_doc_is_what_the_file_schemas_generate() -> None:
+    text = FILES_DOC.read_text(encoding="utf-8")
+    assert render(text, TOML) == text, "docs/files.md differs from the schemas: run python -m tools.protocol_doc"
+
+
+def test_the_files_doc_shows_the_arm_file_and_the_waypoint_file() -> None:
+    shown = documented(FILES_DOC.read_text(encoding="utf-8"))
+    missing = sorted(cls.__name__ for cls in {ArmFile, WaypointFile} - shown)
+    assert not missing, f"schemas docs/files.md does not show: {missing}"

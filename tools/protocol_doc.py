@@ -1,13 +1,14 @@
-"""docs/protocol.md's field tables, generated from the schemas themselves (armctl/shared/messages/).
+"""The docs' field tables, generated from the schemas themselves: docs/protocol.md from the messages'
+(armctl/shared/messages/), docs/files.md from the arm file's and the waypoint file's (TOML).
 
-Each `<!-- schema module.Class -->` … `<!-- /schema -->` block of the doc is replaced by the table of
-that schema: every field with its msgpack type, unit, bounds, default and meaning (the comment on the
+Each `<!-- schema module.Class -->` … `<!-- /schema -->` block of a doc is replaced by the table of
+that schema: every field with its type, unit, bounds, default and meaning (the comment on the
 field's line in the source), then the tables of the maps it nests. A tagged union (the goal request)
 gets one table per kind. So a bound changed in the source changes the doc, and
 tests/test_protocol_doc.py fails while the committed doc says otherwise.
 
-    python -m tools.protocol_doc           # rewrite docs/protocol.md
-    python -m tools.protocol_doc --check   # exit 1 when it is not what the schemas say
+    python -m tools.protocol_doc           # rewrite the docs
+    python -m tools.protocol_doc --check   # exit 1 when one is not what the schemas say
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import inspect
 import json
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,10 +28,26 @@ import msgspec.inspect as mi
 
 from armctl.shared.messages.fields import MAX_COUNT
 
-DOC = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
+
+@dataclass(frozen=True)
+class Dialect:
+    """How a doc names what its format carries: a msgpack message's map and nil, a TOML file's table
+    and a key left out."""
+
+    field: str  # what a row is: a message's field, a file's key
+    struct: str  # what a nested struct is
+    nil: str | None  # the name of nil, None where a format has none (an optional key is left out)
+    left_out: str  # the default of an optional field
+
+
+MSGPACK = Dialect(field="field", struct="map", nil="nil", left_out="nil")
+TOML = Dialect(field="key", struct="table", nil=None, left_out="left out")
+DOCS_DIR = Path(__file__).resolve().parent.parent / "docs"
+DOC = DOCS_DIR / "protocol.md"
+FILES_DOC = DOCS_DIR / "files.md"
+DOCS = {DOC: MSGPACK, FILES_DOC: TOML}
 BLOCK = re.compile(r"(<!-- schema (?P<name>[\w.]+) -->\n)(?P<body>.*?)(<!-- /schema -->)", re.S)
 FIELD_COMMENT = re.compile(r"^ {4}(\w+): [^#\n]*#\s*(.+)$", re.M)
-HEADER = "| field | type | unit | bounds | default | meaning |\n| --- | --- | --- | --- | --- | --- |\n"
 
 
 def _cell(text: str) -> str:
@@ -37,7 +55,7 @@ def _cell(text: str) -> str:
 
 
 def _number(value: float) -> str:
-    return f"{value:.6g}"
+    return str(value) if isinstance(value, int) else f"{value:.6g}"
 
 
 def _strip(t: Any) -> tuple[Any, str]:
@@ -47,36 +65,45 @@ def _strip(t: Any) -> tuple[Any, str]:
     return t, ""
 
 
-def type_text(t: Any) -> str:
+def type_text(t: Any, dialect: Dialect = MSGPACK) -> str:
     t, _ = _strip(t)
     if isinstance(t, mi.UnionType):
-        return " or ".join(type_text(member) for member in t.types)
+        members = [m for m in t.types if dialect.nil is not None or not isinstance(m, mi.NoneType)]
+        return " or ".join(type_text(member, dialect) for member in members)
     if isinstance(t, mi.LiteralType):
         return " | ".join(json.dumps(v) for v in t.values)
     if isinstance(t, mi.TupleType):
-        items = [type_text(item) for item in t.item_types]
+        items = [type_text(item, dialect) for item in t.item_types]
         return f"{items[0]}[{len(items)}]" if len(set(items)) == 1 else f"[{', '.join(items)}]"
     if isinstance(t, mi.ListType):
-        item = type_text(t.item_type)
+        item = type_text(t.item_type, dialect)
         base, _, dims = item.partition("[")
-        base = base.removesuffix(" (map)")
+        base = base.removesuffix(f" ({dialect.struct})")
         low, high = t.min_length, t.max_length
-        size = "N" if low is None and high is None else f"{low or 0}..{high}" if high is not None else f"≥{low}"
+        size = (
+            "N"
+            if low is None and high is None
+            else str(high)
+            if low == high
+            else f"{low or 0}..{high}"
+            if high is not None
+            else f"≥{low}"
+        )
         return f"{base}[{size}]" + (f"[{dims}" if dims else "")
     if isinstance(t, mi.DictType):
-        key = "name" if isinstance(t.key_type, mi.LiteralType) else type_text(t.key_type)
-        return f"map {key} → {type_text(t.value_type)}"
+        key = "name" if isinstance(t.key_type, mi.LiteralType) else type_text(t.key_type, dialect)
+        return f"map {key} → {type_text(t.value_type, dialect)}"
     if isinstance(t, mi.StructType):
-        return f"{t.cls.__name__} (map)"
+        return f"{t.cls.__name__} ({dialect.struct})"
     names = {
         mi.FloatType: "float",
         mi.IntType: "int",
         mi.StrType: "str",
         mi.BoolType: "bool",
-        mi.NoneType: "nil",
+        mi.NoneType: dialect.nil,
         mi.AnyType: "any",
     }
-    return names.get(type(t), type(t).__name__)
+    return names.get(type(t)) or type(t).__name__
 
 
 def _leaves(t: Any) -> list[Any]:
@@ -111,8 +138,10 @@ def _bound(t: Any) -> str:
         if isinstance(t, mi.IntType) and t.le == MAX_COUNT:
             return f"≥ {t.ge}"
         return f"{low}, {high}" if low and high else (f"≥ {low[1:]}" if low else f"≤ {high[:-1]}" if high else "")
+    if isinstance(t, mi.StrType) and t.pattern:
+        return f"matches `{t.pattern}`"
     if isinstance(t, mi.StrType) and (t.min_length or t.max_length):
-        return f"{t.min_length or 0}..{t.max_length} chars"
+        return f"{t.min_length or 0}..{t.max_length} chars" if t.max_length is not None else f"≥ {t.min_length} chars"
     return ""
 
 
@@ -121,12 +150,13 @@ def bounds_text(t: Any) -> str:
     return "; ".join(found) or "—"
 
 
-def _default(field: mi.Field) -> str:
+def _default(field: mi.Field, dialect: Dialect) -> str:
     if field.required:
         return "required"
     if field.default_factory is not msgspec.NODEFAULT:
-        return json.dumps(field.default_factory())
-    return "nil" if field.default is None else json.dumps(field.default)
+        value = field.default_factory()
+        return "its keys' defaults" if isinstance(value, msgspec.Struct) else json.dumps(value)
+    return dialect.left_out if field.default is None else json.dumps(field.default)
 
 
 def _meanings(cls: type) -> dict[str, str]:
@@ -150,7 +180,7 @@ def _nested(t: Any) -> list[type]:
     return [cls for child in children for cls in _nested(child)]
 
 
-def struct_table(cls: type) -> tuple[str, list[type]]:
+def struct_table(cls: type, dialect: Dialect = MSGPACK) -> tuple[str, list[type]]:
     """The table of one struct, and the structs its fields nest."""
     info = mi.type_info(cls)
     assert isinstance(info, mi.StructType)
@@ -160,14 +190,16 @@ def struct_table(cls: type) -> tuple[str, list[type]]:
         rows.append(f"| `{info.tag_field}` | str | — | {json.dumps(info.tag)} | required | the kind of request |\n")
     nested: list[type] = []
     for field in info.fields:
-        cells = (type_text(field.type), unit_text(field.type), bounds_text(field.type), _default(field))
+        t = field.type
+        cells = (type_text(t, dialect), unit_text(t), bounds_text(t), _default(field, dialect))
         meaning = meanings.get(field.name, "")
         rows.append(f"| `{field.encode_name}` | " + " | ".join(_cell(c) for c in (*cells, meaning)) + " |\n")
         nested += _nested(field.type)
     own = cls.__dict__.get("__doc__")  # not the base class's
     doc = inspect.cleandoc(own).split("\n\n")[0].replace("\n", " ") if own else ""
     caption = f"`{cls.__name__}`" + (f": {doc}" if doc else "")
-    return f"{caption}\n\n{HEADER}{''.join(rows)}", nested
+    header = f"| {dialect.field} | type | unit | bounds | default | meaning |\n" + "| --- " * 6 + "|\n"
+    return f"{caption}\n\n{header}{''.join(rows)}", nested
 
 
 def structs(target: Any) -> list[type]:
@@ -183,9 +215,9 @@ def structs(target: Any) -> list[type]:
     return found
 
 
-def render_schema(target: Any) -> str:
+def render_schema(target: Any, dialect: Dialect = MSGPACK) -> str:
     """The tables of a schema and of every map it nests."""
-    return "\n".join(struct_table(cls)[0] for cls in structs(target))
+    return "\n".join(struct_table(cls, dialect)[0] for cls in structs(target))
 
 
 def documented(text: str) -> set[type]:
@@ -198,24 +230,25 @@ def _resolve(name: str) -> Any:
     return getattr(importlib.import_module(module), attribute)
 
 
-def render(text: str) -> str:
+def render(text: str, dialect: Dialect = MSGPACK) -> str:
     """The doc with every schema block regenerated from the source."""
-    return BLOCK.sub(lambda m: f"{m.group(1)}\n{render_schema(_resolve(m.group('name')))}\n{m.group(4)}", text)
+    return BLOCK.sub(lambda m: f"{m.group(1)}\n{render_schema(_resolve(m.group('name')), dialect)}\n{m.group(4)}", text)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.protocol_doc", description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="exit 1 when the doc differs, change nothing")
+    parser.add_argument("--check", action="store_true", help="exit 1 when a doc differs, change nothing")
     args = parser.parse_args(argv)
-    text = DOC.read_text(encoding="utf-8")
-    generated = render(text)
-    if args.check:
-        if generated != text:
-            print(f"{DOC} differs from the schemas: run python -m tools.protocol_doc", file=sys.stderr)
-            return 1
-        return 0
-    DOC.write_text(generated, encoding="utf-8")
-    return 0
+    status = 0
+    for doc, dialect in DOCS.items():
+        text = doc.read_text(encoding="utf-8")
+        generated = render(text, dialect)
+        if not args.check:
+            doc.write_text(generated, encoding="utf-8")
+        elif generated != text:
+            print(f"{doc} differs from the schemas: run python -m tools.protocol_doc", file=sys.stderr)
+            status = 1
+    return status
 
 
 if __name__ == "__main__":

@@ -164,22 +164,23 @@ def validate_dh(rows: Sequence[DHRow], source: str) -> None:
                 raise ConfigError(source, f"joint[{i + 1}].{name}", why)
 
 
-def bounded(unit: str, **bounds: float) -> Any:
-    return Annotated[float, msgspec.Meta(extra={"unit": unit}, **bounds)]
+def bounded(unit: str, kind: type = float, **bounds: float) -> Any:
+    """A number of `kind` within `bounds`, in `unit` (which the generated docs show)."""
+    return Annotated[kind, msgspec.Meta(extra={"unit": unit}, **bounds)]
 
 
 ANGLE_DEG = math.degrees(MAX_ANGLE)  # an angle in the file: ±360°, the messages' ±2π
 Degrees = bounded("°", ge=-ANGLE_DEG, le=ANGLE_DEG)
 LinkMm = bounded("mm", ge=0.0, le=MAX_LINK_M * 1000)
 OffsetMm = bounded("mm", ge=-MAX_LINK_M * 1000, le=MAX_LINK_M * 1000)
-PulseUs = Annotated[int, msgspec.Meta(ge=PULSE_US_RANGE[0], le=PULSE_US_RANGE[1])]
+PulseUs = bounded("µs", int, ge=PULSE_US_RANGE[0], le=PULSE_US_RANGE[1])
 Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
 Endpoint = Annotated[str, msgspec.Meta(min_length=1)]
 JointSpeedDeg = bounded("°/s", gt=0.0, le=math.degrees(MAX_JOINT_SPEED))
 JointAccelDeg = bounded("°/s²", gt=0.0, le=math.degrees(MAX_JOINT_ACCEL))
 ToleranceDeg = bounded("°", gt=0.0, le=360.0)
 ArmId = Annotated[str, msgspec.Meta(pattern="^[A-Za-z0-9_-]+$")]
-LeadMs = Annotated[int, msgspec.Meta(ge=LEAD_MS_RANGE[0], le=LEAD_MS_RANGE[1])]
+LeadMs = bounded("ms", int, ge=LEAD_MS_RANGE[0], le=LEAD_MS_RANGE[1])
 LOOPBACK = ("tcp/127.0.0.1:7447",)
 T = TypeVar("T")
 
@@ -218,8 +219,8 @@ class SerialTable(FileTable):
     """`[serial]`: the gateway's link to the firmware."""
 
     port: Name = "auto"  # a device path, a pty, socket://HOST:PORT, auto or sim
-    baud: Annotated[int, msgspec.Meta(ge=1200, le=2_000_000)] = 115200  # the baud rate
-    watchdog_ms: Annotated[int, msgspec.Meta(ge=20, le=60_000)] = 500  # without a frame this long, it holds
+    baud: bounded("Bd", int, ge=1200, le=2_000_000) = 115200  # the baud rate
+    watchdog_ms: bounded("ms", int, ge=20, le=60_000) = 500  # without a frame this long, it holds
 
 
 class ZenohTable(FileTable):

@@ -34,9 +34,9 @@ CoordinateMm = bounded("mm", ge=-MAX_REACH_M * 1000, le=MAX_REACH_M * 1000)
 class PoseTable(FileTable):
     """`pose = { … }` of a `[[waypoint]]`: where the tool is, in the arm's base frame."""
 
-    x_mm: CoordinateMm  # the tool's position
-    y_mm: CoordinateMm
-    z_mm: CoordinateMm
+    x_mm: CoordinateMm  # the tool's position: ahead of the base at yaw 0
+    y_mm: CoordinateMm  # left of x, seen from above
+    z_mm: CoordinateMm  # up from the base
     phi_deg: Degrees  # the tool's pitch
 
 
