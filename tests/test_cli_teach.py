@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 from armctl.shared.config import ConfigError
-from armctl.shared.recording import goal_line, header_line, outcome_line, parse_recording, state_line
+from armctl.shared.recording import (
+    GoalLine,
+    OutcomeLine,
+    goal_line,
+    header_line,
+    outcome_line,
+    parse_recording,
+    state_line,
+)
 from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints, parse_waypoints, to_command, waypoint_file
 from tests.conftest import wait_until
 from tests.stackutil import Lines
@@ -140,8 +148,8 @@ def test_record_until_ctrl_c_then_replay_slower_within_a_degree(running, process
     assert recorder.wait(10) == 0
     assert out.wait(" goals over ").endswith(" s") and "2 goals" in out.lines[-1]
     recording = parse_recording(file.read_text().splitlines(), str(file))
-    kinds = [e["type"] for e in recording.events]
-    assert kinds.count("goal") == 2 and kinds.count("outcome") == 2 and recording.arm == running.keys.arm
+    kinds = [type(e) for e in recording.events]
+    assert kinds.count(GoalLine) == 2 and kinds.count(OutcomeLine) == 2 and recording.arm == running.keys.arm
     assert len(recording.times) > 50 and np.all(np.diff(recording.times) >= 0)
     capsys.readouterr()
     start = len(fake.received())
@@ -174,11 +182,22 @@ def test_a_recording_reads_back_and_a_bad_line_is_named_by_its_number():
     ]
     recording = parse_recording(lines, "r.jsonl")
     assert recording.times.tolist() == [0.0, 0.2] and recording.positions.shape == (2, 4)
-    assert [e["type"] for e in recording.events] == ["goal", "outcome"]
+    assert [type(e) for e in recording.events] == [GoalLine, OutcomeLine]
     with pytest.raises(ConfigError, match=r"r\.jsonl: line 3: not JSON"):
         parse_recording([lines[0], lines[1], "{oops"], "r.jsonl")
     with pytest.raises(ConfigError, match=r"line 1: no header line"):
         parse_recording(lines[1:], "r.jsonl")
+    state = '{"type": "state", "t_s": 0.3, "stamp": 1.3, "positions_rad": [0, 0, 0, 0]'
+    for bad, refusal in (
+        (state.replace("0.3", "true") + "}", "line 4: t_s: Expected `float`, got `bool`"),
+        (state.replace("[0, 0,", '[0, "0",') + "}", "line 4: positions_rad[1]: Expected `float`, got `str`"),
+        (state + ', "speed": 1}', "line 4: speed: is not a known key (a typo?)"),
+        (state.replace("0.3", "0.1") + "}", "line 4: t_s: 0.1 s is before the last state's 0.2 s"),
+        ('{"type": "pose"}', "line 4: type: Invalid value 'pose'"),
+    ):
+        with pytest.raises(ConfigError) as refused:
+            parse_recording([*lines[:2], lines[3], bad], "r.jsonl")
+        assert str(refused.value) == f"r.jsonl: {refusal}"
 
 
 def test_step_moves_one_joint_by_a_fraction_of_a_degree_from_where_it_is_held(running, capsys):

@@ -264,7 +264,7 @@ def _file_key(path: str, first: int) -> str:
     return key.removeprefix(".")
 
 
-def convert_file(data: Mapping[str, Any], schema: type[T], source: str, first: int = 1) -> T:
+def convert_file(data: Any, schema: type[T], source: str, first: int = 1) -> T:
     """A parsed file as its schema (exact types, no unknown key, bounds), or ConfigError naming the file
     and the key as the file's people count its tables (from `first`)."""
     try:

@@ -19,32 +19,72 @@ import json
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Literal
 
+import msgspec
 import numpy as np
 
-from armctl.shared.config import JOINT_COUNT, ConfigError
+from armctl.shared.config import JOINT_COUNT, ConfigError, convert_file
+from armctl.shared.messages.fields import MAX_STAMP, GoalId, Joints, Stamp, Text
 
 VERSION = 1
-LINE_TYPES = ("header", "state", "goal", "outcome")
+# Seconds since the recording started: as long as a stamp may count.
+Since = Annotated[float, msgspec.Meta(extra={"unit": "s"}, ge=0.0, le=MAX_STAMP)]
+Name = Annotated[str, msgspec.Meta(max_length=64)]
+
+
+class _Line(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, kw_only=True):
+    """One line of a recording: its `type` says which."""
+
+
+class HeaderLine(_Line, tag="header"):
+    version: Literal[1]  # VERSION: the format this file is in
+    arm: Name  # the arm's id
+    joints: Annotated[list[Name], msgspec.Meta(max_length=JOINT_COUNT)]  # the joints' names, base first
+    started: Stamp  # when the recording started
+
+
+class StateLine(_Line, tag="state"):
+    t_s: Since  # from the first line after the header
+    stamp: Stamp  # the gateway's stamp of the state
+    positions_rad: Joints  # the measured joint angles, base first
+
+
+class GoalLine(_Line, tag="goal"):
+    t_s: Since
+    goal: GoalId  # the goal's id
+    kind: Text | None  # its kind (joints, pose, line, waypoints), as the status said
+
+
+class OutcomeLine(_Line, tag="outcome"):
+    t_s: Since
+    goal: GoalId
+    outcome: Text  # succeeded, aborted, cancelled, …
+    message: Text  # the trajectory service's words
+
+
+Line = HeaderLine | StateLine | GoalLine | OutcomeLine
+
+
+def _text(line: _Line) -> str:
+    return msgspec.json.encode(line).decode()
 
 
 def header_line(arm: str, joints: Sequence[str], started: float) -> str:
-    return json.dumps({"type": "header", "version": VERSION, "arm": arm, "joints": list(joints), "started": started})
+    return _text(HeaderLine(version=VERSION, arm=arm, joints=list(joints), started=started))
 
 
 def state_line(t: float, stamp: float, positions: Sequence[float]) -> str:
-    return json.dumps(
-        {"type": "state", "t_s": round(t, 6), "stamp": stamp, "positions_rad": [float(q) for q in positions]}
-    )
+    q0, q1, q2, q3 = (float(q) for q in positions)
+    return _text(StateLine(t_s=round(t, 6), stamp=stamp, positions_rad=(q0, q1, q2, q3)))
 
 
 def goal_line(t: float, goal: str, kind: str | None) -> str:
-    return json.dumps({"type": "goal", "t_s": round(t, 6), "goal": goal, "kind": kind})
+    return _text(GoalLine(t_s=round(t, 6), goal=goal, kind=kind))
 
 
 def outcome_line(t: float, goal: str, outcome: str, message: str) -> str:
-    return json.dumps({"type": "outcome", "t_s": round(t, 6), "goal": goal, "outcome": outcome, "message": message})
+    return _text(OutcomeLine(t_s=round(t, 6), goal=goal, outcome=outcome, message=message))
 
 
 @dataclass
@@ -53,47 +93,46 @@ class Recording:
     joints: tuple[str, ...]
     times: np.ndarray  # (N,) s of each state
     positions: np.ndarray  # (N, 4) rad
-    events: list[dict[str, Any]] = field(default_factory=list)  # goal and outcome lines, as read
+    events: list[GoalLine | OutcomeLine] = field(default_factory=list)  # as read, in order
+
+
+def _line(text: str, source: str, where: str) -> Line:
+    """One line as its schema; ConfigError naming the line (and the key) when it is not one."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(source, where, f"not JSON: {exc.msg}") from None
+    try:
+        return convert_file(data, Line, source, first=0)  # type: ignore[arg-type]
+    except ConfigError as exc:
+        raise ConfigError(source, where, f"{exc.key}: {exc.problem}") from None
 
 
 def parse_recording(lines: Iterable[str], source: str) -> Recording:
     """A recording's lines; ConfigError naming the file and the line number of the first bad one."""
-    header: dict[str, Any] | None = None
+    header: HeaderLine | None = None
     times: list[float] = []
-    positions: list[list[float]] = []
-    events: list[dict[str, Any]] = []
+    positions: list[tuple[float, ...]] = []
+    events: list[GoalLine | OutcomeLine] = []
     for number, text in enumerate(lines, start=1):
         if not text.strip():
             continue
         where = f"line {number}"
-        try:
-            line = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ConfigError(source, where, f"not JSON: {exc.msg}") from None
-        kind = line.get("type") if isinstance(line, dict) else None
-        if kind not in LINE_TYPES:
-            raise ConfigError(source, where, f"type must be one of {', '.join(LINE_TYPES)}, got {kind!r}")
-        if kind == "header":
-            if line.get("version") != VERSION:
-                raise ConfigError(source, where, f"version must be {VERSION}, got {line.get('version')!r}")
+        line = _line(text, source, where)
+        if isinstance(line, HeaderLine):
             header = line
-        elif kind == "state":
-            q, t = line.get("positions_rad"), line.get("t_s")
-            if not isinstance(t, int | float) or not (
-                isinstance(q, list) and len(q) == JOINT_COUNT and all(isinstance(v, int | float) for v in q)
-            ):
-                raise ConfigError(source, where, f"a state needs t_s and {JOINT_COUNT} positions_rad")
-            if not all(math.isfinite(v) for v in [t, *q]) or (times and t < times[-1]):
-                raise ConfigError(source, where, "a state's numbers must be finite and its t_s not before the last")
-            times.append(float(t))
-            positions.append([float(v) for v in q])
+        elif isinstance(line, StateLine):
+            if times and line.t_s < times[-1]:
+                raise ConfigError(source, where, f"t_s: {line.t_s:g} s is before the last state's {times[-1]:g} s")
+            times.append(line.t_s)
+            positions.append(line.positions_rad)
         else:
             events.append(line)
     if header is None:
         raise ConfigError(source, "line 1", "no header line: not an armctl recording")
     return Recording(
-        str(header.get("arm", "")),
-        tuple(header.get("joints", ())),
+        header.arm,
+        tuple(header.joints),
         np.array(times),
         np.array(positions).reshape(-1, JOINT_COUNT),
         events,
