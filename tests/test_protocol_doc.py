@@ -9,6 +9,7 @@ import pkgutil
 import armctl.shared.messages
 from armctl.shared import codec
 from armctl.shared.config import ArmFile
+from armctl.shared.recording import GoalLine, HeaderLine, OutcomeLine, StateLine
 from armctl.shared.teach import WaypointFile
 from tools.protocol_doc import DOC, FILES_DOC, TOML, documented, render
 
@@ -36,7 +37,9 @@ def test_the_committed_files_doc_is_what_the_file_schemas_generate() -> None:
     assert render(text, TOML) == text, "docs/files.md differs from the schemas: run python -m tools.protocol_doc"
 
 
-def test_the_files_doc_shows_the_arm_file_and_the_waypoint_file() -> None:
+def test_the_files_doc_shows_the_arm_file_the_waypoint_file_and_a_recording() -> None:
     shown = documented(FILES_DOC.read_text(encoding="utf-8"))
-    missing = sorted(cls.__name__ for cls in {ArmFile, WaypointFile} - shown)
+    missing = sorted(
+        cls.__name__ for cls in {ArmFile, WaypointFile, HeaderLine, StateLine, GoalLine, OutcomeLine} - shown
+    )
     assert not missing, f"schemas docs/files.md does not show: {missing}"

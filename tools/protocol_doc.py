@@ -38,15 +38,21 @@ class Dialect:
     struct: str  # what a nested struct is
     nil: str | None  # the name of nil, None where a format has none (an optional key is left out)
     left_out: str  # the default of an optional field
+    tag: str  # what a tagged union's tag means
 
 
-MSGPACK = Dialect(field="field", struct="map", nil="nil", left_out="nil")
-TOML = Dialect(field="key", struct="table", nil=None, left_out="left out")
+MSGPACK = Dialect(field="field", struct="map", nil="nil", left_out="nil", tag="the kind of request")
+TOML = Dialect(field="key", struct="table", nil=None, left_out="left out", tag="the kind of table")
+JSON = Dialect(field="key", struct="object", nil="null", left_out="null", tag="the kind of line")
+DIALECTS = {"msgpack": MSGPACK, "toml": TOML, "json": JSON}
 DOCS_DIR = Path(__file__).resolve().parent.parent / "docs"
 DOC = DOCS_DIR / "protocol.md"
 FILES_DOC = DOCS_DIR / "files.md"
 DOCS = {DOC: MSGPACK, FILES_DOC: TOML}
-BLOCK = re.compile(r"(<!-- schema (?P<name>[\w.]+) -->\n)(?P<body>.*?)(<!-- /schema -->)", re.S)
+# `<!-- schema [DIALECT] module.Class -->`: DIALECT (msgpack, toml, json) when not the doc's own.
+BLOCK = re.compile(
+    r"(<!-- schema (?:(?P<dialect>msgpack|toml|json) )?(?P<name>[\w.]+) -->\n)(?P<body>.*?)(<!-- /schema -->)", re.S
+)
 FIELD_COMMENT = re.compile(r"^ {4}(\w+): [^#\n]*#\s*(.+)$", re.M)
 
 
@@ -187,7 +193,7 @@ def struct_table(cls: type, dialect: Dialect = MSGPACK) -> tuple[str, list[type]
     meanings = _meanings(cls)
     rows = []
     if info.tag_field is not None:
-        rows.append(f"| `{info.tag_field}` | str | — | {json.dumps(info.tag)} | required | the kind of request |\n")
+        rows.append(f"| `{info.tag_field}` | str | — | {json.dumps(info.tag)} | required | {dialect.tag} |\n")
     nested: list[type] = []
     for field in info.fields:
         t = field.type
@@ -232,7 +238,12 @@ def _resolve(name: str) -> Any:
 
 def render(text: str, dialect: Dialect = MSGPACK) -> str:
     """The doc with every schema block regenerated from the source."""
-    return BLOCK.sub(lambda m: f"{m.group(1)}\n{render_schema(_resolve(m.group('name')), dialect)}\n{m.group(4)}", text)
+
+    def block(m: re.Match[str]) -> str:
+        own = DIALECTS[m.group("dialect")] if m.group("dialect") else dialect
+        return f"{m.group(1)}\n{render_schema(_resolve(m.group('name')), own)}\n{m.group(5)}"
+
+    return BLOCK.sub(block, text)
 
 
 def main(argv: list[str] | None = None) -> int:

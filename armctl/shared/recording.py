@@ -38,27 +38,35 @@ class _Line(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, kw_onl
 
 
 class HeaderLine(_Line, tag="header"):
-    version: Literal[1]  # VERSION: the format this file is in
+    """The first line: which arm, when."""
+
+    version: Literal[1]  # the format's version
     arm: Name  # the arm's id
     joints: Annotated[list[Name], msgspec.Meta(max_length=JOINT_COUNT)]  # the joints' names, base first
     started: Stamp  # when the recording started
 
 
 class StateLine(_Line, tag="state"):
+    """A measured joint state, as it arrived."""
+
     t_s: Since  # from the first line after the header
     stamp: Stamp  # the gateway's stamp of the state
     positions_rad: Joints  # the measured joint angles, base first
 
 
 class GoalLine(_Line, tag="goal"):
-    t_s: Since
+    """A goal the trajectory service announced."""
+
+    t_s: Since  # from the first line after the header
     goal: GoalId  # the goal's id
     kind: Text | None  # its kind (joints, pose, line, waypoints), as the status said
 
 
 class OutcomeLine(_Line, tag="outcome"):
-    t_s: Since
-    goal: GoalId
+    """How a goal ended."""
+
+    t_s: Since  # from the first line after the header
+    goal: GoalId  # the goal's id
     outcome: Text  # succeeded, aborted, cancelled, …
     message: Text  # the trajectory service's words
 
