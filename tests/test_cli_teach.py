@@ -116,7 +116,7 @@ def test_an_edit_of_a_bad_waypoint_file_is_refused_and_leaves_it_as_it_was(runni
 def test_the_waypoint_file_reads_back_what_it_wrote_and_refuses_mixtures():
     waypoints = [
         Waypoint("home", tuple(HOME), stop=True, time=1.5),
-        Waypoint('a "quoted" name', tuple(HOME + 0.1), time=3.0),
+        Waypoint('a "quoted" name, long as a CLI argument may be: ' + "x" * 500, tuple(HOME + 0.1), time=3.0),
     ]
     text = format_waypoints(waypoints, "my-arm.toml")
     back = parse_waypoints(text, "w.toml")

@@ -24,11 +24,13 @@ from typing import Annotated
 
 import msgspec
 
-from armctl.shared.config import ConfigError, Degrees, FileTable, Name, bounded, convert_file
+from armctl.shared.config import ConfigError, Degrees, FileTable, bounded, convert_file
 from armctl.shared.messages.fields import MAX_REACH_M, MAX_WAYPOINTS, Elapsed, joints
 from armctl.shared.messages.trajectory import WaypointsGoal
 
 CoordinateMm = bounded("mm", ge=-MAX_REACH_M * 1000, le=MAX_REACH_M * 1000)
+# Any name the CLI and the TUI take (so whatever they store reads back), but not none.
+WaypointName = Annotated[str, msgspec.Meta(min_length=1)]
 
 
 class PoseTable(FileTable):
@@ -43,7 +45,7 @@ class PoseTable(FileTable):
 class WaypointTable(FileTable):
     """`[[waypoint]]`, in the order they are played: joints_deg or pose, one of the two."""
 
-    name: Name | None = None  # what the CLI and TUI call it; left out: "waypoint N"
+    name: WaypointName | None = None  # what the CLI and TUI call it; left out: "waypoint N"
     joints_deg: tuple[Degrees, Degrees, Degrees, Degrees] | None = None  # the joint angles, base first
     pose: PoseTable | None = None  # or the tool's pose (IK picks the joint angles)
     stop: bool = False  # come to rest here (the last waypoint always does)
