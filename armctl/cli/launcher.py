@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from armctl.cli.main import run_on_arm, say
@@ -187,33 +188,33 @@ def cmd_service(args: argparse.Namespace) -> int:
     return int(importlib.import_module(f"armctl.services.{args.name}").main(rest) or 0)
 
 
-def format_status(arms: list[dict[str, Any]]) -> str:
+def format_status(arms: list[network.ArmStatus]) -> str:
     if not arms:
         return "no arm on the network (no armctl liveliness token seen)"
     lines = []
     for a in arms:
-        missing = f" (missing: {', '.join(a['missing'])})" if a["missing"] else ""
-        lines.append(f"{a['arm']}: services {', '.join(a['services']) or 'none'}{missing}")
-        d = a["device"]
+        missing = f" (missing: {', '.join(a.missing)})" if a.missing else ""
+        lines.append(f"{a.arm}: services {', '.join(a.services) or 'none'}{missing}")
+        d = a.device
         if d is None:
             lines.append("  device: unknown (no device status from a gateway)")
         else:
-            parts = [f"link {d['link']} on {d['port']}"]
-            if fw := d["firmware"]:
-                parts.append(f"firmware {fw.get('build', '?')} (protocol {fw.get('protocol', '?')})")
-            if d["watchdog"]:
+            parts = [f"link {d.link} on {d.port}"]
+            if fw := d.firmware:
+                parts.append(f"firmware {fw.build} (protocol {fw.protocol})")
+            if d.watchdog:
                 parts.append("watchdog tripped")
-            if not d["armed"]:
+            if not d.armed:
                 parts.append("not armed")
             lines.append("  device: " + ", ".join(parts))
-            if d["message"]:
-                lines.append(f"  gateway: {d['message']}")
-        t = a["trajectory"]
+            if d.message:
+                lines.append(f"  gateway: {d.message}")
+        t = a.trajectory
         if t is not None:
-            goal = f", goal {t['goal']} {t['progress']:.0%}" if t["goal"] else ""
-            last = f", last goal {t['last']['outcome']}" if t["last"] else ""
-            lines.append(f"  trajectory: {t['state']}{goal}{last}")
-        estop = {None: "unknown", True: "ENGAGED", False: "released"}[a["estop"]]
+            goal = f", goal {t.goal} {t.progress:.0%}" if t.goal else ""
+            last = f", last goal {t.last.outcome}" if t.last else ""
+            lines.append(f"  trajectory: {t.state}{goal}{last}")
+        estop = {None: "unknown", True: "ENGAGED", False: "released"}[a.estop]
         lines.append(f"  e-stop: {estop}")
     return "\n".join(lines)
 
@@ -227,7 +228,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     except NotConnected as exc:
         print(f"armctl status: {exc.message}", file=sys.stderr)
         return 1
-    print(json.dumps({"arms": arms}, indent=2) if args.json else format_status(arms))
+    print(json.dumps({"arms": msgspec.to_builtins(arms)}, indent=2) if args.json else format_status(arms))
     return 0 if arms else 1
 
 

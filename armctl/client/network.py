@@ -49,7 +49,18 @@ def _arms(watcher: Watcher[Any]) -> set[str]:
     return set(_by_arm(watcher))
 
 
-def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[dict[str, Any]]:
+class ArmStatus(msgspec.Struct, kw_only=True):
+    """One arm as `armctl status` shows it (`--json`: this struct as a map)."""
+
+    arm: str  # the arm's id
+    services: list[str]  # the services up, in SERVICES order
+    missing: list[str]  # the services not up
+    device: DeviceStatus | None  # its gateway's latest device status, None when none came
+    trajectory: TrajectoryStatus | None  # its trajectory service's latest status, None when none came
+    estop: bool | None  # engaged in the firmware or held by the trajectory service; None: neither known
+
+
+def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[ArmStatus]:
     """Every arm with a liveliness token up: its services, its gateway's latest device status and
     its trajectory service's latest status (None when none came within `wait`)."""
     arms: dict[str, set[str]] = {}
@@ -79,21 +90,21 @@ def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[d
 
 def arm_status(
     arm: str, services: set[str], device: DeviceStatus | None, trajectory: TrajectoryStatus | None
-) -> dict[str, Any]:
-    """One arm's status as a map (the `--json` form); e-stop is engaged when the firmware latched
-    it or the trajectory service holds on it, None when neither is known."""
+) -> ArmStatus:
+    """One arm's status; e-stop is engaged when the firmware latched it or the trajectory service
+    holds on it, None when neither is known."""
     estops = [s for s in (device and device.estop, trajectory and trajectory.state == "estop") if s is not None]
-    return {
-        "arm": arm,
-        "services": [s for s in SERVICES if s in services],
-        "missing": [s for s in SERVICES if s not in services],
-        "device": msgspec.to_builtins(device),
-        "trajectory": msgspec.to_builtins(trajectory),
-        "estop": any(estops) if estops else None,
-    }
+    return ArmStatus(
+        arm=arm,
+        services=[s for s in SERVICES if s in services],
+        missing=[s for s in SERVICES if s not in services],
+        device=device,
+        trajectory=trajectory,
+        estop=any(estops) if estops else None,
+    )
 
 
-def arms(endpoints: Sequence[str], wait: float = STATUS_WAIT_S) -> list[dict[str, Any]]:
+def arms(endpoints: Sequence[str], wait: float = STATUS_WAIT_S) -> list[ArmStatus]:
     """`gather_status` through a client session of its own (NotConnected when no router answers)."""
     session = transport.open_client(endpoints)
     try:
