@@ -24,13 +24,12 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
-from armctl.shared.config import JOINT_COUNT, ConfigError, convert_file
+from armctl.shared.config import JOINT_COUNT, ConfigError, Name, convert_file
 from armctl.shared.messages.fields import MAX_STAMP, GoalId, Joints, Stamp, Text
 
 VERSION = 1
 # Seconds since the recording started: as long as a stamp may count.
 Since = Annotated[float, msgspec.Meta(extra={"unit": "s"}, ge=0.0, le=MAX_STAMP)]
-Name = Annotated[str, msgspec.Meta(max_length=64)]
 
 
 class _Line(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, kw_only=True):
@@ -41,7 +40,7 @@ class HeaderLine(_Line, tag="header"):
     """The first line: which arm, when."""
 
     version: Literal[1]  # the format's version
-    arm: Name  # the arm's id
+    arm: str  # the arm's id, as the recorder was given it
     joints: Annotated[list[Name], msgspec.Meta(max_length=JOINT_COUNT)]  # the joints' names, base first
     started: Stamp  # when the recording started
 
