@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from armctl.shared import trajectory as tr
@@ -87,6 +87,14 @@ def test_the_path_passes_every_point_at_its_knot_with_continuous_velocity_and_ac
 
 @SETTINGS
 @given(routes())
+@example(  # a first waypoint where the arm already is: its interval sits at the floor, which binds
+    (
+        np.array([0.0, 0.0, -3 * math.pi / 4, -math.pi / 2]),
+        np.array([[0.0, 0.0, -3 * math.pi / 4, -math.pi / 2], [0.0, 0.0, -39 * math.pi / 64, -5 * math.pi / 16],
+                  [0.0, 0.0, -39 * math.pi / 64, -math.pi / 16]]),
+        [],
+    )
+)  # fmt: skip
 def test_speed_and_acceleration_stay_within_the_limits_and_the_fastest_joint_reaches_one(route):
     q0, points, stops = route
     path, _ = planned(q0, points, stops=stops)
@@ -94,7 +102,10 @@ def test_speed_and_acceleration_stay_within_the_limits_and_the_fastest_joint_rea
     assume(np.abs(np.diff(np.vstack([q0, points]), axis=0)).max() > 1e-3)
     _, _, speed, accel = path.peaks()
     binding = max(np.max(speed / LIMITS.speed), math.sqrt(np.max(accel / LIMITS.accel)))
-    assert binding == pytest.approx(1.0, rel=1e-6)  # timed from the limits: no slower than it must be
+    if np.isclose(np.diff(path.knots).min(), wp.MIN_INTERVAL_S, rtol=1e-9):
+        assert binding <= 1.0 + 1e-6  # the shortest interval is as short as allowed: the floor times it
+    else:
+        assert binding == pytest.approx(1.0, rel=1e-6)  # timed from the limits: no slower than it must be
 
 
 @SETTINGS
