@@ -405,17 +405,14 @@ class Stack:
         for name in SERVICES:
             self.sup.add(PartSpec(name, service_argv(name, opts, self.router, port), env=role_env(self.secure, name)))
         deadline = time.monotonic() + opts.ready_timeout
-        while not self.watch.all_up():
-            dead = self.sup.first_dead()
-            if dead is not None:
-                time.sleep(0.1)
-                raise LaunchError(self.sup.died(dead))
-            if self.stop.is_set():
-                raise Interrupted
-            if time.monotonic() > deadline:
-                missing = ", ".join(sorted(set(SERVICES) - self.watch.alive))
-                raise LaunchError(f"no liveliness token from {missing} within {opts.ready_timeout:g} s")
-            time.sleep(0.05)
+        watch = self.watch
+
+        def no_token() -> str:
+            missing = ", ".join(sorted(set(SERVICES) - watch.alive))
+            return f"no liveliness token from {missing} within {opts.ready_timeout:g} s"
+
+        while not watch.all_up():
+            self._go_on_waiting(deadline, no_token)
         self._wait_usable(deadline)
         self.ready.set()
         return ready_line(self.router, opts.arm, time.monotonic() - t0)
@@ -429,23 +426,30 @@ class Stack:
         device = Watcher(self.session, keys.device_status, DeviceStatus)
         joints = Watcher(self.session, keys.joints_state, JointState)
         try:
+
+            def link_not_up() -> str:
+                why = "no device status" if device.latest is None else f"link {device.latest.link}"
+                said = f": {device.latest.message}" if device.latest is not None and device.latest.message else ""
+                return f"the gateway's link to the device is not up within {self.opts.ready_timeout:g} s ({why}){said}"
+
             while not (device.latest is not None and device.latest.link == "up" and joints.latest is not None):
-                dead = self.sup.first_dead()
-                if dead is not None:
-                    time.sleep(0.1)
-                    raise LaunchError(self.sup.died(dead))
-                if self.stop.is_set():
-                    raise Interrupted
-                if time.monotonic() > deadline:
-                    why = "no device status" if device.latest is None else f"link {device.latest.link}"
-                    said = f": {device.latest.message}" if device.latest is not None and device.latest.message else ""
-                    raise LaunchError(
-                        f"the gateway's link to the device is not up within {self.opts.ready_timeout:g} s ({why}){said}"
-                    )
-                time.sleep(0.05)
+                self._go_on_waiting(deadline, link_not_up)
         finally:
             device.undeclare()
             joints.undeclare()
+
+    def _go_on_waiting(self, deadline: float, timed_out: Callable[[], str]) -> None:
+        """One pause of a wait for the stack to come up, ended by a part that died (after a moment
+        for its last lines to be read), by Ctrl-C, or by the deadline with `timed_out()`'s words."""
+        dead = self.sup.first_dead()
+        if dead is not None:
+            time.sleep(0.1)
+            raise LaunchError(self.sup.died(dead))
+        if self.stop.is_set():
+            raise Interrupted
+        if time.monotonic() > deadline:
+            raise LaunchError(timed_out())
+        time.sleep(0.05)
 
     def _on_change(self, service: str, up: bool) -> None:
         if self.ready.is_set():
