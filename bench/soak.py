@@ -37,7 +37,6 @@ import math
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -55,6 +54,7 @@ from armctl.shared.keys import ArmKeys
 from armctl.shared.messages.joints import DeviceStatus, JointCommand
 from armctl.shared.messages.trajectory import JointsGoal
 from armctl.sim.avrsim import FIRMWARE_ELF, AvrSimUnavailable, check_available
+from tests.instruments.loopback import free_port
 from tests.instruments.serial_mitm import TO_DEVICE, TO_HOST, Mitm, Seen
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -68,12 +68,6 @@ FAILURES = ("frames_lost", "frames_gaps")  # any of these above 0 fails the run 
 # a frame that missed its entry is an underrun, one whose entry came after its latch point late (a
 # re-sent copy of an entry already played is not counted), and with the firmware a lost frame
 DEVICE_FAILURES = ("underruns", "late")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def rss_kib(pid: int) -> int:
