@@ -24,6 +24,7 @@ from armctl.cli.launcher import choose_device
 from armctl.client import transport
 from armctl.services import launcher
 from armctl.shared.arm import ArmModel
+from armctl.sim import avrsim
 from tests.conftest import ROOT, Processes, free_port, wait_until
 from tests.stackutil import (
     HOME_DEG,
@@ -239,7 +240,7 @@ def test_up_with_the_tui_logs_to_a_file_and_stops_with_the_tui(tmp_path: Path) -
 
 
 def test_avr_sim_without_firmware_says_what_to_build(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    monkeypatch.setattr(launcher, "FIRMWARE_ELF", tmp_path / "missing.elf")
+    monkeypatch.setattr(avrsim, "FIRMWARE_ELF", tmp_path / "missing.elf")
     opts = launcher.StackOptions(arm="arm0", device="avr")
     with pytest.raises(launcher.LaunchError, match=r"--sim avr: .*(make -C firmware|apt-get install)"):
         launcher.device_spec(opts, tmp_path / "tty")

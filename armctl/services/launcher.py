@@ -50,7 +50,6 @@ READY_TIMEOUT_S = 30.0
 TAIL_LINES = 20
 ROUTER_MARKER = "router: listening"
 PTY_MARKER = "PTY "
-FIRMWARE_ELF = Path(__file__).resolve().parents[2] / "firmware" / "build" / "armctl_firmware.elf"
 _PR_SET_PDEATHSIG = 1
 
 
@@ -305,10 +304,10 @@ def device_spec(opts: StackOptions, link: Path) -> PartSpec | None:
         from armctl.sim import avrsim
 
         try:
-            avrsim.check_available(FIRMWARE_ELF)
+            avrsim.check_available(avrsim.FIRMWARE_ELF)
         except avrsim.AvrSimUnavailable as exc:
             raise LaunchError(f"--sim avr: {exc}") from None
-        argv = (sys.executable, "-m", "armctl.sim.avrsim", "--elf", str(FIRMWARE_ELF), "--link", str(link))
+        argv = (sys.executable, "-m", "armctl.sim.avrsim", "--elf", str(avrsim.FIRMWARE_ELF), "--link", str(link))
         return PartSpec("avrsim", argv, PTY_MARKER)
     return None
 
