@@ -15,7 +15,6 @@ from __future__ import annotations
 import os
 import signal
 import threading
-from collections.abc import Iterable
 from types import FrameType
 from typing import Any
 
@@ -27,13 +26,11 @@ def _ignore(signum: int, frame: FrameType | None) -> None:
 
 
 class StopSignals:
-    """While entered, each SIGINT or SIGTERM sets `event` (and records `last`); on exit the previous
-    handlers and wakeup fd come back. Enter it in the main thread (a rule of `signal`)."""
+    """While entered, each SIGINT or SIGTERM sets `event`; on exit the previous handlers and wakeup
+    fd come back. Enter it in the main thread (a rule of `signal`)."""
 
-    def __init__(self, event: threading.Event | None = None, signals: Iterable[int] = STOP_SIGNALS) -> None:
+    def __init__(self, event: threading.Event | None = None) -> None:
         self.event = event if event is not None else threading.Event()
-        self.signals = tuple(signals)
-        self.last: int | None = None
         self._previous: dict[int, Any] = {}
         self._previous_fd = -1
         self._pipe: tuple[int, int] | None = None
@@ -46,7 +43,7 @@ class StopSignals:
         self._reader = threading.Thread(target=self._read, args=(read_fd,), name="stop-signals", daemon=True)
         self._reader.start()
         self._previous_fd = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
-        self._previous = {sig: signal.signal(sig, _ignore) for sig in self.signals}
+        self._previous = {sig: signal.signal(sig, _ignore) for sig in STOP_SIGNALS}
         return self.event
 
     def __exit__(self, *_: object) -> None:
@@ -61,9 +58,7 @@ class StopSignals:
 
     def _read(self, read_fd: int) -> None:
         while data := os.read(read_fd, 64):
-            wanted = [sig for sig in data if sig in self.signals]
-            if wanted:
-                self.last = wanted[-1]
+            if any(sig in STOP_SIGNALS for sig in data):
                 self.event.set()
 
 
