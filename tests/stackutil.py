@@ -246,15 +246,22 @@ def move(session: zenoh.Session, arm: str, deg: Sequence[float], duration: float
     return transport.call(session, ArmKeys(arm).trajectory_goal, goal)
 
 
+SETTLED_FRAMES = 5  # device frames (20 ms each) of unchanged pulses that count as at rest
+
+
 def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: float = 20.0, atol: float = 1.0) -> bool:
-    """Whether the arm's measured joints come within `atol` degrees of `deg` within `timeout`."""
-
-    def near() -> bool:
-        state = read_state(session, ArmKeys(arm), 1.0)
-        return state is not None and bool(np.allclose(np.degrees(state.positions), deg, atol=atol))
-
+    """Whether the arm's measured joints come within `atol` degrees of `deg` and come to rest there
+    (the same pulses over `SETTLED_FRAMES` device frames) within `timeout`: a caller may then take
+    the arm's position as final, not as a point on the tail of its move."""
+    resting_since: JointState | None = None
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if near():
+        state = read_state(session, ArmKeys(arm), 1.0)
+        if state is None or not np.allclose(np.degrees(state.positions), deg, atol=atol):
+            resting_since = None
+            continue
+        if resting_since is None or not np.array_equal(state.pulses_us, resting_since.pulses_us):
+            resting_since = state
+        elif state.frame - resting_since.frame >= SETTLED_FRAMES:
             return True
     return False
