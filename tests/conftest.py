@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -51,6 +52,14 @@ class Processes:
     def stop_all(self) -> None:
         for proc in reversed(self.procs):
             self.stop(proc)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Every process a test starts gets Ctrl-C's default disposition back. A shell that starts the
+    suite in the background (`pytest &` without job control) leaves SIGINT ignored, every child
+    inherits that across exec, and the tests of Ctrl-C would fail for the runner, not the code."""
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _avr_toolchain_missing() -> bool:
