@@ -16,9 +16,12 @@ $(BIN)/.installed: pyproject.toml
 run: $(BIN)/.installed
 	$(BIN)/armctl up --sim --tui
 
+# two pytest workers, a test file each at a time (its stack shared by its tests), then the pin-timing
+# proof alone: it judges real-time frames and brings its own load
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2 --dist loadfile -m "not pin_timing"
+	$(BIN)/pytest -q -m pin_timing
 
 # the same suite with two busy processes beside it (tests/loaded.py stops them by PID afterwards);
 # the pin-timing proof brings its own load and is left out (see its marker in pyproject.toml)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import signal
@@ -75,8 +76,18 @@ def avr_built() -> None:
     if _avr_toolchain_missing():
         pytest.skip(f"avr-gcc / libsimavr missing: {avrsim.INSTALL_HINT}")
     for directory in ("firmware", "firmware/sim"):
-        result = subprocess.run(["make", "-C", directory], cwd=ROOT, capture_output=True, text=True, timeout=600)
+        result = make(directory)
         assert result.returncode == 0, f"make -C {directory} failed:\n{result.stdout}\n{result.stderr}"
+
+
+def make(directory: str, *targets: str) -> subprocess.CompletedProcess[str]:
+    """`make -C directory targets…`, one make at a time across the suite's worker processes: two makes
+    writing one build directory at once corrupt it."""
+    with open(ROOT / "firmware" / ".make.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return subprocess.run(
+            ["make", "-C", directory, *targets], cwd=ROOT, capture_output=True, text=True, timeout=600
+        )
 
 
 @pytest.fixture

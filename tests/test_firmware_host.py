@@ -5,11 +5,11 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.conftest import ROOT, make
+
 FIRMWARE = ROOT / "firmware"
 ELF = FIRMWARE / "build" / "armctl_firmware.elf"
 HEX = FIRMWARE / "build" / "armctl_firmware.hex"
@@ -19,12 +19,8 @@ UNO_RAM = 2_048
 STACK_RESERVE = 1_024  # static RAM must leave this much for the stack
 
 
-def _make(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["make", "-C", str(FIRMWARE), *args], capture_output=True, text=True, timeout=300)
-
-
 def test_host_protocol_and_fuzz_tests_pass() -> None:
-    result = _make("test")
+    result = make("firmware", "test")
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
     assert re.search(r"test_protocol: \d+ vectors and \d+ behaviour tests passed", output), output
@@ -33,7 +29,7 @@ def test_host_protocol_and_fuzz_tests_pass() -> None:
 
 @pytest.mark.skipif(shutil.which("avr-gcc") is None, reason="avr-gcc missing: apt-get install gcc-avr")
 def test_avr_build_fits_the_uno() -> None:
-    result = _make()
+    result = make("firmware")
     assert result.returncode == 0, result.stdout + result.stderr
     assert HEX.is_file() and HEX.stat().st_mtime >= ELF.stat().st_mtime
     sizes = subprocess.run(["avr-size", "-A", str(ELF)], capture_output=True, text=True, check=True)
