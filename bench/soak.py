@@ -170,9 +170,7 @@ def goals(session, stop: threading.Event, rng: random.Random, outcome: dict[str,
         target = np.radians(HOME_DEG + np.array([rng.uniform(-40.0, 40.0) for _ in HOME_DEG]))
         duration = rng.choice([None, rng.uniform(0.3, 1.5)])
         try:
-            transport.call(
-                session, KEYS.trajectory_goal, JointsGoal(positions=target, duration=duration)
-            )
+            transport.call(session, KEYS.trajectory_goal, JointsGoal(positions=target, duration=duration))
             outcome["accepted"] += 1
         except ArmError as exc:
             outcome[f"refused {exc.code}"] = outcome.get(f"refused {exc.code}", 0) + 1
