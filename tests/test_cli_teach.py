@@ -50,6 +50,11 @@ def test_teach_three_waypoints_reorder_remove_and_play_them_through_the_service(
         assert armctl(running, "waypoints", "add", name, "--file", file, *(["--stop"] if name == "up" else [])) == 0
         fake.received()
     assert armctl(running, "waypoints", "add", "left", "--file", file) == 2  # names are unique
+    before = Path(file).read_text()
+    capsys.readouterr()
+    assert armctl(running, "waypoints", "add", "", "--file", file) == 2  # the file could not be read back
+    assert "waypoint[3].name: Expected `str` of length >= 1" in capsys.readouterr().err
+    assert Path(file).read_text() == before
     assert armctl(running, "waypoints", "move", "right", "0", "--file", file) == 0
     assert armctl(running, "waypoints", "remove", "up", "--file", file) == 0
     capsys.readouterr()
@@ -126,10 +131,16 @@ def test_the_waypoint_file_reads_back_what_it_wrote_and_refuses_mixtures():
     assert command.times == [0.75, 1.5] and command.stops == [0] and np.shape(command.points) == (2, 4)
     pose = Waypoint("p", pose=(0.15, 0.0, 0.2, 0.0))
     assert parse_waypoints(format_waypoints([pose], "a.toml"), "w.toml")[0].pose == pytest.approx(pose.pose)
+
+    def both(*files: list[Waypoint]) -> str:  # one file's text with the waypoints of several, as if edited by hand
+        return "".join(format_waypoints(w, "a.toml").split("\n", 1)[1] for w in files)
+
     with pytest.raises(ConfigError, match="joints_deg or pose waypoints, not both"):
-        parse_waypoints(format_waypoints([waypoints[0], pose], "a.toml"), "w.toml")
+        parse_waypoints(both([waypoints[0]], [pose]), "w.toml")
     with pytest.raises(ConfigError, match=r"w\.toml: waypoint: time_s is given for every waypoint or for none"):
-        parse_waypoints(format_waypoints([waypoints[0], Waypoint("b", tuple(HOME))], "a.toml"), "w.toml")
+        parse_waypoints(both([waypoints[0]], [Waypoint("b", tuple(HOME))]), "w.toml")
+    with pytest.raises(ConfigError, match=r"the changed waypoints: .*not both"):  # nothing unloadable gets written
+        format_waypoints([waypoints[0], pose], "a.toml")
     assert waypoint_file("/arms/my-arm.toml") == Path("/arms/my-arm.waypoints.toml")
 
 

@@ -24,9 +24,10 @@ from armctl.shared.calibration import load_checked_config
 from armctl.shared.config import load_config
 from armctl.shared.keys import ArmKeys
 from armctl.shared.messages import trajectory as msg
+from armctl.shared.messages.fields import MAX_WAYPOINTS
 from armctl.shared.messages.kinematics import ik_reply
 from armctl.shared.messages.trajectory import JogCommand
-from armctl.shared.teach import load_waypoints
+from armctl.shared.teach import Waypoint, format_waypoints, load_waypoints
 from armctl.tui import client as ev
 from armctl.tui.app import ArmApp
 from armctl.tui.client import ArmClient
@@ -585,6 +586,22 @@ async def test_teach_in_stores_reorders_deletes_and_plays_the_waypoints_once_or_
         await pilot.pause()
         await app.workers.wait_for_complete()
         assert len(goals(client)) == 4 and not app.looping
+
+
+async def test_storing_a_waypoint_the_file_would_refuse_changes_neither_the_list_nor_the_file(tmp_path: Path) -> None:
+    full = [Waypoint(f"w{i}", (1.5, 1.5, -1.5, 0.0)) for i in range(MAX_WAYPOINTS)]
+    app = ArmApp(load_config(), RecordingClient())
+    app.waypoint_path = tmp_path / "arm.waypoints.toml"
+    app.waypoint_path.write_text(text := format_waypoints(full, "arm.toml"))
+    async with app.run_test(size=(100, 30)) as pilot:
+        await pilot.press("5")
+        app.deliver(state(0, [90.0, 90.0, -90.0, 0.0]))
+        await pilot.pause()
+        await pilot.press("t")
+        status = app.main.query_one("#teach-status")
+        assert "not changed" in str(status.render()) and f"length <= {MAX_WAYPOINTS}" in str(status.render())
+        assert status.has_class("-bad") and len(app.waypoints) == MAX_WAYPOINTS
+        assert app.waypoint_path.read_text() == text
 
 
 async def test_shift_and_a_jog_key_steps_the_joint_by_the_step_size_from_the_last_target() -> None:

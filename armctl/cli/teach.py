@@ -134,9 +134,10 @@ def _edit(args: argparse.Namespace, change: Callable[[list[Waypoint]], str]) -> 
         path, arm_file = _file(args)
         waypoints = _load(path, missing_ok=True)
         done = change(waypoints)
+        text = format_waypoints(waypoints, arm_file)
     except (ConfigError, ValueError) as exc:
         return _fail(args, str(exc))
-    path.write_text(format_waypoints(waypoints, arm_file), encoding="utf-8")
+    path.write_text(text, encoding="utf-8")
     print(f"{path}: {done}")
     return 0
 

@@ -115,7 +115,8 @@ def _toml_string(text: str) -> str:
 
 
 def format_waypoints(waypoints: Sequence[Waypoint], arm_file: str) -> str:
-    """The text of a waypoint file (what parse_waypoints reads back)."""
+    """The text of a waypoint file, checked by reading it back: ConfigError (nothing to write) for a
+    list the file's schema refuses, as a name of "" or one waypoint too many."""
     lines = [f"# armctl waypoints of {arm_file}, played in this order (`armctl waypoints play`)."]
     for w in waypoints:
         lines += ["", "[[waypoint]]", f"name = {_toml_string(w.name)}"]
@@ -132,7 +133,9 @@ def format_waypoints(waypoints: Sequence[Waypoint], arm_file: str) -> str:
             lines.append("stop = true")
         if w.time is not None:
             lines.append(f"time_s = {w.time:.3f}")
-    return "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n"
+    parse_waypoints(text, "the changed waypoints")
+    return text
 
 
 def to_command(waypoints: Sequence[Waypoint], times_scale: float = 1.0) -> WaypointsGoal:

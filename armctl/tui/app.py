@@ -617,13 +617,19 @@ class ArmApp(App):
             teach.show_status(f"{self.waypoint_path}: {len(self.waypoints)} waypoints")
         teach.show_waypoints(self.waypoints)
 
-    def _save_waypoints(self, done: str, selected: int | None = None) -> None:
+    def _save_waypoints(self, changed: list[Waypoint], done: str, selected: int | None = None) -> bool:
+        """Write `changed` to the waypoint file and take it as the list; a list the file would refuse
+        (one waypoint too many) or a file that cannot be written leaves both as they were."""
         teach = self.main.query_one(TeachPanel)
         try:
-            self.waypoint_path.write_text(format_waypoints(self.waypoints, self.config.source), encoding="utf-8")
+            self.waypoint_path.write_text(format_waypoints(changed, self.config.source), encoding="utf-8")
+        except ValueError as exc:  # a ConfigError: the file would not load
+            teach.show_status(f"{self.waypoint_path}: not changed: {exc}", bad=True)
+            return False
         except OSError as exc:
             teach.show_status(f"{self.waypoint_path}: cannot be written: {exc.strerror or exc}", bad=True)
-            return
+            return False
+        self.waypoints = changed
         teach.show_waypoints(self.waypoints, selected)
         teach.show_status(f"{self.waypoint_path}: {done}")
         self.log_line(f"waypoints: {done}")
@@ -644,23 +650,24 @@ class ArmApp(App):
             self._refuse(f"a waypoint named {name!r} exists already")
             return
         stop = self.main.query_one("#teach-stop", Checkbox).value
-        self.waypoints.append(Waypoint(name, tuple(float(q) for q in self.measured), stop=stop))
-        self.main.query_one("#teach-name", Input).value = ""
-        self._save_waypoints(f"stored {name!r}", len(self.waypoints) - 1)
+        stored = [*self.waypoints, Waypoint(name, tuple(float(q) for q in self.measured), stop=stop)]
+        if self._save_waypoints(stored, f"stored {name!r}", len(stored) - 1):
+            self.main.query_one("#teach-name", Input).value = ""
 
     def _reorder(self, offset: int | None) -> None:
         """Move the selected waypoint by `offset` (None deletes it)."""
         i = self.main.query_one(TeachPanel).selected()
         if i is None:
             return
+        changed = list(self.waypoints)
+        moved = changed.pop(i)
         if offset is None:
-            gone = self.waypoints.pop(i)
-            self._save_waypoints(f"deleted {gone.name!r}", i)
+            self._save_waypoints(changed, f"deleted {moved.name!r}", i)
             return
         j = i + offset
-        if 0 <= j < len(self.waypoints):
-            self.waypoints.insert(j, self.waypoints.pop(i))
-            self._save_waypoints(f"moved {self.waypoints[j].name!r} to {j}", j)
+        if 0 <= j <= len(changed):
+            changed.insert(j, moved)
+            self._save_waypoints(changed, f"moved {moved.name!r} to {j}", j)
 
     def action_play_waypoints(self, loop: bool = False) -> None:
         """Play the waypoints once (or looped until c cancels) as one waypoints goal."""
