@@ -68,9 +68,13 @@ class Device:
         return first[1]
 
     def kill(self) -> None:
+        """Pulled out, as a USB serial adapter is: the process dies at once and its port's name goes
+        too (udev removes /dev/serial/by-id/… the same way). A link left behind would point at a pty
+        number the next pty opened on this machine reuses: another test's device."""
         assert self.proc is not None
         self.proc.kill()
         self.proc.wait()
+        self.link.unlink(missing_ok=True)
 
     def targets(self, outcome: str = "queued") -> list[tuple[int, ...]]:
         """Pulses of every frame of the QUEUE_TARGETS the device queued (or: refused), in order."""
@@ -380,23 +384,27 @@ def test_same_gateway_drives_the_real_firmware_in_simavr(
 ) -> None:
     with AvrSim(FIRMWARE_ELF) as sim:
         log: list[str] = []
-        drain(processes.start("armctl.services.gateway", "--connect", router, "--port", sim.pty), log)
-        status = link_up(watch, timeout=15.0)
-        assert status.firmware is not None and status.firmware.protocol == 2 and status.firmware.joints == 4
-        stream.positions = HOME
-        stream.running.set()
-        snap = sim.wait_for(lambda s: (p := s.pulse(3)) is not None and abs(p.width_us - 1472) <= 5, 5.0)
-        start = snap.now_us
-        sim.wait_emulated(0.2)
-        pulses = sim.pulses(3, since_us=start)
-        assert pulses and all(abs(p.width_us - 1472) <= 5 for p in pulses)
-        periods = [p.period_us for p in pulses if p.period_us is not None]
-        assert periods and all(abs(period - 20000) <= 100 for period in periods)
-        elbow = sim.snapshot().pulse(6)
-        assert elbow is not None and abs(elbow.width_us - 1008) <= 5
-        state = settle(stream, watch, HOME)
-        assert state.pulses_us[0] == pytest.approx(1472, abs=5)
-        assert watch.status().counters["underruns"] == 0, "\n".join(log[-10:])
+        gateway = processes.start("armctl.services.gateway", "--connect", router, "--port", sim.pty)
+        try:
+            drain(gateway, log)
+            status = link_up(watch, timeout=15.0)
+            assert status.firmware is not None and status.firmware.protocol == 2 and status.firmware.joints == 4
+            stream.positions = HOME
+            stream.running.set()
+            snap = sim.wait_for(lambda s: (p := s.pulse(3)) is not None and abs(p.width_us - 1472) <= 5, 5.0)
+            start = snap.now_us
+            sim.wait_emulated(0.2)
+            pulses = sim.pulses(3, since_us=start)
+            assert pulses and all(abs(p.width_us - 1472) <= 5 for p in pulses)
+            periods = [p.period_us for p in pulses if p.period_us is not None]
+            assert periods and all(abs(period - 20000) <= 100 for period in periods)
+            elbow = sim.snapshot().pulse(6)
+            assert elbow is not None and abs(elbow.width_us - 1008) <= 5
+            state = settle(stream, watch, HOME)
+            assert state.pulses_us[0] == pytest.approx(1472, abs=5)
+            assert watch.status().counters["underruns"] == 0, "\n".join(log[-10:])
+        finally:  # before the sim: a gateway left retrying its pty's path would open the next pty of that number
+            processes.stop(gateway)
 
 
 class FakePort:
