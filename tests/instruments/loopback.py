@@ -2,15 +2,39 @@
 
 from __future__ import annotations
 
+import os
+import random
 import socket
 import time
 
+WORKER_PORTS = range(10_000, 32_768)  # below Linux's ephemeral range (32768-60999): no outgoing connection takes one
+_handed_out: set[int] = set()
+
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that nothing listens on right now.
+
+    Under pytest-xdist each worker draws from its own share of WORKER_PORTS: the port is free when
+    asked but bound only later, by the process the test starts, and two workers asking the kernel in
+    that gap could be handed the same one."""
+    worker, workers = os.environ.get("PYTEST_XDIST_WORKER"), os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if worker is None or workers is None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+    share = len(WORKER_PORTS) // int(workers)
+    first = WORKER_PORTS.start + int(worker.removeprefix("gw")) * share
+    while True:
+        port = random.randrange(first, first + share)
+        if port in _handed_out:  # given to an earlier test of this worker, maybe not bound yet
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:  # in use (or lingering after a test's router): draw again
+                continue
+            _handed_out.add(port)
+            return port
 
 
 def wait_for_port(port: int, timeout: float = 10.0) -> None:
