@@ -388,7 +388,9 @@ def test_late_and_early_entries_are_refused_and_counted(armed: tuple[AvrSim, Lin
     pins_show(sim, expected)
     before = link.state()
     link.send(wire.QueueTargets(before.frame - 1, ((2000,) * 4, (2000,) * 4)))  # both already latched
-    link.send(wire.QueueTargets(before.frame + 40, ((2000,) * 4,)))  # beyond the queue's 32 frames
+    # beyond the queue's 32 frames however far the unthrottled emulator ran since `before` (it left
+    # +40 within reach when the host was slow to answer: 8 frames are 160 ms of emulated time)
+    link.send(wire.QueueTargets(before.frame + 1000, ((2000,) * 4,)))
     after = link.wait_state(lambda s: s.late - before.late == 2 and s.early - before.early == 1)
     assert after.queued == 0 and after.last_seq == before.last_seq
     assert_pins_hold(sim, expected, 0.2)
