@@ -30,6 +30,7 @@ import zenoh
 
 from armctl.client import transport
 from armctl.client.jog import JogKeepAlive
+from armctl.client.network import estop_engaged
 from armctl.client.watch import Watcher, first_sample
 from armctl.shared.codec import Message
 from armctl.shared.config import ArmConfig, DHRow, ServoCalibration
@@ -280,8 +281,7 @@ class Arm:
             device = self._device.wait_next(wait)
         if trajectory is None and "trajectory" in services:
             trajectory = self._status.wait_next(wait)
-        known = [s for s in (device and device.estop, trajectory and trajectory.state == "estop") if s is not None]
-        return Status(self.keys.arm, services, device, trajectory, any(known) if known else None)
+        return Status(self.keys.arm, services, device, trajectory, estop_engaged(device, trajectory))
 
     # ---------------------------------------------------------------- motion
 

@@ -91,17 +91,22 @@ def gather_status(session: zenoh.Session, wait: float = STATUS_WAIT_S) -> list[A
 def arm_status(
     arm: str, services: set[str], device: DeviceStatus | None, trajectory: TrajectoryStatus | None
 ) -> ArmStatus:
-    """One arm's status; e-stop is engaged when the firmware latched it or the trajectory service
-    holds on it, None when neither is known."""
-    estops = [s for s in (device and device.estop, trajectory and trajectory.state == "estop") if s is not None]
+    """One arm's status, its e-stop as `estop_engaged` says."""
     return ArmStatus(
         arm=arm,
         services=[s for s in SERVICES if s in services],
         missing=[s for s in SERVICES if s not in services],
         device=device,
         trajectory=trajectory,
-        estop=any(estops) if estops else None,
+        estop=estop_engaged(device, trajectory),
     )
+
+
+def estop_engaged(device: DeviceStatus | None, trajectory: TrajectoryStatus | None) -> bool | None:
+    """Engaged when the firmware latched it or the trajectory service holds on it; None when
+    neither status is known."""
+    known = [s for s in (device and device.estop, trajectory and trajectory.state == "estop") if s is not None]
+    return any(known) if known else None
 
 
 def arms(endpoints: Sequence[str], wait: float = STATUS_WAIT_S) -> list[ArmStatus]:
