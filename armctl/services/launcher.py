@@ -37,6 +37,7 @@ from armctl.services.security import (
     SecurityError,
     insecure_warning,
 )
+from armctl.shared.config import LOOPBACK
 from armctl.shared.keys import SERVICES, ArmKeys, parse_alive
 from armctl.shared.messages.joints import DeviceStatus, JointState
 from armctl.signals import StopSignals
@@ -275,7 +276,7 @@ class StackOptions:
     config: str | None = None
     device: str = "sim"  # "sim" (the Python device), "avr" (the firmware in simavr) or "port"
     port: str | None = None
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = LOOPBACK
     tui: bool = False
     secure: Path | None = None
     insecure: bool = False  # listening beyond loopback with no --secure was asked for explicitly

@@ -9,9 +9,10 @@ from pathlib import Path
 
 from armctl.client import transport
 from armctl.services import security
+from armctl.shared.config import LOOPBACK
 from armctl.signals import wait_for_stop
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN = LOOPBACK[0]
 
 
 def run(listen: Sequence[str], extra: dict | None = None, base: Path | None = None) -> None:

@@ -181,7 +181,7 @@ JointAccelDeg = bounded("°/s²", gt=0.0, le=math.degrees(MAX_JOINT_ACCEL))
 ToleranceDeg = bounded("°", gt=0.0, le=360.0)
 ArmId = Annotated[str, msgspec.Meta(pattern="^[A-Za-z0-9_-]+$")]
 LeadMs = bounded("ms", int, ge=LEAD_MS_RANGE[0], le=LEAD_MS_RANGE[1])
-LOOPBACK = ("tcp/127.0.0.1:7447",)
+LOOPBACK = ("tcp/127.0.0.1:7447",)  # the default endpoint: the router listens and everyone connects here
 T = TypeVar("T")
 
 
