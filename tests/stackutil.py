@@ -16,7 +16,7 @@ import numpy as np
 import zenoh
 
 from armctl.client import transport
-from armctl.client.watch import first_sample
+from armctl.client.watch import Watcher, first_sample
 from armctl.services.launcher import armctl_argv
 from armctl.shared import codec
 from armctl.shared.config import load_config
@@ -253,15 +253,19 @@ def reaches(session: zenoh.Session, arm: str, deg: Sequence[float], timeout: flo
     """Whether the arm's measured joints come within `atol` degrees of `deg` and come to rest there
     (the same pulses over `SETTLED_FRAMES` device frames) within `timeout`: a caller may then take
     the arm's position as final, not as a point on the tail of its move."""
+    states: Watcher[JointState] = Watcher(session, ArmKeys(arm).joints_state, JointState)  # one subscriber for the wait
     resting_since: JointState | None = None
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        state = read_state(session, ArmKeys(arm), 1.0)
-        if state is None or not np.allclose(np.degrees(state.positions), deg, atol=atol):
-            resting_since = None
-            continue
-        if resting_since is None or not np.array_equal(state.pulses_us, resting_since.pulses_us):
-            resting_since = state
-        elif state.frame - resting_since.frame >= SETTLED_FRAMES:
-            return True
-    return False
+    try:
+        while time.monotonic() < deadline:
+            state = states.wait_next(1.0)
+            if state is None or not np.allclose(np.degrees(state.positions), deg, atol=atol):
+                resting_since = None
+                continue
+            if resting_since is None or not np.array_equal(state.pulses_us, resting_since.pulses_us):
+                resting_since = state
+            elif state.frame - resting_since.frame >= SETTLED_FRAMES:
+                return True
+        return False
+    finally:
+        states.undeclare()
